@@ -1,0 +1,29 @@
+"""Geometry shared by every layer: the map grid convention, rotations, cameras.
+
+This package depends on nothing else in monoforce.
+"""
+from .grid import GridSpec
+from .rotation import (
+    skew,
+    exp_so3,
+    log_so3,
+    rotation_angle,
+    rpy_to_matrix,
+    matrix_to_rpy,
+    yaw_matrix,
+    orthonormalize,
+)
+from .camera import (
+    transform_points,
+    invert_transform,
+    project_points,
+    distort_normalized,
+    undistort_normalized,
+    pixel_rays,
+)
+
+__all__ = [
+    "GridSpec", "skew", "exp_so3", "log_so3", "rotation_angle", "rpy_to_matrix",
+    "matrix_to_rpy", "yaw_matrix", "orthonormalize", "transform_points", "invert_transform",
+    "project_points", "distort_normalized", "undistort_normalized", "pixel_rays",
+]
