@@ -1,0 +1,44 @@
+"""Atomic file writing: a file is either its old self or complete, never half-written."""
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def atomic_write(path, mode: str = "wb"):
+    """Open a temporary file beside ``path``; on success fsync and ``os.replace`` it into place.
+
+    Usage::
+
+        with atomic_write(out / "x.npz") as f:
+            np.savez(f, a=a)
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_save_torch(obj, path) -> None:
+    """``torch.save`` through :func:`atomic_write`."""
+    import torch
+
+    with atomic_write(path) as f:
+        torch.save(obj, f)
+
+
+def atomic_write_text(path, text: str) -> None:
+    with atomic_write(path, "w") as f:
+        f.write(text)
