@@ -1,0 +1,167 @@
+"""Tables I-III of the paper as Markdown and JSON, and the HTML/Markdown report."""
+from __future__ import annotations
+
+import html
+import json
+import math
+from pathlib import Path
+
+from ..utils.io import atomic_write_text
+
+METHODS = {
+    # key: (input, terrain encoder) as the paper's table rows
+    "lidar_interp": ("point cloud", "H_g interp. (lidar heightmap + hole interpolation)"),
+    "lidar_completion": ("point cloud", "H_g pred. (learned lidar completion)"),
+    "lss_geom": ("RGB images", "H_g, LSS (geometrical loss only)"),
+    "monoforce": ("RGB images", "H_t, MonoForce"),
+    "oracle": ("world truth", "true support terrain (upper bound)"),
+}
+ABLATION = {
+    "monoforce": "Geom. H est. + Terrain est. + ∇physics",
+    "lss_geom": "Geom. H est. + ∇physics",
+    "monoforce_no_geom": "Terrain est. + ∇physics (trained without L_g)",
+}
+SPLIT_TITLES = {
+    "rigid": "Table I: trajectory estimation accuracy on the rigid split (RELLIS-3D-like)",
+    "vegetation": "Table II: trajectory estimation accuracy on the vegetation split (RobinGas-like)",
+}
+
+
+def _fmt(mean: float, std: float | None, digits: int) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "n/a"
+    s = f"{mean:.{digits}f}"
+    if std is not None and not math.isnan(std) and std > 0:
+        s += f" ± {std:.{digits}f}"
+    return s
+
+
+def aggregate_seeds(per_seed: list[dict]) -> dict:
+    """``[{split: {method: summary}}] -> {split: {method: {key: mean, key_std: std}}}`` over seeds."""
+    out: dict = {}
+    for res in per_seed:
+        for split, methods in res.items():
+            for method, summary in methods.items():
+                out.setdefault(split, {}).setdefault(method, []).append(summary)
+    agg: dict = {}
+    for split, methods in out.items():
+        for method, runs in methods.items():
+            row = {}
+            for key in runs[0]:
+                vals = [r[key] for r in runs if isinstance(r.get(key), (int, float))]
+                if not vals:
+                    continue
+                finite = [v for v in vals if not math.isnan(v)]
+                mean = sum(finite) / len(finite) if finite else float("nan")
+                std = (sum((v - mean) ** 2 for v in finite) / (len(finite) - 1)) ** 0.5 if len(finite) > 1 else 0.0
+                row[key] = mean
+                row[key + "_std"] = std
+            row["seeds"] = len(runs)
+            agg.setdefault(split, {})[method] = row
+    return agg
+
+
+def metrics_json(agg: dict) -> dict:
+    """The demo's ``metrics.json`` shape: ``{split: {method: {"dx_m", "dR_deg", "n"}}}``."""
+    return {
+        split: {m: {"dx_m": float(r["dx_m"]), "dR_deg": float(r["dR_deg"]), "n": int(round(r.get("n", 0)))}
+                for m, r in methods.items() if m in METHODS}
+        for split, methods in agg.items()
+    }
+
+
+def table_markdown(agg: dict, split: str) -> str:
+    rows = agg.get(split, {})
+    lines = [f"### {SPLIT_TITLES.get(split, split)}", "",
+             "| input | terrain encoder | τ pred. | Δx [m] | ΔR [deg] | final Δx [m] | flip rate | n |",
+             "|---|---|---|---|---|---|---|---|"]
+    for key, (inp, enc) in METHODS.items():
+        if key not in rows:
+            continue
+        r = rows[key]
+        lines.append(f"| {inp} | {enc} | ∇physics | {_fmt(r['dx_m'], r.get('dx_m_std'), 3)} | "
+                     f"{_fmt(r['dR_deg'], r.get('dR_deg_std'), 2)} | {_fmt(r.get('final_dx_m'), r.get('final_dx_m_std'), 3)} | "
+                     f"{_fmt(r.get('flip_rate'), None, 2)} | {int(round(r.get('n', 0)))} |")
+    return "\n".join(lines) + "\n"
+
+
+def ablation_markdown(agg: dict, split: str = "vegetation") -> str:
+    rows = agg.get(split, {})
+    lines = [f"### Table III: impact of MonoForce components ({split} split)", "",
+             "| method | Δx [m] | ΔR [deg] | n |", "|---|---|---|---|"]
+    for key, name in ABLATION.items():
+        if key in rows:
+            r = rows[key]
+            lines.append(f"| {name} | {_fmt(r['dx_m'], r.get('dx_m_std'), 3)} | {_fmt(r['dR_deg'], r.get('dR_deg_std'), 2)} | "
+                         f"{int(round(r.get('n', 0)))} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_tables(agg: dict, out_dir: Path) -> dict[str, Path]:
+    """Write ``tables.md`` and ``tables.json`` (all metrics, mean and std over seeds)."""
+    out_dir = Path(out_dir)
+    md = "\n".join([table_markdown(agg, s) for s in ("rigid", "vegetation") if s in agg] +
+                   [ablation_markdown(agg, "vegetation")] if "vegetation" in agg else
+                   [table_markdown(agg, s) for s in agg])
+    atomic_write_text(out_dir / "tables.md", md)
+    atomic_write_text(out_dir / "tables.json", json.dumps(agg, indent=2, sort_keys=True))
+    return {"tables.md": out_dir / "tables.md", "tables.json": out_dir / "tables.json"}
+
+
+def _md_to_html_table(md: str) -> str:
+    """Tiny Markdown subset (### headings, pipe tables, paragraphs) -> HTML."""
+    out, in_table = [], False
+    for line in md.splitlines():
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if all(set(c) <= set("-: ") for c in cells):
+                continue
+            if not in_table:
+                out.append("<table>")
+                in_table = True
+                out.append("<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cells) + "</tr>")
+            else:
+                out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+            continue
+        if in_table:
+            out.append("</table>")
+            in_table = False
+        if line.startswith("### "):
+            out.append(f"<h3>{html.escape(line[4:])}</h3>")
+        elif line.startswith("## "):
+            out.append(f"<h2>{html.escape(line[3:])}</h2>")
+        elif line.startswith("# "):
+            out.append(f"<h1>{html.escape(line[2:])}</h1>")
+        elif line.startswith("!["):
+            alt, src = line[2:].split("](", 1)
+            out.append(f'<p><img src="{html.escape(src.rstrip(")"))}" alt="{html.escape(alt)}" style="max-width:100%"></p>')
+        elif line.strip():
+            out.append(f"<p>{html.escape(line)}</p>")
+    if in_table:
+        out.append("</table>")
+    return "\n".join(out)
+
+
+def write_report(out_dir: Path, title: str, sections: list[tuple[str, str]], figures: list[tuple[str, str]]) -> dict:
+    """Write ``report.md`` and ``report.html``.
+
+    Args:
+        sections: ``[(heading, markdown body)]``.
+        figures: ``[(caption, path relative to out_dir)]``.
+    """
+    out_dir = Path(out_dir)
+    parts = [f"# {title}", ""]
+    for heading, body in sections:
+        parts += [f"## {heading}", "", body.strip(), ""]
+    if figures:
+        parts += ["## Figures", ""]
+        for caption, rel in figures:
+            parts += [f"![{caption}]({rel})", "", caption, ""]
+    md = "\n".join(parts)
+    atomic_write_text(out_dir / "report.md", md)
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}"
+             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #999;padding:3px 8px}")
+    page = f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>" \
+           f"<style>{style}</style></head><body>{_md_to_html_table(md)}</body></html>"
+    atomic_write_text(out_dir / "report.html", page)
+    return {"report.md": out_dir / "report.md", "report.html": out_dir / "report.html"}
