@@ -1,0 +1,152 @@
+"""Small numpy helpers for ROS interop: quaternions, 4x4 transforms, stamps.
+
+Quaternions are in ROS order ``(x, y, z, w)``. Rotations map body -> parent
+(``p_parent = R p_body + t``), as everywhere in monoforce. Stamps are int
+nanoseconds (``int64``) internally; ROS ``Time`` is ``(sec, nanosec)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ShapeError
+
+
+def to_numpy(a, dtype=np.float64) -> np.ndarray:
+    """Tensor / array-like -> numpy array of ``dtype`` (detached, on CPU)."""
+    if hasattr(a, "detach"):
+        a = a.detach().cpu().numpy()
+    return np.asarray(a, dtype=dtype)
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """``q [..., 4]`` (x, y, z, w), any norm > 0 -> ``R [..., 3, 3]``."""
+    q = to_numpy(q)
+    if q.shape[-1:] != (4,):
+        raise ShapeError(f"quaternion must have shape [..., 4] (x, y, z, w), got {list(q.shape)}")
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    R = np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], axis=-1)
+    return R.reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(R) -> np.ndarray:
+    """``R [..., 3, 3]`` -> unit quaternion ``[..., 4]`` (x, y, z, w) with ``w >= 0``.
+
+    Shepperd's method: picks the largest of w, x, y, z to divide by, so it is
+    accurate for every rotation (incl. 180 deg).
+    """
+    R = to_numpy(R)
+    if R.shape[-2:] != (3, 3):
+        raise ShapeError(f"rotation must have shape [..., 3, 3], got {list(R.shape)}")
+    flat = R.reshape(-1, 3, 3)
+    out = np.empty((flat.shape[0], 4))
+    for n, m in enumerate(flat):
+        tr = np.trace(m)
+        cands = [tr, m[0, 0], m[1, 1], m[2, 2]]
+        k = int(np.argmax(cands))
+        if k == 0:
+            s = 2.0 * np.sqrt(max(1.0 + tr, 1e-300))
+            q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+        elif k == 1:
+            s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
+            q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+        elif k == 2:
+            s = 2.0 * np.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
+            q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        else:
+            s = 2.0 * np.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
+            q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+        q = np.asarray(q)
+        q /= np.linalg.norm(q)
+        out[n] = -q if q[3] < 0 else q
+    return out.reshape(R.shape[:-2] + (4,))
+
+
+def make_transform(R=None, t=None) -> np.ndarray:
+    """``R [..., 3, 3]``, ``t [..., 3]`` -> homogeneous ``T [..., 4, 4]``."""
+    R = np.eye(3) if R is None else to_numpy(R)
+    t = np.zeros(3) if t is None else to_numpy(t)
+    batch = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    T = np.zeros(batch + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert(T) -> np.ndarray:
+    """Inverse of rigid transforms ``T [..., 4, 4]``."""
+    T = to_numpy(T)
+    R = T[..., :3, :3]
+    Rt = np.swapaxes(R, -1, -2)
+    return make_transform(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
+
+
+def slerp(q0, q1, a) -> np.ndarray:
+    """Spherical interpolation between unit quaternions ``[..., 4]`` with weight ``a [...]`` in [0, 1]."""
+    q0, q1, a = to_numpy(q0), to_numpy(q1), to_numpy(a)
+    dot = np.sum(q0 * q1, axis=-1)
+    q1 = np.where(dot[..., None] < 0, -q1, q1)  # shortest arc
+    dot = np.abs(dot).clip(-1.0, 1.0)
+    theta = np.arccos(dot)
+    small = theta < 1e-6
+    sin = np.where(small, 1.0, np.sin(theta))
+    w0 = np.where(small, 1 - a, np.sin((1 - a) * theta) / sin)
+    w1 = np.where(small, a, np.sin(a * theta) / sin)
+    q = w0[..., None] * q0 + w1[..., None] * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def interpolate_transforms(stamps_ns, T, query_ns) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolate rigid transforms at ``query_ns``: linear in translation, slerp in rotation.
+
+    Args:
+        stamps_ns: ``[N]`` int ns, sorted ascending.
+        T: ``[N, 4, 4]``.
+        query_ns: ``[M]`` int ns.
+    Returns:
+        ``T_q [M, 4, 4]`` and ``valid [M] bool`` (inside ``[stamps[0], stamps[-1]]``;
+        outside, the nearest end is held).
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    query = np.asarray(query_ns, dtype=np.int64)
+    T = to_numpy(T)
+    if len(stamps) == 1:
+        return np.repeat(T, len(query), axis=0), query == stamps[0]
+    k = np.clip(np.searchsorted(stamps, query, side="right") - 1, 0, len(stamps) - 2)
+    span = (stamps[k + 1] - stamps[k]).astype(np.float64)
+    a = np.clip((query - stamps[k]).astype(np.float64) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+    q = matrix_to_quat(T[:, :3, :3])
+    t = T[k, :3, 3] * (1 - a)[:, None] + T[k + 1, :3, 3] * a[:, None]
+    R = quat_to_matrix(slerp(q[k], q[k + 1], a))
+    valid = (query >= stamps[0]) & (query <= stamps[-1])
+    return make_transform(R, t), valid
+
+
+# --- stamps -------------------------------------------------------------------
+def stamps_to_ns(stamps) -> np.ndarray:
+    """Stamps -> int64 ns. Integer arrays are taken as ns, floating arrays as seconds."""
+    if hasattr(stamps, "detach"):
+        stamps = stamps.detach().cpu().numpy()
+    a = np.asarray(stamps)
+    if np.issubdtype(a.dtype, np.integer):
+        return a.astype(np.int64)
+    # split to keep ns precision for epoch-sized floats as far as float64 allows
+    sec = np.floor(a)
+    return sec.astype(np.int64) * 1_000_000_000 + np.round((a - sec) * 1e9).astype(np.int64)
+
+
+def ns_to_time(ns: int, store) -> object:
+    """int ns -> ``builtin_interfaces/msg/Time`` of ``store``."""
+    Time = store.types["builtin_interfaces/msg/Time"]
+    ns = int(ns)
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def time_to_ns(t) -> int:
+    """ROS ``Time`` (``sec``, ``nanosec``) -> int ns."""
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
