@@ -1,0 +1,247 @@
+"""Training losses of MonoForce (paper, "Learning and losses" and "Prediction horizon").
+
+* Geometric loss ``L_g = ||W_g ∘ (H_g − H_g*)||²`` against the lidar heightmap.
+* Terrain loss ``L_t = ||W_t ∘ (H_t − H_t*)||² + λ_d ||H_d||²`` against the
+  terrain labels fitted through the physics (``monoforce fit-terrain``).
+* Model-selection criterion ``L = L_t + λ_g L_g`` (validation split).
+* End-to-end trajectory loss ``L_τ`` through the differentiable physics on
+  1 s chunks: every chunk starts from the *recorded* state at its first
+  stamp, is simulated on the *predicted* terrain with the recorded controls,
+  and is compared with the recorded poses at the recorded stamps.
+
+**[choice] normalisation.** The paper writes squared norms; we use the
+mask-weighted *mean* over cells (``Σ W d² / Σ W``), so the numbers do not
+depend on the grid size or on how much of the map the lidar saw, and a batch
+with no measured cell contributes exactly 0 (with a graph, so DDP still
+all-reduces). ``λ_d ||H_d||²`` is the mean over all cells.
+
+**[choice] rotation term.** ``2 (1 − cos θ) = 3 − tr(R̂ᵀ R*)`` with θ the
+angle between predicted and recorded rotations: equal to θ² (rad²) to fourth
+order and, unlike θ itself, smooth at θ = 0 (the norm inside ``log_so3`` has
+an undefined gradient there).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import ShapeError
+from ..geometry import log_so3
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """``Σ W (pred − target)² / Σ W`` over all elements (0 if ``Σ W == 0``).
+
+    Args:
+        pred, target: ``[B, H, W]`` (any equal shapes).
+        mask: same shape, bool or float weights in [0, 1]; None = all ones.
+            Cells where the mask is 0 may hold NaN in ``target`` (ignored).
+    """
+    if pred.shape != target.shape:
+        raise ShapeError(f"target must have the prediction's shape {list(pred.shape)}, got {list(target.shape)}")
+    if mask is None:
+        return ((pred - target) ** 2).mean()
+    if mask.shape != pred.shape:
+        raise ShapeError(f"mask must have the prediction's shape {list(pred.shape)}, got {list(mask.shape)}")
+    w = mask.to(pred.dtype)
+    # zero the target where unmeasured so NaN/garbage there cannot leak into the sum or the gradient
+    diff = torch.where(w > 0, pred - torch.nan_to_num(target), torch.zeros_like(pred))
+    return (w * diff * diff).sum() / w.sum().clamp_min(1e-12) * (w.sum() > 0).to(pred.dtype)
+
+
+def geometric_loss(height_geom: torch.Tensor, hm_geom: torch.Tensor, hm_geom_mask: torch.Tensor | None) -> torch.Tensor:
+    """``L_g``: ``[B,H,W]`` predicted H_g vs lidar H_g* (m) under W_g -> scalar, m²."""
+    return masked_mse(height_geom, hm_geom, hm_geom_mask)
+
+
+def terrain_loss(height_terrain: torch.Tensor, height_diff: torch.Tensor, hm_terrain: torch.Tensor | None,
+                 hm_terrain_mask: torch.Tensor | None, lambda_d: float = 0.01) -> torch.Tensor:
+    """``L_t``: ``[B,H,W]`` predicted H_t vs labels H_t* (m) under W_t, plus ``λ_d mean(H_d²)`` -> scalar, m².
+
+    ``hm_terrain`` None (no labels in the batch) leaves only the H_d penalty.
+    """
+    reg = lambda_d * (height_diff**2).mean()
+    if hm_terrain is None:
+        return reg
+    return masked_mse(height_terrain, hm_terrain, hm_terrain_mask) + reg
+
+
+def model_selection_loss(l_t: torch.Tensor, l_g: torch.Tensor, lambda_g: float = 1.0) -> torch.Tensor:
+    """``L = L_t + λ_g L_g`` (paper, "Data": the criterion for choosing the best model)."""
+    return l_t + lambda_g * l_g
+
+
+def rotation_distance_sq(R_pred: torch.Tensor, R_true: torch.Tensor) -> torch.Tensor:
+    """``3 − tr(R̂ᵀ R*) = 2 (1 − cos θ) ≈ θ²`` rad², ``[..., 3, 3] -> [...]`` (smooth at θ = 0)."""
+    return 3.0 - (R_pred * R_true).sum((-1, -2))
+
+
+# --------------------------------------------------------------------------- trajectory loss
+
+
+@dataclass
+class TrajectoryChunks:
+    """Recorded 1 s pieces of trajectories, ready to be simulated as one batch of N rollouts.
+
+    Attributes:
+        sample: ``[N] long`` index of the batch sample (terrain) each chunk belongs to.
+        x0: ``[N, 3]`` m, base_link position at the chunk start (map frame).
+        R0: ``[N, 3, 3]`` rotation at the chunk start.
+        v0: ``[N, 3]`` m/s, base_link velocity at the start (finite differences of the poses).
+        omega0: ``[N, 3]`` rad/s, world angular velocity at the start (finite differences).
+        controls: ``[N, S, 2]`` (v m/s, ω rad/s) at the physics steps ``t0 + (k+1) dt``, zero-order hold.
+        times: ``[N, M]`` s since the chunk start of the recorded stamps to compare at (padded).
+        x: ``[N, M, 3]`` m, recorded positions at ``times``.
+        R: ``[N, M, 3, 3]`` recorded rotations at ``times``.
+        mask: ``[N, M]`` bool, which of the M entries are real (not padding).
+    """
+
+    sample: torch.Tensor
+    x0: torch.Tensor
+    R0: torch.Tensor
+    v0: torch.Tensor
+    omega0: torch.Tensor
+    controls: torch.Tensor
+    times: torch.Tensor
+    x: torch.Tensor
+    R: torch.Tensor
+    mask: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.sample.shape[0])
+
+
+def hold_controls(control_t: torch.Tensor, controls: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    """Zero-order hold of recorded commands: the last command at or before each time.
+
+    ``control_t [Tc] s`` (ascending), ``controls [Tc, C]``, ``times [S] s`` -> ``[S, C]``.
+    Times before the first command take the first; after the last, the last
+    (cmd_vel is a held set-point, so holding is what the robot did).
+    """
+    idx = torch.searchsorted(control_t.contiguous(), times.contiguous(), right=True) - 1
+    return controls[idx.clamp(0, controls.shape[0] - 1)]
+
+
+def _get(batch, name):
+    return batch[name] if isinstance(batch, dict) else getattr(batch, name, None)
+
+
+def _per_sample(value, b):
+    """Sample b of a batched field that is either a padded tensor or a list of tensors."""
+    if value is None:
+        return None
+    return value[b]
+
+
+def make_trajectory_chunks(batch, chunk: float = 1.0, dt: float = 0.01, max_chunks: int = 2,
+                           min_stamps: int = 2) -> TrajectoryChunks | None:
+    """Cut every sample's recorded future trajectory into chunks of ``chunk`` s.
+
+    Chunk c starts at the first recorded stamp at or after ``c * chunk`` and
+    covers the stamps up to ``chunk`` s later. A chunk is kept only if it has
+    at least ``min_stamps`` stamps after its start, a pose before and after
+    its start for the finite-difference velocity, and a command at or before
+    its start (no fabricated controls). Samples without a trajectory or
+    controls are skipped. Returns None when no chunk qualifies.
+
+    Batch fields used (per sample, padded tensors or lists): ``traj_t [T] s``,
+    ``traj_x [T,3]``, ``traj_R [T,3,3]``, ``controls [Tc,2]``, ``control_t [Tc]``,
+    optional ``traj_mask [T]`` / ``control_mask [Tc]`` (padding) and
+    ``has_trajectory [B]``.
+    """
+    traj_t, traj_x, traj_R = _get(batch, "traj_t"), _get(batch, "traj_x"), _get(batch, "traj_R")
+    controls, control_t = _get(batch, "controls"), _get(batch, "control_t")
+    if traj_t is None or controls is None or control_t is None:
+        return None
+    has_traj = _get(batch, "has_trajectory")
+    traj_mask, control_mask = _get(batch, "traj_mask"), _get(batch, "control_mask")
+    steps = int(round(chunk / dt))
+    rows = []
+    B = len(traj_t)
+    for b in range(B):
+        if has_traj is not None and not bool(has_traj[b]):
+            continue
+        t, x, R = traj_t[b], traj_x[b], traj_R[b]
+        ct, cu = control_t[b], controls[b]
+        if t is None or ct is None or cu is None:
+            continue
+        if traj_mask is not None:
+            m = traj_mask[b].bool()
+            t, x, R = t[m], x[m], R[m]
+        if control_mask is not None:
+            m = control_mask[b].bool()
+            ct, cu = ct[m], cu[m]
+        if t.numel() < 3 or ct.numel() == 0:
+            continue
+        for c in range(max_chunks):
+            k0 = int(torch.searchsorted(t, torch.tensor(c * chunk, dtype=t.dtype, device=t.device)))
+            if k0 >= t.numel() - 1:
+                break
+            t0 = t[k0]
+            sel = (t > t0) & (t <= t0 + chunk + 1e-6)
+            if int(sel.sum()) < min_stamps:
+                break
+            if float(ct[0]) > float(t0) + 1e-6:
+                continue  # the command at the chunk start is unknown
+            # finite-difference velocity at the start: central where possible
+            ka, kb = max(k0 - 1, 0), k0 + 1
+            span = (t[kb] - t[ka]).clamp_min(1e-6)
+            v0 = (x[kb] - x[ka]) / span
+            omega0 = log_so3(R[kb] @ R[ka].transpose(-1, -2)) / span  # world frame: R_b = exp(ω Δt) R_a
+            sim_t = t0 + dt * torch.arange(1, steps + 1, dtype=t.dtype, device=t.device)
+            rows.append(dict(sample=b, x0=x[k0], R0=R[k0], v0=v0, omega0=omega0,
+                             controls=hold_controls(ct, cu, sim_t), times=t[sel] - t0, x=x[sel], R=R[sel]))
+    if not rows:
+        return None
+    M = max(int(r["times"].numel()) for r in rows)
+    N = len(rows)
+    ref = rows[0]["x0"]
+    times = torch.zeros(N, M, dtype=ref.dtype, device=ref.device)
+    xs = torch.zeros(N, M, 3, dtype=ref.dtype, device=ref.device)
+    Rs = torch.eye(3, dtype=ref.dtype, device=ref.device).repeat(N, M, 1, 1)
+    mask = torch.zeros(N, M, dtype=torch.bool, device=ref.device)
+    for n, r in enumerate(rows):
+        m = int(r["times"].numel())
+        times[n, :m], xs[n, :m], Rs[n, :m], mask[n, :m] = r["times"], r["x"], r["R"], True
+    return TrajectoryChunks(
+        sample=torch.tensor([r["sample"] for r in rows], dtype=torch.long, device=ref.device),
+        x0=torch.stack([r["x0"] for r in rows]), R0=torch.stack([r["R0"] for r in rows]),
+        v0=torch.stack([r["v0"] for r in rows]), omega0=torch.stack([r["omega0"] for r in rows]),
+        controls=torch.stack([r["controls"] for r in rows]).to(ref.dtype),
+        times=times, x=xs, R=Rs, mask=mask,
+    )
+
+
+def interpolate_rollout(x0, R0, x, R, dt: float, times):
+    """Pose of simulated rollouts at arbitrary per-rollout times.
+
+    Args:
+        x0 ``[N,3]``, R0 ``[N,3,3]``: state at t = 0; ``x [N,S,3]``, ``R [N,S,3,3]``
+            at ``t_k = (k+1) dt`` (the ``Trajectory`` convention).
+        times: ``[N, M]`` s in ``[0, S dt]`` (clamped).
+    Returns:
+        ``x [N,M,3]`` (linear) and ``R [N,M,3,3]`` (geodesic between neighbours).
+    """
+    N, S = x.shape[:2]
+    xs = torch.cat([x0[:, None], x], 1)  # [N, S+1, 3] at k dt, k = 0..S
+    Rs = torch.cat([R0[:, None], R], 1)
+    f = (times / dt).clamp(0, S)
+    k = f.floor().long().clamp(max=S - 1)
+    a = (f - k.to(f.dtype))[..., None]  # [N, M, 1]
+    gather = lambda y, idx: torch.gather(y, 1, idx.view(N, -1, *([1] * (y.dim() - 2))).expand(-1, -1, *y.shape[2:]))
+    xa, xb = gather(xs, k), gather(xs, k + 1)
+    Ra, Rb = gather(Rs, k), gather(Rs, k + 1)
+    from ..geometry import exp_so3
+
+    rel = log_so3(Ra.transpose(-1, -2) @ Rb)  # body-frame increment
+    return xa + a * (xb - xa), Ra @ exp_so3(a * rel)
+
+
+def trajectory_loss_terms(x_pred, R_pred, x_true, R_true, mask):
+    """Mean squared translation error (m²) and rotation term (≈ rad²) over the real entries."""
+    w = mask.to(x_pred.dtype)
+    denom = w.sum().clamp_min(1.0)
+    trans = (((x_pred - x_true) ** 2).sum(-1) * w).sum() / denom
+    rot = (rotation_distance_sq(R_pred, R_true) * w).sum() / denom
+    return trans, rot

@@ -1,0 +1,727 @@
+"""The trainer behind ``monoforce train CONFIG`` (paper, "Learning and losses").
+
+``train(config)`` trains the terrain encoder of a :class:`monoforce.model.MonoForce`
+with ``L_t + λ_g L_g`` (+ ``w_τ L_τ`` through the physics when
+``loss.traj_weight > 0``), validates every epoch by the paper's criterion
+``L = L_t + λ_g L_g``, and writes into ``out_dir``:
+
+* ``last.pt`` — everything for an exact resume (model, optimizer, scheduler,
+  python/numpy/torch RNG states, epoch and step, config, robot, grid);
+* ``best.pt`` — the model with the lowest validation L so far;
+* ``train.csv`` / ``val.csv`` — logs (TensorBoard too when installed and enabled);
+* ``config.yaml`` — the resolved config.
+
+Determinism: the shuffling order depends only on ``(seed, epoch)``
+(``DistributedSampler`` seeded with ``seed``), image augmentation draws from a
+generator seeded by ``(seed, step, rank)``, DataLoader workers are seeded from a
+per-epoch generator, and the global RNG states are checkpointed, so a resumed
+run continues exactly as the uninterrupted one (tested). On CPU
+``torch.use_deterministic_algorithms(True, warn_only=True)`` is set.
+
+DDP: under ``torchrun`` (``WORLD_SIZE`` > 1) each process trains on its shard of
+every epoch (``DistributedSampler``), gradients are all-reduced (gloo on CPU,
+nccl on CUDA) and only rank 0 writes files.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+
+from ..errors import ConfigError, DataFormatError
+from ..utils.io import atomic_save_torch, atomic_write_text
+from .config import TrainConfig, config_from_dict, dump_config, load_config
+from .losses import (geometric_loss, interpolate_rollout, make_trajectory_chunks, model_selection_loss,
+                     terrain_loss, trajectory_loss_terms)
+
+_GET = lambda batch, name: batch.get(name) if isinstance(batch, dict) else getattr(batch, name, None)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda if available else cpu; ``cuda`` under torchrun -> ``cuda:LOCAL_RANK``."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device is {name!r} but CUDA is not available (use device: auto or cpu)")
+        if name == "cuda" and "LOCAL_RANK" in os.environ:
+            name = f"cuda:{int(os.environ['LOCAL_RANK'])}"
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def derived_seed(*parts: int) -> int:
+    """A well-mixed 63-bit seed from integers (same parts, same seed)."""
+    return int(np.random.SeedSequence([int(p) % 2**32 for p in parts]).generate_state(2, dtype=np.uint32)
+               .astype(np.uint64).dot(np.array([1, 2**31], dtype=np.uint64)) % np.uint64(2**63))
+
+
+def rng_state() -> dict:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"].cpu() if hasattr(state["torch"], "cpu") else state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def to_device(obj, device, dtype=None):
+    """Move every tensor inside a batch (dict / list / tuple / dataclass) to ``device``."""
+    if isinstance(obj, torch.Tensor):
+        if dtype is not None and obj.is_floating_point():
+            return obj.to(device=device, dtype=dtype)
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return {k: to_device(v, device, dtype) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_device(v, device, dtype) for v in obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.replace(obj, **{f.name: to_device(getattr(obj, f.name), device, dtype)
+                                           for f in dataclasses.fields(obj) if f.init})
+    return obj
+
+
+def batch_size_of(batch) -> int:
+    images = _GET(batch, "images")
+    return int(images.shape[0])
+
+
+def _replace_fields(batch, **fields):
+    if isinstance(batch, dict):
+        out = dict(batch)
+        out.update(fields)
+        return out
+    if dataclasses.is_dataclass(batch):
+        known = {f.name for f in dataclasses.fields(batch)}
+        if set(fields) <= known:
+            return dataclasses.replace(batch, **fields)
+    # objects without those fields: fall back to a dict view
+    out = {k: getattr(batch, k) for k in dir(batch) if not k.startswith("_") and not callable(getattr(batch, k))}
+    out.update(fields)
+    return out
+
+
+class SkipSampler(Sampler):
+    """The indices of ``sampler`` after the first ``skip`` (resuming in the middle of an epoch)."""
+
+    def __init__(self, sampler: Sampler, skip: int):
+        self.sampler, self.skip = sampler, int(skip)
+
+    def __iter__(self):
+        it = iter(self.sampler)
+        for _ in range(self.skip):
+            next(it, None)
+        yield from it
+
+    def __len__(self):
+        return max(0, len(self.sampler) - self.skip)
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header; on resume rows after ``step`` are dropped (atomically)."""
+
+    def __init__(self, path: Path, columns: list[str], resume_step: int | None = None):
+        self.path, self.columns = Path(path), list(columns)
+        rows = []
+        if resume_step is not None and self.path.exists():
+            with open(self.path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(float(r.get("step", 0))) <= resume_step]
+        text = ",".join(self.columns) + "\n" + "".join(
+            ",".join(str(r.get(c, "")) for c in self.columns) + "\n" for r in rows)
+        atomic_write_text(self.path, text)
+
+    def write(self, row: dict) -> None:
+        with open(self.path, "a", newline="") as f:
+            f.write(",".join(_fmt(row.get(c, "")) for c in self.columns) + "\n")
+
+
+def _fmt(v) -> str:
+    if isinstance(v, torch.Tensor):
+        v = v.item()
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _tensorboard_writer(mode: str, out_dir: Path):
+    if mode == "off":
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # needs the `tensorboard` package
+    except Exception:
+        if mode == "on":
+            raise ConfigError("log.tensorboard is 'on' but the tensorboard package is not installed "
+                              "(use 'auto' or 'off'; CSV logs are always written)") from None
+        return None
+    return SummaryWriter(str(out_dir / "tensorboard"))
+
+
+# --------------------------------------------------------------------------- data
+
+
+def find_sequences(paths, base_dir=None) -> list[Path]:
+    """Sequence folders from a list of sequence folders or folders holding sequences (sorted).
+
+    A folder is a sequence when it holds ``meta.yaml`` or an ``images/`` folder.
+    Relative paths resolve against ``base_dir`` first, then the current directory.
+    """
+    out = []
+    for p in paths:
+        p = Path(p).expanduser()
+        if not p.is_absolute() and base_dir is not None and (Path(base_dir) / p).exists():
+            p = Path(base_dir) / p
+        if not p.exists():
+            raise DataFormatError(
+                f"data path {str(p)!r} does not exist. Generate a synthetic world with e.g. "
+                f"`monoforce world generate --out {p} --scene rigid --sequences 4` and label it with "
+                f"`monoforce fit-terrain {p}`, or point data.train / data.val at your sequences")
+        if _is_sequence(p):
+            out.append(p)
+        else:
+            subs = sorted(q for q in p.iterdir() if q.is_dir() and _is_sequence(q))
+            if not subs:
+                raise DataFormatError(f"data path {str(p)!r} is neither a sequence (meta.yaml or images/) "
+                                      f"nor a folder of sequences")
+            out.extend(subs)
+    return out
+
+
+def _is_sequence(p: Path) -> bool:
+    return (p / "meta.yaml").is_file() or (p / "images").is_dir()
+
+
+class _Subset(Dataset):
+    def __init__(self, dataset, indices):
+        self.dataset, self.indices = dataset, list(indices)
+        self.collate_fn = getattr(dataset, "collate_fn", None)
+
+    def __len__(self):
+        return len(self.indices)
+
+    def __getitem__(self, i):
+        return self.dataset[self.indices[i]]
+
+
+def _cap(dataset, max_samples, seed):
+    if max_samples is None or len(dataset) <= max_samples:
+        return dataset
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(len(dataset), generator=g)[:max_samples].sort().values.tolist()
+    return _Subset(dataset, idx)
+
+
+def build_datasets(cfg: TrainConfig):
+    """Train / validation ``MonoforceDataset``s from ``cfg.data`` (sequence-level split when val is empty)."""
+    from ..data import MonoforceDataset
+
+    train_seqs = find_sequences(cfg.data.train, cfg.base_dir)
+    if cfg.data.val:
+        val_seqs = find_sequences(cfg.data.val, cfg.base_dir)
+    else:
+        n_val = int(round(cfg.data.val_fraction * len(train_seqs)))
+        if cfg.data.val_fraction > 0 and len(train_seqs) >= 2:
+            n_val = max(1, n_val)
+        val_seqs = train_seqs[len(train_seqs) - n_val:] if n_val else []
+        train_seqs = train_seqs[:len(train_seqs) - n_val]
+    kwargs = dict(horizon=cfg.data.horizon, grid=cfg.grid.spec(), image_size=tuple(cfg.data.image_size))
+    if cfg.data.cameras is not None:
+        kwargs["cameras"] = list(cfg.data.cameras)
+    kwargs.update(cfg.data.dataset_kwargs)
+
+    def make(seqs):
+        if not seqs:
+            return None
+        try:
+            return MonoforceDataset([str(s) for s in seqs], **kwargs)
+        except TypeError as exc:
+            raise ConfigError(f"data.dataset_kwargs / data fields rejected by MonoforceDataset: {exc}") from None
+
+    train_ds, val_ds = make(train_seqs), make(val_seqs)
+    if train_ds is None or len(train_ds) == 0:
+        raise DataFormatError(f"no training samples in {cfg.data.train}")
+    train_ds = _cap(train_ds, cfg.data.max_samples, cfg.seed)
+    if val_ds is not None:
+        val_ds = _cap(val_ds, cfg.data.max_samples, cfg.seed + 1)
+    return train_ds, val_ds
+
+
+def _collate_for(dataset):
+    fn = getattr(dataset, "collate_fn", None)
+    if fn is not None:
+        return fn
+    try:
+        from ..data import collate_samples
+
+        return collate_samples
+    except ImportError:
+        from torch.utils.data import default_collate
+
+        return default_collate
+
+
+def _worker_init(worker_id):
+    # each worker's torch seed is set by the DataLoader from its (seeded) generator; derive the others
+    s = torch.initial_seed() % 2**32
+    random.seed(s)
+    np.random.seed(s)
+
+
+# --------------------------------------------------------------------------- model
+
+
+def build_model(cfg: TrainConfig, encoder_factory: Callable | None = None):
+    """A :class:`MonoForce` whose encoder config is ``cfg.model.encoder`` + image size + grid from cfg."""
+    from ..model import MonoForce, build_encoder
+
+    enc = dict(cfg.model.encoder)
+    tied = {"image_size": list(cfg.data.image_size), "grid_resolution": cfg.grid.resolution,
+            "grid_size": cfg.grid.size}
+    for key, value in tied.items():
+        if key in enc and (list(enc[key]) if isinstance(enc[key], (list, tuple)) else enc[key]) != value:
+            src = "data.image_size" if key == "image_size" else "grid"
+            raise ConfigError(f"model.encoder.{key} = {enc[key]!r} disagrees with {src} ({value!r}); "
+                              f"set it through {src} only")
+        enc[key] = value
+    try:
+        encoder = (encoder_factory or build_encoder)(enc)
+    except ConfigError as exc:
+        raise ConfigError(f"model.encoder: {exc}") from None
+    except TypeError as exc:
+        raise ConfigError(f"model.encoder: {exc}") from None
+    return MonoForce(encoder, cfg.model.robot, cfg.grid.spec(), dt=cfg.model.dt, encoder_config=enc,
+                     image_size=cfg.data.image_size, simulate_kwargs=cfg.model.simulate_kwargs)
+
+
+def _augmentation_config(model):
+    try:
+        from ..encoder.config import EncoderConfig
+
+        return EncoderConfig.from_dict(dict(model.encoder_config)).augmentation
+    except Exception:
+        return None
+
+
+def prepare_images(model, batch, train: bool, generator: torch.Generator | None):
+    """Resize/crop (and in training randomly augment) the batch images to the encoder input size.
+
+    Adds ``post_rot`` / ``post_tran`` (the matching pixel post-transforms) to the batch.
+    A no-op (identity transforms) when the images already have the encoder size and ``train`` is False.
+    """
+    images = _GET(batch, "images")
+    out_size = tuple(model.image_size) if model.image_size else tuple(images.shape[-2:])
+    if not train and tuple(images.shape[-2:]) == out_size:
+        return batch
+    from ..encoder.augment import augment_images
+
+    images, post_rot, post_tran = augment_images(images, out_size, _augmentation_config(model), train=train,
+                                                 generator=generator)
+    old_rot, old_tran = _GET(batch, "post_rot"), _GET(batch, "post_tran")
+    if old_rot is not None:  # compose with transforms the loader already applied
+        post_tran = (post_rot @ old_tran.unsqueeze(-1)).squeeze(-1) + post_tran
+        post_rot = post_rot @ old_rot
+    return _replace_fields(batch, images=images, post_rot=post_rot, post_tran=post_tran)
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def state_from_pose(model, terrain, x, R, v, omega):
+    """Physics state for rollouts starting at recorded base_link poses ``x [N,3]``, ``R [N,3,3]``
+    with base_link velocity ``v [N,3]`` m/s and world angular velocity ``omega [N,3]`` rad/s."""
+    from ..physics import initial_state
+
+    robot = model.robot_for(x)
+    return initial_state(robot, terrain, position=x, rotation=R, velocity=v, angular_velocity=omega)
+
+
+def trajectory_loss(model, maps: dict, batch, loss_cfg) -> tuple[torch.Tensor, int]:
+    """``L_τ`` on ``loss_cfg.traj_chunk``-second chunks of the recorded future trajectories.
+
+    Returns the loss (translation m² + ``traj_rot_weight`` × rotation ≈ rad²) and the number
+    of chunks simulated (0 -> the loss is an exact zero attached to the graph).
+    """
+    chunks = make_trajectory_chunks(batch, chunk=loss_cfg.traj_chunk, dt=model.dt,
+                                    max_chunks=loss_cfg.traj_max_chunks)
+    zero = sum(m.sum() for m in maps.values()) * 0.0
+    if chunks is None:
+        return zero, 0
+    dtype = maps["height_terrain"].dtype
+    chunks = to_device(chunks, maps["height_terrain"].device, dtype)
+    terrain = model.terrain({k: v.index_select(0, chunks.sample) for k, v in maps.items()})
+    state = state_from_pose(model, terrain, chunks.x0, chunks.R0, chunks.v0, chunks.omega0)
+    traj = model.simulate(terrain, chunks.controls, state=state)
+    xp, Rp = interpolate_rollout(chunks.x0, chunks.R0, traj.x, traj.R, model.dt, chunks.times)
+    trans, rot = trajectory_loss_terms(xp, Rp, chunks.x, chunks.R, chunks.mask)
+    return trans + loss_cfg.traj_rot_weight * rot + zero, len(chunks)
+
+
+def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool | None = None) -> dict:
+    """All losses of one batch: ``loss`` (optimised), ``L``, ``L_t``, ``L_g``, and ``L_tau`` when used."""
+    maps = model.predict_terrain(batch, encoder=encoder)
+    dev = maps["height_geom"].device
+
+    def field_on(name):
+        v = _GET(batch, name)
+        return v.to(dev) if isinstance(v, torch.Tensor) else v
+
+    l_g = geometric_loss(maps["height_geom"], field_on("hm_geom"), field_on("hm_geom_mask"))
+    hm_t = field_on("hm_terrain")
+    l_t = terrain_loss(maps["height_terrain"], maps["height_diff"], hm_t,
+                       field_on("hm_terrain_mask") if hm_t is not None else None, loss_cfg.lambda_d)
+    L = model_selection_loss(l_t, l_g, loss_cfg.lambda_g)
+    # every head takes part in the graph (DDP needs all parameters to receive a gradient)
+    loss = loss_cfg.terrain_weight * l_t + loss_cfg.lambda_g * l_g + 0.0 * sum(m.sum() for m in maps.values())
+    out = {"L": L, "L_t": l_t, "L_g": l_g}
+    use_traj = loss_cfg.traj_weight > 0 if with_trajectory is None else with_trajectory
+    if use_traj:
+        l_tau, n = trajectory_loss(model, maps, batch, loss_cfg)
+        out["L_tau"] = l_tau
+        out["traj_chunks"] = n
+        loss = loss + loss_cfg.traj_weight * l_tau
+    out["loss"] = loss
+    return out
+
+
+# --------------------------------------------------------------------------- the trainer
+
+
+def _make_scheduler(optimizer, cfg: TrainConfig, total_steps: int, steps_per_epoch: int):
+    o = cfg.optim
+
+    def factor(step: int) -> float:
+        warm = min(1.0, (step + 1) / o.warmup_steps) if o.warmup_steps > 0 else 1.0
+        if o.scheduler == "constant":
+            return warm
+        if o.scheduler == "step":
+            return warm * o.step_gamma ** (step // max(1, o.step_every_epochs * steps_per_epoch))
+        progress = min(1.0, step / max(1, total_steps))
+        return warm * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def _make_optimizer(params, o):
+    if o.name == "adamw":
+        return torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay)
+    if o.name == "adam":
+        return torch.optim.Adam(params, lr=o.lr, weight_decay=o.weight_decay)
+    return torch.optim.SGD(params, lr=o.lr, momentum=o.momentum, weight_decay=o.weight_decay)
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    step: int
+    epoch: int
+    best_val: float | None
+    last_val: dict | None
+    history: list = field(default_factory=list)  # per-epoch validation rows
+    stopped_early: bool = False
+
+
+def _load_init(model, path, cfg):
+    from ..model import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    grid = {"resolution": cfg.grid.resolution, "size": cfg.grid.size}
+    if ckpt["grid"] != grid:
+        raise ConfigError(f"init_from {path!r} was trained on grid {ckpt['grid']}, this config uses {grid}")
+    if ckpt["robot"] != model.robot_name:
+        raise ConfigError(f"init_from {path!r} was trained for robot {ckpt['robot']!r}, this config uses "
+                          f"{model.robot_name!r}")
+    p = next(model.encoder.parameters())
+    state = {k: (v.to(p.dtype) if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    try:
+        model.encoder.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ConfigError(f"init_from {path!r}: weights do not fit this model.encoder config: {exc}") from None
+
+
+def train(config: TrainConfig | dict | str | os.PathLike = "default", *, train_dataset=None, val_dataset=None,
+          encoder_factory: Callable | None = None, stop_after_steps: int | None = None,
+          overrides=None) -> TrainResult:
+    """Train a MonoForce terrain encoder.
+
+    Args:
+        config: a :class:`TrainConfig`, a nested dict, or a YAML path / shipped config name.
+        train_dataset, val_dataset: datasets to use instead of building them from ``config.data``
+            (items are ``Sample``s or dicts; a ``collate_fn`` attribute, else
+            ``monoforce.data.collate_samples``, batches them). ``val_dataset=None`` with a
+            given ``train_dataset`` skips validation.
+        encoder_factory: callable(encoder config dict) -> nn.Module replacing the LSS encoder
+            (tests use tiny stand-ins).
+        stop_after_steps: stop (after writing ``last.pt``) once this many steps are done in total —
+            simulates an interrupted run; resuming continues it exactly.
+        overrides: ``["optim.lr=1e-4", ...]`` applied when ``config`` is a path or name.
+
+    Returns:
+        :class:`TrainResult`.
+    """
+    if isinstance(config, TrainConfig):
+        cfg = config.validate()
+    elif isinstance(config, dict):
+        cfg = config_from_dict(config)
+    else:
+        cfg = load_config(config, overrides)
+
+    # ---- process group / device ------------------------------------------------
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    distributed = world_size > 1
+    device = resolve_device(cfg.device)
+    created_group = False
+    if distributed and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        created_group = True
+    rank = dist.get_rank() if distributed else 0
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    is_main = rank == 0
+    try:
+        return _train(cfg, device, distributed, rank, world_size, is_main, train_dataset, val_dataset,
+                      encoder_factory, stop_after_steps)
+    finally:
+        if created_group:
+            dist.destroy_process_group()
+
+
+def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds, encoder_factory,
+           stop_after_steps) -> TrainResult:
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+    seed_everything(cfg.seed)
+    out_dir = Path(cfg.out_dir)
+    if cfg.base_dir and not out_dir.is_absolute() and False:  # outputs go relative to the cwd
+        out_dir = Path(cfg.base_dir) / out_dir
+    if is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+
+    if train_ds is None:
+        train_ds, val_ds = build_datasets(cfg)
+    model = build_model(cfg, encoder_factory).to(device)
+    resume_path = out_dir / "last.pt"
+    resuming = cfg.resume and resume_path.is_file()
+    if cfg.init_from and not resuming:
+        _load_init(model, cfg.init_from, cfg)
+
+    encoder = model.encoder
+    if distributed:
+        encoder = nn.parallel.DistributedDataParallel(
+            model.encoder, device_ids=[device.index] if device.type == "cuda" else None)
+
+    bs = cfg.data.batch_size
+    train_sampler = DistributedSampler(train_ds, num_replicas=world_size, rank=rank, shuffle=True,
+                                       seed=cfg.seed, drop_last=False)
+    steps_per_epoch = math.ceil(len(train_sampler) / bs)
+    total_steps = cfg.optim.epochs * steps_per_epoch
+    if cfg.optim.max_steps is not None:
+        total_steps = min(total_steps, cfg.optim.max_steps)
+    optimizer = _make_optimizer([p for p in model.encoder.parameters() if p.requires_grad], cfg.optim)
+    scheduler = _make_scheduler(optimizer, cfg, total_steps, steps_per_epoch)
+
+    step, start_epoch, batch_in_epoch, best_val, history = 0, 0, 0, None, []
+    if resuming:
+        ckpt = torch.load(resume_path, map_location="cpu", weights_only=False)
+        if ckpt.get("config", {}).get("model") != cfg.to_dict()["model"] or ckpt.get("grid") != {
+                "resolution": cfg.grid.resolution, "size": cfg.grid.size}:
+            raise ConfigError(f"{resume_path} was written with a different model/grid config; "
+                              f"use another out_dir or set resume: false")
+        model.encoder.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) and rank < len(ckpt["rng"])
+                      else (ckpt["rng"][0] if isinstance(ckpt["rng"], list) else ckpt["rng"]))
+        step, start_epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
+        best_val, history = ckpt.get("best_val"), list(ckpt.get("history", []))
+
+    train_cols = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "lr", "samples_per_s", "time_s"]
+    val_cols = ["epoch", "step", "L", "L_t", "L_g", "L_tau", "best"]
+    if is_main:
+        train_log = CsvLog(out_dir / "train.csv", train_cols, resume_step=step if resuming else -1)
+        val_log = CsvLog(out_dir / "val.csv", val_cols, resume_step=step if resuming else -1)
+        atomic_write_text(out_dir / "config.yaml", dump_config(cfg))
+        tb = _tensorboard_writer(cfg.log.tensorboard, out_dir)
+    else:
+        train_log = val_log = tb = None
+
+    def make_loader(dataset, sampler, epoch):
+        g = torch.Generator().manual_seed(derived_seed(cfg.seed, epoch, rank, 17))
+        return DataLoader(dataset, batch_size=bs, sampler=sampler, num_workers=cfg.data.num_workers,
+                          collate_fn=_collate_for(dataset), generator=g, worker_init_fn=_worker_init,
+                          persistent_workers=False, pin_memory=False)
+
+    def save(path, epoch, batch_in_epoch, val_metrics=None):
+        rng = rng_state()
+        if distributed:  # every rank's RNG state, so each continues exactly
+            gathered = [None] * world_size
+            dist.all_gather_object(gathered, rng)
+            rng = gathered
+        if not is_main:
+            return
+        payload = model.checkpoint_payload()
+        payload.update(
+            optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), rng=rng, epoch=epoch,
+            batch_in_epoch=batch_in_epoch, step=step, config=cfg.to_dict(), best_val=best_val,
+            history=history, val_metrics=val_metrics, world_size=world_size,
+            trained_on={"train": [str(p) for p in cfg.data.train], "val": [str(p) for p in cfg.data.val],
+                        "init_from": cfg.init_from},
+        )
+        atomic_save_torch(payload, path)
+
+    stopped = False
+    last_val = history[-1] if history else None
+    t_start = time.perf_counter()
+    for epoch in range(start_epoch, cfg.optim.epochs):
+        if step >= total_steps:
+            break
+        train_sampler.set_epoch(epoch)
+        skip = batch_in_epoch if epoch == start_epoch else 0
+        sampler = SkipSampler(train_sampler, skip * bs) if skip else train_sampler
+        loader = make_loader(train_ds, sampler, epoch)
+        model.train()
+        pbar = None
+        if is_main and cfg.log.progress:
+            from tqdm import tqdm
+
+            pbar = tqdm(total=steps_per_epoch, initial=skip, desc=f"epoch {epoch + 1}/{cfg.optim.epochs}",
+                        leave=False, dynamic_ncols=True)
+        b_in_epoch = skip
+        t_last, n_last = time.perf_counter(), 0
+        for batch in loader:
+            if step >= total_steps:
+                break
+            batch = to_device(batch, device)
+            gen = torch.Generator(device="cpu").manual_seed(derived_seed(cfg.seed, step, rank, 3))
+            batch = prepare_images(model, batch, train=cfg.data.augment, generator=gen)
+            losses = compute_losses(model, batch, cfg.loss, encoder=encoder)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            if cfg.optim.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.encoder.parameters(), cfg.optim.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            b_in_epoch += 1
+            n_last += batch_size_of(batch) * world_size
+            if pbar is not None:
+                pbar.update(1)
+                pbar.set_postfix(loss=f"{float(losses['loss'].detach()):.4g}")
+            if is_main and (step % cfg.log.every_steps == 0 or step == total_steps):
+                now = time.perf_counter()
+                row = {k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v)
+                       for k, v in losses.items() if k in train_cols}
+                row.update(epoch=epoch, step=step, lr=scheduler.get_last_lr()[0],
+                           samples_per_s=n_last / max(now - t_last, 1e-9), time_s=now - t_start)
+                train_log.write(row)
+                if tb is not None:
+                    for k in ("loss", "L", "L_t", "L_g", "L_tau"):
+                        if k in row:
+                            tb.add_scalar(f"train/{k}", row[k], step)
+                t_last, n_last = now, 0
+            if cfg.log.checkpoint_every_steps and step % cfg.log.checkpoint_every_steps == 0:
+                save(out_dir / "last.pt", epoch, b_in_epoch)
+            if stop_after_steps is not None and step >= stop_after_steps:
+                stopped = True
+                break
+        if pbar is not None:
+            pbar.close()
+        if stopped:
+            save(out_dir / "last.pt", epoch, b_in_epoch)
+            break
+        # ---- validation (the paper's model-selection criterion L) -------------------
+        last_val = validate(model, val_ds, cfg, device, distributed, rank, world_size) if val_ds is not None else None
+        improved = False
+        if last_val is not None:
+            improved = best_val is None or last_val["L"] < best_val
+            if improved:
+                best_val = last_val["L"]
+            last_val = dict(last_val, epoch=epoch, step=step, best=improved)
+            history.append(last_val)
+            if is_main:
+                val_log.write(last_val)
+                if tb is not None:
+                    for k in ("L", "L_t", "L_g", "L_tau"):
+                        if k in last_val:
+                            tb.add_scalar(f"val/{k}", last_val[k], step)
+        save(out_dir / "last.pt", epoch + 1, 0, last_val)
+        if improved or (val_ds is None and is_main):
+            if is_main:
+                import shutil
+
+                tmp = out_dir / ".best.pt.tmp"
+                shutil.copyfile(out_dir / "last.pt", tmp)
+                os.replace(tmp, out_dir / "best.pt")
+    if tb is not None:
+        tb.close()
+    return TrainResult(out_dir=out_dir, step=step, epoch=epoch if cfg.optim.epochs else 0, best_val=best_val,
+                       last_val=last_val, history=history, stopped_early=stopped)
+
+
+@torch.no_grad()
+def validate(model, val_ds, cfg, device, distributed=False, rank=0, world_size=1) -> dict:
+    """Mean ``L``, ``L_t``, ``L_g`` (and ``L_tau`` when enabled) over the validation set (sample-weighted)."""
+    sampler = DistributedSampler(val_ds, num_replicas=world_size, rank=rank, shuffle=False, drop_last=False)
+    loader = DataLoader(val_ds, batch_size=cfg.data.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
+                        collate_fn=_collate_for(val_ds))
+    was_training = model.training
+    model.eval()
+    keys = ["L", "L_t", "L_g"] + (["L_tau"] if cfg.loss.traj_weight > 0 else [])
+    sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
+    for batch in loader:
+        batch = prepare_images(model, to_device(batch, device), train=False, generator=None)
+        n = batch_size_of(batch)
+        losses = compute_losses(model, batch, cfg.loss)
+        sums[:-1] += torch.tensor([float(losses[k]) * n for k in keys], dtype=torch.float64)
+        sums[-1] += n
+    if distributed:
+        sums = sums.to(device)
+        dist.all_reduce(sums)
+        sums = sums.cpu()
+    model.train(was_training)
+    n = max(float(sums[-1]), 1.0)
+    return {k: float(sums[i]) / n for i, k in enumerate(keys)}
+
+
+def export_checkpoint(src, dst, weights_dtype=torch.float16, extra: dict | None = None) -> Path:
+    """Write a small inference checkpoint (model + config, no optimizer/RNG; weights in ``weights_dtype``)."""
+    from ..model import load_checkpoint
+
+    ckpt = load_checkpoint(src)
+    keep = {k: ckpt[k] for k in ("format", "version", "encoder_config", "robot", "grid", "dt", "image_size",
+                                 "simulate_kwargs", "config", "epoch", "step", "best_val", "val_metrics",
+                                 "history", "trained_on") if k in ckpt}
+    keep["model"] = {k: (v.to(weights_dtype) if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    keep["weights_dtype"] = str(weights_dtype).replace("torch.", "")
+    keep.update(extra or {})
+    atomic_save_torch(keep, dst)
+    return Path(dst)
