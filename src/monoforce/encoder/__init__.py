@@ -1,0 +1,38 @@
+"""Terrain encoder: camera images -> terrain property maps on the physics grid (LSS).
+
+Public API::
+
+    from monoforce.encoder import TerrainEncoder, EncoderConfig, augment_images
+    model = TerrainEncoder(EncoderConfig())            # pretrained EfficientNet-Lite0 trunk
+    out = model(images, intrinsics, distortion, cam_to_map, post_rot, post_tran)
+    out["height_terrain"]  # [B, H, W] m, map frame, GridSpec convention
+
+See docs/encoder.md.
+"""
+from .augment import (
+    ImageAugmentation,
+    apply_augmentation,
+    augment_images,
+    augmentation_matrix,
+    post_transform,
+    sample_augmentation,
+)
+from .backbone import CamEncoder, EfficientNetLite0Trunk, efficientnet_lite0_weights_path
+from .bev import BEVNet, TerrainHeads
+from .config import DEFAULT_PROPERTY_RANGES, AugmentationConfig, EncoderConfig
+from .frustum import depth_bins, frustum, frustum_to_map
+from .model import OUTPUT_KEYS, TerrainEncoder
+from .splat import (
+    QuickCumsum, SplatIndex, build_splat_index, splat, splat_cumsum, splat_geometry, splat_geometry_cumsum,
+    voxel_coordinates, voxel_pool_cumsum,
+)
+
+__all__ = [
+    "TerrainEncoder", "EncoderConfig", "AugmentationConfig", "OUTPUT_KEYS", "DEFAULT_PROPERTY_RANGES",
+    "CamEncoder", "EfficientNetLite0Trunk", "efficientnet_lite0_weights_path", "BEVNet", "TerrainHeads",
+    "depth_bins", "frustum", "frustum_to_map",
+    "SplatIndex", "build_splat_index", "splat", "splat_cumsum", "splat_geometry", "splat_geometry_cumsum",
+    "voxel_coordinates", "voxel_pool_cumsum", "QuickCumsum",
+    "ImageAugmentation", "sample_augmentation", "augmentation_matrix", "post_transform", "apply_augmentation",
+    "augment_images",
+]

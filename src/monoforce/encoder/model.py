@@ -1,0 +1,197 @@
+"""The terrain encoder: images + calibration -> terrain property maps on the physics grid."""
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import torch
+import torch.nn as nn
+
+from ..errors import ShapeError
+from ..utils.checks import check_shape
+from .backbone import CamEncoder
+from .bev import BEVNet, TerrainHeads
+from .config import EncoderConfig
+from .frustum import check_camera_inputs, depth_bins, frustum, frustum_to_map
+from .splat import SplatIndex, build_splat_index, splat, splat_cumsum, splat_geometry, splat_geometry_cumsum
+
+OUTPUT_KEYS = ("height_geom", "height_diff", "height_terrain", "stiffness", "damping", "friction")
+
+
+class TerrainEncoder(nn.Module):
+    """MonoForce terrain encoder (Lift-Splat-Shoot + BEV U-Net + terrain heads).
+
+    Pipeline (shapes for B samples, N cameras, D depth bins, C features, fh x fw = image/16,
+    S = grid size, Z = z bins):
+
+    1. normalise ``images [B, N, 3, h, w]`` (0..1 RGB, ImageNet mean/std);
+    2. :class:`CamEncoder` on ``B*N`` images -> depth logits ``[B, N, D, fh, fw]`` (softmax over D)
+       and features ``[B, N, C, fh, fw]``;
+    3. lift: frustum ``[D, fh, fw, 3]`` -> map frame ``[B, N, D, fh, fw, 3]`` (intrinsics, plumb_bob
+       distortion, cam_to_map, post_rot/post_tran) -> :class:`SplatIndex` (cached);
+    4. splat: ``[B, Z, C, S, S]`` depth-weighted features plus ``[B, Z, 2, S, S]`` (depth mass,
+       expected height = sum(p z) / sum(p), m), stacked into ``[B, Z*(C+2), S, S]``;
+    5. :class:`BEVNet` -> ``[B, bev_width, S, S]``; :class:`TerrainHeads` -> output dict.
+
+    Args:
+        config: :class:`EncoderConfig` (defaults run on a CPU).
+        splat_cache_size: how many distinct camera geometries keep their :class:`SplatIndex`
+            (0 disables the cache; an explicit ``splat_index=`` always wins).
+    """
+
+    def __init__(self, config: EncoderConfig | None = None, splat_cache_size: int = 8):
+        super().__init__()
+        self.config = config = config or EncoderConfig()
+        self.grid = config.grid
+        D, C = config.num_depth_bins, config.feature_channels
+        self.cam_encoder = CamEncoder(D, C, config.fuse_channels, pretrained=config.pretrained,
+                                      drop_connect_rate=config.drop_connect_rate)
+        if config.freeze_backbone:
+            for p in self.cam_encoder.trunk.parameters():
+                p.requires_grad_(False)
+        self.bev_in_channels = config.z_bins * (C + 2)
+        self.bev = BEVNet(self.bev_in_channels, config.bev_width)
+        self.property_ranges = config.resolved_property_ranges()
+        self.heads = TerrainHeads(config.bev_width, config.head_width, self.property_ranges,
+                                  config.log_scale_properties, config.height_diff_init)
+        self.register_buffer("image_mean", torch.tensor(config.image_mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("image_std", torch.tensor(config.image_std).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("depth_bins", depth_bins(config.depth_min, config.depth_max, config.depth_step),
+                             persistent=False)
+        self.splat_cache_size = splat_cache_size
+        self._splat_cache: OrderedDict = OrderedDict()
+
+    # ------------------------------------------------------------------ geometry
+    def frustum_points(self, intrinsics, distortion=None, cam_to_map=None, post_rot=None, post_tran=None):
+        """Map-frame frustum points ``[B, N, D, fh, fw, 3]`` m for a camera rig (see :func:`frustum_to_map`)."""
+        fr = frustum(self.config.image_size, self.config.feature_stride, self.depth_bins.to(intrinsics.dtype))
+        return frustum_to_map(fr, intrinsics, distortion, cam_to_map, post_rot, post_tran)
+
+    def build_splat_index(self, intrinsics, distortion=None, cam_to_map=None, post_rot=None,
+                          post_tran=None) -> SplatIndex:
+        """Precompute the splat for one camera geometry; pass it to ``forward(splat_index=...)``.
+
+        Same tensors as :meth:`forward` (``[B, N, ...]``). Build it once for a fixed rig and
+        augmentation (e.g. inference), reuse it for every frame.
+        """
+        pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
+        c = self.config
+        return build_splat_index(pts, self.grid, c.z_min, c.z_max, c.z_bins)
+
+    def _cached_splat_index(self, intrinsics, distortion, cam_to_map, post_rot, post_tran) -> SplatIndex:
+        # Keyed on the *values* of the geometry tensors (a few hundred numbers): a data_ptr key
+        # would go stale when memory is reused.
+        parts = [intrinsics, cam_to_map, post_rot, post_tran] + ([distortion] if distortion is not None else [])
+        key_vec = torch.cat([p.detach().reshape(-1).to(torch.float64) for p in parts])
+        meta = (tuple(intrinsics.shape), distortion is None, str(intrinsics.device), intrinsics.dtype)
+        for (kmeta, kvec), index in self._splat_cache.items():
+            if kmeta == meta and kvec.shape == key_vec.shape and torch.equal(kvec, key_vec):
+                self._splat_cache.move_to_end((kmeta, kvec))
+                return index
+        index = self.build_splat_index(intrinsics, distortion, cam_to_map, post_rot, post_tran)
+        if self.splat_cache_size > 0:
+            self._splat_cache[(meta, key_vec)] = index
+            while len(self._splat_cache) > self.splat_cache_size:
+                self._splat_cache.popitem(last=False)
+        return index
+
+    def clear_splat_cache(self) -> None:
+        self._splat_cache.clear()
+
+    # ------------------------------------------------------------------ network
+    def encode_images(self, images: torch.Tensor):
+        """``images [B, N, 3, h, w]`` 0..1 -> depth probabilities ``[B, N, D, fh, fw]``, features ``[B, N, C, fh, fw]``."""
+        B, N = images.shape[:2]
+        x = images.reshape(B * N, *images.shape[2:])
+        x = (x - self.image_mean.to(x.dtype)) / self.image_std.to(x.dtype)
+        logits, feats = self.cam_encoder(x)
+        depth = logits.softmax(1)
+        fh, fw = depth.shape[-2:]
+        return depth.view(B, N, -1, fh, fw), feats.view(B, N, -1, fh, fw)
+
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, distortion: torch.Tensor | None = None,
+                cam_to_map: torch.Tensor | None = None, post_rot: torch.Tensor | None = None,
+                post_tran: torch.Tensor | None = None, splat_index: SplatIndex | None = None,
+                splat_method: str = "index", return_aux: bool = False) -> dict[str, torch.Tensor]:
+        """Predict terrain maps in the map frame.
+
+        Args:
+            images: ``[B, N, 3, h, w]`` RGB in 0..1, ``(h, w) == config.image_size`` (already
+                augmented/resized, see :func:`monoforce.encoder.augment_images`). N >= 1 cameras.
+            intrinsics: ``[B, N, 3, 3]`` of the *original* images (pixels).
+            distortion: ``[B, N, 5]`` plumb_bob ``(k1, k2, p1, p2, k3)``, or None (pinhole).
+            cam_to_map: ``[B, N, 4, 4]`` camera optical frame -> map frame
+                (``base_to_map @ cam_to_base``), m.
+            post_rot: ``[B, N, 3, 3]`` original -> network pixel map (None = identity).
+            post_tran: ``[B, N, 3]`` pixels (None = zero).
+            splat_index: precomputed :meth:`build_splat_index` for these tensors (skips the cache).
+            splat_method: ``"index"`` (fast, default) or ``"cumsum"`` (LSS reference, for checks).
+            return_aux: also return ``depth [B, N, D, fh, fw]`` (probabilities), ``bev_mass
+                [B, Z, S, S]`` (depth mass per voxel) and ``bev_height [B, Z, S, S]`` m (expected height).
+
+        Returns:
+            dict of ``[B, S, S]`` maps (first index along +x, second along +y, ``config.grid``):
+            ``height_geom`` H_g m, ``height_diff`` H_d >= 0 m, ``height_terrain`` H_t = H_g - H_d m,
+            ``stiffness`` s^-2, ``damping`` s^-1 (per unit point mass), ``friction`` (mu),
+            each inside ``self.property_ranges``.
+        """
+        if images.dim() != 5:
+            raise ShapeError(f"images must have shape [B, Ncam, 3, h, w], got {list(images.shape)}")
+        B, N = images.shape[:2]
+        h, w = self.config.image_size
+        check_shape("images", images, (B, N, 3, h, w))
+        if cam_to_map is None:
+            raise ShapeError("cam_to_map [B, Ncam, 4, 4] (camera optical frame -> map frame) is required")
+        intrinsics, distortion, cam_to_map, post_rot, post_tran = check_camera_inputs(
+            intrinsics, distortion, cam_to_map, post_rot, post_tran)
+        check_shape("intrinsics", intrinsics, (B, N, 3, 3))
+        depth, feats = self.encode_images(images)
+        c = self.config
+        if splat_method == "cumsum":
+            pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
+            vox = splat_cumsum(depth, feats, pts, self.grid, c.z_min, c.z_max, c.z_bins)
+            geo = splat_geometry_cumsum(depth, pts, self.grid, c.z_min, c.z_max, c.z_bins)
+        elif splat_method == "index":
+            index = splat_index if splat_index is not None else self._cached_splat_index(
+                intrinsics, distortion, cam_to_map, post_rot, post_tran)
+            if index.point_index.device != images.device:
+                index = index.to(images.device)
+            vox = splat(depth, feats, index)  # [B, Z, C, S, S]
+            geo = splat_geometry(depth, index)  # [B, Z, 2, S, S]
+        else:
+            raise ShapeError(f"splat_method must be 'index' or 'cumsum', got {splat_method!r}")
+        bev_in, mass, height = self.bev_input(vox, geo)
+        out = self.heads(self.bev(bev_in))
+        if return_aux:
+            out.update(depth=depth, bev_mass=mass, bev_height=height)
+        return out
+
+    @staticmethod
+    def bev_input(vox: torch.Tensor, geo: torch.Tensor):
+        """Stack splat features and geometric channels into the BEV net input ``[B, Z*(C+2), S, S]``.
+
+        Geometric channels per z bin: ``log1p(mass)`` and the expected height
+        ``sum(p z) / sum(p)`` m (0 where the mass is negligible).
+        """
+        mass, mz = geo[:, :, 0], geo[:, :, 1]
+        height = mz / mass.clamp_min(1e-3) * (mass > 1e-3).to(mz.dtype)
+        B, Z, C, S, _ = vox.shape
+        x = torch.cat([vox, torch.log1p(mass)[:, :, None], height[:, :, None]], 2)
+        return x.reshape(B, Z * (C + 2), S, S), mass, height
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint(self) -> dict:
+        """``{"config": dict, "property_ranges": dict, "state_dict": ...}`` (use with atomic_save_torch)."""
+        return {"config": self.config.to_dict(), "property_ranges": {k: list(v) for k, v in self.property_ranges.items()},
+                "state_dict": self.state_dict()}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict, map_location=None) -> "TerrainEncoder":
+        """Rebuild from :meth:`checkpoint` output (or a path to a saved one); no ImageNet load needed."""
+        if not isinstance(ckpt, dict):
+            ckpt = torch.load(ckpt, map_location=map_location or "cpu", weights_only=True)
+        cfg = dict(ckpt["config"])
+        cfg["pretrained"] = False  # the state dict carries the weights
+        cfg["property_ranges"] = ckpt.get("property_ranges", cfg.get("property_ranges"))
+        model = cls(EncoderConfig.from_dict(cfg))
+        model.load_state_dict(ckpt["state_dict"])
+        return model

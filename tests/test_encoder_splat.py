@@ -1,0 +1,184 @@
+"""Lift/splat geometry of the terrain encoder: naive loop, known-depth pixel, fast == cumsum."""
+import math
+
+import pytest
+import torch
+
+from monoforce.encoder import (
+    EncoderConfig,
+    TerrainEncoder,
+    build_splat_index,
+    frustum,
+    frustum_to_map,
+    splat,
+    splat_cumsum,
+    splat_geometry,
+    splat_geometry_cumsum,
+)
+from monoforce.encoder.augment import ImageAugmentation, post_transform
+from monoforce.geometry import GridSpec, invert_transform, project_points, transform_points, yaw_matrix
+
+# optical frame (z fwd, x right, y down) -> base (x fwd, y left, z up) for a forward-looking camera
+R_BASE_OPT = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+
+
+def rig(n_cams, height=1.0, dtype=torch.float64, y_offset=0.0, pitch_down=0.0):
+    """cam_to_map [1, n, 4, 4]: cameras at (0, y_offset, height) facing yaw = k * 2 pi / n."""
+    T = torch.zeros(1, n_cams, 4, 4, dtype=dtype)
+    c, s = math.cos(pitch_down), math.sin(pitch_down)
+    # pitch the optical axis down about the base y axis (a positive rotation about +y tilts +x towards -z)
+    Ry = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
+    for k in range(n_cams):
+        T[0, k, :3, :3] = (yaw_matrix(torch.tensor(2 * math.pi * k / n_cams, dtype=torch.float64)) @ Ry @ R_BASE_OPT).to(dtype)
+        T[0, k, :3, 3] = torch.tensor([0.0, y_offset, height], dtype=dtype)
+        T[0, k, 3, 3] = 1.0
+    return T
+
+
+def naive_splat(depth, features, points, grid, z_min, z_max, z_bins):
+    """Python loop over every (camera, bin, pixel) point: the definition of the splat."""
+    B, N, D, fh, fw = depth.shape
+    C = features.shape[2]
+    out = torch.zeros(B, z_bins, C, grid.size, grid.size, dtype=depth.dtype)
+    dz = (z_max - z_min) / z_bins
+    for b in range(B):
+        for n in range(N):
+            for d in range(D):
+                for r in range(fh):
+                    for c in range(fw):
+                        x, y, z = (float(v) for v in points[b, n, d, r, c])
+                        i = math.floor((x + grid.half_length) / grid.resolution)
+                        j = math.floor((y + grid.half_length) / grid.resolution)
+                        k = math.floor((z - z_min) / dz)
+                        if 0 <= i < grid.size and 0 <= j < grid.size and 0 <= k < z_bins:
+                            out[b, k, :, i, j] += depth[b, n, d, r, c] * features[b, n, :, r, c]
+    return out
+
+
+def random_problem(seed=0, B=2, N=2, D=3, fh=2, fw=3, C=4, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    grid = GridSpec(resolution=0.5, size=8)
+    # points spread over +-2.6 m (some outside the 4 m map) and z over +-1.5 m (some outside [-1, 1))
+    pts = (torch.rand(B, N, D, fh, fw, 3, generator=g, dtype=dtype) - 0.5) * torch.tensor([5.2, 5.2, 3.0], dtype=dtype)
+    # force collisions: duplicate some points so several land in the same voxel
+    pts[:, :, 1] = pts[:, :, 0] + 0.01
+    depth = torch.rand(B, N, D, fh, fw, generator=g, dtype=dtype)
+    feats = torch.randn(B, N, C, fh, fw, generator=g, dtype=dtype)
+    return grid, pts, depth, feats
+
+
+@pytest.mark.parametrize("z_bins", [1, 2])
+def test_splat_matches_naive_loop(z_bins):
+    grid, pts, depth, feats = random_problem()
+    index = build_splat_index(pts, grid, -1.0, 1.0, z_bins)
+    assert 0 < index.num_points < pts[..., 0].numel()  # some points dropped, some kept
+    want = naive_splat(depth, feats, pts, grid, -1.0, 1.0, z_bins)
+    got = splat(depth, feats, index)
+    assert got.shape == (2, z_bins, 4, 8, 8)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(splat_cumsum(depth, feats, pts, grid, -1.0, 1.0, z_bins), want, rtol=1e-10, atol=1e-10)
+    # geometric channels: mass = splat of ones; mass * z by the naive loop on z as a "feature"
+    ones = torch.ones_like(feats[:, :, :1])
+    mass = naive_splat(depth, ones, pts, grid, -1.0, 1.0, z_bins)[:, :, 0]
+    geo = splat_geometry(depth, index)
+    torch.testing.assert_close(geo[:, :, 0], mass)
+    torch.testing.assert_close(geo, splat_geometry_cumsum(depth, pts, grid, -1.0, 1.0, z_bins))
+
+
+def test_fast_splat_equals_cumsum_values_and_gradients():
+    grid, pts, depth, feats = random_problem(seed=3, B=1, N=3, D=5, fh=3, fw=4, C=6)
+    depth.requires_grad_(True)
+    feats.requires_grad_(True)
+    index = build_splat_index(pts, grid, -1.0, 1.0, 2)
+    w = torch.randn(1, 2, 6, 8, 8, dtype=torch.float64)
+    a = splat(depth, feats, index)
+    ga = torch.autograd.grad((a * w).sum(), (depth, feats))
+    b = splat_cumsum(depth, feats, pts, grid, -1.0, 1.0, 2)
+    gb = torch.autograd.grad((b * w).sum(), (depth, feats))
+    torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10)
+    assert ga[0].abs().sum() > 0 and ga[1].abs().sum() > 0
+
+
+def test_pixel_with_known_depth_lands_in_expected_cell():
+    """All depth mass of one pixel at one bin: the feature appears exactly in the cell GridSpec predicts."""
+    grid = GridSpec(resolution=0.1, size=128)
+    image_size, stride = (64, 96), 16
+    bins = torch.arange(1.05, 7.0, 0.5, dtype=torch.float64)  # 1.05 .. 6.55 m, off the cell edges
+    fr = frustum(image_size, stride, bins)
+    D, fh, fw, _ = fr.shape
+    r0, c0 = 2, 3  # the feature cell whose centre is the principal point
+    u0, v0 = (c0 + 0.5) * stride - 0.5, (r0 + 0.5) * stride - 0.5
+    f = 80.0
+    K = torch.tensor([[f, 0, u0], [0, f, v0], [0, 0, 1]], dtype=torch.float64).expand(1, 1, 3, 3)
+    T = rig(1, height=0.7, y_offset=0.23)  # forward camera, optical axis along +x, 0.7 m up, 0.23 m left
+    pts = frustum_to_map(fr, K, None, T)
+    index = build_splat_index(pts, grid, -2.0, 2.0, 1)
+    for k_bin, extra in [(6, (0, 0)), (9, (1, -1))]:
+        r, c = r0 + extra[0], c0 + extra[1]
+        depth = torch.zeros(1, 1, D, fh, fw, dtype=torch.float64)
+        depth[0, 0, k_bin, r, c] = 1.0
+        feats = torch.zeros(1, 1, 2, fh, fw, dtype=torch.float64)
+        feats[0, 0, :, r, c] = torch.tensor([1.0, 3.0])
+        out = splat(depth, feats, index)[0, 0]  # [2, H, W]
+        d = float(bins[k_bin])
+        # pinhole by hand: optical x right = -y_map, optical y down = -z_map
+        u, v = (c + 0.5) * stride - 0.5, (r + 0.5) * stride - 0.5
+        x_exp, y_exp, z_exp = d, 0.23 - d * (u - u0) / f, 0.7 - d * (v - v0) / f
+        i_exp, j_exp = grid.xy_to_cell(torch.tensor(x_exp, dtype=torch.float64), torch.tensor(y_exp, dtype=torch.float64))
+        nz = torch.nonzero(out[0])
+        assert nz.tolist() == [[int(i_exp), int(j_exp)]]
+        assert float(out[1, i_exp, j_exp]) == pytest.approx(3.0)
+        torch.testing.assert_close(pts[0, 0, k_bin, r, c], torch.tensor([x_exp, y_exp, z_exp], dtype=torch.float64))
+        geo = splat_geometry(depth, index)[0, 0]
+        assert float(geo[1, i_exp, j_exp] / geo[0, i_exp, j_exp]) == pytest.approx(z_exp)
+
+
+def test_frustum_round_trip_with_distortion_and_augmentation():
+    """Projecting the lifted points back (plumb_bob + post-transform) returns the network pixels and depths."""
+    image_size, stride = (64, 96), 16
+    bins = torch.tensor([1.5, 3.0, 6.0], dtype=torch.float64)
+    fr = frustum(image_size, stride, bins)
+    K = torch.tensor([[300.0, 0, 470.0], [0, 299.0, 300.0], [0, 0, 1]], dtype=torch.float64).expand(1, 2, 3, 3)
+    dist = torch.tensor([-0.23, 0.07, 1e-4, -2e-4, 0.0], dtype=torch.float64).expand(1, 2, 5)
+    T = rig(2, height=0.9, pitch_down=0.3)
+    aug = ImageAugmentation(resized=(98, 157), crop=(30, 34), flip=True, angle=0.05)
+    pr, pt = post_transform((600, 960), image_size, aug, dtype=torch.float64)
+    post_rot, post_tran = pr.expand(1, 2, 3, 3), pt.expand(1, 2, 3)
+    pts = frustum_to_map(fr, K, dist, T, post_rot, post_tran)  # [1, 2, D, fh, fw, 3]
+    cam = transform_points(invert_transform(T)[:, :, None], pts.reshape(1, 2, 1, -1, 3))[:, :, 0]
+    uv, z, valid = project_points(cam, K, dist)
+    assert bool(valid.all())
+    uvd = torch.cat([uv, z[..., None]], -1) @ post_rot.transpose(-1, -2) + post_tran[:, :, None]
+    want = fr.reshape(1, 1, -1, 3).expand_as(uvd)
+    torch.testing.assert_close(uvd, want, rtol=0, atol=1e-6)
+    # distortion matters: ignoring it moves the points
+    pts_pinhole = frustum_to_map(fr, K, None, T, post_rot, post_tran)
+    assert (pts_pinhole - pts).norm(dim=-1).max() > 0.05
+
+
+def test_model_splat_index_cache_and_methods_agree():
+    cfg = EncoderConfig(image_size=(64, 96), pretrained=False, feature_channels=4, fuse_channels=8, depth_min=1.0,
+                        depth_max=5.0, depth_step=1.0, grid_resolution=0.25, grid_size=32, bev_width=4, head_width=4,
+                        z_bins=2)
+    model = TerrainEncoder(cfg).eval()
+    K = torch.tensor([[60.0, 0, 47.5], [0, 60.0, 31.5], [0, 0, 1]]).expand(1, 4, 3, 3)
+    T = rig(4, dtype=torch.float32, pitch_down=0.2)
+    img = torch.rand(1, 4, 3, 64, 96, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        a = model(img, K, None, T)
+        assert len(model._splat_cache) == 1
+        idx = next(iter(model._splat_cache.values()))
+        b = model(img, K, None, T.clone())  # equal values, new tensor -> cache hit
+        assert len(model._splat_cache) == 1 and next(iter(model._splat_cache.values())) is idx
+        T2 = T.clone()
+        T2[..., 2, 3] += 0.1
+        model(img, K, None, T2)
+        assert len(model._splat_cache) == 2
+        c = model(img, K, None, T, splat_method="cumsum")
+        explicit = model(img, K, None, T, splat_index=model.build_splat_index(K, None, T))
+    for key in a:
+        torch.testing.assert_close(a[key], b[key])
+        torch.testing.assert_close(a[key], c[key], rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(a[key], explicit[key])
