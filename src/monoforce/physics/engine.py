@@ -1,0 +1,551 @@
+"""The differentiable rigid-body / terrain contact engine (formulas in docs/physics.md).
+
+Pure functions on a static :class:`~monoforce.physics.robot.Robot` and
+:class:`~monoforce.physics.terrain.Terrain` plus a :class:`State`. The public entry point is
+:func:`simulate`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace as dc_replace
+from typing import Callable, Optional
+
+import torch
+
+from ..errors import ConfigError, NonFiniteError, ShapeError, UnstableTimeStepError
+from ..geometry import exp_so3, log_so3, yaw_matrix
+from ..utils.checks import check_finite
+from .lookup import CornerTable, corner_table
+from .robot import Robot, flipper_points, point_inertia
+from .terrain import Terrain
+
+GRAVITY = 9.81  # m/s^2
+SLIP_EPS = 1e-6  # m/s, regularizes |s| at zero slip (keeps the friction direction differentiable)
+DEFAULT_SAFETY = 0.6  # fraction of the explicit stability limit that dt may use
+
+
+# ----------------------------------------------------------------------------- state
+@dataclass
+class State:
+    """Rigid-body state of a batch of rollouts, all in the map frame.
+
+    Attributes:
+        x: ``[..., 3]`` m, position of the base_link origin.
+        R: ``[..., 3, 3]`` rotation body -> map (``p_map = R p_body + x``).
+        v: ``[..., 3]`` m/s, velocity of the base_link origin (map frame).
+        omega: ``[..., 3]`` rad/s, angular velocity (map frame).
+    """
+
+    x: torch.Tensor
+    R: torch.Tensor
+    v: torch.Tensor
+    omega: torch.Tensor
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.x.shape[:-1]
+
+    def to(self, *args, **kwargs) -> "State":
+        return State(self.x.to(*args, **kwargs), self.R.to(*args, **kwargs), self.v.to(*args, **kwargs),
+                     self.omega.to(*args, **kwargs))
+
+    def detach(self) -> "State":
+        return State(self.x.detach(), self.R.detach(), self.v.detach(), self.omega.detach())
+
+    def __getitem__(self, index) -> "State":
+        return State(self.x[index], self.R[index], self.v[index], self.omega[index])
+
+    def expand(self, *shape) -> "State":
+        shape = tuple(shape)
+        return State(self.x.expand(*shape, 3), self.R.expand(*shape, 3, 3), self.v.expand(*shape, 3),
+                     self.omega.expand(*shape, 3))
+
+    @staticmethod
+    def at_rest(x, R=None, dtype=torch.float32, device=None) -> "State":
+        """Zero-velocity state at base positions ``x [..., 3]`` m (``R`` default identity)."""
+        x = torch.as_tensor(x, dtype=dtype, device=device)
+        if R is None:
+            R = torch.eye(3, dtype=x.dtype, device=x.device).expand(*x.shape[:-1], 3, 3).clone()
+        return State(x, R, torch.zeros_like(x), torch.zeros_like(x))
+
+
+@dataclass
+class Trajectory:
+    """Result of :func:`simulate`. ``[...]`` is the rollout shape (``[B]`` or ``[B, K]``).
+
+    Attributes:
+        t: ``[T]`` s, ``t[k] = (k + 1) dt`` (the state after step k).
+        x: ``[..., T, 3]`` m base_link position; R ``[..., T, 3, 3]``; v ``[..., T, 3]`` m/s base_link
+            velocity; omega ``[..., T, 3]`` rad/s (all map frame).
+        left_map: ``[..., T]`` bool, the CoG was outside the map (properties are edge-replicated there).
+        contact_forces: ``[..., T, N, 3]`` N, terrain force (normal + tangential) on each point, or None.
+        initial: the :class:`State` at t = 0.
+        dt: s.
+    """
+
+    t: torch.Tensor
+    x: torch.Tensor
+    R: torch.Tensor
+    v: torch.Tensor
+    omega: torch.Tensor
+    left_map: torch.Tensor
+    initial: State
+    dt: float
+    contact_forces: Optional[torch.Tensor] = None
+    points: Optional[torch.Tensor] = None  # [..., T, N, 3] m world points (when return_contacts)
+
+    @property
+    def final(self) -> State:
+        return State(self.x[..., -1, :], self.R[..., -1, :, :], self.v[..., -1, :], self.omega[..., -1, :])
+
+    def state(self, k: int) -> State:
+        """State after step ``k`` (``k = -1`` is the last)."""
+        return State(self.x[..., k, :], self.R[..., k, :, :], self.v[..., k, :], self.omega[..., k, :])
+
+    def interpolate(self, times) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pose at arbitrary times, using the initial state at t = 0.
+
+        Args:
+            times: ``[M]`` s (clamped to ``[0, t[-1]]``).
+        Returns:
+            ``x [..., M, 3]`` m (linear) and ``R [..., M, 3, 3]`` (geodesic between neighbouring steps).
+        """
+        times = torch.as_tensor(times, dtype=self.x.dtype, device=self.x.device).reshape(-1)
+        xs = torch.cat([self.initial.x.unsqueeze(-2).expand(*self.x.shape[:-2], 1, 3), self.x], -2)
+        Rs = torch.cat([self.initial.R.unsqueeze(-3).expand(*self.R.shape[:-3], 1, 3, 3), self.R], -3)
+        T = self.x.shape[-2]
+        s = (times / self.dt).clamp(0, T)
+        k0 = torch.floor(s).long().clamp(max=T - 1)
+        a = (s - k0.to(s.dtype))
+        x0, x1 = xs[..., k0, :], xs[..., k0 + 1, :]
+        x = x0 + a[:, None] * (x1 - x0)
+        R0, R1 = Rs[..., k0, :, :], Rs[..., k0 + 1, :, :]
+        rel = log_so3(R0.transpose(-1, -2) @ R1)
+        R = R0 @ exp_so3(a[:, None] * rel)
+        return x, R
+
+
+# ----------------------------------------------------------------------------- helpers
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product on the last dim with broadcasting (cheaper than linalg.cross here)."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY) -> float:
+    """Largest dt (s) with ``dt^2 k_eff + 2 dt d_eff <= 4 safety`` (semi-implicit Euler on the stiffest
+    contact mode). ``k_eff = c k_max``, ``d_eff = c d_max`` where ``c >= 1`` accounts for a replaced
+    mass or inertia smaller than the point distribution's (``c = max(1, Σm_i / M, λmax(J⁻¹ J_points))``).
+    """
+    k = float(terrain.stiffness.detach().max())
+    d = float(terrain.damping.detach().max())
+    c = contact_mode_factor(robot)
+    k, d = c * k, c * d
+    if k <= 0:
+        return float("inf") if d <= 0 else 2.0 * safety / d
+    return (-d + math.sqrt(d * d + 4.0 * safety * k)) / k
+
+
+def contact_mode_factor(robot: Robot) -> float:
+    with torch.no_grad():
+        pm = robot.point_masses.double()
+        M = float(robot.mass.detach())
+        Jp = point_inertia(robot.points.double(), pm, robot.cog.detach().double())
+        J = robot.inertia.detach().double()
+        lam = torch.linalg.eigvals(torch.linalg.solve(J, Jp)).real.max()
+        return max(1.0, float(pm.sum()) / M, float(lam))
+
+
+# ----------------------------------------------------------------------------- model
+class _Model:
+    """Per-simulate constants, laid out for the step function."""
+
+    def __init__(self, robot: Robot, terrain: Terrain, control_mode: str, interpolation: str, normal_model: str,
+                 accumulate: bool = True):
+        dtype = terrain.dtype
+        self.dtype = dtype
+        self.robot = robot
+        self.S = terrain.size
+        self.res = terrain.resolution
+        self.half = 0.5 * self.S * self.res
+        self.mass = robot.mass.to(dtype)
+        self.cog = robot.cog.to(dtype)
+        self.J = robot.inertia.to(dtype)
+        self.J_inv = torch.linalg.inv(self.J)
+        self.m_pts = robot.point_masses.to(dtype)
+        self.A = robot.drive_matrix(control_mode).to(dtype)  # [C, N]
+        self.vs = float(robot.slip_scale)
+        self.interpolation = interpolation
+        self.normal_model = normal_model
+        self.table = CornerTable(corner_table(terrain.stacked()), accumulate=accumulate)
+
+    # --- lookup --------------------------------------------------------------
+    def lookup(self, qx, qy, world_off):
+        """Properties at points ``qx, qy [R, N]`` m -> h, k, d, mu, hx, hy (each ``[R, N]``)."""
+        S, res = self.S, self.res
+        s = 0.5 * S - 0.5
+        fi_raw = qx / res + s
+        fj_raw = qy / res + s
+        fi = fi_raw.clamp(0.0, S - 1.0)
+        fj = fj_raw.clamp(0.0, S - 1.0)
+        i0 = torch.floor(fi.detach()).clamp(max=S - 2)
+        j0 = torch.floor(fj.detach()).clamp(max=S - 2)
+        a = fi - i0
+        b = fj - j0
+        idx = world_off + i0.long() * (S - 1) + j0.long()  # [R, N]
+        vals = self.table.gather(idx.reshape(-1)).view(*qx.shape, 4, 4)  # [R, N, channel, corner]
+        if self.interpolation == "nearest":
+            a = (a.detach() >= 0.5).to(a.dtype)
+            b = (b.detach() >= 0.5).to(b.dtype)
+        a1, b1 = 1 - a, 1 - b
+        w = torch.stack([a1 * b1, a * b1, a1 * b, a * b], -1)  # [R, N, 4]
+        props = (vals * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
+        h, k, d, mu = props.unbind(-1)
+        if self.interpolation == "nearest" or self.normal_model == "vertical":
+            return h, k, d, mu, None, None
+        hc = vals[..., 0, :]
+        h00, h10, h01, h11 = hc.unbind(-1)
+        # analytic slope of the bilinear interpolant, zero where the lookup is clamped (edge replicate)
+        hx = ((h10 - h00) * b1 + (h11 - h01) * b) / res
+        hy = ((h01 - h00) * a1 + (h11 - h10) * a) / res
+        hx = torch.where((fi_raw >= 0) & (fi_raw <= S - 1), hx, torch.zeros_like(hx))
+        hy = torch.where((fj_raw >= 0) & (fj_raw <= S - 1), hy, torch.zeros_like(hy))
+        return h, k, d, mu, hx, hy
+
+    # --- forces ----------------------------------------------------------------
+    def point_forces(self, q, qd, u, ex, world_off):
+        """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
+        ``u [R, N]`` m/s, robot forward axis ``ex [R, 1, 3]``."""
+        h, k, d, mu, hx, hy = self.lookup(q[..., 0], q[..., 1], world_off)
+        dh = h - q[..., 2]
+        if hx is None:
+            n = torch.zeros_like(q)
+            n[..., 2] = 1.0
+            delta = dh
+        else:
+            nz = torch.rsqrt(1.0 + hx * hx + hy * hy)
+            n = torch.stack([-hx * nz, -hy * nz, nz], -1)
+            delta = dh * nz
+        vn = (qd * n).sum(-1)
+        Nmag = self.m_pts * torch.relu(k * delta - d * vn) * (dh > 0).to(q.dtype)  # [R, N] N
+        # driving direction: forward axis projected on the tangent plane
+        tv = ex - (ex * n).sum(-1, keepdim=True) * n
+        tv = tv * torch.rsqrt((tv * tv).sum(-1, keepdim=True) + 1e-12)
+        slip = u.unsqueeze(-1) * tv - (qd - vn.unsqueeze(-1) * n)
+        smag = torch.sqrt((slip * slip).sum(-1) + SLIP_EPS * SLIP_EPS)
+        ft_scale = mu * Nmag * torch.tanh(smag * (0.5 / self.vs)) / smag  # 2σ(x)-1 = tanh(x/2)
+        return Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip
+
+    # --- one step --------------------------------------------------------------
+    def step(self, xc, vc, Rm, w, u, pb, world_off, dt, t, external_force=None, want_forces=False):
+        """Semi-implicit Euler step. xc, vc, w ``[R, 3]``; Rm ``[R, 3, 3]``; u ``[R, N]`` m/s;
+        pb ``[N, 3]`` or ``[R, N, 3]`` m points relative to the CoG in body axes."""
+        r = torch.matmul(pb, Rm.transpose(-1, -2))  # [R, N, 3]
+        q = xc.unsqueeze(-2) + r
+        qd = vc.unsqueeze(-2) + _cross(w.unsqueeze(-2), r)
+        f = self.point_forces(q, qd, u, Rm[..., :, 0].unsqueeze(-2), world_off)
+        ftot = f if external_force is None else f + external_force(q, qd, t)
+        F = ftot.sum(-2)
+        tau = _cross(r, ftot).sum(-2)
+        F = F - torch.stack([torch.zeros_like(self.mass), torch.zeros_like(self.mass), self.mass * GRAVITY])
+        # Euler's equation in body axes: J ω̇_b = τ_b - ω_b × J ω_b
+        RT = Rm.transpose(-1, -2)
+        wb = (RT @ w.unsqueeze(-1)).squeeze(-1)
+        taub = (RT @ tau.unsqueeze(-1)).squeeze(-1)
+        wdot_b = (taub - _cross(wb, wb @ self.J.T)) @ self.J_inv.T
+        wdot = (Rm @ wdot_b.unsqueeze(-1)).squeeze(-1)
+        vc = vc + dt * F / self.mass
+        w = w + dt * wdot
+        xc = xc + dt * vc
+        Rm = exp_so3(w * dt) @ Rm
+        return xc, vc, Rm, w, (f if want_forces else None), (q if want_forces else None)
+
+
+# ----------------------------------------------------------------------------- inputs
+def _as_tensor(x, dtype, device):
+    return x.to(dtype=dtype, device=device) if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=dtype, device=device)
+
+
+def _broadcast_state(state: State, lead: tuple, dtype, device) -> State:
+    st = State(*(_as_tensor(getattr(state, n), dtype, device) for n in ("x", "R", "v", "omega")))
+    bs = tuple(st.x.shape[:-1])
+    if st.R.shape[:-2] != st.x.shape[:-1] or st.v.shape != st.x.shape or st.omega.shape != st.x.shape:
+        raise ShapeError(f"state fields must share a batch shape: x {list(st.x.shape)}, R {list(st.R.shape)}, "
+                         f"v {list(st.v.shape)}, omega {list(st.omega.shape)}")
+    if st.x.shape[-1] != 3 or st.R.shape[-2:] != (3, 3):
+        raise ShapeError(f"state.x must be [..., 3] and state.R [..., 3, 3], got {list(st.x.shape)}, {list(st.R.shape)}")
+    for n in ("x", "R", "v", "omega"):
+        check_finite(f"state.{n}", getattr(st, n))
+    if bs == lead:
+        return st
+    if len(bs) < len(lead) and lead[: len(bs)] == bs:  # [B] state for [B, K] controls
+        extra = (1,) * (len(lead) - len(bs))
+        st = State(st.x.reshape(*bs, *extra, 3), st.R.reshape(*bs, *extra, 3, 3), st.v.reshape(*bs, *extra, 3),
+                   st.omega.reshape(*bs, *extra, 3))
+    try:
+        return st.expand(*lead)
+    except RuntimeError:
+        raise ShapeError(f"state batch shape {list(bs)} does not broadcast to the rollout shape {list(lead)}") from None
+
+
+def _flipper_schedule(robot: Robot, flippers, lead, T, dtype, device):
+    """-> None, constant ``[R, N, 3]`` body points, or a callable k -> ``[R, N, 3]``."""
+    if flippers is None or robot.num_flippers == 0:
+        if flippers is not None and robot.num_flippers == 0:
+            raise ShapeError(f"flippers given but robot {robot.name!r} has no flippers")
+        return None, None
+    F = robot.num_flippers
+    fl = _as_tensor(flippers, dtype, device)
+    check_finite("flippers", fl)
+    if fl.shape[-1] != F:
+        raise ShapeError(f"flippers must have shape [..., {F}] for robot {robot.name!r}, got {list(fl.shape)}")
+    R_ = int(torch.Size(lead).numel())
+    if fl.dim() == len(lead) + 2:  # time-varying [..., T, F]
+        if fl.shape[-2] != T:
+            raise ShapeError(f"flippers [..., T, F] must have T = {T} like the controls, got {list(fl.shape)}")
+        try:
+            fl = fl.expand(*lead, T, F).reshape(R_, T, F)
+        except RuntimeError:
+            raise ShapeError(f"flippers {list(fl.shape)} do not broadcast to [{', '.join(map(str, lead))}, {T}, {F}]") from None
+        return "time", fl
+    try:
+        if fl.dim() < len(lead) + 1 and fl.dim() > 1:
+            fl = fl.reshape(*fl.shape[:-1], *([1] * (len(lead) + 1 - fl.dim())), F)
+        fl = fl.expand(*lead, F).reshape(R_, F)
+    except RuntimeError:
+        raise ShapeError(f"flippers {list(fl.shape)} do not broadcast to [{', '.join(map(str, lead))}, {F}]") from None
+    return "const", fl
+
+
+# ----------------------------------------------------------------------------- initial state
+def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flippers=None) -> State:
+    """Geometric placement: heading ``yaw`` rad, roll/pitch of the least-squares plane of the terrain
+    under the footprint, lowest point exactly on the support surface (zero penetration), at rest.
+
+    ``x, y, yaw``: scalars or ``[B]`` (m, m, rad). Returns a :class:`State` with batch ``[B]``.
+    """
+    dtype, device = terrain.dtype, terrain.device
+    B = terrain.batch_size
+    x = _as_tensor(x, dtype, device).expand(B)
+    y = _as_tensor(y, dtype, device).expand(B)
+    yaw = _as_tensor(yaw, dtype, device).expand(B)
+    pts = robot.points_at(None if flippers is None else _as_tensor(flippers, dtype, device)).to(dtype)
+    if pts.dim() == 2:
+        pts = pts.expand(B, *pts.shape)
+    Ryaw = yaw_matrix(yaw)  # [B, 3, 3]
+    model = _Model(robot, terrain, "twist", "bilinear", "normal", accumulate=False)
+    world_off = (torch.arange(B, device=device) * (model.S - 1) ** 2)[:, None]
+    # plane fit of terrain heights under the points' xy footprint
+    pw = pts @ Ryaw.transpose(-1, -2)
+    qx, qy = pw[..., 0] + x[:, None], pw[..., 1] + y[:, None]
+    h = model.lookup(qx, qy, world_off)[0]  # [B, N]
+    Amat = torch.stack([pw[..., 0], pw[..., 1], torch.ones_like(qx)], -1)  # [B, N, 3]
+    sol = torch.linalg.lstsq(Amat.detach().double(), h.detach().double().unsqueeze(-1)).solution[..., 0].to(dtype)
+    gx, gy = sol[:, 0], sol[:, 1]  # slopes dh/dx, dh/dy of the fitted plane
+    n = torch.stack([-gx, -gy, torch.ones_like(gx)], -1)
+    n = n / n.norm(dim=-1, keepdim=True)
+    # rotate z to the plane normal while keeping the heading: R = [ex', ey', n]
+    ex = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros_like(yaw)], -1)
+    ex = ex - (ex * n).sum(-1, keepdim=True) * n
+    ex = ex / ex.norm(dim=-1, keepdim=True)
+    ey = torch.linalg.cross(n, ex, dim=-1)
+    R = torch.stack([ex, ey, n], -1)
+    pw = pts @ R.transpose(-1, -2)
+    qx, qy = pw[..., 0] + x[:, None], pw[..., 1] + y[:, None]
+    h = model.lookup(qx, qy, world_off)[0]
+    z = (h - pw[..., 2]).max(-1).values  # lift until no point penetrates
+    pos = torch.stack([x, y, z], -1)
+    return State(pos, R, torch.zeros_like(pos), torch.zeros_like(pos))
+
+
+def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle: bool = True,
+                  settle_time: float = 1.5, dt: float = 0.01, flippers=None) -> State:
+    """A state at rest on the terrain at ``(x, y)`` m with heading ``yaw`` rad (default: the map origin,
+    heading +x). ``x, y, yaw`` scalars or ``[B]``; returns batch ``[B]`` (B = terrain batch).
+
+    ``settle=False``: geometric placement (:func:`place_on_terrain`, zero penetration, so the robot
+    first sinks by its static sinkage). ``settle=True``: then simulate ``settle_time`` s with zero
+    controls and return the final pose with zero velocities (the robot rests at its static sinkage;
+    on a slope it may have crept a little, see docs/physics.md). Differentiable w.r.t. the terrain.
+    """
+    st = place_on_terrain(robot, terrain, x, y, yaw, flippers)
+    if not settle:
+        return st
+    T = max(1, int(round(settle_time / dt)))
+    B = terrain.batch_size
+    ctrl = torch.zeros(B, T, 2, dtype=terrain.dtype, device=terrain.device)
+    traj = simulate(robot, terrain, ctrl, dt=dt, state=st, flippers=flippers, substeps="auto")
+    fin = traj.final
+    return State(fin.x, fin.R, torch.zeros_like(fin.v), torch.zeros_like(fin.omega))
+
+
+# ----------------------------------------------------------------------------- simulate
+def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: State | None = None,
+             flippers=None, method: str = "euler", control_mode: str = "twist",
+             external_force: Callable | None = None, return_contacts: bool = False, substeps=1,
+             interpolation: str = "bilinear", normal_model: str = "normal", safety: float = DEFAULT_SAFETY,
+             compile: bool = False) -> Trajectory:
+    """Simulate robots driving over terrain.
+
+    Args:
+        robot: the :class:`Robot` (its dtype/device follow the terrain's).
+        terrain: ``Terrain`` with batch B (or 1, shared by all rollouts).
+        controls: ``[B, T, C]`` or ``[B, K, T, C]`` (K sequences per world, terrain not copied).
+            ``control_mode="twist"``: C = 2, ``(v m/s, ω rad/s)``; ``"tracks"``: C = P part speeds m/s.
+            Control k is held during step k.
+        dt: s, time step (output sampling).
+        state: initial :class:`State` (base_link pose/velocity) with batch ``[B]``, ``[B, K]`` or
+            broadcastable; None = at rest on the terrain at the origin heading +x (geometric
+            placement, :func:`place_on_terrain`).
+        flippers: rad (positive raises the tip), ``[F]``, ``[B, F]``, ``[B, K, F]`` (constant) or
+            ``[B, T, F]`` / ``[B, K, T, F]`` (per step). Robots with flippers default to 0.
+        method: ``"euler"`` (semi-implicit, fixed step, default) or ``"adjoint"`` (torchdiffeq
+            ``odeint_adjoint`` with its fixed-step euler solver; memory constant in the horizon).
+        external_force: ``f(points [R, N, 3] m, velocities [R, N, 3] m/s, t float s) -> [R, N, 3] N``
+            added per point (R = all rollouts flattened).
+        return_contacts: also return ``contact_forces [..., T, N, 3]`` N and world ``points``.
+        substeps: int, or ``"auto"`` = smallest count making ``dt / substeps`` stable.
+        interpolation: ``"bilinear"`` (default) or ``"nearest"`` (piecewise constant, vertical normals).
+        normal_model: ``"normal"`` (force along the surface normal, default) or ``"vertical"``.
+        safety: fraction of the explicit stability limit allowed (see :func:`max_stable_dt`).
+        compile: run the step through ``torch.compile`` (warm-up cost; see BENCHMARKS.md).
+
+    Returns:
+        :class:`Trajectory` with rollout shape ``[B]`` or ``[B, K]``.
+
+    Raises:
+        ShapeError, NonFiniteError, UnstableTimeStepError, ConfigError.
+    """
+    if not isinstance(robot, Robot):
+        raise ConfigError(f"robot must be a monoforce.Robot, got {type(robot).__name__}")
+    if not isinstance(terrain, Terrain):
+        raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
+    dtype, device = terrain.dtype, terrain.device
+    robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
+    if method not in ("euler", "adjoint"):
+        raise ConfigError(f"method must be 'euler' or 'adjoint', got {method!r}")
+    if interpolation not in ("bilinear", "nearest"):
+        raise ConfigError(f"interpolation must be 'bilinear' or 'nearest', got {interpolation!r}")
+    if normal_model not in ("normal", "vertical"):
+        raise ConfigError(f"normal_model must be 'normal' or 'vertical', got {normal_model!r}")
+    dt = float(dt)
+    if not (dt > 0) or not math.isfinite(dt):
+        raise ConfigError(f"dt must be a positive number of seconds, got {dt}")
+    controls = _as_tensor(controls, dtype, device)
+    C = 2 if control_mode == "twist" else robot.num_parts
+    if control_mode not in ("twist", "tracks"):
+        raise ConfigError(f"control_mode must be 'twist' or 'tracks', got {control_mode!r}")
+    if controls.dim() not in (3, 4) or controls.shape[-1] != C or controls.shape[-2] < 1:
+        want = f"[B, T, {C}] or [B, K, T, {C}]"
+        raise ShapeError(f"controls must have shape {want} (control_mode={control_mode!r}), got {list(controls.shape)}")
+    check_finite("controls", controls)
+    lead = tuple(controls.shape[:-2])
+    T = int(controls.shape[-2])
+    B = lead[0]
+    K = lead[1] if len(lead) == 2 else 1
+    Rn = B * K
+    if terrain.batch_size not in (1, B):
+        raise ShapeError(f"terrain batch {terrain.batch_size} must be 1 or equal the controls batch B = {B} "
+                         f"(controls {list(controls.shape)})")
+    # --- stability
+    dt_max = max_stable_dt(robot, terrain, safety)
+    if substeps == "auto":
+        n_sub = max(1, int(math.ceil(dt / dt_max - 1e-9)))
+    else:
+        n_sub = int(substeps)
+        if n_sub < 1:
+            raise ConfigError(f"substeps must be a positive int or 'auto', got {substeps!r}")
+        if dt / n_sub > dt_max:
+            raise UnstableTimeStepError(
+                f"dt / substeps = {dt / n_sub:.4g} s is too large for the contact: max stiffness "
+                f"{float(terrain.stiffness.detach().max()):.4g} s^-2, damping {float(terrain.damping.detach().max()):.4g} "
+                f"s^-1 need dt <= {dt_max:.4g} s (largest stable dt; safety {safety}); use dt <= {dt_max:.4g}, "
+                f"substeps >= {int(math.ceil(dt / dt_max))} or substeps='auto'")
+    # --- initial state
+    if state is None:
+        st0 = place_on_terrain(robot, terrain)
+        st0 = _broadcast_state(st0 if terrain.batch_size == B else st0.expand(B), lead, dtype, device)
+    else:
+        if not isinstance(state, State):
+            raise ConfigError(f"state must be a monoforce.physics.State or None, got {type(state).__name__}")
+        st0 = _broadcast_state(state, lead, dtype, device)
+    fmode, fl = _flipper_schedule(robot, flippers, lead, T, dtype, device)
+    if method == "adjoint":
+        from .adjoint import simulate_adjoint
+
+        return simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode, external_force,
+                                n_sub, interpolation, normal_model, lead)
+    model = _Model(robot, terrain, control_mode, interpolation, normal_model)
+    S = model.S
+    world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
+    world_off = (world * (S - 1) ** 2)[:, None]  # [R, 1]
+    ctrl = controls.reshape(Rn, T, C)
+    u_all = ctrl @ model.A  # [R, T, N] per-point track speeds (cheap: one matmul for the whole horizon)
+    cog = model.cog
+    pts_const = robot.points if fmode is None else None
+    if fmode == "const":
+        pts_const = flipper_points(robot, fl)  # [R, N, 3]
+    # CoG state from the base_link state
+    x0 = st0.x.reshape(Rn, 3)
+    R0 = st0.R.reshape(Rn, 3, 3)
+    v0 = st0.v.reshape(Rn, 3)
+    w0 = st0.omega.reshape(Rn, 3)
+    rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
+    xc, vc, Rm, w = x0 + rc, v0 + _cross(w0, rc), R0, w0
+    step = model.step
+    if compile:
+        step = _compiled_step(model)
+    xs, Rs, vs, ws, fs, qs = [], [], [], [], [], []
+    hdt = dt / n_sub
+    for k in range(T):
+        pb = (pts_const if fmode != "time" else flipper_points(robot, fl[:, k])) - cog
+        u = u_all[:, k]
+        for j in range(n_sub):
+            want = return_contacts and j == n_sub - 1
+            xc, vc, Rm, w, f, q = step(xc, vc, Rm, w, u, pb, world_off, hdt, (k * n_sub + j) * hdt,
+                                       external_force, want)
+        xs.append(xc)
+        Rs.append(Rm)
+        vs.append(vc)
+        ws.append(w)
+        if return_contacts:
+            fs.append(f)
+            qs.append(q)
+    return _assemble(robot, model, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_contacts)
+
+
+def _assemble(robot, model, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_contacts) -> Trajectory:
+    xc = torch.stack(xs, 1)  # [R, T, 3]
+    Rm = torch.stack(Rs, 1)
+    vc = torch.stack(vs, 1)
+    w = torch.stack(ws, 1)
+    rc = (Rm @ model.cog.unsqueeze(-1)).squeeze(-1)
+    xb = xc - rc
+    vb = vc - _cross(w, rc)
+    half = model.half
+    left = (xc[..., 0].abs() >= half) | (xc[..., 1].abs() >= half)
+    N = robot.num_points
+    t = torch.arange(1, T + 1, dtype=xb.dtype, device=xb.device) * dt
+    out = Trajectory(t=t, x=xb.reshape(*lead, T, 3), R=Rm.reshape(*lead, T, 3, 3), v=vb.reshape(*lead, T, 3),
+                     omega=w.reshape(*lead, T, 3), left_map=left.reshape(*lead, T), initial=st0, dt=dt)
+    if return_contacts:
+        out.contact_forces = torch.stack(fs, 1).reshape(*lead, T, N, 3)
+        out.points = torch.stack(qs, 1).reshape(*lead, T, N, 3)
+    return out
+
+
+_COMPILED = {}
+
+
+def _compiled_step(model: _Model):
+    """torch.compile'd step (cached per model configuration)."""
+    key = (model.interpolation, model.normal_model, model.table.accumulate)
+    fn = _COMPILED.get(key)
+    if fn is None:
+        def raw(m, xc, vc, Rm, w, u, pb, world_off, dt, t, ext, want):
+            return _Model.step(m, xc, vc, Rm, w, u, pb, world_off, dt, t, ext, want)
+
+        fn = torch.compile(raw, dynamic=False)
+        _COMPILED[key] = fn
+    return lambda *a: fn(model, *a)

@@ -1,0 +1,92 @@
+"""Terrain property lookup at robot points, with a map gradient accumulated once per rollout.
+
+The four property maps are re-laid out once per :func:`simulate` call into a *corner table*
+``[B * (S-1)^2, 16]``: row ``(b, i, j)`` holds the 4 channels (height, stiffness, damping,
+friction) at the 4 nodes ``(i, j), (i+1, j), (i, j+1), (i+1, j+1)`` of cell ``(i, j)``. One
+``index_select`` per step then fetches everything a point needs for bilinear interpolation and for
+the analytic slope of the bilinear height.
+
+Backward: a plain ``index_select`` (or ``grid_sample``) allocates and zero-fills a table-sized
+gradient at every step (PERFORMANCE.md: the dominant cost). :class:`CornerTable` instead adds each
+step's point gradients in place into ONE table-sized buffer; a tiny "token" tensor computed from
+the table is an input of every step's gather, so autograd runs the token's backward after all the
+gathers' backwards, and it hands the accumulated buffer to the table (and thus to the terrain).
+"""
+from __future__ import annotations
+
+import torch
+
+
+def corner_table(stacked: torch.Tensor) -> torch.Tensor:
+    """``[B, C, S, S]`` maps -> ``[B * (S-1)^2, C * 4]`` corner table (channel-major, corner-minor)."""
+    B, C, S, _ = stacked.shape
+    c00 = stacked[:, :, :-1, :-1]
+    c10 = stacked[:, :, 1:, :-1]
+    c01 = stacked[:, :, :-1, 1:]
+    c11 = stacked[:, :, 1:, 1:]
+    t = torch.stack([c00, c10, c01, c11], 2)  # [B, C, 4, S-1, S-1]
+    return t.permute(0, 3, 4, 1, 2).reshape(B * (S - 1) * (S - 1), C * 4).contiguous()
+
+
+class _Accumulator:
+    """Shared state of one table: the detached table and its gradient buffer."""
+
+    __slots__ = ("table", "buf")
+
+    def __init__(self, table: torch.Tensor):
+        self.table = table.detach()
+        self.buf = None
+
+
+class _Token(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, table, acc):
+        ctx.acc = acc
+        return table.new_zeros(1)
+
+    @staticmethod
+    def backward(ctx, grad):
+        acc = ctx.acc
+        buf, acc.buf = acc.buf, None  # a later backward pass (retain_graph) starts from zero again
+        if buf is None:
+            buf = torch.zeros_like(acc.table)
+        return buf, None
+
+
+class _Gather(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, token, acc, idx):
+        ctx.acc = acc
+        ctx.save_for_backward(idx)
+        return acc.table.index_select(0, idx)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (idx,) = ctx.saved_tensors
+        acc = ctx.acc
+        if acc.buf is None:
+            acc.buf = torch.zeros_like(acc.table)
+        acc.buf.index_add_(0, idx, grad)
+        return torch.zeros(1, dtype=grad.dtype, device=grad.device), None, None
+
+
+class CornerTable:
+    """Gather rows of a corner table; differentiable w.r.t. the table via one accumulated buffer.
+
+    ``accumulate=False`` uses a plain ``index_select`` (autograd materialises a table-sized
+    gradient per call: used by the adjoint path and by the reference engine).
+    """
+
+    def __init__(self, table: torch.Tensor, accumulate: bool = True):
+        self.table = table
+        self.differentiable = table.requires_grad and torch.is_grad_enabled()
+        self.accumulate = accumulate and self.differentiable
+        if self.accumulate:
+            self._acc = _Accumulator(table)
+            self._token = _Token.apply(table, self._acc)
+
+    def gather(self, idx: torch.Tensor) -> torch.Tensor:
+        """``idx [M]`` long row indices -> ``[M, 16]``."""
+        if self.accumulate:
+            return _Gather.apply(self._token, self._acc, idx)
+        return self.table.index_select(0, idx)

@@ -1,0 +1,140 @@
+"""Terrain: batched grids of support height, stiffness, damping and friction.
+
+Grid convention: :class:`monoforce.geometry.GridSpec` (first index along +x, second along +y,
+cell centres ``x_i = (i + 0.5) res - L/2``, map centred on the map-frame origin).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import ConfigError, ShapeError
+from ..geometry import GridSpec
+from ..utils.checks import check_finite
+
+#: Physical ranges of the terrain properties (used by encoder heads, fitting and validation).
+#: ``stiffness`` s^-2 and ``damping`` s^-1 are per kg of point mass (docs/physics.md); every value in
+#: these ranges is stable with the default dt = 0.01 s.
+PROPERTY_RANGES = {
+    "height": (-10.0, 10.0),      # m, relative to the map origin
+    "stiffness": (10.0, 5000.0),  # s^-2
+    "damping": (0.0, 80.0),       # s^-1
+    "friction": (0.0, 1.5),       # μ, dimensionless
+}
+
+#: Defaults of :meth:`Terrain.flat` and of properties left out: firm ground (static sinkage of a
+#: preset robot on flat ground about 1-2 cm), moderately damped contact, dry soil friction.
+DEFAULT_STIFFNESS = 3000.0
+DEFAULT_DAMPING = 50.0
+DEFAULT_FRICTION = 0.8
+
+
+@dataclass(frozen=True, eq=False)
+class Terrain:
+    """A batch of terrain maps in the map frame.
+
+    Args:
+        height: ``[B, H, W]`` (or ``[H, W]``) m, the support height where contact forces start.
+        stiffness: ``[B, H, W]`` or scalar, s^-2 per kg of point mass.
+        damping: ``[B, H, W]`` or scalar, s^-1 per kg of point mass.
+        friction: ``[B, H, W]`` or scalar, μ.
+        resolution: m per cell; the map spans ``size * resolution`` m centred on the origin.
+
+    Tensors keep their autograd history (gradients flow to them through :func:`simulate`).
+    """
+
+    height: torch.Tensor
+    stiffness: torch.Tensor = DEFAULT_STIFFNESS
+    damping: torch.Tensor = DEFAULT_DAMPING
+    friction: torch.Tensor = DEFAULT_FRICTION
+    resolution: float = 0.1
+
+    def __post_init__(self):
+        h = self.height
+        if not isinstance(h, torch.Tensor):
+            h = torch.as_tensor(h, dtype=torch.float32)
+        if h.dim() == 2:
+            h = h.unsqueeze(0)
+        if h.dim() != 3 or h.shape[1] != h.shape[2] or h.shape[1] < 2:
+            raise ShapeError(f"Terrain height must have shape [B, H, W] with H == W >= 2, got {list(h.shape)}")
+        if not h.is_floating_point():
+            raise ShapeError(f"Terrain height must be a floating-point tensor, got {h.dtype}")
+        check_finite("Terrain height", h)
+        object.__setattr__(self, "height", h)
+        for name in ("stiffness", "damping", "friction"):
+            v = getattr(self, name)
+            t = v if isinstance(v, torch.Tensor) else torch.tensor(float(v), dtype=h.dtype, device=h.device)
+            if t.dim() == 2:
+                t = t.unsqueeze(0)
+            try:
+                t = t.to(dtype=h.dtype, device=h.device).expand(h.shape)
+            except RuntimeError:
+                raise ShapeError(f"Terrain {name} must be a scalar or broadcast to the height shape {list(h.shape)}, "
+                                 f"got {list(t.shape)}") from None
+            check_finite(f"Terrain {name}", t)
+            if bool((t.detach() < 0).any()):
+                raise ConfigError(f"Terrain {name} must be >= 0 everywhere, got min {float(t.detach().min())}")
+            object.__setattr__(self, name, t)
+        if not (float(self.resolution) > 0):
+            raise ConfigError(f"Terrain resolution must be > 0 m, got {self.resolution}")
+        object.__setattr__(self, "resolution", float(self.resolution))
+
+    @staticmethod
+    def flat(batch: int = 1, size: int = 128, resolution: float = 0.1, height: float = 0.0,
+             stiffness: float = DEFAULT_STIFFNESS, damping: float = DEFAULT_DAMPING, friction: float = DEFAULT_FRICTION,
+             dtype=torch.float32, device=None, requires_grad: bool = False) -> "Terrain":
+        """Flat terrain ``[batch, size, size]`` at ``height`` m with constant properties."""
+        def full(v):
+            t = torch.full((batch, size, size), float(v), dtype=dtype, device=device)
+            return t.requires_grad_(requires_grad)
+
+        return Terrain(full(height), full(stiffness), full(damping), full(friction), resolution)
+
+    @staticmethod
+    def from_grid(height, grid: GridSpec, **props) -> "Terrain":
+        return Terrain(height, resolution=grid.resolution, **props)
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.height.shape[0])
+
+    @property
+    def size(self) -> int:
+        return int(self.height.shape[-1])
+
+    @property
+    def grid(self) -> GridSpec:
+        return GridSpec(resolution=self.resolution, size=self.size)
+
+    @property
+    def dtype(self):
+        return self.height.dtype
+
+    @property
+    def device(self):
+        return self.height.device
+
+    def stacked(self) -> torch.Tensor:
+        """``[B, 4, H, W]``: height, stiffness, damping, friction."""
+        return torch.stack([self.height, self.stiffness, self.damping, self.friction], 1)
+
+    def to(self, *args, **kwargs) -> "Terrain":
+        return dataclasses.replace(self, height=self.height.to(*args, **kwargs),
+                                   stiffness=self.stiffness.to(*args, **kwargs),
+                                   damping=self.damping.to(*args, **kwargs),
+                                   friction=self.friction.to(*args, **kwargs))
+
+    def replace(self, **changes) -> "Terrain":
+        return dataclasses.replace(self, **changes)
+
+    def select(self, index) -> "Terrain":
+        """A sub-batch (``index`` int, slice or long tensor) -- keeps the batch dim."""
+        if isinstance(index, int):
+            index = slice(index, index + 1)
+        return Terrain(self.height[index], self.stiffness[index], self.damping[index], self.friction[index],
+                       self.resolution)
+
+    def __repr__(self):
+        return f"Terrain(B={self.batch_size}, size={self.size}, resolution={self.resolution} m, dtype={self.dtype})"
