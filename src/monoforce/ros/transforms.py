@@ -140,6 +140,14 @@ def stamps_to_ns(stamps) -> np.ndarray:
     return sec.astype(np.int64) * 1_000_000_000 + np.round((a - sec) * 1e9).astype(np.int64)
 
 
+def ns_to_seconds(ns):
+    """int ns (scalar or array) -> float64 s, correctly rounded (error <= 120 ns at epoch scale;
+    ``ns * 1e-9`` would add the error of the product)."""
+    a = np.asarray(ns, dtype=np.int64)
+    out = (a // 1_000_000_000).astype(np.float64) + (a % 1_000_000_000).astype(np.float64) * 1e-9
+    return float(out) if out.ndim == 0 else out
+
+
 def ns_to_time(ns: int, store) -> object:
     """int ns -> ``builtin_interfaces/msg/Time`` of ``store``."""
     Time = store.types["builtin_interfaces/msg/Time"]

@@ -49,6 +49,13 @@ uint16 inner_start_index
 """,
 }
 
+#: standard ROS 1 types that rosbags' noetic store lacks (tf2_msgs is not in ros_comm)
+EXTRA_MSGS_ROS1 = {
+    "tf2_msgs/msg/TFMessage": """
+geometry_msgs/TransformStamped[] transforms
+""",
+}
+
 #: the distribution whose standard types we use for writing (and reading bags without definitions)
 ROS2_STORE = Stores.ROS2_HUMBLE
 ROS1_STORE = Stores.ROS1_NOETIC
@@ -66,7 +73,7 @@ def typestore(ros_version: int = 2):
 
         raise ConfigError(f"ros_version must be 1 or 2, got {ros_version!r}")
     store = get_typestore(ROS2_STORE if ros_version == 2 else ROS1_STORE)
-    defs = GRIDMAP_MSGS_ROS2 if ros_version == 2 else GRIDMAP_MSGS_ROS1
+    defs = GRIDMAP_MSGS_ROS2 if ros_version == 2 else {**GRIDMAP_MSGS_ROS1, **EXTRA_MSGS_ROS1}
     types = {}
     for name, text in defs.items():
         types.update(get_types_from_msg(text, name))

@@ -1,0 +1,116 @@
+"""``monoforce ros``: ROS 1 / ROS 2 bag import and export (no ROS install needed)."""
+from __future__ import annotations
+
+import sys
+
+import click
+
+
+@click.group("ros")
+def ros():
+    """ROS 1/2 bag import (to the dataset layout) and export (GridMap, Path)."""
+
+
+@ros.command("import-bag")
+@click.argument("bag", type=click.Path(exists=True))
+@click.argument("out", type=click.Path())
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False),
+              help="YAML topic config (see `monoforce ros example-config`).")
+@click.option("--robot", default=None, help="Override the robot name of the config.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing sequence at OUT.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def import_bag_cmd(bag, out, config_path, robot, overwrite, progress):
+    """Convert BAG (ROS 1 .bag file or ROS 2 folder) into the sequence folder OUT."""
+    from monoforce.errors import MonoforceError
+    from monoforce.ros.importer import import_bag, load_import_config
+
+    try:
+        cfg = load_import_config(config_path)
+        if robot:
+            cfg.robot = robot
+        report = import_bag(bag, out, cfg, overwrite=overwrite, progress=progress)
+    except MonoforceError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(str(report))
+
+
+@ros.command("example-config")
+def example_config():
+    """Print the documented default import config (YAML)."""
+    from monoforce.ros.importer import DEFAULT_IMPORT_CONFIG
+
+    sys.stdout.write(DEFAULT_IMPORT_CONFIG)
+
+
+@ros.command("info")
+@click.argument("bag", type=click.Path(exists=True))
+def info(bag):
+    """List the topics, types and message counts of BAG."""
+    from pathlib import Path
+
+    from rosbags.highlevel import AnyReader
+
+    from monoforce.ros import typestore
+
+    p = Path(bag)
+    with AnyReader([p], default_typestore=typestore(1 if p.suffix == ".bag" else 2)) as reader:
+        click.echo(f"{p}: ROS {1 if p.suffix == '.bag' else 2}, {reader.duration * 1e-9:.3f} s, "
+                   f"{reader.message_count} messages")
+        for topic, ti in sorted(reader.topics.items()):
+            click.echo(f"  {topic:40s} {ti.msgtype:40s} {ti.msgcount}")
+
+
+@ros.command("export")
+@click.argument("out", type=click.Path())
+@click.option("--maps", "maps_path", type=click.Path(exists=True, dir_okay=False),
+              help="npz of terrain layers [H,W] (or [N,H,W] with 'stamps' [N] s); keys are layer names "
+                   "(geometric_height, support_height, stiffness, damping, friction or aliases hm_geom, height, ...).")
+@click.option("--traj", "traj_path", type=click.Path(exists=True, dir_okay=False),
+              help="npz with x [T,3] (or [N,T,3]), R [T,3,3] or q [T,4], t [T] s (relative to the stamp).")
+@click.option("--resolution", type=float, default=None, help="Cell size, m (default: npz 'resolution' or 0.1).")
+@click.option("--frame-id", default="base_link", show_default=True)
+@click.option("--stamp", type=float, default=0.0, show_default=True, help="Stamp, s (when the npz has no 'stamps').")
+@click.option("--prefix", default="/monoforce", show_default=True, help="Topics: PREFIX/terrain, PREFIX/path.")
+@click.option("--version", "ros_version", type=click.Choice(["1", "2"]), default="2", show_default=True)
+@click.option("--storage", type=click.Choice(["sqlite3", "mcap"]), default="sqlite3", show_default=True)
+@click.option("--overwrite", is_flag=True)
+def export(out, maps_path, traj_path, resolution, frame_id, stamp, prefix, ros_version, storage, overwrite):
+    """Write terrain maps (grid_map_msgs/GridMap) and trajectories (nav_msgs/Path) into the bag OUT."""
+    import numpy as np
+
+    from monoforce.errors import MonoforceError
+    from monoforce.ros import gridmap_message, path_message, write_bag
+
+    if not maps_path and not traj_path:
+        raise click.UsageError("give --maps and/or --traj")
+    v = int(ros_version)
+    topics = {}
+    try:
+        if maps_path:
+            with np.load(maps_path) as d:
+                arrays = {k: d[k] for k in d.files}
+            res = resolution or float(arrays.pop("resolution", 0.1))
+            stamps = arrays.pop("stamps", None)
+            layers = {k: a for k, a in arrays.items() if a.ndim in (2, 3)}
+            batched = next(iter(layers.values())).ndim == 3
+            n = len(next(iter(layers.values()))) if batched else 1
+            stamps = np.full(n, stamp) if stamps is None else np.asarray(stamps, dtype=np.float64).reshape(-1)
+            topics[f"{prefix}/terrain"] = [
+                gridmap_message({k: (a[b] if batched else a) for k, a in layers.items()}, res, frame_id,
+                                stamp=float(stamps[b]), ros_version=v) for b in range(n)]
+        if traj_path:
+            with np.load(traj_path) as d:
+                tr = {k: d[k] for k in d.files}
+            x = tr["x"]
+            rot = tr["R"] if "R" in tr else tr["q"]
+            batched = x.ndim == 3
+            xs, rs = (x, rot) if batched else (x[None], rot[None])
+            t = tr.get("t")
+            stamps = np.asarray(tr.get("stamps", np.full(len(xs), stamp)), dtype=np.float64).reshape(-1)
+            topics[f"{prefix}/path"] = [
+                path_message(xs[b], rs[b], None if t is None else stamps[b] + t, frame_id, stamp=float(stamps[b]),
+                             ros_version=v) for b in range(len(xs))]
+        path = write_bag(out, topics, version=v, storage=storage, overwrite=overwrite)
+    except (MonoforceError, KeyError, FileExistsError) as exc:
+        raise click.ClickException(f"{type(exc).__name__}: {exc}") from None
+    click.echo(f"wrote {path}: " + ", ".join(f"{k} ({len(m)} messages)" for k, m in topics.items()))
