@@ -222,14 +222,8 @@ class MonoForce(nn.Module):
 
             state = initial_state(self.robot_for(controls), terrain)
         if contact_forces:
-            simulate_kwargs.setdefault("return_contact_forces", True)
-        try:
-            traj = self.simulate(terrain, controls, state=state, dt=dt, **simulate_kwargs)
-        except TypeError as exc:  # the physics names the flag differently / lacks it
-            if "return_contact_forces" not in str(exc):
-                raise
-            simulate_kwargs.pop("return_contact_forces", None)
-            traj = self.simulate(terrain, controls, state=state, dt=dt, **simulate_kwargs)
+            simulate_kwargs.setdefault("return_contacts", True)
+        traj = self.simulate(terrain, controls, state=state, dt=dt, **simulate_kwargs)
         return Prediction(maps=maps, terrain=terrain, trajectory=traj,
                           contact_forces=getattr(traj, "contact_forces", None))
 

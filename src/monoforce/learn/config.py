@@ -70,7 +70,8 @@ class ModelConfig:
     robot: str = "marv"  # Robot.preset name (must match the data's robot)
     encoder: dict = field(default_factory=dict)  # fields of monoforce.encoder.EncoderConfig
     dt: float = 0.01  # physics step, s
-    simulate_kwargs: dict = field(default_factory=dict)  # extra keyword arguments of monoforce.simulate
+    # extra keyword arguments of monoforce.simulate; "auto" substeps keep stiff predictions stable
+    simulate_kwargs: dict = field(default_factory=lambda: {"substeps": "auto"})
 
 
 @dataclass

@@ -50,8 +50,14 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | No
     return (w * diff * diff).sum() / w.sum().clamp_min(1e-12) * (w.sum() > 0).to(pred.dtype)
 
 
-def geometric_loss(height_geom: torch.Tensor, hm_geom: torch.Tensor, hm_geom_mask: torch.Tensor | None) -> torch.Tensor:
-    """``L_g``: ``[B,H,W]`` predicted H_g vs lidar H_g* (m) under W_g -> scalar, m²."""
+def geometric_loss(height_geom: torch.Tensor, hm_geom: torch.Tensor | None,
+                   hm_geom_mask: torch.Tensor | None) -> torch.Tensor:
+    """``L_g``: ``[B,H,W]`` predicted H_g vs lidar H_g* (m) under W_g -> scalar, m².
+
+    ``hm_geom`` None (no lidar heightmap in the batch) gives 0 (attached to the graph).
+    """
+    if hm_geom is None:
+        return height_geom.sum() * 0.0
     return masked_mse(height_geom, hm_geom, hm_geom_mask)
 
 
@@ -124,7 +130,7 @@ def hold_controls(control_t: torch.Tensor, controls: torch.Tensor, times: torch.
 
 
 def _get(batch, name):
-    return batch[name] if isinstance(batch, dict) else getattr(batch, name, None)
+    return batch.get(name) if isinstance(batch, dict) else getattr(batch, name, None)
 
 
 def _per_sample(value, b):
@@ -147,20 +153,25 @@ def make_trajectory_chunks(batch, chunk: float = 1.0, dt: float = 0.01, max_chun
 
     Batch fields used (per sample, padded tensors or lists): ``traj_t [T] s``,
     ``traj_x [T,3]``, ``traj_R [T,3,3]``, ``controls [Tc,2]``, ``control_t [Tc]``,
-    optional ``traj_mask [T]`` / ``control_mask [Tc]`` (padding) and
-    ``has_trajectory [B]``.
+    optional padding masks ``traj_valid [T]`` / ``control_valid [Tc]`` (``collate_samples``;
+    ``traj_mask`` / ``control_mask`` also accepted) and flags ``has_trajectory`` / ``has_controls [B]``.
     """
     traj_t, traj_x, traj_R = _get(batch, "traj_t"), _get(batch, "traj_x"), _get(batch, "traj_R")
     controls, control_t = _get(batch, "controls"), _get(batch, "control_t")
     if traj_t is None or controls is None or control_t is None:
         return None
     has_traj = _get(batch, "has_trajectory")
-    traj_mask, control_mask = _get(batch, "traj_mask"), _get(batch, "control_mask")
+    # padding masks: collate_samples names them traj_valid / control_valid
+    traj_mask = _get(batch, "traj_valid") if _get(batch, "traj_mask") is None else _get(batch, "traj_mask")
+    control_mask = _get(batch, "control_valid") if _get(batch, "control_mask") is None else _get(batch, "control_mask")
+    has_controls = _get(batch, "has_controls")
     steps = int(round(chunk / dt))
     rows = []
     B = len(traj_t)
     for b in range(B):
         if has_traj is not None and not bool(has_traj[b]):
+            continue
+        if has_controls is not None and not bool(has_controls[b]):
             continue
         t, x, R = traj_t[b], traj_x[b], traj_R[b]
         ct, cu = control_t[b], controls[b]

@@ -355,10 +355,9 @@ def prepare_images(model, batch, train: bool, generator: torch.Generator | None)
 def state_from_pose(model, terrain, x, R, v, omega):
     """Physics state for rollouts starting at recorded base_link poses ``x [N,3]``, ``R [N,3,3]``
     with base_link velocity ``v [N,3]`` m/s and world angular velocity ``omega [N,3]`` rad/s."""
-    from ..physics import initial_state
+    from ..physics import State
 
-    robot = model.robot_for(x)
-    return initial_state(robot, terrain, position=x, rotation=R, velocity=v, angular_velocity=omega)
+    return State(x=x, R=R, v=v, omega=omega)
 
 
 def trajectory_loss(model, maps: dict, batch, loss_cfg) -> tuple[torch.Tensor, int]:
