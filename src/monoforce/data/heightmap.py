@@ -150,9 +150,8 @@ def interpolate_holes(height: torch.Tensor, mask: torch.Tensor, smooth_iteration
     levels = [(h, w)]
     while min(levels[-1][0].shape[-2:]) > 1:
         hh, ww = levels[-1]
-        pad = (0, hh.shape[-1] % 2, 0, hh.shape[-2] % 2)
-        hw = F.avg_pool2d(F.pad(hh * ww, pad), 2) * 4
-        ws = F.avg_pool2d(F.pad(ww, pad), 2) * 4
+        hw = _sum2x2(hh * ww)
+        ws = _sum2x2(ww)
         hc = hw / ws.clamp_min(1e-12)
         levels.append((hc, ws.clamp(max=1.0)))
     # --- push: coarse-to-fine, fill holes from the upsampled coarser level
@@ -162,15 +161,26 @@ def interpolate_holes(height: torch.Tensor, mask: torch.Tensor, smooth_iteration
         filled = ww * hh + (1 - ww) * up  # partially supported coarse cells blend; measured fine cells keep ww = 1
     # --- Laplace smoothing of the holes (measured cells fixed); replicate padding = zero-flux border
     known = levels[0][1] > 0
-    kernel = torch.tensor([[0, 0.25, 0], [0.25, 0, 0.25], [0, 0.25, 0]], dtype=h.dtype, device=h.device).view(1, 1, 3, 3)
+    # (slicing, not conv2d: a 1-channel 3x3 conv2d is ~100x slower on CPU here)
     for _ in range(int(smooth_iterations)):
-        avg = F.conv2d(F.pad(filled, (1, 1, 1, 1), mode="replicate"), kernel)
+        p = torch.cat([filled[..., :1, :], filled, filled[..., -1:, :]], -2)
+        p = torch.cat([p[..., :1], p, p[..., -1:]], -1)
+        avg = 0.25 * (p[..., :-2, 1:-1] + p[..., 2:, 1:-1] + p[..., 1:-1, :-2] + p[..., 1:-1, 2:])
         filled = torch.where(known, h, avg)
     filled = torch.where(known, h, filled)
     empty = ~known.flatten(1).any(1)
     if empty.any():
         filled[empty] = fill_value
     return filled.reshape(*lead, Hh, Ww)
+
+
+def _sum2x2(x: torch.Tensor) -> torch.Tensor:
+    """Sum over 2x2 blocks of ``[N, 1, H, W]`` (odd sizes zero-padded) -> ``[N, 1, ceil(H/2), ceil(W/2)]``."""
+    H, W = x.shape[-2:]
+    if H % 2 or W % 2:
+        x = F.pad(x, (0, W % 2, 0, H % 2))
+    n, c, H2, W2 = x.shape
+    return x.view(n, c, H2 // 2, 2, W2 // 2, 2).sum((3, 5))
 
 
 def cloud_to_map(cloud_base: torch.Tensor, base_to_map: torch.Tensor) -> torch.Tensor:
