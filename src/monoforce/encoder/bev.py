@@ -79,14 +79,15 @@ class TerrainHeads(nn.Module):
     * ``height_terrain`` H_t = H_g - H_d (m), never above H_g.
     * ``stiffness`` / ``damping`` / ``friction``: ``lo + sigmoid(x) (hi - lo)``, or the same in
       log space (``exp(log lo + sigmoid(x) (log hi - log lo))``) for properties in ``log_scale``;
-      strictly inside (lo, hi). Zero raw output gives the (geometric) mid-range.
+      inside [lo, hi] and strictly positive (a range with lo = 0 is floored at 1e-3 hi). Zero hidden activation gives ``property_init`` (else the
+      (geometric) mid-range).
 
     The terrain head sees the BEV features and H_g (paper: H_t refines H_g).
     ``forward(feats [B, w, H, W]) -> dict of [B, H, W]``.
     """
 
     def __init__(self, cin: int, hidden: int, ranges: dict[str, tuple[float, float]], log_scale=("stiffness", "damping"),
-                 height_diff_init: float = 0.05):
+                 height_diff_init: float = 0.05, property_init: dict[str, float] | None = None):
         super().__init__()
         self.geom = Head(cin, hidden, 1)
         self.terrain = Head(cin + 1, hidden, 4)  # H_d, stiffness, damping, friction
@@ -95,13 +96,29 @@ class TerrainHeads(nn.Module):
             self.terrain.out.bias.zero_()
             self.terrain.out.bias[0] = softplus_inverse(max(height_diff_init, 1e-4))
         self.names = ("stiffness", "damping", "friction")
-        lo = torch.tensor([ranges[n][0] for n in self.names], dtype=torch.float64)
         hi = torch.tensor([ranges[n][1] for n in self.names], dtype=torch.float64)
-        is_log = torch.tensor([n in log_scale and ranges[n][0] > 0 for n in self.names])  # log needs lo > 0
+        # A range starting at 0 gets the floor 1e-3 * hi so every property stays strictly positive
+        # (a saturated sigmoid would otherwise return exactly 0).
+        lo = torch.tensor([ranges[n][0] for n in self.names], dtype=torch.float64)
+        lo = torch.where(lo > 0, lo, 1e-3 * hi)
+        is_log = torch.tensor([n in log_scale and ranges[n][0] > 0 for n in self.names])  # log of a floored 0 would be a poor scale
         # Stored as buffers so the ranges travel with the checkpoint and the model's dtype/device.
         self.register_buffer("range_lo", lo.float())
         self.register_buffer("range_hi", hi.float())
         self.register_buffer("range_log", is_log, persistent=True)
+        # Bias of the property logits so that a zero hidden activation gives property_init (the
+        # physics defaults, e.g. firm ground) instead of the mid-range.
+        with torch.no_grad():
+            for idx, name in enumerate(self.names):
+                if property_init and name in property_init:
+                    lo_, hi_ = float(lo[idx]), float(hi[idx])
+                    v = min(max(float(property_init[name]), lo_), hi_)
+                    if bool(is_log[idx]):
+                        frac = (math.log(v) - math.log(lo_)) / (math.log(hi_) - math.log(lo_))
+                    else:
+                        frac = (v - lo_) / (hi_ - lo_)
+                    frac = min(max(frac, 1e-3), 1 - 1e-3)
+                    self.terrain.out.bias[1 + idx] = math.log(frac / (1 - frac))
 
     def squash(self, raw: torch.Tensor) -> torch.Tensor:
         """``raw [B, 3, H, W]`` -> properties ``[B, 3, H, W]`` strictly inside their ranges."""

@@ -26,6 +26,19 @@ DEFAULT_PROPERTY_RANGES: dict[str, tuple[float, float]] = {
 PROPERTY_NAMES = ("stiffness", "damping", "friction")
 
 
+def physics_property_defaults() -> dict[str, float] | None:
+    """The physics defaults ``DEFAULT_STIFFNESS / DAMPING / FRICTION`` as a dict, or None if unavailable."""
+    try:
+        from ..physics import terrain as pt
+    except Exception:
+        return None
+    try:
+        return {"stiffness": float(pt.DEFAULT_STIFFNESS), "damping": float(pt.DEFAULT_DAMPING),
+                "friction": float(pt.DEFAULT_FRICTION)}
+    except AttributeError:
+        return None
+
+
 def physics_property_ranges() -> dict[str, tuple[float, float]] | None:
     """``monoforce.physics.terrain.PROPERTY_RANGES`` as ``{name: (lo, hi)}``, or None if unavailable."""
     try:
@@ -63,6 +76,11 @@ class AugmentationConfig:
     flip_prob: float = 0.0
     crop_bottom: bool = True
 
+    def __post_init__(self):
+        self.scale_range = (float(self.scale_range[0]), float(self.scale_range[1]))
+        if not 0 < self.scale_range[0] <= self.scale_range[1]:
+            raise ConfigError(f"AugmentationConfig.scale_range must be (lo, hi) with 0 < lo <= hi, got {self.scale_range}")
+
 
 @dataclass
 class EncoderConfig:
@@ -96,6 +114,8 @@ class EncoderConfig:
         log_scale_properties: names of properties whose sigmoid squashing is done in log
             space (ranges spanning orders of magnitude); others are linear in [lo, hi].
         height_diff_init: initial H_d (m) the softplus head outputs at zero input.
+        property_init: ``{name: value}`` the property heads output at zero input; None takes the
+            physics defaults (``monoforce.physics.terrain.DEFAULT_*``) if present, else mid-range.
     """
 
     image_size: tuple[int, int] = (256, 416)
@@ -122,6 +142,7 @@ class EncoderConfig:
     property_ranges: dict | None = None
     log_scale_properties: tuple[str, ...] = ("stiffness", "damping")
     height_diff_init: float = 0.05
+    property_init: dict | None = None
 
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
 
@@ -173,6 +194,11 @@ class EncoderConfig:
         if self.property_ranges is not None:
             return dict(self.property_ranges)
         return physics_property_ranges() or dict(DEFAULT_PROPERTY_RANGES)
+
+    def resolved_property_init(self) -> dict[str, float] | None:
+        if self.property_init is not None:
+            return {k: float(v) for k, v in self.property_init.items()}
+        return physics_property_defaults()
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

@@ -1,0 +1,211 @@
+"""TerrainEncoder: bounds, pretrained trunk, any number of cameras, gradients, dtype, checkpoints."""
+import math
+
+import pytest
+import torch
+
+from monoforce.encoder import (
+    OUTPUT_KEYS,
+    EfficientNetLite0Trunk,
+    EncoderConfig,
+    TerrainEncoder,
+    augment_images,
+    efficientnet_lite0_weights_path,
+)
+from monoforce.errors import ConfigError, ShapeError
+
+from test_encoder_splat import rig
+
+
+def tiny_config(**kw):
+    base = dict(image_size=(64, 96), pretrained=False, feature_channels=6, fuse_channels=8, depth_min=1.0,
+                depth_max=6.0, depth_step=0.5, grid_resolution=0.2, grid_size=32, bev_width=4, head_width=4,
+                drop_connect_rate=0.0)
+    base.update(kw)
+    return EncoderConfig(**base)
+
+
+def inputs(n_cams, B=2, dtype=torch.float32, seed=0, size=(64, 96)):
+    g = torch.Generator().manual_seed(seed)
+    h, w = size
+    K = torch.tensor([[60.0, 0, (w - 1) / 2], [0, 60.0, (h - 1) / 2], [0, 0, 1]], dtype=dtype).expand(B, n_cams, 3, 3)
+    dist = torch.tensor([-0.2, 0.05, 0.0, 0.0, 0.0], dtype=dtype).expand(B, n_cams, 5)
+    T = rig(n_cams, height=1.0, dtype=dtype, pitch_down=0.25).expand(B, n_cams, 4, 4)
+    images = torch.rand(B, n_cams, 3, h, w, generator=g, dtype=dtype)
+    return images, K, dist, T
+
+
+def check_outputs(out, model, B, S):
+    assert set(OUTPUT_KEYS) <= set(out)
+    for k in OUTPUT_KEYS:
+        assert out[k].shape == (B, S, S), k
+        assert torch.isfinite(out[k]).all(), k
+    assert (out["height_diff"] >= 0).all()
+    torch.testing.assert_close(out["height_terrain"], out["height_geom"] - out["height_diff"])
+    for name in ("stiffness", "damping", "friction"):
+        lo, hi = model.property_ranges[name]
+        assert (out[name] >= lo).all() and (out[name] <= hi).all(), name
+        assert (out[name] > 0).all(), name
+
+
+@pytest.mark.parametrize("n_cams", [1, 4])
+def test_any_number_of_cameras(n_cams):
+    torch.manual_seed(0)
+    model = TerrainEncoder(tiny_config()).eval()
+    images, K, dist, T = inputs(n_cams)
+    with torch.no_grad():
+        out = model(images, K, dist, T, return_aux=True)
+    check_outputs(out, model, 2, 32)
+    assert out["depth"].shape == (2, n_cams, model.config.num_depth_bins, 4, 6)
+    torch.testing.assert_close(out["depth"].sum(2), torch.ones(2, n_cams, 4, 6))
+    # the cameras see the ground around the robot: some BEV cells receive depth mass
+    assert (out["bev_mass"] > 0).sum() > 10
+
+
+def test_cameras_see_their_own_side():
+    """One forward camera fills cells ahead (+x) of the robot only; four cameras cover all sides."""
+    model = TerrainEncoder(tiny_config()).eval()
+    for n_cams in (1, 4):
+        images, K, dist, T = inputs(n_cams, B=1)
+        with torch.no_grad():
+            mass = model(images, K, dist, T, return_aux=True)["bev_mass"][0, 0]
+        x, y = model.grid.meshgrid()
+        hit = mass > 0
+        if n_cams == 1:
+            assert bool((x[hit] > 0).all())
+        else:
+            assert bool((x[hit] < 0).any() and (y[hit] > 0).any() and (y[hit] < 0).any())
+
+
+def test_outputs_respect_bounds_even_when_saturated():
+    model = TerrainEncoder(tiny_config()).eval()
+    images, K, dist, T = inputs(2)
+    for bias in (-80.0, 80.0):
+        with torch.no_grad():
+            model.heads.terrain.out.bias.fill_(bias)
+            model.heads.geom.out.bias.fill_(bias)
+            out = model(images, K, dist, T)
+        check_outputs(out, model, 2, 32)
+
+
+def test_property_ranges_come_from_physics_or_config():
+    model = TerrainEncoder(tiny_config())
+    try:
+        from monoforce.physics.terrain import PROPERTY_RANGES
+    except ImportError:
+        PROPERTY_RANGES = None
+    if PROPERTY_RANGES is not None:
+        for k in ("stiffness", "damping", "friction"):
+            assert model.property_ranges[k] == tuple(float(v) for v in PROPERTY_RANGES[k])
+    custom = {"stiffness": (50.0, 500.0), "damping": (1.0, 9.0), "friction": (0.2, 0.9)}
+    model = TerrainEncoder(tiny_config(property_ranges=custom)).eval()
+    assert model.property_ranges == custom
+    images, K, dist, T = inputs(1, B=1)
+    with torch.no_grad():
+        check_outputs(model(images, K, dist, T), model, 1, 32)
+    with pytest.raises(ConfigError, match="property_ranges"):
+        tiny_config(property_ranges={"stiffness": (5.0, 1.0), "damping": (1.0, 2.0), "friction": (0.1, 1.0)})
+
+
+def test_pretrained_trunk_loads_offline_and_differs_from_random_init():
+    state = torch.load(efficientnet_lite0_weights_path(), map_location="cpu", weights_only=True)
+    pre = EfficientNetLite0Trunk(pretrained=True)
+    torch.manual_seed(0)
+    rnd = EfficientNetLite0Trunk(pretrained=False)
+    torch.testing.assert_close(pre.conv_stem.weight, state["_conv_stem.weight"])
+    torch.testing.assert_close(pre.blocks[5]._project_conv.weight, state["_blocks.5._project_conv.weight"])
+    assert not torch.allclose(rnd.conv_stem.weight, pre.conv_stem.weight)
+    assert not torch.allclose(rnd.bn0.running_mean, pre.bn0.running_mean)
+    f16, f32 = pre.eval()(torch.rand(1, 3, 64, 96))
+    assert f16.shape == (1, 112, 4, 6) and f32.shape == (1, 320, 2, 3)
+    # the default config uses it
+    assert EncoderConfig().pretrained
+
+
+def test_gradients_reach_the_backbone():
+    torch.manual_seed(0)
+    model = TerrainEncoder(tiny_config()).train()
+    images, K, dist, T = inputs(2)
+    out = model(images, K, dist, T)
+    loss = (out["height_terrain"] ** 2).mean() + out["stiffness"].mean() * 1e-3 + out["friction"].mean()
+    loss.backward()
+    g_stem = model.cam_encoder.trunk.conv_stem.weight.grad
+    g_depth = model.cam_encoder.depthnet.weight.grad
+    assert g_stem is not None and g_stem.abs().sum() > 0
+    D = model.config.num_depth_bins
+    assert g_depth[:D].abs().sum() > 0  # the depth logits are trained through the splat
+    assert g_depth[D:].abs().sum() > 0  # and the features
+
+
+def test_freeze_backbone():
+    model = TerrainEncoder(tiny_config(freeze_backbone=True))
+    assert not any(p.requires_grad for p in model.cam_encoder.trunk.parameters())
+    assert all(p.requires_grad for p in model.bev.parameters())
+
+
+def test_float64_and_device_agnostic():
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        torch.manual_seed(0)
+        model = TerrainEncoder(tiny_config()).to(device=device, dtype=torch.float64).eval()
+        images, K, dist, T = (t.to(device) for t in inputs(1, B=1, dtype=torch.float64))
+        with torch.no_grad():
+            out = model(images, K, dist, T)
+        for k in OUTPUT_KEYS:
+            assert out[k].dtype == torch.float64 and out[k].device.type == device
+        check_outputs({k: v.cpu() for k, v in out.items()}, model, 1, 32)
+
+
+def test_augmented_inputs_end_to_end():
+    """Full-size images through augment_images -> encoder (the training path)."""
+    model = TerrainEncoder(tiny_config()).eval()
+    _, K, dist, T = inputs(2, B=1)
+    big = torch.rand(1, 2, 3, 120, 192)
+    K = K.clone()
+    K[..., 0, 2], K[..., 1, 2] = 95.5, 59.5
+    imgs, post_rot, post_tran = augment_images(big, (64, 96), train=True, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        out = model(imgs, K, dist, T, post_rot, post_tran)
+    check_outputs(out, model, 1, 32)
+
+
+def test_bad_inputs_raise_named_errors():
+    model = TerrainEncoder(tiny_config())
+    images, K, dist, T = inputs(2)
+    with pytest.raises(ShapeError, match="images"):
+        model(images[:, :, :, :32], K, dist, T)
+    with pytest.raises(ShapeError, match="cam_to_map"):
+        model(images, K, dist, T[:, :1])
+    with pytest.raises(ShapeError, match="distortion"):
+        model(images, K, dist[..., :4], T)
+    with pytest.raises(ConfigError, match="image_size"):
+        EncoderConfig(image_size=(100, 96))
+
+
+def test_checkpoint_round_trip(tmp_path):
+    from monoforce.utils.io import atomic_save_torch
+
+    torch.manual_seed(0)
+    model = TerrainEncoder(tiny_config(z_bins=2)).eval()
+    path = tmp_path / "enc.pt"
+    atomic_save_torch(model.checkpoint(), path)
+    again = TerrainEncoder.from_checkpoint(str(path)).eval()
+    assert again.config.z_bins == 2 and again.property_ranges == model.property_ranges
+    images, K, dist, T = inputs(2)
+    with torch.no_grad():
+        a, b = model(images, K, dist, T), again(images, K, dist, T)
+    for k in OUTPUT_KEYS:
+        torch.testing.assert_close(a[k], b[k])
+    # config dicts round-trip (what trainer checkpoints store)
+    cfg = EncoderConfig.from_dict(model.config.to_dict())
+    assert cfg == model.config
+    with pytest.raises(ConfigError, match="unknown"):
+        EncoderConfig.from_dict({"bogus": 1})
+
+
+def test_default_model_is_small():
+    cfg = EncoderConfig(pretrained=False)
+    model = TerrainEncoder(cfg)
+    n = sum(p.numel() for p in model.parameters())
+    assert n < 8e6  # ~4.7 M parameters, ~19 MB float32 checkpoint
+    assert cfg.grid.resolution == 0.1 and cfg.grid.size == 128
