@@ -8,7 +8,7 @@ rotation plus the base position.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -160,8 +160,6 @@ def make_sample(seq: Sequence, k: int, ds: MonoforceDataset) -> Sample:
         imgs = seq.load_images(k, cams, ds.image_size)
         images = torch.from_numpy(imgs).permute(0, 3, 1, 2).to(dt) / 255.0
         image_hw = tuple(images.shape[-2:])
-    if not ds.image_size and len({(c.height, c.width) for c in cals}) > 1:
-        raise DataFormatError(f"{seq.path}: cameras {cams} have different image sizes; pass image_size=(H, W)")
 
     # --- pose and map frame
     T_wb, valid = seq.pose_at([stamp])

@@ -547,7 +547,9 @@ class SequenceWriter:
                 "has_truth": (self.path / "terrain" / "maps.npz").exists(),
                 "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         meta.update(_plain(self.meta))
+        _make_readable(self.path)  # mkstemp creates 0600 files; a dataset is meant to be shared
         atomic_write_text(self.path / "meta.yaml", yaml.safe_dump(meta, sort_keys=False))
+        _make_readable(self.path / "meta.yaml")
         (self.path / WRITING_MARKER).unlink(missing_ok=True)
         self._closed = True
 
@@ -557,6 +559,19 @@ class SequenceWriter:
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
             self.close()  # on error the folder stays incomplete (no meta.yaml), and is refused on load
+
+
+def _make_readable(path: Path):
+    """chmod a+r (respecting nothing else) for a file or every file below a folder."""
+    import os
+    import stat
+
+    files = [path] if path.is_file() else [Path(r) / f for r, _, fs in os.walk(path) for f in fs]
+    for f in files:
+        try:
+            os.chmod(f, os.stat(f).st_mode | stat.S_IRUSR | stat.S_IRGRP | stat.S_IROTH)
+        except OSError:
+            pass
 
 
 def _check_series(what, stamps, values):
