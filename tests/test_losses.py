@@ -1,0 +1,114 @@
+"""Losses: masked means, H_d penalty, L, control hold, trajectory chunking, rollout interpolation."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from monoforce.errors import ShapeError
+from monoforce.geometry import exp_so3, rotation_angle, yaw_matrix
+from monoforce.learn.losses import (geometric_loss, hold_controls, interpolate_rollout, make_trajectory_chunks,
+                                    masked_mse, model_selection_loss, rotation_distance_sq, terrain_loss,
+                                    trajectory_loss_terms)
+
+
+def test_masked_mse_is_the_mean_over_measured_cells_and_ignores_nan():
+    pred = torch.zeros(2, 4, 4)
+    target = torch.full((2, 4, 4), float("nan"))
+    mask = torch.zeros(2, 4, 4, dtype=torch.bool)
+    target[0, 0, 0], mask[0, 0, 0] = 2.0, True   # error 2 -> 4
+    target[1, 3, 2], mask[1, 3, 2] = -1.0, True  # error 1 -> 1
+    assert float(masked_mse(pred, target, mask)) == pytest.approx(2.5)
+    pred.requires_grad_(True)
+    loss = geometric_loss(pred, target, mask)
+    loss.backward()
+    assert torch.isfinite(pred.grad).all()
+    assert int((pred.grad != 0).sum()) == 2  # only measured cells get a gradient
+    # nothing measured -> exactly 0, still differentiable
+    z = masked_mse(pred, target, torch.zeros_like(mask))
+    assert float(z.detach()) == 0.0 and z.requires_grad
+    with pytest.raises(ShapeError, match="mask"):
+        masked_mse(pred, target, mask[:, :2])
+
+
+def test_terrain_loss_adds_the_height_decrease_penalty_and_L_combines():
+    ht = torch.ones(1, 3, 3)
+    hd = torch.full((1, 3, 3), 0.5)
+    label = torch.zeros(1, 3, 3)
+    mask = torch.ones(1, 3, 3, dtype=torch.bool)
+    lt = terrain_loss(ht, hd, label, mask, lambda_d=0.1)
+    assert float(lt) == pytest.approx(1.0 + 0.1 * 0.25)
+    assert float(terrain_loss(ht, hd, None, None, lambda_d=0.1)) == pytest.approx(0.025)
+    assert float(model_selection_loss(lt, torch.tensor(2.0), lambda_g=0.5)) == pytest.approx(1.025 + 1.0)
+    # weights are weights: half-weight cells count half
+    w = torch.tensor([[[1.0, 0.5, 0.0]] * 3])
+    assert float(masked_mse(ht, label, w)) == pytest.approx(1.0)
+
+
+def test_rotation_distance_is_theta_squared_and_smooth_at_zero():
+    for theta in (1e-3, 0.1, 0.5):
+        R = exp_so3(torch.tensor([0.0, 0.0, theta], dtype=torch.float64))
+        assert float(rotation_distance_sq(R, torch.eye(3, dtype=torch.float64))) == pytest.approx(
+            2 * (1 - math.cos(theta)))
+    phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    d = rotation_distance_sq(exp_so3(phi), torch.eye(3, dtype=torch.float64))
+    (g,) = torch.autograd.grad(d, phi)
+    assert torch.isfinite(g).all() and float(g.abs().max()) == 0.0
+
+
+def test_hold_controls_is_zero_order_hold():
+    ct = torch.tensor([0.0, 0.5, 1.0])
+    cu = torch.tensor([[1.0, 0.0], [2.0, 0.1], [3.0, 0.2]])
+    out = hold_controls(ct, cu, torch.tensor([0.0, 0.2, 0.5, 0.7, 1.0, 1.5]))
+    assert out[:, 0].tolist() == [1.0, 1.0, 2.0, 2.0, 3.0, 3.0]
+
+
+def _batch(T=21, speed=0.5, yaw_rate=0.2):
+    t = torch.linspace(0.0, 2.0, T)
+    x = torch.stack([speed * t, torch.zeros_like(t), torch.zeros_like(t)], -1)
+    R = yaw_matrix(yaw_rate * t)
+    ct = torch.linspace(0.0, 2.0, 41)
+    cu = torch.stack([torch.full_like(ct, speed), torch.full_like(ct, yaw_rate)], -1)
+    return {"traj_t": t[None], "traj_x": x[None], "traj_R": R[None], "traj_valid": torch.ones(1, T, dtype=torch.bool),
+            "controls": cu[None], "control_t": ct[None], "control_valid": torch.ones(1, 41, dtype=torch.bool),
+            "has_trajectory": torch.tensor([True]), "has_controls": torch.tensor([True])}
+
+
+def test_trajectory_chunks_start_from_recorded_states():
+    b = _batch()
+    ch = make_trajectory_chunks(b, chunk=1.0, dt=0.01, max_chunks=3)
+    assert len(ch) == 1 + 1  # [0,1] s and [1,2] s; a third would start at the last stamp
+    assert ch.controls.shape == (2, 100, 2)
+    assert torch.allclose(ch.x0[1], torch.tensor([0.5, 0.0, 0.0]), atol=1e-6)
+    assert torch.allclose(ch.v0[0], torch.tensor([0.5, 0.0, 0.0]), atol=1e-5)  # finite differences
+    assert float(ch.omega0[1, 2]) == pytest.approx(0.2, rel=1e-4)
+    assert ch.mask.sum(1).tolist() == [10, 10]
+    assert float(ch.times[0, ch.mask[0]].max()) == pytest.approx(1.0, abs=1e-6)
+    # padding is masked: drop the last 5 stamps of the sample -> the second chunk is shorter
+    b["traj_valid"][0, -5:] = False
+    ch = make_trajectory_chunks(b, chunk=1.0, dt=0.01, max_chunks=3)
+    assert ch.mask.sum(1).tolist() == [10, 5]
+    # no controls recorded at the start -> no chunk (never fabricate commands)
+    b2 = _batch()
+    b2["control_t"] = b2["control_t"] + 1.5
+    assert make_trajectory_chunks(b2, chunk=1.0, dt=0.01, max_chunks=1) is None
+    b3 = _batch()
+    b3["has_trajectory"] = torch.tensor([False])
+    assert make_trajectory_chunks(b3) is None
+
+
+def test_interpolate_rollout_matches_linear_motion_and_rotation():
+    N, S, dt = 2, 10, 0.1
+    t = dt * torch.arange(1, S + 1, dtype=torch.float64)
+    x = torch.stack([t, 2 * t, 0 * t], -1).expand(N, S, 3)
+    R = yaw_matrix(0.3 * t).expand(N, S, 3, 3)
+    times = torch.tensor([[0.0, 0.05, 0.55], [0.99, 1.0, 2.0]], dtype=torch.float64)
+    xi, Ri = interpolate_rollout(torch.zeros(N, 3, dtype=torch.float64), torch.eye(3, dtype=torch.float64).expand(N, 3, 3),
+                                 x, R, dt, times)
+    tc = times.clamp(max=1.0)
+    assert torch.allclose(xi[..., 0], tc) and torch.allclose(xi[..., 1], 2 * tc)
+    assert torch.allclose(rotation_angle(Ri), 0.3 * tc, atol=1e-9)
+    trans, rot = trajectory_loss_terms(xi, Ri, xi + torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64), Ri,
+                                       torch.tensor([[True, True, False], [True, False, False]]))
+    assert float(trans) == pytest.approx(0.01) and float(rot) == pytest.approx(0.0, abs=1e-12)

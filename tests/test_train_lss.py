@@ -1,0 +1,70 @@
+"""Training with the real pieces: LSS encoder (tiny), MonoforceDataset on a toy sequence, the physics."""
+from __future__ import annotations
+
+import pytest
+import torch
+import yaml
+from click.testing import CliRunner
+
+from monoforce.data import MonoforceDataset, collate_samples
+from monoforce.data.testing import write_toy_sequence
+from monoforce.learn.config import config_from_dict
+from monoforce.learn.train import build_model, compute_losses, prepare_images
+
+GRID = {"resolution": 0.2, "size": 32}
+IMAGE = [32, 64]
+TINY_ENCODER = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,
+                "depth_step": 1.0, "drop_connect_rate": 0.0}
+
+
+@pytest.fixture(scope="module")
+def toy_seqs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("toy")
+    return [write_toy_sequence(root / f"seq{i}", frames=3, pose_frames=30, seed=i) for i in range(2)]
+
+
+def _cfg(**over):
+    d = {"seed": 0, "device": "cpu", "grid": GRID, "data": {"train": ["unused"], "image_size": IMAGE, "horizon": 2.0},
+         "model": {"encoder": TINY_ENCODER}, "loss": {"traj_weight": 1.0, "traj_chunk": 0.2, "traj_max_chunks": 1}}
+    d.update(over)
+    return config_from_dict(d)
+
+
+def test_trajectory_loss_gradient_reaches_the_first_backbone_layer(toy_seqs):
+    torch.manual_seed(0)
+    cfg = _cfg()
+    model = build_model(cfg)
+    ds = MonoforceDataset([str(toy_seqs[0])], horizon=2.0, grid=cfg.grid.spec(), image_size=IMAGE)
+    batch = prepare_images(model, collate_samples([ds[0]]), train=False, generator=None)
+    out = compute_losses(model, batch, cfg.loss)
+    assert out["traj_chunks"] == 1 and float(out["L_tau"].detach()) > 0
+    model.encoder.zero_grad()
+    out["L_tau"].backward()  # the physics loss alone
+    stem = model.encoder.cam_encoder.trunk.conv_stem.weight.grad
+    assert stem is not None and torch.isfinite(stem).all() and float(stem.abs().sum()) > 0
+    # and the terrain heads that only the physics sees (stiffness/damping/friction) get gradient too
+    grads = [p.grad for n, p in model.encoder.heads.named_parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def test_monoforce_train_cli_on_sequences_from_disk(toy_seqs, tmp_path):
+    from monoforce.cli import main
+
+    cfg = {"seed": 0, "device": "cpu", "out_dir": str(tmp_path / "run"), "grid": GRID,
+           "data": {"train": [str(toy_seqs[0].parent)], "val_fraction": 0.5, "image_size": IMAGE, "batch_size": 2,
+                    "horizon": 2.0},
+           "model": {"encoder": TINY_ENCODER}, "optim": {"epochs": 1}, "log": {"progress": False}}
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    res = CliRunner().invoke(main, ["train", str(path)])
+    assert res.exit_code == 0, res.output + repr(res.exception)
+    assert "best validation L" in res.output
+    assert (tmp_path / "run" / "best.pt").is_file()
+    from monoforce.model import MonoForce
+
+    model = MonoForce.from_checkpoint(tmp_path / "run" / "best.pt")
+    assert model.grid.size == 32 and model.robot_name == "marv" and model.image_size == tuple(IMAGE)
+    # unknown keys fail with the key named, through the CLI too
+    path.write_text(yaml.safe_dump({**cfg, "optim": {"epochz": 1}}))
+    res = CliRunner().invoke(main, ["train", str(path)])
+    assert res.exit_code != 0 and "optim.epochz" in res.output
