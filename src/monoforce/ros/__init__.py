@@ -11,7 +11,8 @@ from .messages import (
     LAYERS, LAYER_ALIASES, gridmap_message, gridmap_to_arrays, gridmap_header, path_message, path_to_arrays,
     image_message, compressed_image_message, image_to_array, camera_info_message, camera_info_to_arrays,
     pointcloud2_message, pointcloud2_to_array, odometry_message, tf_message, twist_message,
-    pose_message, pose_to_matrix, transform_to_matrix,
+    pose_message, pose_to_matrix, transform_to_matrix, terrain_gridmap_message, trajectory_path_message,
+    map_frame_tf_message, DEFAULT_MAP_FRAME,
 )
 from .bag import BagWriter, write_bag, read_bag
 
@@ -20,7 +21,8 @@ __all__ = [
     "path_message", "path_to_arrays", "image_message", "compressed_image_message", "image_to_array",
     "camera_info_message", "camera_info_to_arrays", "pointcloud2_message", "pointcloud2_to_array",
     "odometry_message", "tf_message", "twist_message", "pose_message", "pose_to_matrix",
-    "transform_to_matrix", "BagWriter", "write_bag", "read_bag", "import_bag", "ImportConfig",
+    "transform_to_matrix", "terrain_gridmap_message", "trajectory_path_message", "map_frame_tf_message",
+    "DEFAULT_MAP_FRAME", "BagWriter", "write_bag", "read_bag", "import_bag", "ImportConfig",
     "load_import_config", "DEFAULT_IMPORT_CONFIG",
 ]
 

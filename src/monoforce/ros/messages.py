@@ -51,6 +51,10 @@ LAYER_ALIASES = {
     "mu": "friction",
 }
 
+#: default frame of exported maps and rollouts: the sample's map frame (base_link at the
+#: sample time with roll and pitch removed); publish it with :func:`map_frame_tf_message`
+DEFAULT_MAP_FRAME = "monoforce_map"
+
 GRID_MAP_COLUMN = "column_index"
 GRID_MAP_ROW = "row_index"
 
@@ -105,7 +109,7 @@ def _canonical(name: str) -> str:
     return LAYER_ALIASES.get(name, name)
 
 
-def gridmap_message(maps: Mapping[str, object], resolution: float, frame_id: str = "base_link",
+def gridmap_message(maps: Mapping[str, object], resolution: float, frame_id: str = DEFAULT_MAP_FRAME,
                     stamp=0, center_xy=(0.0, 0.0), center_z: float = 0.0, orientation_xyzw=(0.0, 0.0, 0.0, 1.0),
                     mask=None, basic_layers=(), canonical_names: bool = True, ros_version: int = 2):
     """Terrain maps -> ``grid_map_msgs/GridMap`` (see module docstring for the layout).
@@ -225,8 +229,66 @@ def gridmap_header(msg):
     return msg.header if hasattr(msg, "header") else msg.info.header
 
 
+def terrain_gridmap_message(terrain, index: int = 0, geometric_height=None, frame_id: str = DEFAULT_MAP_FRAME,
+                            stamp=0, ros_version: int = 2, **kw):
+    """``monoforce.Terrain`` (batch element ``index``) -> GridMap with layers support_height,
+    stiffness, damping, friction (+ geometric_height ``[H, W]`` m when given, e.g. the encoder's
+    geometric head or the lidar map). ``kw`` go to :func:`gridmap_message` (mask, center_xy, ...)."""
+    h = to_numpy(terrain.height, np.float32)
+    h = h[index] if h.ndim == 3 else h
+    maps = {}
+    if geometric_height is not None:
+        g = to_numpy(geometric_height, np.float32)
+        maps["geometric_height"] = g[index] if g.ndim == 3 else g
+    maps["support_height"] = h
+    for name in ("stiffness", "damping", "friction"):
+        a = to_numpy(getattr(terrain, name), np.float32)
+        a = a[index] if a.ndim == 3 else a
+        maps[name] = np.broadcast_to(a, h.shape)
+    return gridmap_message(maps, float(terrain.resolution), frame_id, stamp=stamp, ros_version=ros_version, **kw)
+
+
+def trajectory_path_message(traj, index=0, stamp=0, frame_id: str = DEFAULT_MAP_FRAME, include_initial: bool = True,
+                            ros_version: int = 2):
+    """``monoforce.physics.Trajectory`` rollout ``index`` (int, or tuple for ``[B, K]`` rollouts) -> Path.
+
+    Pose stamps are ``stamp + traj.t`` (``stamp`` int ns or float s: the sample time); with
+    ``include_initial`` the state at t = 0 (``traj.initial``) is the first pose.
+    """
+    idx = index if isinstance(index, tuple) else (index,)
+    x = to_numpy(traj.x)[idx]
+    R = to_numpy(traj.R)[idx]
+    dt = getattr(traj, "dt", None)
+    # t[k] = (k + 1) dt by contract; recomputing it in float64 avoids float32 rounding of traj.t (~us)
+    t = (np.arange(x.shape[-2]) + 1) * float(dt) if dt else to_numpy(traj.t)
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    base = int(stamps_to_ns(np.asarray(stamp)))
+    ns = base + t_ns
+    if include_initial and getattr(traj, "initial", None) is not None:
+        x = np.concatenate([to_numpy(traj.initial.x)[idx][None], x])
+        R = np.concatenate([to_numpy(traj.initial.R)[idx][None], R])
+        ns = np.concatenate([[base], ns])
+    return path_message(x, R, ns.astype(np.int64), frame_id, stamp=base, ros_version=ros_version)
+
+
+def map_frame_tf_message(T_world_base, stamp, world_frame: str = "odom", map_frame: str = DEFAULT_MAP_FRAME,
+                         ros_version: int = 2):
+    """``tf2_msgs/TFMessage`` placing the sample's map frame in ``world_frame``.
+
+    The map frame is base_link at the sample time with roll and pitch removed: origin at the
+    base, x along the heading projected on the horizontal plane, z up (``docs/DESIGN.md``).
+    ``T_world_base [4, 4]`` (z of ``world_frame`` must be up). Publish it on ``/tf`` next to
+    GridMaps / Paths in :data:`DEFAULT_MAP_FRAME` so RViz shows them in place.
+    """
+    T = to_numpy(T_world_base)
+    fwd = T[:3, 0]
+    yaw = np.arctan2(fwd[1], fwd[0])
+    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    return tf_message([(stamp, world_frame, map_frame, make_transform(Rz, T[:3, 3]))], ros_version=ros_version)
+
+
 # --- nav_msgs/Path ---------------------------------------------------------------------
-def path_message(x, R, stamps=None, frame_id: str = "base_link", stamp=None, ros_version: int = 2):
+def path_message(x, R, stamps=None, frame_id: str = DEFAULT_MAP_FRAME, stamp=None, ros_version: int = 2):
     """Trajectory -> ``nav_msgs/Path``.
 
     Args:
