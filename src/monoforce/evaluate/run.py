@@ -1,0 +1,199 @@
+"""Trajectory-prediction evaluation: every terrain source through the same physics.
+
+Each *terrain source* turns a collated batch into a :class:`monoforce.Terrain` in the samples'
+map frames. The recorded controls are then replayed from the recorded initial state (pose at the
+sample's stamp and its finite-difference velocity) over the recorded horizon, with the same robot,
+time step and controls for every source, and the predicted poses are compared with the recorded
+ones at the recorded stamps (:func:`monoforce.evaluate.metrics.trajectory_errors`).
+
+Sources (the paper's Table I/II rows plus an oracle):
+
+* ``lidar_interp``: lidar heightmap ``H_g*`` with holes interpolated (Wang et al.), rigid properties;
+* ``lidar_completion``: the learned lidar completion network (:mod:`.completion`), rigid properties;
+* ``lss_geom``: ``H_g`` of an image model trained with the geometrical loss only, rigid properties;
+* ``monoforce``: ``H_t`` and the predicted stiffness, damping and friction;
+* ``oracle``: the world's true support height and properties (synthetic data only).
+
+**[choice]** Geometry-only sources get the default firm-ground properties of
+:class:`monoforce.Terrain` (``DEFAULT_STIFFNESS`` etc.): they predict no properties, and this is
+what a user of a geometric heightmap would simulate on.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from ..geometry import GridSpec
+from ..physics import State, Terrain, simulate
+from ..physics.terrain import PROPERTY_RANGES
+from .metrics import trajectory_errors
+
+TerrainSource = Callable[[dict], Terrain]
+
+
+@dataclass
+class EvalConfig:
+    """Settings shared by every terrain source.
+
+    Attributes:
+        dt: physics step, s.
+        horizon: seconds of recorded future to predict (None: all the sample has).
+        batch_size: samples per batched rollout.
+        substeps: passed to ``simulate`` ("auto" guards against stiff predicted terrain).
+    """
+
+    dt: float = 0.01
+    horizon: float | None = None
+    batch_size: int = 8
+    substeps: int | str = "auto"
+
+
+# ----------------------------------------------------------------------------- sources
+def geometric_terrain(height: torch.Tensor, grid: GridSpec) -> Terrain:
+    """A geometry-only terrain: ``height [B,H,W]`` m with default firm-ground properties."""
+    return Terrain(height, resolution=grid.resolution)
+
+
+def lidar_interp_source(grid: GridSpec) -> TerrainSource:
+    from ..data.heightmap import interpolate_holes
+
+    def source(batch):
+        h = interpolate_holes(batch["hm_geom"], batch["hm_geom_mask"])
+        return geometric_terrain(torch.nan_to_num(h, nan=0.0), grid)
+
+    return source
+
+
+def lidar_completion_source(net, grid: GridSpec) -> TerrainSource:
+    def source(batch):
+        with torch.no_grad():
+            h = net(batch["hm_geom"], batch["hm_geom_mask"])
+        return geometric_terrain(h, grid)
+
+    return source
+
+
+def encoder_source(model, output: str = "terrain") -> TerrainSource:
+    """Terrain from an image model (:class:`monoforce.model.MonoForce`).
+
+    ``output="terrain"``: H_t with the predicted properties (MonoForce); ``"geom"``: H_g with
+    default properties (LSS).
+    """
+    if output not in ("terrain", "geom"):
+        raise ValueError(f"output must be 'terrain' or 'geom', got {output!r}")
+
+    def source(batch):
+        with torch.no_grad():
+            maps = model.predict_terrain(batch)
+        if output == "geom":
+            return geometric_terrain(maps["height_geom"].float(), model.grid)
+        return model.terrain({k: v.float() for k, v in maps.items()})
+
+    return source
+
+
+def oracle_source(grid: GridSpec) -> TerrainSource:
+    """The world's true support terrain and properties (needs ``batch["truth"]``)."""
+
+    def source(batch):
+        truth = batch.get("truth") or {}
+        if "support_height" not in truth:
+            raise KeyError("oracle source needs synthetic truth maps (truth['support_height'])")
+        props = {}
+        for name in ("stiffness", "damping", "friction"):
+            if name in truth:
+                lo, hi = PROPERTY_RANGES[name]
+                props[name] = truth[name].float().clamp(lo, hi)
+        return Terrain(truth["support_height"].float(), resolution=grid.resolution, **props)
+
+    return source
+
+
+# ----------------------------------------------------------------------------- replay
+def recorded_initial_state(batch) -> State:
+    """Pose of the first recorded future pose (the sample stamp) and its finite-difference velocity."""
+    from ..learn.fit_terrain import finite_difference_velocity
+
+    t, x, R, valid = batch["traj_t"], batch["traj_x"], batch["traj_R"], batch["traj_valid"]
+    B = t.shape[0]
+    idx = torch.zeros(B, 1, dtype=torch.long)
+    v, w = finite_difference_velocity(t.double(), x.double(), R.double(), valid, idx)
+    return State(x[:, 0].float(), R[:, 0].float(), v[:, 0].float(), w[:, 0].float())
+
+
+def replay(robot, terrain: Terrain, batch, config: EvalConfig = EvalConfig()):
+    """Replay the recorded controls on ``terrain`` from the recorded initial state.
+
+    Returns:
+        ``x_pred [B,T,3]``, ``R_pred [B,T,3,3]`` at the recorded stamps ``batch["traj_t"]`` and the
+        mask ``valid [B,T]`` of recorded poses inside the horizon.
+    """
+    from ..learn.fit_terrain import interpolate_poses, resample_controls
+
+    t, valid = batch["traj_t"].float(), batch["traj_valid"].bool()
+    if config.horizon is not None:
+        valid = valid & (t <= config.horizon + 1e-6)
+    t_end = float(torch.where(valid, t, torch.zeros_like(t)).max())
+    steps = max(1, int(math.ceil(t_end / config.dt - 1e-6)))
+    B = t.shape[0]
+    controls = resample_controls(batch["control_t"].float(), batch["controls"].float(), batch["control_valid"].bool(),
+                                 torch.zeros(B, 1), steps, config.dt)[:, 0]
+    state = recorded_initial_state(batch)
+    traj = simulate(robot, terrain, controls, dt=config.dt, state=state, substeps=config.substeps)
+    sim_x = torch.cat([traj.initial.x[:, None], traj.x], 1)
+    sim_R = torch.cat([traj.initial.R[:, None], traj.R], 1)
+    x, R = interpolate_poses(sim_x[:, None], sim_R[:, None], config.dt, t[:, None])
+    return x[:, 0], R[:, 0], valid
+
+
+# ----------------------------------------------------------------------------- evaluation
+def evaluate_sources(dataset, robot, sources: dict[str, TerrainSource], config: EvalConfig = EvalConfig(),
+                     grid: GridSpec = GridSpec(), progress: Callable | None = None) -> tuple[dict, list[dict]]:
+    """Evaluate every source on every sample of ``dataset`` that has a trajectory and controls.
+
+    Returns:
+        ``{method: summary}`` (pooled Δx m, ΔR deg, final Δx, flip rate, n) and per-sample records
+        ``[{"index", "method", "dx_m", "dR_deg", "final_dx_m", "flipped", "n_poses"}]``.
+    """
+    from ..data import collate_samples
+
+    usable = [i for i in range(len(dataset)) if _usable(dataset, i)]
+    per_method: dict[str, list] = {m: [] for m in sources}
+    records: list[dict] = []
+    for start in range(0, len(usable), config.batch_size):
+        idx = usable[start:start + config.batch_size]
+        batch = collate_samples([dataset[i] for i in idx])
+        for method, source in sources.items():
+            terrain = source(batch)
+            x, R, valid = replay(robot, terrain, batch, config)
+            err = trajectory_errors(x, R, batch["traj_x"].float(), batch["traj_R"].float(), valid, grid)
+            per_method[method].append(err)
+            for k, i in enumerate(idx):
+                records.append({"index": i, "method": method, "dx_m": float(err.dx_per_sample[k]),
+                                "dR_deg": math.degrees(float(err.dR_per_sample[k])),
+                                "final_dx_m": float(err.final_dx[k]), "flipped": bool(err.flipped[k]),
+                                "n_poses": int(err.n_poses[k])})
+        if progress is not None:
+            progress(len(idx))
+    summaries = {m: _pool(errs) for m, errs in per_method.items()}
+    return summaries, records
+
+
+def _usable(dataset, i) -> bool:
+    meta = getattr(dataset, "sample_info", None)
+    s = meta(i) if callable(meta) else dataset[i]
+    return bool(getattr(s, "has_trajectory", False)) and bool(getattr(s, "has_controls", False))
+
+
+def _pool(errs) -> dict:
+    if not errs:
+        return {"dx_m": float("nan"), "dR_deg": float("nan"), "final_dx_m": float("nan"), "flip_rate": float("nan"),
+                "n": 0, "n_poses": 0}
+    from .metrics import TrajectoryErrors
+
+    cat = TrajectoryErrors(*(torch.cat([getattr(e, f) for e in errs]) for f in
+                             ("dx_per_sample", "dR_per_sample", "final_dx", "flipped", "n_poses")))
+    return cat.summary()
