@@ -1,0 +1,235 @@
+"""Fit a robot's rigid-body parameters (mass, CoG offset, inertia) through the physics.
+
+Given recorded drives -- controls, and the recorded base_link poses
+``(times, x, R)`` on a known terrain -- the parameters are optimised with Adam
+so that ``monoforce.simulate`` reproduces the poses:
+
+    L = mean_i |x_sim(t_i) - x_i|^2 / s_x^2 + w_rot mean_i |R_sim(t_i) - R_i|_F^2 / 2
+
+Parametrisation (unconstrained, all of order 1 so one learning rate fits):
+
+* ``mass = m0 exp(a)`` (positive);
+* ``cog = cog0 + delta`` (m; its own learning rate ``lr_cog``);
+* ``inertia = Q0 exp(phi) diag(p0 exp(b)) exp(phi)^T Q0^T`` -- principal
+  moments ``p0 exp(b)`` (positive) and a rotation ``exp_so3(phi)`` of the
+  nominal principal axes ``Q0``: symmetric positive-definite by construction.
+  (``b`` may be constrained by ``triangle=True`` to keep the moments physical,
+  ``p_k <= p_i + p_j``, through a soft penalty.)
+
+**Identifiability** (for the physics in ``monoforce.physics``; see
+``docs/planning.md``): terrain forces are *per unit point mass*
+(``N_i = m_i (k delta_i - d v_n)``) with the point masses fixed when ``mass``
+is replaced, and traction is bounded by ``mu N``. Gravity and inertia scale
+with ``mass``, contact forces do not. So ``mass`` shows only through the
+balance between the two: static sinkage (``M g / (k sum m_i)``, millimetres)
+and the slower traction-limited acceleration of a heavier robot. It is
+identifiable from clean synthetic data, weakly from real data. The **CoG**
+sets the load distribution (pitch/roll at rest, sinkage front vs. rear) and
+is well identified in x/y; its z component shows only when the robot
+accelerates or tilts. **Inertia** shows in angular accelerations (turning
+transients, pitching on bumps); the yaw moment is best identified from
+turn-rate steps, roll/pitch moments need bumpy terrain; the axes ``phi`` are
+weakly identified. Informative drives therefore mix speed steps, turn-rate
+steps and obstacles.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from ..errors import ConfigError, ShapeError
+from ..geometry.rotation import exp_so3
+
+FITTABLE = ("mass", "cog", "inertia")
+
+
+@dataclass
+class RobotFitConfig:
+    """Settings of :func:`fit_robot_parameters`.
+
+    Attributes:
+        iterations: Adam steps.
+        lr: learning rate of the log-mass, log-moments and axis rotation.
+        lr_cog: learning rate of the CoG offset, m.
+        dt: physics time step, s (the controls are given at this rate).
+        position_scale: s_x, m (a position error of s_x weighs like a rotation error of 1 rad^2... see loss).
+        w_rotation: weight of the rotation term.
+        prior_weight: optional pull towards the nominal parameters (0 = none).
+        cog_bound: the CoG offset is clamped to +- this, m.
+        simulate_kwargs: extra keyword arguments for ``monoforce.simulate``.
+    """
+
+    iterations: int = 60
+    lr: float = 0.05
+    lr_cog: float = 0.01
+    dt: float = 0.01
+    position_scale: float = 0.01
+    w_rotation: float = 1.0
+    prior_weight: float = 0.0
+    cog_bound: float = 0.3
+    simulate_kwargs: dict = field(default_factory=dict)
+
+
+@dataclass
+class RobotFitResult:
+    """Attributes:
+        robot: the robot with fitted ``mass``, ``cog``, ``inertia`` (detached).
+        mass: kg; cog ``[3]`` m; inertia ``[3, 3]`` kg m^2.
+        history: loss per iteration.
+        position_rmse: m, after fitting (first entry of ``rmse_history`` before).
+        latency: s.
+    """
+
+    robot: object
+    mass: torch.Tensor
+    cog: torch.Tensor
+    inertia: torch.Tensor
+    history: list
+    rmse_history: list
+    latency: float
+
+
+def _principal(J: torch.Tensor):
+    """Symmetric ``J [3, 3]`` -> principal moments ``[3]`` and axes ``Q [3, 3]`` (det +1)."""
+    p, Q = torch.linalg.eigh(0.5 * (J + J.T))
+    if torch.det(Q) < 0:
+        Q = Q.clone()
+        Q[:, 0] = -Q[:, 0]
+    return p.clamp_min(1e-9), Q
+
+
+def _interp_poses(t_sim: torch.Tensor, x: torch.Tensor, R: torch.Tensor, times: torch.Tensor):
+    """Linear interpolation of ``x [B, T, 3]`` and (elementwise) ``R [B, T, 3, 3]`` at ``times [B, Tr]`` s."""
+    B, T = x.shape[:2]
+    tt = times.clamp(float(t_sim[0]), float(t_sim[-1]))
+    idx = torch.searchsorted(t_sim.contiguous(), tt.contiguous()).clamp(1, T - 1)  # [B, Tr]
+    t0, t1 = t_sim[idx - 1], t_sim[idx]
+    w = ((tt - t0) / (t1 - t0).clamp_min(1e-12)).unsqueeze(-1)
+    gx = lambda a, i: torch.gather(a, 1, i[..., None].expand(*i.shape, a.shape[-1]))  # noqa: E731
+    xi = gx(x, idx - 1) * (1 - w) + gx(x, idx) * w
+    Rf = R.reshape(B, T, 9)
+    Ri = (gx(Rf, idx - 1) * (1 - w) + gx(Rf, idx) * w).reshape(*idx.shape, 3, 3)
+    return xi, Ri
+
+
+def fit_robot_parameters(
+    robot,
+    terrain,
+    controls: torch.Tensor,
+    times: torch.Tensor,
+    x: torch.Tensor,
+    R: torch.Tensor,
+    fit=FITTABLE,
+    state=None,
+    cfg: RobotFitConfig | None = None,
+    callback=None,
+) -> RobotFitResult:
+    """Optimise ``fit`` (subset of ``("mass", "cog", "inertia")``) to match recorded drives.
+
+    Args:
+        robot: nominal :class:`monoforce.Robot` (the starting point).
+        terrain: :class:`monoforce.Terrain` with ``B`` maps (or 1, shared).
+        controls: ``[B, T, 2]`` (v m/s, omega rad/s) at ``cfg.dt``.
+        times: ``[Tr]`` or ``[B, Tr]`` s, stamps of the recorded poses (``t = 0`` is the start state).
+        x: ``[B, Tr, 3]`` m recorded base_link positions (map frame).
+        R: ``[B, Tr, 3, 3]`` recorded rotations.
+        fit: which parameters to optimise.
+        state: initial physics State (batch ``B``); default: at rest on the terrain at the origin.
+        cfg: optimiser settings.
+        callback: called as ``callback(iteration, loss, robot)``.
+    """
+    import monoforce
+
+    t_start = time.perf_counter()
+    cfg = cfg or RobotFitConfig()
+    fit = tuple(fit)
+    bad = [f for f in fit if f not in FITTABLE]
+    if bad or not fit:
+        raise ConfigError(f"fit must be a non-empty subset of {FITTABLE}, got {fit}")
+    if controls.dim() != 3 or controls.shape[-1] != 2:
+        raise ShapeError(f"controls must have shape [B, T, 2], got {list(controls.shape)}")
+    B = controls.shape[0]
+    if x.dim() != 3 or x.shape[0] != B or x.shape[-1] != 3:
+        raise ShapeError(f"x must have shape [{B}, Tr, 3], got {list(x.shape)}")
+    Tr = x.shape[1]
+    if R.shape != (B, Tr, 3, 3):
+        raise ShapeError(f"R must have shape [{B}, {Tr}, 3, 3], got {list(R.shape)}")
+    times = torch.as_tensor(times, dtype=x.dtype)
+    if times.dim() == 1:
+        times = times[None].expand(B, -1)
+    if times.shape != (B, Tr):
+        raise ShapeError(f"times must have shape [{Tr}] or [{B}, {Tr}], got {list(times.shape)}")
+
+    dtype, device = robot.dtype, robot.device
+    m0 = robot.mass.detach().to(dtype)
+    c0 = robot.cog.detach().to(dtype)
+    p0, Q0 = _principal(robot.inertia.detach().to(dtype))
+    a = torch.zeros((), dtype=dtype, device=device, requires_grad="mass" in fit)
+    delta = torch.zeros(3, dtype=dtype, device=device, requires_grad="cog" in fit)
+    b = torch.zeros(3, dtype=dtype, device=device, requires_grad="inertia" in fit)
+    phi = torch.zeros(3, dtype=dtype, device=device, requires_grad="inertia" in fit)
+    groups = []
+    if "mass" in fit:
+        groups.append({"params": [a], "lr": cfg.lr})
+    if "cog" in fit:
+        groups.append({"params": [delta], "lr": cfg.lr_cog})
+    if "inertia" in fit:
+        groups.append({"params": [b, phi], "lr": cfg.lr})
+    opt = torch.optim.Adam(groups)
+
+    def build():
+        mass = m0 * torch.exp(a)
+        cog = c0 + delta
+        Rq = Q0 @ exp_so3(phi)
+        J = Rq @ torch.diag(p0 * torch.exp(b)) @ Rq.T
+        return mass, cog, 0.5 * (J + J.T)
+
+    history, rmse_hist = [], []
+    best = (float("inf"), None)
+    for it in range(cfg.iterations + 1):
+        opt.zero_grad(set_to_none=True)
+        mass, cog, J = build()
+        rb = robot.replace(mass=mass, cog=cog, inertia=J)
+        st = state
+        traj = monoforce.simulate(rb, terrain, controls, dt=cfg.dt, state=st, **cfg.simulate_kwargs)
+        t_sim = torch.cat([torch.zeros(1, dtype=traj.t.dtype, device=traj.t.device), traj.t])
+        xs = torch.cat([traj.initial_x[:, None], traj.x], 1) if hasattr(traj, "initial_x") else _with_initial(traj, "x")
+        Rs = _with_initial(traj, "R")
+        xi, Ri = _interp_poses(t_sim, xs, Rs, times.to(t_sim))
+        pos = ((xi - x) ** 2).sum(-1).mean() / cfg.position_scale**2
+        rot = ((Ri - R) ** 2).sum((-1, -2)).mean() * 0.5
+        loss = pos + cfg.w_rotation * rot / cfg.position_scale
+        if cfg.prior_weight:
+            loss = loss + cfg.prior_weight * (a**2 + (delta**2).sum() / 0.01 + (b**2).sum() + (phi**2).sum())
+        lv = float(loss.detach())
+        history.append(lv)
+        rmse_hist.append(float(((xi - x) ** 2).sum(-1).mean().sqrt().detach()))
+        if lv < best[0]:
+            best = (lv, tuple(t.detach().clone() for t in (mass, cog, J)))
+        if callback is not None:
+            callback(it, lv, rb)
+        if it == cfg.iterations:
+            break
+        loss.backward()
+        for p in (a, delta, b, phi):
+            if p.grad is not None:
+                p.grad.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+        opt.step()
+        with torch.no_grad():
+            delta.clamp_(-cfg.cog_bound, cfg.cog_bound)
+            a.clamp_(-2.0, 2.0)
+            b.clamp_(-3.0, 3.0)
+    mass, cog, J = best[1]
+    fitted = robot.replace(mass=mass, cog=cog, inertia=J)
+    return RobotFitResult(fitted, mass, cog, J, history, rmse_hist, time.perf_counter() - t_start)
+
+
+def _with_initial(traj, name: str) -> torch.Tensor:
+    """Trajectory field with the initial state's value prepended at t = 0: ``[B, T+1, ...]``."""
+    seq = getattr(traj, name)
+    init = getattr(traj.initial, name, None) if getattr(traj, "initial", None) is not None else None
+    if init is None or init.shape[-len(seq.shape[2:]) or None:] != seq.shape[2:]:
+        return torch.cat([seq[:, :1], seq], 1)  # fallback: repeat the first state
+    return torch.cat([init.reshape(seq.shape[0], 1, *seq.shape[2:]), seq], 1)

@@ -1,0 +1,410 @@
+"""Traversability from physics rollouts: a per-cell cost map and the best path to a goal.
+
+The physics engine is used as the paper suggests ("a node expansion model in
+any planner ... or a traversability predictor by thresholding the maximum roll
+and pitch"):
+
+**Motion primitives.** A primitive is a short control sequence (knots of
+``control_dt`` s): constant-curvature arcs ``(v, omega)`` for ``duration`` s
+and turns in place (:func:`control_fan`), optionally two-segment
+combinations (:func:`control_lattice`).
+
+**Cost map** (:func:`traversability_map`). Start poses are laid on a lattice
+over the map (every ``stride`` m, ``n_headings`` headings); from each, the
+robot is placed at rest on the terrain and every primitive is simulated, all
+in one batched call per chunk. Every simulated step gives a *danger* value
+(:func:`monoforce.plan.costs.step_costs`: roll/pitch relative to their
+limits, contact-force peaks relative to the weight, flip-over); steps are
+binned by the cell of the robot's base_link position. A cell's *expected*
+cost is the mean danger of all steps in it, its *worst* cost the maximum;
+``untraversable`` is the fraction of those steps beyond a limit (roll,
+pitch, force or flipped). Cells no rollout visited are NaN (unknown). Steps
+in the first ``settle`` s after placing the robot are not binned (the robot
+drops onto the terrain from its placement pose).
+
+**Best path** (:func:`plan_path`). A kinodynamic (hybrid) A*: nodes are full
+physics states, edges are primitives simulated from them. A node's cost ``g``
+accumulates ``duration + w_danger * integral(danger) dt`` of its segments;
+segments that flip, leave the map or (``prune_untraversable``) exceed a limit
+are discarded. The heuristic is ``heuristic_weight * distance / v_max``.
+Nodes are merged per lattice bin (``bin_size`` m x ``yaw_bins``), keeping
+the lowest ``g``. Expansion is batched: the ``batch_nodes`` best open nodes
+are expanded together, ``batch_nodes * len(primitives)`` rollouts in one
+``simulate`` call. The search ends at the first goal node (within
+``goal_tolerance``) once no open node can beat it, or after
+``max_expansions``, returning the node closest to the goal then.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from ..errors import ShapeError
+from ..geometry.grid import GridSpec
+from .costs import CostConfig, step_costs
+from .model import PhysicsModel, Rollout
+
+
+# --------------------------------------------------------------------------------------------
+# control primitives
+
+
+def control_fan(
+    speeds=(0.6,),
+    yaw_rates=(-0.8, -0.4, 0.0, 0.4, 0.8),
+    duration: float = 1.0,
+    control_dt: float = 0.25,
+    turn_in_place: float = 0.8,
+    dtype=torch.float32,
+) -> torch.Tensor:
+    """Constant-(v, omega) primitives ``[M, Tk, 2]`` (m/s, rad/s), ``Tk = duration / control_dt``.
+
+    ``M = len(speeds) * len(yaw_rates)`` arcs, plus two turns in place
+    (``v = 0, omega = +-turn_in_place``) when ``turn_in_place > 0``.
+    """
+    Tk = max(1, int(round(duration / control_dt)))
+    pairs = [(v, w) for v in speeds for w in yaw_rates]
+    if turn_in_place > 0:
+        pairs += [(0.0, turn_in_place), (0.0, -turn_in_place)]
+    u = torch.tensor(pairs, dtype=dtype)  # [M, 2]
+    return u[:, None, :].expand(-1, Tk, -1).clone()
+
+
+def control_lattice(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """All two-segment sequences: ``first [M1, T1, 2]`` then ``second [M2, T2, 2]`` -> ``[M1*M2, T1+T2, 2]``."""
+    M1, M2 = first.shape[0], second.shape[0]
+    a = first[:, None].expand(M1, M2, *first.shape[1:])
+    b = second[None].expand(M1, M2, *second.shape[1:])
+    return torch.cat([a, b], 2).reshape(M1 * M2, first.shape[1] + second.shape[1], 2)
+
+
+# --------------------------------------------------------------------------------------------
+# cost map accumulation
+
+
+@dataclass
+class CostMap:
+    """Per-cell traversability, ``[H, W]`` each (grid convention of ``GridSpec``; NaN = unknown).
+
+    Attributes:
+        expected: mean danger of the simulated steps whose base_link lies in the cell.
+        worst: maximum danger of those steps.
+        untraversable: fraction of those steps beyond a limit (roll/pitch/force/flip).
+        count: number of steps binned (0 = never visited).
+        grid: the grid.
+    """
+
+    expected: torch.Tensor
+    worst: torch.Tensor
+    untraversable: torch.Tensor
+    count: torch.Tensor
+    grid: GridSpec
+
+    def cost(self, mode: str = "expected") -> torch.Tensor:
+        """The map a planner should use: ``expected`` (default), ``worst`` or ``untraversable``."""
+        return {"expected": self.expected, "worst": self.worst, "untraversable": self.untraversable}[mode]
+
+
+class CostMapAccumulator:
+    """Bins per-step danger values into cells (sum, max, untraversable count, visit count)."""
+
+    def __init__(self, grid: GridSpec, dtype=torch.float32):
+        n = grid.size
+        self.grid = grid
+        self.sum = torch.zeros(n * n, dtype=torch.float64)
+        self.max = torch.full((n * n,), -math.inf, dtype=torch.float64)
+        self.bad = torch.zeros(n * n, dtype=torch.float64)
+        self.count = torch.zeros(n * n, dtype=torch.float64)
+        self.dtype = dtype
+
+    def add(self, xy: torch.Tensor, danger: torch.Tensor, untraversable: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Add steps: ``xy [..., 2]`` m, ``danger [...]``, ``untraversable [...]`` bool, ``mask [...]`` bool (True = use)."""
+        xy = xy.detach().reshape(-1, 2).cpu()
+        danger = danger.detach().reshape(-1).cpu().double()
+        bad = untraversable.detach().reshape(-1).cpu().double()
+        i, j = self.grid.xy_to_cell(xy[:, 0], xy[:, 1])
+        ok = (i >= 0) & (i < self.grid.size) & (j >= 0) & (j < self.grid.size) & torch.isfinite(danger)
+        if mask is not None:
+            ok &= mask.detach().reshape(-1).cpu().bool()
+        idx = (i * self.grid.size + j)[ok]
+        self.sum.index_add_(0, idx, danger[ok])
+        self.bad.index_add_(0, idx, bad[ok])
+        self.count.index_add_(0, idx, torch.ones_like(danger[ok]))
+        self.max.scatter_reduce_(0, idx, danger[ok], reduce="amax")
+
+    def result(self) -> CostMap:
+        n = self.grid.size
+        c = self.count
+        seen = c > 0
+        nan = torch.full_like(c, math.nan)
+        expected = torch.where(seen, self.sum / c.clamp_min(1), nan)
+        worst = torch.where(seen, self.max, nan)
+        bad = torch.where(seen, self.bad / c.clamp_min(1), nan)
+        f = lambda t: t.reshape(n, n).to(self.dtype)  # noqa: E731
+        return CostMap(f(expected), f(worst), f(bad), c.reshape(n, n).long(), self.grid)
+
+
+# --------------------------------------------------------------------------------------------
+# dense cost map from a lattice of start poses
+
+
+@dataclass
+class MapConfig:
+    """Settings of :func:`traversability_map`.
+
+    Attributes:
+        stride: spacing of start positions, m.
+        n_headings: start headings per position (evenly over 2 pi).
+        margin: keep start positions this far inside the map edge, m.
+        primitives: ``[M, Tk, 2]`` control knots; default ``control_fan(duration=1.5)``.
+        control_dt: duration of one knot, s.
+        settle: seconds after placement that are not binned, s.
+        chunk: rollouts per ``simulate`` call (bounds memory).
+        use_contact_forces: include contact-force peaks (needs ``contact_forces`` from the engine).
+    """
+
+    stride: float = 0.8
+    n_headings: int = 4
+    margin: float = 0.6
+    primitives: torch.Tensor | None = None
+    control_dt: float = 0.25
+    settle: float = 0.3
+    chunk: int = 512
+    use_contact_forces: bool = True
+    costs: CostConfig = field(default_factory=CostConfig)
+
+
+def start_lattice(grid: GridSpec, stride: float, n_headings: int, margin: float, dtype=torch.float32):
+    """Start poses over the map: ``xy [S, 2]`` m and ``yaw [S]`` rad."""
+    h = grid.half_length - margin
+    n = max(1, int(math.floor(2 * h / stride)) + 1)
+    c = torch.linspace(-h, h, n, dtype=dtype) if n > 1 else torch.zeros(1, dtype=dtype)
+    gx, gy = torch.meshgrid(c, c, indexing="ij")
+    yaw = torch.arange(n_headings, dtype=dtype) * (2 * math.pi / n_headings)
+    xy = torch.stack([gx.reshape(-1), gy.reshape(-1)], -1)
+    xy = xy[:, None, :].expand(-1, n_headings, -1).reshape(-1, 2)
+    yaw = yaw[None, :].expand(n * n, -1).reshape(-1)
+    return xy, yaw
+
+
+@torch.no_grad()
+def traversability_map(model: PhysicsModel, cfg: MapConfig | None = None, accumulator: CostMapAccumulator | None = None) -> CostMap:
+    """Dense per-cell traversability cost map ``[H, W]`` of ``model.terrain`` (see module docstring)."""
+    cfg = cfg or MapConfig()
+    prims = cfg.primitives if cfg.primitives is not None else control_fan(duration=1.5, control_dt=cfg.control_dt)
+    prims = prims.to(model.device, model.dtype)
+    M = prims.shape[0]
+    xy, yaw = start_lattice(model.grid, cfg.stride, cfg.n_headings, cfg.margin, model.dtype)
+    S = xy.shape[0]
+    acc = accumulator or CostMapAccumulator(model.grid, model.dtype)
+    starts_per_chunk = max(1, cfg.chunk // M)
+    for s0 in range(0, S, starts_per_chunk):
+        sl = slice(s0, min(S, s0 + starts_per_chunk))
+        n = sl.stop - sl.start
+        states = model.states_at(xy[sl].repeat_interleave(M, 0), yaw[sl].repeat_interleave(M, 0))
+        knots = prims.repeat(n, 1, 1)
+        ro = model.rollout(states, knots, cfg.control_dt, contact_forces=cfg.use_contact_forces)
+        sc = step_costs(ro.R, ro.left_map, cfg.costs, ro.force_ratio)
+        mask = (ro.t > cfg.settle)[None, :].expand_as(sc.danger)
+        acc.add(ro.x[..., :2], sc.danger, sc.untraversable, mask & ~sc.left_map)
+    return acc.result()
+
+
+# --------------------------------------------------------------------------------------------
+# kinodynamic A* over rollout segments
+
+
+@dataclass
+class SearchConfig:
+    """Settings of :func:`plan_path` (see module docstring).
+
+    Attributes:
+        primitives: ``[M, Tk, 2]`` knots per expansion; default ``control_fan()`` (0.6 m/s arcs, 1 s, + turns in place).
+        control_dt: duration of one knot, s.
+        goal_tolerance: distance counting as "at the goal", m.
+        bin_size: lattice bin edge for merging nodes, m.
+        yaw_bins: heading bins for merging nodes.
+        batch_nodes: open nodes expanded per batched simulate call.
+        max_expansions: limit on expanded nodes.
+        w_danger: weight of integrated danger in the edge cost (s of travel per unit danger-second).
+        heuristic_weight: weighted-A* factor on ``distance / v_max`` (1 = admissible, >1 faster, less optimal).
+        prune_untraversable: discard segments with any step beyond a limit (flips and leaving the map are always discarded).
+        use_contact_forces: include contact-force peaks in the danger.
+    """
+
+    primitives: torch.Tensor | None = None
+    control_dt: float = 0.25
+    goal_tolerance: float = 0.4
+    bin_size: float = 0.3
+    yaw_bins: int = 16
+    batch_nodes: int = 8
+    max_expansions: int = 400
+    w_danger: float = 4.0
+    heuristic_weight: float = 1.5
+    prune_untraversable: bool = True
+    use_contact_forces: bool = True
+    costs: CostConfig = field(default_factory=CostConfig)
+
+
+@dataclass
+class PathResult:
+    """Best path found by :func:`plan_path`.
+
+    Attributes:
+        xy: ``[P, 2]`` m, base_link positions along the path at the simulation rate (start first).
+        x: ``[P, 3]`` m, base_link positions; ``R [P, 3, 3]`` rotations.
+        knots: ``[S * Tk, 2]`` the controls that drive it (v m/s, omega rad/s), one per ``control_dt``.
+        cost: accumulated edge cost ``g`` of the final node (s-equivalent).
+        reached: final node within ``goal_tolerance`` of the goal.
+        final_distance: distance of the final node to the goal, m.
+        max_roll / max_pitch: along the path, rad.
+        n_expanded / n_rollouts: search effort.
+        cost_map: danger of all simulated segments binned per cell (see :class:`CostMap`).
+        latency: wall time, s.
+    """
+
+    xy: torch.Tensor
+    x: torch.Tensor
+    R: torch.Tensor
+    knots: torch.Tensor
+    control_dt: float
+    cost: float
+    reached: bool
+    final_distance: float
+    max_roll: float
+    max_pitch: float
+    n_expanded: int
+    n_rollouts: int
+    cost_map: CostMap
+    latency: float
+
+
+@dataclass
+class _Node:
+    state: object  # physics State of one robot
+    xy: tuple
+    yaw: float
+    g: float
+    parent: int
+    knots: torch.Tensor | None  # [Tk, 2] primitive that led here
+    seg_x: torch.Tensor | None  # [Ts, 3]
+    seg_R: torch.Tensor | None  # [Ts, 3, 3]
+    seg_roll: float = 0.0
+    seg_pitch: float = 0.0
+
+
+@torch.no_grad()
+def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | None = None) -> PathResult:
+    """Best path from ``start_state`` (default: at rest at the map origin heading +x) to ``goal (x, y)`` m."""
+    t0 = time.perf_counter()
+    cfg = cfg or SearchConfig()
+    goal_t = torch.as_tensor(goal, dtype=model.dtype).reshape(-1)
+    if goal_t.numel() != 2:
+        raise ShapeError(f"goal must be (x, y) in m, got {list(goal_t.shape)} values")
+    gx, gy = float(goal_t[0]), float(goal_t[1])
+    prims = (cfg.primitives if cfg.primitives is not None else control_fan(control_dt=cfg.control_dt)).to(model.device, model.dtype)
+    M, Tk = prims.shape[0], prims.shape[1]
+    v_max = max(float(prims[..., 0].abs().max()), 1e-3)
+    seg_time = Tk * cfg.control_dt
+    if start_state is None:
+        start_state = model.states_at(torch.zeros(1, 2, dtype=model.dtype), torch.zeros(1, dtype=model.dtype))
+    pos, yaw = model.planar_pose(start_state)
+    nodes = [_Node(start_state, (float(pos[0, 0]), float(pos[0, 1])), float(yaw[0]), 0.0, -1, None, None, None)]
+    acc = CostMapAccumulator(model.grid, model.dtype)
+
+    def h(xy):
+        return cfg.heuristic_weight * math.hypot(xy[0] - gx, xy[1] - gy) / v_max
+
+    def bin_of(xy, yw):
+        b = int(math.floor((yw % (2 * math.pi)) / (2 * math.pi) * cfg.yaw_bins)) % cfg.yaw_bins
+        return (int(math.floor(xy[0] / cfg.bin_size)), int(math.floor(xy[1] / cfg.bin_size)), b)
+
+    open_heap = [(h(nodes[0].xy), 0)]
+    best_g = {bin_of(nodes[0].xy, nodes[0].yaw): 0.0}
+    closed = set()
+    goal_node, closest = None, 0
+    dist = lambda n: math.hypot(n.xy[0] - gx, n.xy[1] - gy)  # noqa: E731
+    if dist(nodes[0]) <= cfg.goal_tolerance:
+        goal_node = 0
+    n_expanded = n_rollouts = 0
+    while open_heap and n_expanded < cfg.max_expansions:
+        if goal_node is not None and open_heap[0][0] >= nodes[goal_node].g:
+            break  # no open node can beat the goal node found
+        batch = []
+        while open_heap and len(batch) < cfg.batch_nodes:
+            f, idx = heapq.heappop(open_heap)
+            if idx in closed:
+                continue
+            node = nodes[idx]
+            if node.g > best_g.get(bin_of(node.xy, node.yaw), math.inf) + 1e-9:
+                continue  # a cheaper node reached this bin later
+            closed.add(idx)
+            batch.append(idx)
+        if not batch:
+            break
+        n_expanded += len(batch)
+        states = model.cat_states([nodes[i].state for i in batch], repeat=M)
+        knots = prims.repeat(len(batch), 1, 1)
+        ro = model.rollout(states, knots, cfg.control_dt, contact_forces=cfg.use_contact_forces)
+        n_rollouts += knots.shape[0]
+        sc = step_costs(ro.R, ro.left_map, cfg.costs, ro.force_ratio)
+        acc.add(ro.x[..., :2], sc.danger, sc.untraversable, ~sc.left_map)
+        edge = seg_time + cfg.w_danger * sc.danger.sum(1) * ro.dt
+        bad = sc.flipped.any(1) | sc.left_map.any(1)
+        if cfg.prune_untraversable:
+            bad |= sc.untraversable.any(1)
+        end_states = model.final_states(ro)
+        end_xy, end_yaw = model.planar_pose(end_states)
+        max_roll = sc.roll.abs().max(1).values
+        max_pitch = sc.pitch.abs().max(1).values
+        for r in range(knots.shape[0]):
+            if bool(bad[r]):
+                continue
+            parent = batch[r // M]
+            g = nodes[parent].g + float(edge[r])
+            xy = (float(end_xy[r, 0]), float(end_xy[r, 1]))
+            yw = float(end_yaw[r])
+            key = bin_of(xy, yw)
+            if g >= best_g.get(key, math.inf):
+                continue
+            best_g[key] = g
+            node = _Node(
+                model.index_state(end_states, r), xy, yw, g, parent, knots[r], ro.x[r].clone(), ro.R[r].clone(),
+                float(max_roll[r]), float(max_pitch[r]),
+            )
+            nodes.append(node)
+            k = len(nodes) - 1
+            if dist(node) < dist(nodes[closest]):
+                closest = k
+            if dist(node) <= cfg.goal_tolerance and (goal_node is None or g < nodes[goal_node].g):
+                goal_node = k
+            heapq.heappush(open_heap, (g + h(xy), k))
+    end = goal_node if goal_node is not None else closest
+    # reconstruct
+    chain = []
+    k = end
+    while k >= 0:
+        chain.append(k)
+        k = nodes[k].parent
+    chain.reverse()
+    start_x, start_R = model.pose(nodes[0].state)
+    xs, Rs, ks = [start_x[0:1]], [start_R[0:1]], []
+    roll = pitch = 0.0
+    for k in chain[1:]:
+        xs.append(nodes[k].seg_x)
+        Rs.append(nodes[k].seg_R)
+        ks.append(nodes[k].knots)
+        roll, pitch = max(roll, nodes[k].seg_roll), max(pitch, nodes[k].seg_pitch)
+    x = torch.cat(xs, 0).cpu()
+    R = torch.cat(Rs, 0).cpu()
+    knots = torch.cat(ks, 0).cpu() if ks else torch.zeros(0, 2, dtype=model.dtype)
+    fin = nodes[end]
+    return PathResult(
+        xy=x[:, :2], x=x, R=R, knots=knots, control_dt=cfg.control_dt, cost=fin.g,
+        reached=dist(fin) <= cfg.goal_tolerance, final_distance=dist(fin), max_roll=roll, max_pitch=pitch,
+        n_expanded=n_expanded, n_rollouts=n_rollouts, cost_map=acc.result(), latency=time.perf_counter() - t0,
+    )
