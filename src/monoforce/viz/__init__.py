@@ -1,0 +1,1 @@
+"""Figures (may import any layer; only cli and evaluate import viz)."""
