@@ -74,6 +74,11 @@ def test_sync_period_and_time_window(tmp_path):
     assert len(names) == 3 and all(n.endswith("_camera_front.png") for n in names)
     cfg["sync"]["require_all_cameras"] = True
     assert import_bag(bag, tmp_path / "c", cfg).num_frames == 0
+    # receive (bag) stamps instead of header stamps: the synthetic lidar is recorded 5 ms late
+    cfg = copy.deepcopy(SYNTHETIC_CONFIG)
+    cfg["sync"]["use_header_stamps"] = False
+    assert import_bag(bag, tmp_path / "d", cfg).num_frames == 5
+    assert np.allclose(load_sequence(tmp_path / "d").stamps, ns_to_seconds(truth["scan_ns"] + 5_000_000), atol=1e-6)
 
 
 def test_config_extrinsics_fill_missing_tf_static(tmp_path):

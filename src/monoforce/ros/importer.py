@@ -7,7 +7,7 @@
 * ``sensor_msgs/CameraInfo`` per camera (first message; plumb_bob),
 * ``sensor_msgs/PointCloud2`` (the lidar, reference clock of the frames),
 * ``nav_msgs/Odometry`` or ``tf2_msgs/TFMessage`` (``/tf``) for base_link poses,
-* ``tf2_msgs/TFMessage`` on ``/tf_static`` for extrinsics (config ``extrinsics`` fill gaps),
+* ``tf2_msgs/TFMessage`` on ``/tf_static`` for extrinsics (config ``extrinsics`` override / fill gaps),
 * ``geometry_msgs/Twist`` or ``TwistStamped`` for cmd_vel,
 
 and writes them through :class:`monoforce.data.format.SequenceWriter`. A frame is
@@ -60,7 +60,7 @@ sync:
 start: null                 # s after the bag's first message (null: from the beginning)
 end: null                   # s after the bag's first message (null: to the end)
 drop_invalid_points: true   # drop NaN and (0, 0, 0) points
-extrinsics: {}              # frame -> T_base_frame, used where /tf_static has no chain:
+extrinsics: {}              # frame -> T_base_frame; overrides TF (also fills frames TF lacks):
                             #   {xyz: [x, y, z], rpy: [r, p, y]} | {xyz, quaternion: [x, y, z, w]} | {matrix: 4x4}
 """
 
@@ -438,7 +438,7 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
         tf.finalize()
 
         def extrinsic(frame: str, what: str, at_ns: int) -> np.ndarray:
-            """T_base_frame from /tf_static (or /tf at the first stamp), else config ``extrinsics``."""
+            """T_base_frame: config ``extrinsics`` (override), else /tf_static (or /tf at the first stamp)."""
             frame = frame.lstrip("/")
             if frame == base:
                 return np.eye(4)
