@@ -85,3 +85,15 @@ def test_replay_starts_at_the_recorded_pose(recorded):
     x, R, valid = replay(robot, oracle_source(GRID)(batch), batch, EvalConfig())
     assert torch.allclose(x[0, 0], batch["traj_x"][0, 0].float(), atol=1e-4)
     assert valid[0].sum() == 26  # 2.5 s at 10 Hz, both ends included
+
+
+def test_evaluate_splits_writes_records_and_figure(recorded, tmp_path):
+    from monoforce.evaluate.pipeline import Models, evaluate_splits
+
+    robot, ds = recorded
+    seq = ds.sequences[0].path
+    res = evaluate_splits({"rigid": [seq]}, Models(robot=robot), tmp_path, grid=GRID,
+                          config=EvalConfig(horizon=2.5))
+    assert set(res["rigid"]) == {"lidar_interp", "oracle"}
+    assert (tmp_path / "per_sample.json").exists()
+    assert (tmp_path / "figures" / "qualitative_rigid.png").stat().st_size > 10_000
