@@ -456,15 +456,15 @@ class SequenceWriter:
             raise DataFormatError(f"SequenceWriter for {self.path} is closed")
 
     def add_frame(self, stamp: float, images: dict | None = None, cloud=None) -> str:
-        """Write one frame. ``images {camera: uint8 [H,W,3]}`` (sizes as calibrated), ``cloud`` structured
+        """Write one frame at ``stamp`` (s, or an exact ``"<sec>_<nsec:09d>"`` name). ``images {camera: uint8 [H,W,3]}`` (sizes as calibrated), ``cloud`` structured
         array (x, y, z float32, ...) or ``[P,3|4]`` float array in the lidar frame. Returns the stamp name."""
         from PIL import Image
 
         self._check_open()
-        stamp = float(stamp)
+        name = stamp_to_str(stamp)  # a "<sec>_<nsec:09d>" string is taken exactly (float64 cannot hold epoch ns)
+        stamp = str_to_stamp(name) if isinstance(stamp, str) else float(stamp)
         if not stamp > self._last_stamp:
             raise DataFormatError(f"add_frame: stamps must increase, got {stamp!r} after {self._last_stamp!r}")
-        name = stamp_to_str(stamp)
         for cam, img in (images or {}).items():
             if cam not in self.cameras:
                 raise CalibrationError(f"add_frame: image for camera {cam!r} but no calibration; cameras: {list(self.cameras)}")
