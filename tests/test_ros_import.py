@@ -57,6 +57,32 @@ def test_import_round_trip(tmp_path, version, poses, storage):
     assert np.allclose(seq.controls, truth["cmd"])
 
 
+@pytest.mark.parametrize("version,compressed", [(2, True), (1, False)])
+def test_sequence_to_bag_and_back(tmp_path, version, compressed):
+    from monoforce.cli import main
+    from monoforce.ros import sequence_bag_config, sequence_to_bag
+
+    bag, truth = _bag(tmp_path, 2, num_scans=3)
+    import_bag(bag, tmp_path / "seq", SYNTHETIC_CONFIG)
+    seq = load_sequence(tmp_path / "seq")
+    out = tmp_path / ("again.bag" if version == 1 else "again")
+    args = ["ros", "export-sequence", str(tmp_path / "seq"), str(out), "--version", str(version), "--no-progress"]
+    r = CliRunner().invoke(main, args + (["--compressed"] if compressed else []))
+    assert r.exit_code == 0, r.output
+    rep = import_bag(out, tmp_path / "seq2", sequence_bag_config(seq))
+    assert rep.num_frames == 3 and rep.skipped_frames == 0
+    s2 = load_sequence(tmp_path / "seq2", validate=True)
+    assert s2.frame_names == seq.frame_names  # stamps exact (ns from the file names)
+    for k in range(3):
+        assert np.array_equal(s2.load_images(k), seq.load_images(k))
+        assert np.array_equal(s2.load_cloud(k), seq.load_cloud(k))
+    for name, T in seq.transforms.items():
+        assert np.allclose(s2.transforms[name], T, atol=1e-12)
+    assert np.allclose(s2.T_world_base, seq.T_world_base, atol=1e-9) and np.allclose(s2.controls, seq.controls)
+    with pytest.raises(FileExistsError):
+        sequence_to_bag(tmp_path / "seq", out, version=version)
+
+
 def test_sync_period_and_time_window(tmp_path):
     bag, truth = _bag(tmp_path, 2)
     cfg = copy.deepcopy(SYNTHETIC_CONFIG)

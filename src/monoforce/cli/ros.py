@@ -114,3 +114,26 @@ def export(out, maps_path, traj_path, resolution, frame_id, stamp, prefix, ros_v
     except (MonoforceError, KeyError, FileExistsError) as exc:
         raise click.ClickException(f"{type(exc).__name__}: {exc}") from None
     click.echo(f"wrote {path}: " + ", ".join(f"{k} ({len(m)} messages)" for k, m in topics.items()))
+
+
+@ros.command("export-sequence")
+@click.argument("sequence", type=click.Path(exists=True, file_okay=False))
+@click.argument("out", type=click.Path())
+@click.option("--version", "ros_version", type=click.Choice(["1", "2"]), default="2", show_default=True)
+@click.option("--storage", type=click.Choice(["sqlite3", "mcap"]), default="sqlite3", show_default=True)
+@click.option("--compressed", is_flag=True, help="Images as png CompressedImage instead of rgb8 Image.")
+@click.option("--world-frame", default="odom", show_default=True)
+@click.option("--overwrite", is_flag=True)
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def export_sequence(sequence, out, ros_version, storage, compressed, world_frame, overwrite, progress):
+    """Write the dataset SEQUENCE (images, camera info, clouds, poses, TF, cmd_vel) into the bag OUT."""
+    from monoforce.errors import MonoforceError
+    from monoforce.ros import sequence_to_bag
+
+    try:
+        path = sequence_to_bag(sequence, out, version=int(ros_version), storage=storage,
+                               compressed_images=compressed, world_frame=world_frame, overwrite=overwrite,
+                               progress=progress)
+    except (MonoforceError, FileExistsError) as exc:
+        raise click.ClickException(f"{type(exc).__name__}: {exc}") from None
+    click.echo(f"wrote {path}")

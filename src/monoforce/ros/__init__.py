@@ -4,7 +4,8 @@
   (column-major layers, index (0, 0) at the map's (+x, +y) corner; see ``docs/ros.md``).
 * :func:`path_message` / :func:`path_to_arrays`: trajectories <-> ``nav_msgs/Path``.
 * :func:`write_bag`, :class:`BagWriter`, :func:`read_bag`: ROS 2 (sqlite3 / mcap) and ROS 1 bags.
-* :func:`import_bag`: ROS 1 / ROS 2 recordings -> monoforce sequence folder (ROUGH layout).
+* :func:`import_bag`: ROS 1 / ROS 2 recordings -> monoforce sequence folder (ROUGH layout);
+  :func:`sequence_to_bag` the other way.
 """
 from .types import typestore
 from .messages import (
@@ -15,6 +16,7 @@ from .messages import (
     map_frame_tf_message, DEFAULT_MAP_FRAME,
 )
 from .bag import BagWriter, write_bag, read_bag
+from .export import sequence_to_bag, sequence_bag_config
 
 __all__ = [
     "typestore", "LAYERS", "LAYER_ALIASES", "gridmap_message", "gridmap_to_arrays", "gridmap_header",
@@ -22,7 +24,7 @@ __all__ = [
     "camera_info_message", "camera_info_to_arrays", "pointcloud2_message", "pointcloud2_to_array",
     "odometry_message", "tf_message", "twist_message", "pose_message", "pose_to_matrix",
     "transform_to_matrix", "terrain_gridmap_message", "trajectory_path_message", "map_frame_tf_message",
-    "DEFAULT_MAP_FRAME", "BagWriter", "write_bag", "read_bag", "import_bag", "ImportConfig",
+    "DEFAULT_MAP_FRAME", "BagWriter", "write_bag", "read_bag", "sequence_to_bag", "sequence_bag_config", "import_bag", "ImportConfig",
     "load_import_config", "DEFAULT_IMPORT_CONFIG",
 ]
 
