@@ -162,3 +162,14 @@ def test_heightmap_cache(root, tmp_path):
     assert len(list((tmp_path / "cache").rglob("*.pt"))) == 1
     b = ds[0]
     assert torch.equal(a.hm_geom, b.hm_geom) and torch.equal(a.hm_geom_mask, b.hm_geom_mask)
+
+
+def test_root_folder_expands_and_workers_can_load(root):
+    write_toy_sequence(root / "many" / "a", frames=2)
+    write_toy_sequence(root / "many" / "b", frames=3)
+    ds = MonoforceDataset(root / "many", load_images=False)
+    assert len(ds.sequences) == 2 and len(ds) == 5
+    import pickle
+
+    ds2 = pickle.loads(pickle.dumps(ds))  # DataLoader workers get a copy
+    assert torch.equal(ds2[4].hm_geom, ds[4].hm_geom)

@@ -19,7 +19,7 @@ from ..errors import CalibrationError, DataFormatError
 from ..geometry import GridSpec
 from ..utils.io import atomic_save_torch
 from .heightmap import HeightmapConfig, cloud_to_map, heightmap_from_config
-from .sequence import Sequence, load_sequence
+from .sequence import Sequence, find_sequences, is_sequence_dir, load_sequence
 
 
 @dataclass
@@ -96,7 +96,7 @@ class MonoforceDataset(torch.utils.data.Dataset):
     """Samples of one or more sequences (synthetic or real ROUGH), one per frame.
 
     Args:
-        sequence_paths: a sequence folder, or a list of them (``find_sequences(root)`` lists a root).
+        sequence_paths: a sequence folder, a folder of sequence folders, or a list of either.
         horizon: s, future trajectory and controls window after the frame time.
         grid: map grid of hm_geom, labels and truth.
         image_size: ``(height, width)`` px to resize images to (intrinsics updated); None keeps them.
@@ -119,7 +119,13 @@ class MonoforceDataset(torch.utils.data.Dataset):
             sequence_paths = [sequence_paths]
         if not horizon > 0:
             raise DataFormatError(f"horizon must be > 0 s, got {horizon}")
-        self.sequences = [p if isinstance(p, Sequence) else load_sequence(p, robot=robot) for p in sequence_paths]
+        paths = []
+        for p in sequence_paths:  # a root folder of sequences expands to its sequences
+            if isinstance(p, Sequence) or is_sequence_dir(p) or not Path(p).is_dir():
+                paths.append(p)
+            else:
+                paths += find_sequences(p) or [p]
+        self.sequences = [p if isinstance(p, Sequence) else load_sequence(p, robot=robot) for p in paths]
         if not self.sequences:
             raise DataFormatError("sequence_paths is empty")
         self.horizon, self.grid = float(horizon), grid
