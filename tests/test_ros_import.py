@@ -140,6 +140,10 @@ def test_config_errors(tmp_path):
     cfg["cloud"] = "/odom"
     with pytest.raises(ConfigError, match="PointCloud2"):
         import_bag(bag, tmp_path / "a", cfg)
+    cfg = copy.deepcopy(SYNTHETIC_CONFIG)
+    cfg["cameras"], cfg["start"] = [], 100.0
+    with pytest.raises(ConfigError, match="time range"):
+        import_bag(bag, tmp_path / "a", cfg)
     with pytest.raises(ConfigError, match="unknown keys \\['topics'\\]"):
         ImportConfig.from_dict({"topics": {}})
     with pytest.raises(ConfigError, match="extrinsics"):

@@ -352,8 +352,6 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
                                       f"topics: {sorted(by_topic)}")
                 if warn:
                     warnings.append(f"{what} topic {topic!r} not in the bag")
-                if what == "odometry":
-                    warnings.pop()  # _base_poses says it
                 return []
             for c in cs:
                 if c.msgtype not in types:
@@ -365,7 +363,8 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
         cam_c = {cam.name: conns(cam.image, IMG, f"cameras[{cam.name}].image") for cam in cfg.cameras}
         info_c = {cam.name: conns(cam.info, ("sensor_msgs/msg/CameraInfo",), f"cameras[{cam.name}].info")
                   for cam in cfg.cameras if cam.info_file is None}
-        odom_c = conns(cfg.odometry, ("nav_msgs/msg/Odometry",), "odometry", required=False)
+        odom_c = conns(cfg.odometry, ("nav_msgs/msg/Odometry",), "odometry", required=False,
+                       warn=False)  # _base_poses says it
         tf_c = conns(cfg.tf, ("tf2_msgs/msg/TFMessage",), "tf", required=False, warn=False)
         tfs_c = conns(cfg.tf_static, ("tf2_msgs/msg/TFMessage",), "tf_static", required=False, warn=False)
         cmd_c = conns(cfg.cmd_vel, ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped"), "cmd_vel",
@@ -405,6 +404,7 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
         counters: dict[tuple, int] = {}
         odom, cmd = [], []
         frame_ids: dict[str, str] = {}
+        first_sizes: dict[str, tuple[int, int]] = {}
         all_conns = [c for c in reader.connections if key(c) in role]
         for c, ns, raw in reader.messages(connections=all_conns):
             k = key(c)
@@ -419,7 +419,10 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
                 sensor_stamps["cloud" if r == "cloud" else name].append((stamp, k, idx))
                 slot = "cloud" if r == "cloud" else name
                 if slot not in frame_ids:
-                    frame_ids[slot] = reader.deserialize(raw, c.msgtype).header.frame_id.lstrip("/")
+                    first = reader.deserialize(raw, c.msgtype)
+                    frame_ids[slot] = first.header.frame_id.lstrip("/")
+                    if r == "image":  # image size, for CameraInfos that leave width/height 0
+                        first_sizes[name] = image_to_array(first).shape[:2]
                 continue
             msg = reader.deserialize(raw, c.msgtype)
             if r == "info":
@@ -468,6 +471,8 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
                 if info is None:
                     raise CalibrationError(f"camera {cam.name!r}: no CameraInfo on {cam.info!r}")
                 K, D, w, h = camera_info_to_arrays(info)
+                if w == 0 or h == 0:  # some drivers leave the size unset
+                    h, w = first_sizes[cam.name]
                 frame = cam.frame or info.header.frame_id or frame_ids[cam.name]
             T_bc = extrinsic(frame, f"camera {cam.name!r}", at)
             calibs.append(CameraCalibration(cam.name, w, h, K, D, T_bc))
@@ -475,6 +480,9 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
         # ---- frames: reference stamps (lidar, else first camera), nearest image per camera
         ref_slot = "cloud" if cloud_c else cfg.cameras[0].name
         ref = sorted(sensor_stamps[ref_slot])
+        if not ref:
+            raise ConfigError(f"no messages on the reference topic {cfg.cloud!r} in the selected time range "
+                              f"(start={cfg.start}, end={cfg.end})")
         tol = int(cfg.sync.max_image_offset * 1e9)
         cam_arrays = {n: np.array([s for s, _, _ in sorted(v)], dtype=np.int64) for n, v in sensor_stamps.items() if n != "cloud"}
         cam_sorted = {n: sorted(v) for n, v in sensor_stamps.items() if n != "cloud"}
