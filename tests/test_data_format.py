@@ -45,9 +45,9 @@ def test_round_trip_everything(toy):
         got = seq.cameras[cal.name]
         np.testing.assert_allclose(got.K, cal.K)
         np.testing.assert_allclose(got.dist, cal.dist)
-        np.testing.assert_allclose(got.T_base_camera, cal.T_base_camera)
+        np.testing.assert_allclose(got.T_base_camera, cal.T_base_camera, atol=1e-12)
         assert (got.width, got.height) == (cal.width, cal.height)
-    np.testing.assert_allclose(seq.T_base_lidar, T_BASE_LIDAR)
+    np.testing.assert_allclose(seq.T_base_lidar, T_BASE_LIDAR, atol=1e-8)
     assert "base_footprint" in seq.transforms
     # poses: base poses come back (stored as lidar poses)
     ps = 100.0 + np.arange(24) / 10.0
@@ -108,6 +108,8 @@ def test_camera_info_and_transformations_readers_accept_ros_files():
     assert (cal.width, cal.height) == (1920, 1200) and abs(cal.dist[0] + 0.226817) < 1e-9
     tr = read_transformations(f"{root}/transformations.yaml")  # values are strings there
     assert abs(tr["os_sensor"][2, 3] - 0.408) < 1e-9 and abs(tr["camera_front"][0, 2] - 1.0) < 1e-9
+    R = tr["os_sensor"][:3, :3]  # 0.707 in the file -> a proper rotation
+    assert np.abs(R.T @ R - np.eye(3)).max() < 1e-12 and abs(R[0, 0] + 0.5 ** 0.5) < 1e-9
 
 
 def test_resized_intrinsics_map_pixels_consistently():

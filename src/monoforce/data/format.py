@@ -209,7 +209,8 @@ def read_camera_info(path, T_base_camera=None, name: str | None = None) -> Camer
 
 
 def read_transformations(path) -> dict[str, np.ndarray]:
-    """``transformations.yaml`` -> ``{frame: T_base_link__frame [4,4]}`` (values may be strings)."""
+    """``transformations.yaml`` -> ``{frame: T_base_link__frame [4,4]}`` (values may be strings; rotations
+    re-orthonormalized)."""
     path = Path(path)
     d = _read_yaml(path)
     if not isinstance(d, dict):
@@ -220,6 +221,9 @@ def read_transformations(path) -> dict[str, np.ndarray]:
             continue
         T = _yaml_matrix(path, key, entry, (4, 4))
         _check_rigid(f"{path}: {key}", T)
+        # ROUGH files round rotations to 3 decimals (0.707): project onto the nearest rotation (SVD)
+        U, _, Vt = np.linalg.svd(T[:3, :3])
+        T[:3, :3] = U @ Vt
         out[str(key)[len("T_base_link__"):]] = T
     return out
 
