@@ -31,6 +31,9 @@ def test_real_sample_loads_without_trajectory(sample):
     assert seq.camera_names == ["camera_front", "camera_left", "camera_rear", "camera_right"]
     assert seq.pose_stamps is not None and not (seq.pose_stamps[0] <= seq.stamps[0] <= seq.pose_stamps[-1])
     assert s.stamp_name == "1727353472_601360559"
+    from monoforce.data import label_path
+
+    assert label_path(REAL, s.stamp).name == "1727353472_601360559.npz"  # float64 stamp finds the frame
     assert not s.has_pose and not s.has_trajectory and not s.has_controls and not s.has_truth
     assert s.traj_t is None and s.controls is None and s.truth is None
     assert torch.equal(s.base_to_map, torch.eye(4))

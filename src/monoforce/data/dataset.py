@@ -70,6 +70,11 @@ class Sample:
     has_truth: bool = False
 
 
+#: s: the last command before a frame is "in effect" at the frame time if it is at most this old
+#: (velocity controllers time out stale cmd_vel after about this long)
+CONTROL_HOLD_S = 1.0
+
+
 def roll_pitch_matrix(R_world_base: np.ndarray) -> np.ndarray:
     """``base_to_map`` rotation ``[3,3]``: ``R_map_base = R_yaw^T R_world_base`` with ``R_yaw`` the heading
     (the body x axis projected on the horizontal plane)."""
@@ -229,12 +234,13 @@ def make_sample(seq: Sequence, k: int, ds: MonoforceDataset) -> Sample:
         sample.traj_R = torch.tensor(T_m[:, :3, :3], dtype=dt)
         sample.has_trajectory = len(t) >= 2
 
-    # --- controls in the window; the command in effect at t = 0 (last one before it) has control_t <= 0
+    # --- controls in the window; the command in effect at t = 0 (the last one before it, at most
+    # CONTROL_HOLD_S old, when the recording continues into the window) has control_t < 0
     if seq.controls is not None and len(seq.control_stamps):
         cs = seq.control_stamps
         sel = (cs >= stamp - 1e-9) & (cs <= stamp + ds.horizon + 1e-9)
-        before = np.nonzero(cs < stamp - 1e-9)[0]
-        if len(before) and (sel.any() or cs[-1] >= stamp):
+        before = np.nonzero((cs < stamp - 1e-9) & (cs >= stamp - CONTROL_HOLD_S))[0]
+        if len(before) and sel.any():
             sel[before[-1]] = True
         if sel.any():
             sample.controls = torch.tensor(seq.controls[sel], dtype=dt)
