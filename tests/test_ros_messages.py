@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from monoforce.errors import ShapeError
+from monoforce.errors import ConfigError, ShapeError
 from monoforce.geometry import GridSpec
 from monoforce.ros import (
     gridmap_header, gridmap_message, gridmap_to_arrays, path_message, path_to_arrays, read_bag, typestore, write_bag,
@@ -172,3 +172,7 @@ def test_gridmap_and_path_through_a_bag(tmp_path, version, storage):
         write_bag(path, {"/t": gms}, version=version)
     write_bag(path, {"/t": gms[:1]}, version=version, storage=storage, overwrite=True)
     assert list(read_bag(path)) == ["/t"]
+    other = tmp_path / ("other" if version == 1 else "other.bag")
+    with pytest.raises(ConfigError, match=f"ros_version={3 - version}"):
+        write_bag(other, {"/t": gms}, version=3 - version)
+    assert not other.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]

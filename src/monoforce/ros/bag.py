@@ -78,6 +78,10 @@ class BagWriter:
         typ = msg.__msgtype__
         if self.store.types.get(typ) is None:
             raise ConfigError(f"message type {typ} is unknown to the ROS {self.version} type store")
+        other = 3 - self.version
+        if type(msg) is typestore(other).types.get(typ) and type(msg) is not self.store.types.get(typ):
+            raise ConfigError(f"{typ} on {topic} was built for ROS {other} but this bag is ROS {self.version}; "
+                              f"build it with ros_version={self.version}")
         if stamp is None:
             stamp = _stamp_of(msg)
             if stamp is None:

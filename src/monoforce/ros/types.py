@@ -80,13 +80,3 @@ def typestore(ros_version: int = 2):
     store.register(types)
     return store
 
-
-def ros_version_of(msg) -> int:
-    """1 or 2: which of our stores built ``msg`` (ROS 1 headers carry ``seq``)."""
-    for ver in (2, 1):
-        cls = typestore(ver).types.get(msg.__msgtype__)
-        if cls is type(msg):
-            return ver
-    # a message from another store (e.g. a reader's): guess from the header layout
-    header = getattr(msg, "header", None) or getattr(getattr(msg, "info", None), "header", None)
-    return 1 if header is not None and hasattr(header, "seq") else 2
