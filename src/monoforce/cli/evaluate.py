@@ -1,0 +1,51 @@
+"""``monoforce evaluate``: Tables I-III, figures and metrics on existing test splits and checkpoints."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+
+@click.command("evaluate")
+@click.option("--rigid", "rigid", multiple=True, type=click.Path(exists=True, file_okay=False),
+              help="Rigid test split: sequence folder(s) or a folder of sequences (repeatable).")
+@click.option("--vegetation", "vegetation", multiple=True, type=click.Path(exists=True, file_okay=False),
+              help="Vegetation test split (repeatable).")
+@click.option("--model", "model_ckpt", default="synthetic", show_default=True,
+              help="MonoForce checkpoint (L_t + λ_g L_g), or 'synthetic' for the shipped one.")
+@click.option("--lss", "lss_ckpt", default=None, help="Checkpoint of the model trained with L_g only (LSS row).")
+@click.option("--no-geom", "nogeom_ckpt", default=None, help="Checkpoint trained without L_g (ablation row).")
+@click.option("--completion", "completion_path", default=None, type=click.Path(exists=True, dir_okay=False),
+              help="Lidar completion network (.pt written by the demo).")
+@click.option("--horizon", type=float, default=5.0, show_default=True, help="Seconds of trajectory to predict.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="eval_out", show_default=True)
+@click.option("--no-figures", is_flag=True)
+def evaluate(rigid, vegetation, model_ckpt, lss_ckpt, nogeom_ckpt, completion_path, horizon, out_dir, no_figures):
+    """Evaluate every terrain source through the same physics on the given test splits."""
+    import torch
+
+    from monoforce.evaluate.completion import LidarCompletionNet
+    from monoforce.evaluate.pipeline import Models, evaluate_splits
+    from monoforce.evaluate.report import metrics_json, write_tables, aggregate_seeds
+    from monoforce.evaluate.run import EvalConfig
+    from monoforce.model import MonoForce
+    from monoforce.utils.io import atomic_write_text
+
+    splits = {k: [Path(p) for p in v] for k, v in (("rigid", rigid), ("vegetation", vegetation)) if v}
+    if not splits:
+        raise click.UsageError("give at least one of --rigid DIR or --vegetation DIR")
+    load = lambda p: MonoForce.from_checkpoint(p) if p else None  # noqa: E731
+    models = Models(monoforce=load(model_ckpt), lss_geom=load(lss_ckpt), monoforce_no_geom=load(nogeom_ckpt))
+    if completion_path:
+        st = torch.load(completion_path, map_location="cpu")
+        net = LidarCompletionNet(st["width"], st["height_scale"])
+        net.load_state_dict(st["model"])
+        models.completion = net.eval()
+    grid = models.monoforce.grid
+    res = evaluate_splits(splits, models, Path(out_dir), grid=grid, config=EvalConfig(horizon=horizon),
+                          figures=not no_figures)
+    agg = aggregate_seeds([res])
+    write_tables(agg, Path(out_dir))
+    atomic_write_text(Path(out_dir) / "metrics.json", json.dumps(metrics_json(agg), indent=2, sort_keys=True))
+    click.echo((Path(out_dir) / "tables.md").read_text())

@@ -1,0 +1,244 @@
+"""``monoforce demo``: the whole method on a small synthetic world, with a report.
+
+Steps (each is skipped when its output already exists, so an interrupted demo resumes):
+
+1. generate a rigid and a vegetation world (train and test sequences, different seeds);
+2. fit the terrain labels H_t*, W_t through the physics on the training sequences;
+3. train the lidar completion baseline (self-supervised on the lidar heightmaps);
+4. train the image models: MonoForce (L_t + λ_g L_g), LSS (L_g only) and the ablation without L_g
+   — each pretrained on the rigid world and fine-tuned on the vegetation world, as in the paper;
+5. evaluate every terrain source on the rigid and vegetation test splits (Tables I-III);
+6. write figures, ``report.md``/``report.html`` and ``metrics.json``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from ..geometry import GridSpec
+from ..utils.io import atomic_save_torch, atomic_write_text
+
+
+@dataclass
+class DemoConfig:
+    """Sizes of the demo. The defaults take about 15 minutes on 2 CPU cores; ``quick()`` about 2."""
+
+    seeds: list = field(default_factory=lambda: [0])
+    robot: str = "marv"
+    train_sequences: int = 2  # per scene
+    test_sequences: int = 1  # per scene
+    frames: int = 40  # camera/lidar frames per sequence (10 Hz)
+    drive_seconds: float = 12.0  # length of each drive (>= frames / 10 + horizon)
+    image_size: tuple = (128, 192)  # (h, w) rendered and fed to the encoder
+    grid_size: int = 128
+    resolution: float = 0.1
+    label_horizon: float = 5.0  # s of trajectory the labels are fitted to
+    label_iterations: int = 60
+    label_every: int = 2  # fit every k-th frame's sample
+    eval_horizon: float = 5.0  # s of trajectory predicted in the evaluation
+    pretrain_steps: int = 120  # optimizer steps on the rigid world
+    finetune_steps: int = 120  # optimizer steps on the vegetation world
+    batch_size: int = 4
+    completion_steps: int = 300
+    init_from_shipped: bool = True  # start the image models from the shipped checkpoint if compatible
+    difficulty: float = 0.5
+
+    @staticmethod
+    def quick() -> "DemoConfig":
+        return DemoConfig(train_sequences=1, test_sequences=1, frames=16, drive_seconds=8.0, image_size=(64, 96),
+                          label_horizon=3.0, label_iterations=25, label_every=2, eval_horizon=3.0, pretrain_steps=15,
+                          finetune_steps=15, batch_size=2, completion_steps=80, grid_size=64)
+
+    @property
+    def grid(self) -> GridSpec:
+        return GridSpec(self.resolution, self.grid_size)
+
+
+class Log:
+    """Prints progress with elapsed time (the demo's own progress line; steps show tqdm bars)."""
+
+    def __init__(self):
+        self.t0 = time.perf_counter()
+
+    def __call__(self, msg: str):
+        print(f"[demo {time.perf_counter() - self.t0:6.0f} s] {msg}", flush=True)
+
+
+def _complete(seq_root: Path, n: int) -> bool:
+    return seq_root.is_dir() and sum(1 for p in seq_root.iterdir() if (p / "meta.yaml").is_file()) >= n
+
+
+def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
+    """``{(scene, split): [sequence dirs]}`` for scenes rigid/vegetation and splits train/test."""
+    from ..world import generate_dataset
+
+    out = {}
+    for scene_k, scene in enumerate(("rigid", "vegetation")):
+        for split_k, (split, n) in enumerate((("train", cfg.train_sequences), ("test", cfg.test_sequences))):
+            d = root / f"{scene}-{split}"
+            world_seed = 1000 * seed + 100 * scene_k + 10 * split_k
+            if not _complete(d, n):
+                log(f"generating {scene} {split}: {n} sequence(s) x {cfg.frames} frames (seed {world_seed})")
+                generate_dataset(d, sequences=n, scene=scene, seed=world_seed, frames=cfg.frames, robot=cfg.robot,
+                                 image_size=tuple(cfg.image_size), progress=True, difficulty=cfg.difficulty,
+                                 duration=cfg.drive_seconds)
+            out[(scene, split)] = sorted(p for p in d.iterdir() if (p / "meta.yaml").is_file())
+    return out
+
+
+def fit_labels(cfg: DemoConfig, seqs: list, log):
+    from ..cli.fit_terrain import fit_terrain as fit_cmd
+
+    for seq in seqs:
+        log(f"fitting terrain labels H_t* for {seq.name}")
+        fit_cmd.main([str(seq), "--iterations", str(cfg.label_iterations), "--horizon", str(cfg.label_horizon),
+                      "--every", str(cfg.label_every), "--batch-size", "8"], standalone_mode=False)
+
+
+def train_completion_net(cfg: DemoConfig, seqs: list, path: Path, log):
+    from ..data import MonoforceDataset
+    from .completion import CompletionTrainConfig, LidarCompletionNet, train_completion
+
+    if path.exists():
+        state = torch.load(path, map_location="cpu")
+        net = LidarCompletionNet(state["width"], state["height_scale"])
+        net.load_state_dict(state["model"])
+        return net.eval()
+    ds = MonoforceDataset(seqs, horizon=1.0, grid=cfg.grid, load_images=False)
+    hs, ms = [], []
+    for i in range(len(ds)):
+        s = ds[i]
+        if s.hm_geom is not None:
+            hs.append(s.hm_geom)
+            ms.append(s.hm_geom_mask)
+    log(f"training the lidar completion network on {len(hs)} lidar heightmaps")
+    tc = CompletionTrainConfig(steps=cfg.completion_steps)
+    net, losses = train_completion(torch.stack(hs), torch.stack(ms), tc)
+    atomic_save_torch({"model": net.state_dict(), "width": tc.width, "height_scale": net.height_scale,
+                       "losses": losses}, path)
+    return net
+
+
+VARIANTS = {
+    # name: loss settings
+    "monoforce": {"lambda_g": 1.0, "terrain_weight": 1.0},
+    "lss_geom": {"lambda_g": 1.0, "terrain_weight": 0.0},
+    "monoforce_no_geom": {"lambda_g": 0.0, "terrain_weight": 1.0},
+}
+
+
+def _shipped_compatible(cfg: DemoConfig) -> str | None:
+    from ..model import load_checkpoint
+
+    try:
+        ck = load_checkpoint("synthetic")
+    except Exception:  # noqa: BLE001 - no shipped checkpoint: train from the ImageNet trunk
+        return None
+    ok = ck.get("grid") == {"resolution": cfg.resolution, "size": cfg.grid_size} and \
+        tuple(ck.get("image_size") or ()) == tuple(cfg.image_size) and ck.get("robot") == cfg.robot
+    return "synthetic" if ok else None
+
+
+def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: int, log):
+    """Pretrain on the rigid world, fine-tune on the vegetation world; returns the best checkpoint."""
+    from ..learn.train import train
+
+    init = _shipped_compatible(cfg) if cfg.init_from_shipped else None
+    loss = dict(VARIANTS[name])
+    stages = [("pretrain", data[("rigid", "train")], cfg.pretrain_steps),
+              ("finetune", data[("vegetation", "train")], cfg.finetune_steps)]
+    if init is not None:
+        stages = stages[1:]  # the shipped checkpoint already saw the rigid world
+    for stage, seqs, steps in stages:
+        out = run_root / f"{name}-{stage}"
+        log(f"training {name}: {stage} for {steps} steps" + (f" from {init}" if init else ""))
+        conf = {
+            "seed": seed, "out_dir": str(out), "init_from": init, "device": "auto",
+            "grid": {"resolution": cfg.resolution, "size": cfg.grid_size},
+            "data": {"train": [str(s) for s in seqs], "val_fraction": 0.0 if len(seqs) < 2 else 0.5,
+                     "image_size": list(cfg.image_size), "batch_size": cfg.batch_size, "horizon": cfg.label_horizon},
+            "model": {"robot": cfg.robot, "encoder": {"grid_size": cfg.grid_size, "resolution": cfg.resolution}},
+            "loss": {**loss, "traj_weight": 0.0},
+            "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": "constant"},
+            "log": {"progress": True},
+        }
+        res = train(conf)
+        best = Path(res.out_dir) / "best.pt"
+        init = str(best if best.exists() else Path(res.out_dir) / "last.pt")
+    return init
+
+
+def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
+    """Run the whole demo into ``out_dir``; returns ``metrics.json`` content."""
+    from ..model import MonoForce
+    from ..physics import Robot
+    from .pipeline import Models, evaluate_splits
+    from .report import aggregate_seeds, metrics_json, write_tables
+    from .run import EvalConfig
+
+    out_dir = Path(out_dir)
+    log = Log()
+    atomic_write_text(out_dir / "demo_config.json", json.dumps(dataclasses.asdict(cfg), indent=2))
+    per_seed, figures = [], []
+    for seed in cfg.seeds:
+        root = out_dir / f"seed{seed}"
+        data = generate_worlds(cfg, root / "world", seed, log)
+        fit_labels(cfg, data[("rigid", "train")] + data[("vegetation", "train")], log)
+        completion = train_completion_net(cfg, data[("rigid", "train")] + data[("vegetation", "train")],
+                                          root / "completion.pt", log)
+        ckpts = {name: train_variant(cfg, name, data, root / "runs", seed, log) for name in VARIANTS}
+        models = Models(completion=completion, robot=Robot.preset(cfg.robot),
+                        **{name: MonoForce.from_checkpoint(p) for name, p in ckpts.items()})
+        log("evaluating on the rigid and vegetation test splits")
+        res = evaluate_splits({"rigid": data[("rigid", "test")], "vegetation": data[("vegetation", "test")]},
+                              models, root, grid=cfg.grid, config=EvalConfig(horizon=cfg.eval_horizon))
+        per_seed.append(res)
+        figures += [(f"Qualitative comparison, {s} test split, seed {seed} (cf. paper Fig. 5)",
+                     f"seed{seed}/figures/qualitative_{s}.png") for s in ("rigid", "vegetation")]
+    agg = aggregate_seeds(per_seed)
+    write_tables(agg, out_dir)
+    metrics = metrics_json(agg)
+    atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True))
+    _write_demo_report(out_dir, cfg, agg, figures, log)
+    log(f"done: {out_dir / 'report.html'}")
+    return metrics
+
+
+def _claim(agg: dict) -> str:
+    veg = agg.get("vegetation", {})
+    rig = agg.get("rigid", {})
+    lines = []
+    if "monoforce" in veg and "lidar_interp" in veg:
+        m, l_ = veg["monoforce"], veg["lidar_interp"]
+        better = m["dx_m"] < l_["dx_m"] and m["dR_deg"] < l_["dR_deg"]
+        lines.append(f"Vegetation split: MonoForce Δx {m['dx_m']:.3f} m / ΔR {m['dR_deg']:.2f}° vs lidar interpolation "
+                     f"{l_['dx_m']:.3f} m / {l_['dR_deg']:.2f}° — the paper's claim (MonoForce clearly better on "
+                     f"vegetation) {'holds' if better else 'does NOT hold'} in this run.")
+    if rig:
+        dxs = {k: v["dx_m"] for k, v in rig.items() if k != "oracle" and math.isfinite(v["dx_m"])}
+        if dxs:
+            lines.append(f"Rigid split: Δx ranges {min(dxs.values()):.3f}–{max(dxs.values()):.3f} m across methods "
+                         f"({', '.join(f'{k} {v:.3f}' for k, v in dxs.items())}).")
+    return "\n\n".join(lines) or "No comparable results."
+
+
+def _write_demo_report(out_dir: Path, cfg: DemoConfig, agg: dict, figures: list, log):
+    from .report import ablation_markdown, table_markdown, write_report
+
+    tables = "\n".join([table_markdown(agg, s) for s in ("rigid", "vegetation") if s in agg] +
+                       ([ablation_markdown(agg)] if "vegetation" in agg else []))
+    sections = [
+        ("What was run", f"Seeds {cfg.seeds}; robot {cfg.robot}; {cfg.train_sequences} train + {cfg.test_sequences} "
+                         f"test sequence(s) per scene of {cfg.frames} frames; images {cfg.image_size[0]}x{cfg.image_size[1]}; "
+                         f"grid {cfg.grid_size} x {cfg.resolution} m; labels fitted over {cfg.label_horizon} s; "
+                         f"evaluation horizon {cfg.eval_horizon} s. Spread (±) is the standard deviation over seeds."),
+        ("The claim", _claim(agg)),
+        ("Tables", tables),
+    ]
+    write_report(out_dir, "MonoForce demo on the synthetic off-road world", sections, figures)
