@@ -1,0 +1,446 @@
+"""Procedural off-road world: support and visible heights, properties and material per cell.
+
+World frame: z up, centred on the origin; maps ``[S, S]`` follow
+:class:`monoforce.geometry.GridSpec` (first index i along +x, second j along +y,
+cell centres ``x_i = (i + 0.5) res − L/2``).
+
+* ``support_height`` — where the support contact starts (rigid ground, rocks,
+  logs, walls, the mud surface, the soil under vegetation).
+* ``visible_height`` — what cameras and lidar see (top of grass and bushes,
+  otherwise equal to the support).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from ..errors import ConfigError, DataFormatError
+from ..geometry import GridSpec
+from .materials import (BUSH, GRASS, LOG, MATERIAL_NAMES, MUD, ROCK, SOIL, WALL, apply_property_ranges,
+                        material_table)
+
+SCENES = ("rigid", "vegetation", "mixed")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """How much of each feature a scene has (at difficulty 0.5; densities per 100 m^2).
+
+    Attributes:
+        grass_cover: fraction of the area under grass, 0..1.
+        bush_density: bushes per 100 m^2.
+        mud_cover: fraction of the area that is mud.
+        rock_density, log_density, wall_density: obstacles per 100 m^2.
+        hill_amplitude: std of the rolling ground, m.
+        ditches: number of ditches.
+        grass_height: (min, max) visible height of grass above the support, m.
+    """
+
+    grass_cover: float
+    bush_density: float
+    mud_cover: float
+    rock_density: float
+    log_density: float
+    wall_density: float
+    hill_amplitude: float
+    ditches: int
+    grass_height: tuple = (0.15, 0.6)
+
+
+SCENE_CONFIGS = {
+    # RELLIS-like: mostly rigid ground and obstacles, few flexible ones.
+    "rigid": SceneConfig(grass_cover=0.06, bush_density=0.1, mud_cover=0.03, rock_density=1.0,
+                         log_density=0.15, wall_density=0.05, hill_amplitude=0.6, ditches=2,
+                         grass_height=(0.1, 0.3)),
+    # RobinGas-like: much tall grass and bushes over firm soil.
+    "vegetation": SceneConfig(grass_cover=0.55, bush_density=2.0, mud_cover=0.05, rock_density=0.15,
+                              log_density=0.06, wall_density=0.01, hill_amplitude=0.5, ditches=1,
+                              grass_height=(0.2, 0.8)),
+    "mixed": SceneConfig(grass_cover=0.30, bush_density=1.0, mud_cover=0.07, rock_density=0.5,
+                         log_density=0.1, wall_density=0.03, hill_amplitude=0.6, ditches=2,
+                         grass_height=(0.15, 0.65)),
+}
+
+
+@dataclass
+class World:
+    """A generated world. All maps ``[S, S]`` torch tensors in the world frame (see module doc).
+
+    Attributes:
+        grid: the map grid (``GridSpec(resolution, size)``), centred on the world origin.
+        support_height: m. visible_height: m (``>= support_height``).
+        stiffness: s^-2, damping: s^-1 (per unit point mass), friction: μ — of the support contact.
+        material: long class ids into ``material_names``.
+        vegetation_stiffness: s^-2, vegetation_drag: s^-1 — the vegetation layer's own forces
+            (not part of the support contact, not in the learned model).
+        obstacles: list of dicts ``{"type", "x", "y", "size"}`` (rocks, logs, walls, bushes).
+    """
+
+    grid: GridSpec
+    support_height: torch.Tensor
+    visible_height: torch.Tensor
+    stiffness: torch.Tensor
+    damping: torch.Tensor
+    friction: torch.Tensor
+    material: torch.Tensor
+    vegetation_stiffness: torch.Tensor
+    vegetation_drag: torch.Tensor
+    scene: str = "mixed"
+    seed: int = 0
+    difficulty: float = 0.5
+    obstacles: list = field(default_factory=list)
+    material_names: tuple = MATERIAL_NAMES
+
+    @property
+    def resolution(self) -> float:
+        return self.grid.resolution
+
+    @property
+    def size(self) -> int:
+        return self.grid.size
+
+    def maps(self) -> dict:
+        """The six truth maps as numpy ``float32`` (material ``int64``), for ``write_truth``."""
+        return {
+            "support_height": self.support_height.numpy().astype("float32"),
+            "visible_height": self.visible_height.numpy().astype("float32"),
+            "stiffness": self.stiffness.numpy().astype("float32"),
+            "damping": self.damping.numpy().astype("float32"),
+            "friction": self.friction.numpy().astype("float32"),
+            "material": self.material.numpy().astype("int64"),
+        }
+
+    def crop(self, size: int) -> "World":
+        """The centred ``size x size`` cells of the world (same resolution, still origin-centred)."""
+        if size > self.size or (self.size - size) % 2:
+            raise ConfigError(f"crop size must be <= {self.size} with even margin, got {size}")
+        a = (self.size - size) // 2
+        sl = (slice(a, a + size), slice(a, a + size))
+        kw = {n: getattr(self, n)[sl] for n in ("support_height", "visible_height", "stiffness", "damping",
+                                                  "friction", "material", "vegetation_stiffness",
+                                                  "vegetation_drag")}
+        return replace(self, grid=GridSpec(self.resolution, size), **kw)
+
+    def to_terrain(self, dtype=torch.float32, device=None):
+        """A physics ``Terrain [1, S, S]`` of the **true support** (height, stiffness, damping, friction)."""
+        from ..physics import Terrain
+
+        f = lambda t: t.to(device=device, dtype=dtype)[None]  # noqa: E731
+        return Terrain(f(self.support_height), stiffness=f(self.stiffness), damping=f(self.damping),
+                       friction=f(self.friction), resolution=self.resolution)
+
+    def lookup(self, name: str, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Bilinear value of map ``name`` at world ``x, y`` (m, any shape); edge-clamped."""
+        return bilinear(getattr(self, name), self.grid, x, y)
+
+    def cell_value(self, name: str, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Value of map ``name`` in the cell containing ``x, y`` (nearest, edge-clamped)."""
+        i, j = self.grid.xy_to_cell(x, y)
+        m = getattr(self, name)
+        return m[i.clamp(0, self.size - 1), j.clamp(0, self.size - 1)]
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+def bilinear(m: torch.Tensor, grid: GridSpec, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Bilinear interpolation of ``m [S, S]`` at ``x, y`` m (same shape), cell centres as nodes, clamped."""
+    S = m.shape[-1]
+    fi, fj = grid.xy_to_ij(x, y)
+    fi = fi.clamp(0, S - 1)
+    fj = fj.clamp(0, S - 1)
+    i0 = fi.floor().clamp(max=S - 2)
+    j0 = fj.floor().clamp(max=S - 2)
+    a = (fi - i0).to(m.dtype)
+    b = (fj - j0).to(m.dtype)
+    idx = i0.long() * S + j0.long()
+    flat = m.reshape(-1)
+    h00 = flat[idx]
+    h01 = flat[idx + 1]
+    h10 = flat[idx + S]
+    h11 = flat[idx + S + 1]
+    return (h00 * (1 - b) + h01 * b) * (1 - a) + (h10 * (1 - b) + h11 * b) * a
+
+
+def smooth_noise(gen: torch.Generator, size: int, cells: int) -> torch.Tensor:
+    """Band-limited Gaussian noise ``[size, size]`` with about ``cells`` features per side, std ~1."""
+    cells = max(int(cells), 1)
+    coarse = torch.randn(1, 1, cells + 3, cells + 3, generator=gen)
+    up = F.interpolate(coarse, scale_factor=size / cells, mode="bicubic", align_corners=False)[0, 0]
+    off = int(round(1.5 * size / cells))
+    out = up[off:off + size, off:off + size]
+    if out.shape[0] < size:  # rounding of scale_factor
+        out = F.pad(out[None, None], (0, size - out.shape[1], 0, size - out.shape[0]), mode="replicate")[0, 0]
+    return out / out.std().clamp_min(1e-6)
+
+
+def fractal_noise(gen: torch.Generator, size: int, cells: int, octaves: int = 4, gain: float = 0.5) -> torch.Tensor:
+    """Sum of ``octaves`` :func:`smooth_noise` layers, each twice as fine and ``gain`` as strong; std ~1."""
+    out = torch.zeros(size, size)
+    amp = 1.0
+    for o in range(octaves):
+        c = cells * 2**o
+        if c > size // 2:
+            break
+        out += amp * smooth_noise(gen, size, c)
+        amp *= gain
+    return out / out.std().clamp_min(1e-6)
+
+
+def _uniform(gen, lo, hi, n=None):
+    if n is None:
+        return float(lo + (hi - lo) * torch.rand((), generator=gen))
+    return lo + (hi - lo) * torch.rand(n, generator=gen)
+
+
+def rasterize_mesh(path, grid: GridSpec) -> torch.Tensor:
+    """Rasterise a triangle mesh (Wavefront OBJ, z up) to the top surface height at cell centres ``[S, S]`` m.
+
+    The mesh is centred horizontally on the origin (its bounding-box centre) and shifted so the
+    height at the origin is 0. Cells the mesh does not cover are filled from their neighbours.
+    """
+    import numpy as np
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataFormatError(f"support_mesh: no such file {path}")
+    verts, faces = [], []
+    with open(path) as fh:
+        for line in fh:
+            if line.startswith("v "):
+                verts.append([float(a) for a in line.split()[1:4]])
+            elif line.startswith("f "):
+                idx = [int(a.split("/")[0]) for a in line.split()[1:]]
+                for k in range(1, len(idx) - 1):  # fan-triangulate polygons
+                    faces.append([idx[0], idx[k], idx[k + 1]])
+    if not verts or not faces:
+        raise DataFormatError(f"support_mesh: {path} has no vertices/faces")
+    V = np.asarray(verts, np.float64)
+    Fc = np.asarray(faces, np.int64)
+    Fc = np.where(Fc < 0, Fc + len(V) + 1, Fc) - 1  # OBJ is 1-based, negatives count from the end
+    centre = 0.5 * (V[:, :2].min(0) + V[:, :2].max(0))
+    V[:, :2] -= centre
+    S, res, L2 = grid.size, grid.resolution, grid.half_length
+    tri = V[Fc]  # [T, 3, 3]
+    hm = np.full(S * S, -np.inf)
+    # candidate cells: each triangle's bounding box in cell indices, padded to the largest box
+    lo = np.floor((tri[:, :, :2].min(1) + L2) / res - 0.5).astype(np.int64)
+    hi = np.ceil((tri[:, :, :2].max(1) + L2) / res - 0.5).astype(np.int64)
+    span = int(max((hi - lo).max() + 1, 1))
+    oi, oj = np.meshgrid(np.arange(span), np.arange(span), indexing="ij")
+    for s in range(0, len(tri), 4096):
+        t = tri[s:s + 4096]
+        ci = lo[s:s + 4096, 0, None] + oi.reshape(1, -1)
+        cj = lo[s:s + 4096, 1, None] + oj.reshape(1, -1)
+        px = (ci + 0.5) * res - L2
+        py = (cj + 0.5) * res - L2
+        (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = (t[:, k, :].T[:, :, None] for k in range(3))
+        det = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
+        ok_det = np.abs(det) > 1e-12
+        det = np.where(ok_det, det, 1.0)
+        l0 = ((y1 - y2) * (px - x2) + (x2 - x1) * (py - y2)) / det
+        l1 = ((y2 - y0) * (px - x2) + (x0 - x2) * (py - y2)) / det
+        l2 = 1 - l0 - l1
+        inside = ok_det & (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9) & (ci >= 0) & (ci < S) & (cj >= 0) & (cj < S)
+        z = l0 * z0 + l1 * z1 + l2 * z2
+        np.maximum.at(hm, (ci * S + cj)[inside], z[inside])
+    hm = torch.from_numpy(hm.reshape(S, S)).float()
+    known = torch.isfinite(hm)
+    if not bool(known.any()):
+        raise DataFormatError(f"support_mesh: {path} does not overlap the {grid.length:.1f} m world")
+    hm = _fill_holes(hm, known)
+    c = S // 2
+    return hm - hm[c - 1:c + 1, c - 1:c + 1].mean()
+
+
+def _fill_holes(hm: torch.Tensor, known: torch.Tensor) -> torch.Tensor:
+    """Fill unknown cells by repeated 3x3 averaging of known neighbours (grows inward from the edges)."""
+    h = torch.where(known, hm, torch.zeros_like(hm))[None, None]
+    k = known.float()[None, None]
+    w = torch.ones(1, 1, 3, 3)
+    for _ in range(4 * hm.shape[0]):
+        if bool(k.min() > 0):
+            break
+        s = F.conv2d(F.pad(h * k, (1, 1, 1, 1), mode="replicate"), w)
+        n = F.conv2d(F.pad(k, (1, 1, 1, 1), mode="replicate"), w)
+        new = (k == 0) & (n > 0)
+        h = torch.where(new, s / n.clamp_min(1), h)
+        k = torch.where(new, torch.ones_like(k), k)
+    return h[0, 0]
+
+
+# --------------------------------------------------------------------------------------------
+# the generator
+
+def make_world(scene: str = "mixed", seed: int = 0, difficulty: float = 0.5, size: int = 512,
+               resolution: float = 0.1, support_mesh=None, config: SceneConfig | None = None,
+               clear_radius: float = 0.0) -> World:
+    """Generate a reproducible world (same arguments, same world).
+
+    Args:
+        scene: ``"rigid"`` (RELLIS-like, few flexible obstacles), ``"vegetation"`` (RobinGas-like:
+            much tall grass and bushes) or ``"mixed"``.
+        seed: random seed (a ``torch.Generator`` is seeded with it; nothing global is touched).
+        difficulty: 0..1; scales hill amplitude, ditch depth, obstacle density and height, grass height.
+        size: cells per side; resolution: m per cell (default 512 x 0.1 m = 51.2 m).
+        support_mesh: optional path to an OBJ mesh (e.g. ``/work/shared/data/terrain-mesh/terrain.obj``)
+            rasterised as the rigid ground shape instead of the procedural hills.
+        config: override the scene's :class:`SceneConfig`.
+        clear_radius: m; no rigid obstacle within this distance of the origin.
+    """
+    if scene not in SCENE_CONFIGS and config is None:
+        raise ConfigError(f"scene must be one of {SCENES}, got {scene!r}")
+    if not (0.0 <= difficulty <= 1.0):
+        raise ConfigError(f"difficulty must be in [0, 1], got {difficulty}")
+    cfg = config or SCENE_CONFIGS[scene]
+    grid = GridSpec(resolution, size)
+    gen = torch.Generator().manual_seed(int(seed))
+    S, L = size, grid.length
+    X, Y = grid.meshgrid()
+    area100 = L * L / 100.0
+    dscale = 0.5 + difficulty  # 0.5 .. 1.5, 1 at the default difficulty
+
+    # ---- rigid ground: rolling hills, a slope, ditches, small roughness -----------------------
+    feat = lambda metres: max(int(L / metres), 1)  # noqa: E731 - features per side for a length scale
+    if support_mesh is not None:
+        ground = rasterize_mesh(support_mesh, grid)
+    else:
+        ground = cfg.hill_amplitude * dscale * fractal_noise(gen, S, feat(16.0), octaves=4, gain=0.45)
+        ang = _uniform(gen, 0, 2 * math.pi)
+        slope = _uniform(gen, 0.0, 0.06) * dscale
+        ground = ground + slope * (math.cos(ang) * X + math.sin(ang) * Y)
+    ground = ground + 0.015 * fractal_noise(gen, S, feat(0.8), octaves=2)
+    ditch_mask = torch.zeros(S, S)
+    for _ in range(int(round(cfg.ditches * dscale))):
+        cx, cy = _uniform(gen, -L / 2.5, L / 2.5), _uniform(gen, -L / 2.5, L / 2.5)
+        a = _uniform(gen, 0, math.pi)
+        length, width = _uniform(gen, 8.0, 20.0), _uniform(gen, 0.6, 1.4)
+        depth = _uniform(gen, 0.25, 0.5) * dscale
+        u = (X - cx) * math.cos(a) + (Y - cy) * math.sin(a)
+        v = -(X - cx) * math.sin(a) + (Y - cy) * math.cos(a)
+        along = torch.sigmoid((length / 2 - u.abs()) / 0.8)
+        prof = torch.exp(-(v / width) ** 2) * along
+        ground = ground - depth * prof
+        ditch_mask = torch.maximum(ditch_mask, prof)
+    ground = ground - ground[S // 2 - 1:S // 2 + 1, S // 2 - 1:S // 2 + 1].mean()  # origin at z ~ 0
+
+    material = torch.full((S, S), SOIL, dtype=torch.long)
+    support = ground.clone()
+    visible = ground.clone()
+
+    # ---- mud: soft patches, preferably in ditches and hollows --------------------------------
+    local = F.avg_pool2d(F.pad(ground[None, None], (20, 20, 20, 20), mode="replicate"), 41, 1)[0, 0]
+    mud_score = smooth_noise(gen, S, feat(6.0)) + 1.5 * ditch_mask - 2.0 * (ground - local)
+    mud = mud_score > torch.quantile(mud_score.flatten()[::7], 1 - min(cfg.mud_cover * dscale, 0.5))
+    material[mud] = MUD
+
+    # ---- grass: large patches, height varies smoothly + per-cell blades ----------------------
+    g_lo, g_hi = cfg.grass_height
+    g_hi = g_lo + (g_hi - g_lo) * (0.6 + 0.8 * difficulty)
+    grass_score = fractal_noise(gen, S, feat(10.0), octaves=3)
+    thr = torch.quantile(grass_score.flatten()[::7], 1 - min(cfg.grass_cover, 0.95))
+    edge = ((grass_score - thr) / 0.4).clamp(0, 1)  # ramps up from the patch border
+    grass = (edge > 0) & ~mud
+    hvar = torch.sigmoid(1.5 * smooth_noise(gen, S, feat(3.0)))
+    blades = torch.rand(S, S, generator=gen)
+    grass_h = (g_lo + (g_hi - g_lo) * hvar) * (0.3 + 0.7 * edge) * (0.8 + 0.4 * blades)
+    grass_h = torch.where(grass, grass_h, torch.zeros_like(grass_h))
+    material[grass & (grass_h > 0.03)] = GRASS
+    visible = visible + grass_h
+
+    obstacles = []
+
+    def place(n_per_100, min_r):
+        n = int(torch.poisson(torch.tensor(n_per_100 * dscale * area100), generator=gen))
+        out = []
+        for _ in range(n):
+            x, y = _uniform(gen, -L / 2, L / 2), _uniform(gen, -L / 2, L / 2)
+            if math.hypot(x, y) < clear_radius + min_r:
+                continue
+            out.append((x, y))
+        return out
+
+    # ---- bushes: lumpy domes of vegetation ---------------------------------------------------
+    lumps = smooth_noise(gen, S, feat(0.6))
+    for x, y in place(cfg.bush_density, 0.0):
+        R = _uniform(gen, 0.4, 1.4)
+        h = _uniform(gen, 0.5, 1.2) * (0.8 + 0.4 * difficulty)
+        r2 = ((X - x) ** 2 + (Y - y) ** 2) / R**2
+        dome = h * torch.sqrt((1 - r2).clamp_min(0)) * (1 + 0.15 * lumps)
+        top = ground + dome
+        m = (dome > 0.1) & (top > visible)
+        visible = torch.where(m, top, visible)
+        material[m & (material != MUD)] = BUSH
+        material[m & (material == MUD)] = BUSH
+        obstacles.append({"type": "bush", "x": x, "y": y, "size": R})
+
+    # ---- rigid obstacles: rocks, logs, walls (added to support AND visible) ------------------
+    obst_h = torch.zeros(S, S)
+    obst_m = torch.full((S, S), -1, dtype=torch.long)
+
+    def add(prof, mat):
+        nonlocal obst_h
+        m = prof > obst_h
+        obst_h = torch.where(m, prof, obst_h)
+        obst_m[m & (prof > 0.03)] = mat
+
+    rough = fractal_noise(gen, S, feat(0.5), octaves=2)
+    for x, y in place(cfg.rock_density, 1.0):
+        rx, ry = _uniform(gen, 0.25, 0.9), _uniform(gen, 0.25, 0.9)
+        h = _uniform(gen, 0.15, 0.7) * dscale
+        a = _uniform(gen, 0, math.pi)
+        u = (X - x) * math.cos(a) + (Y - y) * math.sin(a)
+        v = -(X - x) * math.sin(a) + (Y - y) * math.cos(a)
+        r2 = (u / rx) ** 2 + (v / ry) ** 2
+        prof = h * torch.sqrt((1 - r2).clamp_min(0)) ** 0.7 * (1 + 0.12 * rough)
+        add(prof.clamp_min(0), ROCK)
+        obstacles.append({"type": "rock", "x": x, "y": y, "size": max(rx, ry), "height": h})
+    for x, y in place(cfg.log_density, 2.0):
+        length, r = _uniform(gen, 2.0, 6.0), _uniform(gen, 0.12, 0.3) * (0.7 + 0.6 * difficulty)
+        a = _uniform(gen, 0, math.pi)
+        u = (X - x) * math.cos(a) + (Y - y) * math.sin(a)
+        v = -(X - x) * math.sin(a) + (Y - y) * math.cos(a)
+        inside = u.abs() < length / 2
+        prof = torch.where(inside, r + torch.sqrt((r * r - v * v).clamp_min(0)), torch.zeros_like(u))
+        prof = torch.where(v.abs() < r, prof, torch.zeros_like(prof))
+        add(prof, LOG)
+        obstacles.append({"type": "log", "x": x, "y": y, "size": length / 2, "height": 2 * r, "angle": a})
+    for x, y in place(cfg.wall_density, 3.0):
+        length, thick = _uniform(gen, 3.0, 10.0), _uniform(gen, 0.4, 0.6)
+        h = _uniform(gen, 0.8, 2.0)
+        a = _uniform(gen, 0, math.pi)
+        u = (X - x) * math.cos(a) + (Y - y) * math.sin(a)
+        v = -(X - x) * math.sin(a) + (Y - y) * math.cos(a)
+        prof = torch.where((u.abs() < length / 2) & (v.abs() < thick / 2), torch.full_like(u, h), torch.zeros_like(u))
+        add(prof, WALL)
+        obstacles.append({"type": "wall", "x": x, "y": y, "size": length / 2, "height": h, "angle": a})
+
+    solid = obst_m >= 0
+    support = ground + obst_h
+    # obstacles override vegetation on their footprint (visible = support there)
+    visible = torch.where(solid, support, torch.maximum(visible, support))
+    material = torch.where(solid, obst_m, material)
+    veg = (material == GRASS) | (material == BUSH)
+    visible = torch.where(veg, visible, support)  # only vegetation is above the support
+
+    # ---- physical properties per cell, with mild spatial variation --------------------------
+    var = 1.0 + 0.1 * smooth_noise(gen, S, feat(4.0)).clamp(-2, 2)
+    k = material_table("stiffness")[material] * var
+    d = material_table("damping")[material] * var.sqrt()
+    mu = (material_table("friction")[material] + 0.04 * smooth_noise(gen, S, feat(5.0)).clamp(-2, 2))
+    ranges = apply_property_ranges()
+    for name, t in (("stiffness", k), ("damping", d), ("friction", mu)):
+        if name in ranges:
+            lo, hi = ranges[name]
+            t.clamp_(float(lo), float(hi))
+    mu.clamp_(0.05, 1.5)
+    vk = material_table("vegetation_stiffness")[material]
+    vd = material_table("vegetation_drag")[material]
+    return World(grid=grid, support_height=support.contiguous(), visible_height=visible.contiguous(),
+                 stiffness=k.contiguous(), damping=d.contiguous(), friction=mu.contiguous(),
+                 material=material.contiguous(), vegetation_stiffness=vk, vegetation_drag=vd,
+                 scene=scene, seed=int(seed), difficulty=float(difficulty), obstacles=obstacles)
