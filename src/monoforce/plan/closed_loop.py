@@ -67,8 +67,8 @@ class StraightLineController:
 class MPPIController:
     """Receding-horizon MPPI (see :mod:`monoforce.plan.mppi`)."""
 
-    def __init__(self, model: PhysicsModel, cfg: MPPIConfig | None = None):
-        self.mppi = MPPI(model, cfg)
+    def __init__(self, model: PhysicsModel, cfg: MPPIConfig | None = None, cost_to_go: torch.Tensor | None = None):
+        self.mppi = MPPI(model, cfg, cost_to_go=cost_to_go)
         self.control_dt = self.mppi.control_dt
         self.last = None
 
@@ -87,8 +87,9 @@ class GradientController:
     """Receding-horizon gradient refinement through the physics (warm-started)."""
 
     def __init__(self, model: PhysicsModel, cfg: GradientConfig | None = None, horizon: float = 3.0,
-                 first_iterations: int | None = None):
+                 first_iterations: int | None = None, cost_to_go: torch.Tensor | None = None):
         self.model = model
+        self.cost_to_go = cost_to_go
         self.cfg = cfg or GradientConfig()
         self.control_dt = self.cfg.control_dt
         self.num_knots = max(1, int(round(horizon / self.control_dt)))
@@ -111,7 +112,7 @@ class GradientController:
             self.knots = base.plan(state, goal).to(self.model.dtype)
             if self.first_iterations is not None:
                 cfg = GradientConfig(**{**cfg.__dict__, "iterations": self.first_iterations})
-        self.last = refine_controls(self.model, state, self.knots, goal, cfg)
+        self.last = refine_controls(self.model, state, self.knots, goal, cfg, self.cost_to_go)
         self.knots = self.last.knots.detach()
         return self.knots
 
@@ -119,8 +120,10 @@ class GradientController:
 class MPPIGradientController:
     """MPPI for the global choice, gradient refinement of its mean for the local polish."""
 
-    def __init__(self, model: PhysicsModel, mppi_cfg: MPPIConfig | None = None, grad_cfg: GradientConfig | None = None):
-        self.mppi = MPPI(model, mppi_cfg)
+    def __init__(self, model: PhysicsModel, mppi_cfg: MPPIConfig | None = None, grad_cfg: GradientConfig | None = None,
+                 cost_to_go: torch.Tensor | None = None):
+        self.mppi = MPPI(model, mppi_cfg, cost_to_go=cost_to_go)
+        self.cost_to_go = cost_to_go
         self.model = model
         g = grad_cfg or GradientConfig(iterations=5)
         g.control_dt = self.mppi.control_dt
@@ -136,13 +139,13 @@ class MPPIGradientController:
 
     def plan(self, state, goal) -> torch.Tensor:
         res = self.mppi.plan(state, goal)
-        ref = refine_controls(self.model, state, res.knots, goal, self.grad_cfg)
+        ref = refine_controls(self.model, state, res.knots, goal, self.grad_cfg, self.cost_to_go)
         # accept the refined sequence only if the sampling cost agrees it is better
         goal_t = torch.as_tensor(goal, dtype=self.model.dtype, device=self.model.device)
         with torch.no_grad():
             both = torch.stack([res.knots, ref.knots.to(res.knots)], 0)
             ro = self.model.rollout(state, both, self.control_dt)
-            c = rollout_costs(ro, both, goal_t, self.mppi.cfg)["total"]
+            c = rollout_costs(ro, both, goal_t, self.mppi.cfg, self.cost_to_go, self.model.grid)["total"]
         chosen = both[int(torch.argmin(c))]
         self.mppi.mean = chosen.clone()
         self.last = (res, ref, c)

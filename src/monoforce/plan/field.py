@@ -4,8 +4,8 @@ Sampling (MPPI) and gradient controllers with a 3 s horizon see only a few
 metres ahead; with plain Euclidean goal distance a wall across the route is a
 local minimum they cannot escape. The usual remedy, used here, is a global
 cost-to-go: Dijkstra on the 8-connected map grid from the goal cell, with
-step cost ``length * (1 + w_cost * cell_cost)`` and cells marked
-untraversable removed. Controllers then use ``field(x, y)`` (bilinear lookup,
+step cost ``length * (1 + w_cost * cell_cost)`` and ``length * blocked_weight``
+through cells marked untraversable. Controllers then use ``field(x, y)`` (bilinear lookup,
 differentiable in x, y) in place of ``|xy - goal|``.
 
 ``cell_cost`` comes from the physics traversability map
@@ -51,15 +51,15 @@ def geometric_cell_cost(height: torch.Tensor, grid: GridSpec, max_slope: float =
 
 
 def distance_field(goal, grid: GridSpec, cell_cost: torch.Tensor | None = None, untraversable: torch.Tensor | None = None,
-                   w_cost: float = 2.0, unknown_cost: float = 0.5, blocked: float = 1e3) -> torch.Tensor:
+                   w_cost: float = 2.0, unknown_cost: float = 0.5, blocked_weight: float = 30.0) -> torch.Tensor:
     """Geodesic cost-to-go ``[H, W]`` (m-equivalent) from every cell to ``goal (x, y)`` m.
 
     Args:
         cell_cost: ``[H, W]`` >= 0 (NaN = unknown, counted as ``unknown_cost``); None = all 0.
-        untraversable: ``[H, W]`` bool cells that may not be entered.
+        untraversable: ``[H, W]`` bool cells; crossing them costs ``blocked_weight`` times their length
+            (not infinite: the field stays finite and continuous, so a sampled or differentiated
+            trajectory that grazes an inflated obstacle border gets a proportionate, not a cliff-like, cost).
         w_cost: extra path length per unit cell cost.
-        blocked: value given to cells that cannot reach the goal (and to untraversable cells):
-            ``blocked`` + Euclidean distance, so gradients still point roughly goalwards.
     """
     n = grid.size
     c = torch.zeros(n, n, dtype=torch.float64) if cell_cost is None else cell_cost.detach().double().cpu().clone()
@@ -68,8 +68,7 @@ def distance_field(goal, grid: GridSpec, cell_cost: torch.Tensor | None = None, 
     gi, gj = grid.xy_to_cell(torch.tensor(float(goal[0])), torch.tensor(float(goal[1])))
     gi, gj = int(gi.clamp(0, n - 1)), int(gj.clamp(0, n - 1))
     bad[gi, gj] = False
-    step_w = (1.0 + w_cost * c).tolist()
-    badl = bad.tolist()
+    step_w = torch.where(bad, torch.full_like(c, blocked_weight), 1.0 + w_cost * c).tolist()
     dist = [[math.inf] * n for _ in range(n)]
     dist[gi][gj] = 0.0
     heap = [(0.0, gi, gj)]
@@ -82,15 +81,12 @@ def distance_field(goal, grid: GridSpec, cell_cost: torch.Tensor | None = None, 
         wi = step_w[i][j]
         for di, dj, L in nbrs:
             a, b = i + di, j + dj
-            if 0 <= a < n and 0 <= b < n and not badl[a][b]:
+            if 0 <= a < n and 0 <= b < n:
                 nd = d + L * 0.5 * (wi + step_w[a][b])
                 if nd < dist[a][b]:
                     dist[a][b] = nd
                     heapq.heappush(heap, (nd, a, b))
     D = torch.tensor(dist, dtype=torch.float64)
-    X, Y = grid.meshgrid(dtype=torch.float64)
-    eu = torch.sqrt((X - float(goal[0])) ** 2 + (Y - float(goal[1])) ** 2)
-    D = torch.where(torch.isfinite(D), D, blocked + eu)
     return D.to(cell_cost.dtype if cell_cost is not None else torch.float32)
 
 

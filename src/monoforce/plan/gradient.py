@@ -26,6 +26,7 @@ import torch
 
 from ..errors import ShapeError
 from .costs import CostConfig, goal_distance, outside_map_distance, soft_traversability_penalty
+from .field import lookup_field
 from .model import PhysicsModel, Rollout
 
 
@@ -65,10 +66,15 @@ class RefineResult:
     latency: float
 
 
-def differentiable_cost(rollout: Rollout, knots: torch.Tensor, goal: torch.Tensor, cfg: GradientConfig, half_length: float) -> torch.Tensor:
-    """``J`` per candidate ``[K]`` (see module docstring); differentiable w.r.t. knots through the rollout."""
+def differentiable_cost(rollout: Rollout, knots: torch.Tensor, goal: torch.Tensor, cfg: GradientConfig, half_length: float,
+                        cost_to_go: torch.Tensor | None = None, grid=None) -> torch.Tensor:
+    """``J`` per candidate ``[K]`` (see module docstring); differentiable w.r.t. knots through the rollout.
+
+    ``cost_to_go [H, W]`` (optional, ``plan.field``) replaces the Euclidean goal distance."""
     xy = rollout.x[..., :2]
     d = goal_distance(xy, goal)
+    if cost_to_go is not None:
+        d = torch.where(d <= cfg.goal_tolerance, d, lookup_field(cost_to_go, grid, xy))
     # Smooth "distance beyond tolerance": softplus keeps a gradient close to the goal.
     d = torch.nn.functional.softplus(d - cfg.goal_tolerance, beta=10.0)
     J = cfg.w_goal_mean * d.mean(1) + cfg.w_goal_final * d[:, -1]
@@ -80,7 +86,8 @@ def differentiable_cost(rollout: Rollout, knots: torch.Tensor, goal: torch.Tenso
     return J
 
 
-def refine_controls(model: PhysicsModel, state, knots: torch.Tensor, goal, cfg: GradientConfig | None = None) -> RefineResult:
+def refine_controls(model: PhysicsModel, state, knots: torch.Tensor, goal, cfg: GradientConfig | None = None,
+                    cost_to_go: torch.Tensor | None = None) -> RefineResult:
     """Refine control knots by Adam through the physics.
 
     Args:
@@ -89,6 +96,7 @@ def refine_controls(model: PhysicsModel, state, knots: torch.Tensor, goal, cfg: 
         knots: ``[Tk, 2]`` or ``[K, Tk, 2]`` initial control knots (v m/s, omega rad/s).
         goal: ``[2]`` m, map frame.
         cfg: weights, learning rate, iterations.
+        cost_to_go: optional ``[H, W]`` geodesic distance field replacing the Euclidean goal distance.
     Returns:
         :class:`RefineResult` (knots keep the input's rank).
     """
@@ -111,7 +119,7 @@ def refine_controls(model: PhysicsModel, state, knots: torch.Tensor, goal, cfg: 
     for it in range(cfg.iterations + 1):
         opt.zero_grad(set_to_none=True)
         rollout = model.rollout(state, U, cfg.control_dt, requires_grad=True)
-        J = differentiable_cost(rollout, U, goal, cfg, half)
+        J = differentiable_cost(rollout, U, goal, cfg, half, cost_to_go, model.grid)
         Jd = torch.nan_to_num(J.detach(), nan=float("inf"))
         better = Jd < best_J
         best_J = torch.where(better, Jd, best_J)

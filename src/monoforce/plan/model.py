@@ -105,7 +105,7 @@ class PhysicsModel:
     Args:
         robot: :class:`monoforce.Robot`.
         terrain: :class:`monoforce.Terrain` with batch 1 (one map).
-        sim_dt: physics step, s (default: the largest stable step dividing 0.25 s, at most 0.025 s).
+        sim_dt: physics step, s (default: the largest stable of 0.025, 0.0125, 0.01, 0.005, ... s).
         external_force: optional per-point force callable for ``simulate`` (e.g. vegetation drag).
         simulate_kwargs: more keyword arguments for ``simulate`` (``substeps``, ``compile``...).
     """
@@ -118,9 +118,9 @@ class PhysicsModel:
         self.robot = robot.to(device=terrain.device, dtype=terrain.dtype)
         self.terrain = terrain
         if sim_dt is None:
-            # the largest stable step that divides the default knot length (0.25 s) evenly
-            limit = min(0.025, 0.98 * max_stable_dt(self.robot, terrain))
-            sim_dt = 0.25 / math.ceil(0.25 / limit - 1e-9)
+            # the largest stable step from a list of "round" steps that divide 0.05 s knots evenly
+            limit = 0.98 * max_stable_dt(self.robot, terrain)
+            sim_dt = next((c for c in (0.025, 0.0125, 0.01, 0.005, 0.0025, 0.00125) if c <= limit), 0.001)
         self.sim_dt = float(sim_dt)
         self.external_force = external_force
         self.simulate_kwargs = simulate_kwargs

@@ -11,9 +11,11 @@ Method (Williams et al., "Information theoretic MPC", 2017), in the form used he
    call** of ``monoforce.simulate`` from the current state (controls
    ``[1, K, T, 2]``: the terrain is shared, not copied). Sample 0 is the
    unperturbed mean and sample 1 "stop" (zero controls), so the plan never
-   gets worse than keeping the previous mean or standing still.
+   gets worse than keeping the previous mean or standing still; the last 20
+   samples are constant-(v, omega) arcs and turns in place (``primitive_samples``).
 3. Each rollout gets a cost ``S_k`` (:func:`rollout_costs`): mean and final
-   planar distance to the goal, integrated traversability danger
+   planar distance to the goal (or a geodesic cost-to-go field around obstacles,
+   :mod:`monoforce.plan.field`), integrated traversability danger
    (roll/pitch, optional contact-force peaks), flip-over and leaving-the-map
    penalties, and control smoothness, plus MPPI's control-cost term
    ``lambda * sum U^T Sigma^-1 eps``.
@@ -32,6 +34,7 @@ import torch
 
 from ..errors import ShapeError
 from .costs import CostConfig, goal_distance, step_costs
+from .field import lookup_field
 from .model import PhysicsModel, Rollout
 
 
@@ -54,6 +57,9 @@ class MPPIConfig:
         w_smooth: weight of squared knot-to-knot control changes.
         w_reverse: weight of negative speed (reversing is allowed but discouraged).
         control_cost: multiplier of MPPI's lambda u^T Sigma^-1 eps term (0 disables it).
+        primitive_samples: replace the last samples by constant-(v, omega) arcs and turns in place
+            (independent per-knot noise rarely produces a sustained turn, which is what gets a
+            robot around a wall within a 3 s horizon).
         goal_tolerance: distance at which the goal counts as reached, m (costs ignore distance below it).
         seed: seed of the sampling generator.
     """
@@ -74,6 +80,7 @@ class MPPIConfig:
     w_reverse: float = 0.2
     control_cost: float = 0.0
     goal_tolerance: float = 0.3
+    primitive_samples: bool = True
     seed: int = 0
     costs: CostConfig = field(default_factory=CostConfig)
 
@@ -87,7 +94,8 @@ def rollout_costs(
     knots: torch.Tensor,
     goal: torch.Tensor,
     cfg: MPPIConfig,
-    robot_mass=None,
+    cost_to_go: torch.Tensor | None = None,
+    grid=None,
 ) -> dict:
     """Cost of ``K`` rollouts: ``{"total": [K], ...terms [K]}``.
 
@@ -95,9 +103,13 @@ def rollout_costs(
         rollout: simulated rollouts (``x [K, T, 3]``, ``R [K, T, 3, 3]``, ...).
         knots: ``[K, Tk, 2]`` the control knots that produced them.
         goal: ``[2]`` m, map frame.
+        cost_to_go: optional ``[H, W]`` geodesic distance field to the goal (``plan.field``), used in
+            place of the Euclidean distance; ``grid`` its GridSpec.
     """
     xy = rollout.x[..., :2]
-    dist = torch.relu(goal_distance(xy, goal) - cfg.goal_tolerance)  # [K, T]
+    eu = goal_distance(xy, goal)
+    d = eu if cost_to_go is None else torch.where(eu <= cfg.goal_tolerance, eu, lookup_field(cost_to_go, grid, xy))
+    dist = torch.relu(d - cfg.goal_tolerance)  # [K, T]
     sc = step_costs(rollout.R, rollout.left_map, cfg.costs, rollout.force_ratio)
     dt = rollout.dt
     T = xy.shape[1]
@@ -112,7 +124,7 @@ def rollout_costs(
         "reverse": cfg.w_reverse * torch.relu(-knots[..., 0]).mean(1),
     }
     terms["total"] = sum(terms.values())
-    terms["reached"] = (goal_distance(xy, goal) <= cfg.goal_tolerance).any(1)
+    terms["reached"] = (eu <= cfg.goal_tolerance).any(1)
     terms["flipped"] = sc.flipped[:, -1]
     del T
     return terms
@@ -151,8 +163,10 @@ class MPPI:
         execute(res.knots[0]) ; mppi.shift(1)
     """
 
-    def __init__(self, model: PhysicsModel, cfg: MPPIConfig | None = None, initial_knots: torch.Tensor | None = None):
+    def __init__(self, model: PhysicsModel, cfg: MPPIConfig | None = None, initial_knots: torch.Tensor | None = None,
+                 cost_to_go: torch.Tensor | None = None):
         self.model = model
+        self.cost_to_go = cost_to_go  # optional [H, W] field (plan.field.distance_field) replacing |xy - goal|
         self.cfg = cfg or MPPIConfig()
         self.generator = torch.Generator(device="cpu").manual_seed(self.cfg.seed)
         self.dtype = model.dtype
@@ -185,6 +199,14 @@ class MPPI:
         hi = torch.tensor([self.cfg.v_limits[1], self.cfg.w_limits[1]], dtype=self.dtype, device=self.device)
         return lo, hi
 
+    def _primitives(self, Tk: int) -> torch.Tensor:
+        lo, hi = self._limits()
+        v = torch.tensor([0.5 * hi[0].item(), hi[0].item()], dtype=self.dtype)
+        w = torch.linspace(lo[1].item(), hi[1].item(), 9, dtype=self.dtype)
+        pairs = torch.cartesian_prod(v, w)
+        pairs = torch.cat([pairs, torch.tensor([[0.0, lo[1].item()], [0.0, hi[1].item()]], dtype=self.dtype)], 0)
+        return pairs[:, None, :].expand(-1, Tk, -1).to(self.device)
+
     @torch.no_grad()
     def plan(self, state, goal) -> MPPIResult:
         """Run ``cfg.iterations`` MPPI updates from ``state`` (a physics State of one robot) towards ``goal [2]`` m."""
@@ -200,9 +222,12 @@ class MPPI:
             samples = torch.maximum(torch.minimum(self.mean + eps, hi), lo)
             if K > 1:
                 samples[1] = 0.0  # standing still
+            if cfg.primitive_samples and K > 32:
+                prims = self._primitives(Tk)
+                samples[-prims.shape[0]:] = prims
             eps = samples - self.mean  # the perturbation actually applied (after clamping)
             rollout = self.model.rollout(state, samples, self.control_dt)
-            terms = rollout_costs(rollout, samples, goal, cfg)
+            terms = rollout_costs(rollout, samples, goal, cfg, self.cost_to_go, self.model.grid)
             S = terms["total"]
             if cfg.control_cost > 0:
                 S = S + cfg.control_cost * cfg.temperature * ((self.mean / std**2) * eps).sum((1, 2))

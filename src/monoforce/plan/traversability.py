@@ -20,7 +20,10 @@ cost is the mean danger of all steps in it, its *worst* cost the maximum;
 ``untraversable`` is the fraction of those steps beyond a limit (roll,
 pitch, force or flipped). Cells no rollout visited are NaN (unknown). Steps
 in the first ``settle`` s after placing the robot are not binned (the robot
-drops onto the terrain from its placement pose).
+drops onto the terrain from its placement pose), nor the steps of a rollout
+after its first untraversable step (a robot tumbling off a wall top would
+otherwise mark the flat ground where it lands as dangerous): a cell's cost is
+what happens to a robot that *arrives there in a normal state*.
 
 **Best path** (:func:`plan_path`). A kinodynamic (hybrid) A*: nodes are full
 physics states, edges are primitives simulated from them. A node's cost ``g``
@@ -191,6 +194,14 @@ def start_lattice(grid: GridSpec, stride: float, n_headings: int, margin: float,
     return xy, yaw
 
 
+def _until_first_bad(untraversable: torch.Tensor) -> torch.Tensor:
+    """``[K, T]`` bool: steps up to and including the first untraversable one of each rollout."""
+    bad = torch.cummax(untraversable.to(torch.uint8), dim=1).values.bool()
+    prev = torch.zeros_like(bad)
+    prev[:, 1:] = bad[:, :-1]
+    return ~prev
+
+
 @torch.no_grad()
 def traversability_map(model: PhysicsModel, cfg: MapConfig | None = None, accumulator: CostMapAccumulator | None = None) -> CostMap:
     """Dense per-cell traversability cost map ``[H, W]`` of ``model.terrain`` (see module docstring)."""
@@ -209,7 +220,8 @@ def traversability_map(model: PhysicsModel, cfg: MapConfig | None = None, accumu
         knots = prims.repeat(n, 1, 1)
         ro = model.rollout(states, knots, cfg.control_dt, contact_forces=cfg.use_contact_forces)
         sc = step_costs(ro.R, ro.left_map, cfg.costs, ro.force_ratio)
-        mask = (ro.t > cfg.settle)[None, :].expand_as(sc.danger)
+        settled = (ro.t > cfg.settle)[None, :].expand_as(sc.danger)
+        mask = settled & _until_first_bad(sc.untraversable & settled)
         acc.add(ro.x[..., :2], sc.danger, sc.untraversable, mask & ~sc.left_map)
     return acc.result()
 
@@ -352,7 +364,7 @@ def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | N
         ro = model.rollout(states, knots, cfg.control_dt, contact_forces=cfg.use_contact_forces)
         n_rollouts += knots.shape[0]
         sc = step_costs(ro.R, ro.left_map, cfg.costs, ro.force_ratio)
-        acc.add(ro.x[..., :2], sc.danger, sc.untraversable, ~sc.left_map)
+        acc.add(ro.x[..., :2], sc.danger, sc.untraversable, ~sc.left_map & _until_first_bad(sc.untraversable))
         edge = seg_time + cfg.w_danger * sc.danger.sum(1) * ro.dt
         bad = sc.flipped.any(1) | sc.left_map.any(1)
         if cfg.prune_untraversable:
