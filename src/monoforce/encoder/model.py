@@ -82,13 +82,18 @@ class TerrainEncoder(nn.Module):
         # Keyed on the *values* of the geometry tensors (a few hundred numbers): a data_ptr key
         # would go stale when memory is reused.
         parts = [intrinsics, cam_to_map, post_rot, post_tran] + ([distortion] if distortion is not None else [])
-        key_vec = torch.cat([p.detach().reshape(-1).to(torch.float64) for p in parts])
+        with torch.inference_mode(False):
+            key_vec = torch.cat([p.detach().reshape(-1).to(torch.float64) for p in parts]).clone()
         meta = (tuple(intrinsics.shape), distortion is None, str(intrinsics.device), intrinsics.dtype)
         for (kmeta, kvec), index in self._splat_cache.items():
             if kmeta == meta and kvec.shape == key_vec.shape and torch.equal(kvec, key_vec):
                 self._splat_cache.move_to_end((kmeta, kvec))
                 return index
-        index = self.build_splat_index(intrinsics, distortion, cam_to_map, post_rot, post_tran)
+        # Built outside inference mode (from clones) so that an index first made under
+        # torch.inference_mode() can still be used by a later training step.
+        with torch.inference_mode(False), torch.no_grad():
+            index = self.build_splat_index(*(t.clone() if t is not None else None for t in
+                                             (intrinsics, distortion, cam_to_map, post_rot, post_tran)))
         if self.splat_cache_size > 0:
             self._splat_cache[(meta, key_vec)] = index
             while len(self._splat_cache) > self.splat_cache_size:
