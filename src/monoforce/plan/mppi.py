@@ -74,8 +74,8 @@ class MPPIConfig:
     iterations: int = 1
     w_goal_mean: float = 1.0
     w_goal_final: float = 1.0
-    w_danger: float = 1.0
-    w_untraversable: float = 5.0
+    w_danger: float = 5.0
+    w_untraversable: float = 20.0
     w_smooth: float = 0.05
     w_reverse: float = 0.2
     control_cost: float = 0.0

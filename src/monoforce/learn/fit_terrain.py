@@ -1,0 +1,987 @@
+"""Terrain labels H_t* fitted through the differentiable physics from recorded trajectories.
+
+The paper (Sec. "Learning and losses", terrain loss) precomputes, for every
+training sample, the terrain that makes the physics reproduce the recorded
+trajectory, by backpropagating from the trajectory error to the terrain.
+This module does that, batched over samples::
+
+    result = fit_terrain(samples, robot, FitConfig())
+    result.height      # [B, H, W] m, fitted support height H_t* (map frame)
+    result.mask        # [B, H, W] bool, W_t: cells under the footprint along the trajectory
+    result.report[b]   # dx/dR before and after, iterations, status, seconds
+
+Method (see docs/terrain_fitting.md for the measurements behind each choice):
+
+* start map: the lidar heightmap ``hm_geom`` with its holes filled by
+  diffusion from measured neighbours (``start="lidar"``) or a flat plane at
+  the robot's recorded bottom (``start="flat"``);
+* the initial state is the recorded one: pose at the sample time (the map
+  origin, rotation = ``base_to_map``) and velocities by finite differences of
+  the recorded poses;
+* the recorded ``cmd_vel`` controls are held (zero-order) on the physics
+  time grid; simulated poses are compared with the recorded ones at the
+  recorded stamps by linear interpolation in time (LESSONS: never nearest
+  index);
+* free parameters: a height offset per cell inside the optimisation region
+  (W_t dilated by the bilinear stencil); optionally stiffness, damping and
+  friction per cell mapped into ``PROPERTY_RANGES`` by a sigmoid, so they
+  stay physical;
+* loss per sample: mean squared position error + mean squared rotation
+  error at the recorded stamps, + smoothness (squared differences of
+  neighbouring fitted heights inside the region) + a weak prior pulling the
+  height toward the start map;
+* horizon strategies (``FitConfig.strategy``): ``"single"`` (one rollout
+  over the whole horizon), ``"chunks"`` (1 s rollouts, each started from the
+  recorded state at its start stamp, run in parallel; the paper's remedy),
+  ``"multiple_shooting"`` (chunks whose start states are free and tied to
+  the previous chunk's end by a defect penalty), ``"curriculum"`` (single
+  shooting with a horizon that grows from one chunk to the whole horizon).
+  The default is the one that measured best (docs/terrain_fitting.md).
+
+A bad sample (NaN input, no trajectory, a recorded flip, a simulation that
+blows up) gets a ``status`` string and its start map back; it never stops the
+batch.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import torch
+import torch.nn.functional as F
+
+from ..errors import ConfigError, ShapeError
+from ..geometry import GridSpec, exp_so3, log_so3, rotation_angle
+from ..utils.checks import check_shape
+from .footprint import footprint_box, footprint_mask
+
+STRATEGIES = ("single", "chunks", "multiple_shooting", "curriculum")
+
+# Status strings of a sample (FitResult.report[b]["status"]).
+OK = "ok"
+NOT_CONVERGED = "not_converged"  # fitted, but hit the iteration limit
+NO_TRAJECTORY = "no_trajectory"  # fewer than 2 recorded poses
+BAD_INPUT = "bad_input"  # NaN/inf in the recorded poses or controls
+FLIPPED = "flipped"  # the recorded robot tilts more than FitConfig.max_tilt_deg
+SIM_FAILED = "sim_failed"  # the rollout on the start terrain is not finite
+
+# Fallback property ranges if the physics does not provide PROPERTY_RANGES.
+_DEFAULT_RANGES = {
+    "stiffness": (50.0, 5000.0),  # s^-2 (per unit point mass)
+    "damping": (5.0, 300.0),  # s^-1
+    "friction": (0.05, 1.5),
+}
+
+
+@dataclass
+class FitConfig:
+    """How to fit H_t*. The defaults are the measured best on the synthetic vegetation scene.
+
+    Attributes:
+        strategy: horizon strategy, one of ``STRATEGIES``.
+        chunk_duration: s, length of a chunk (``chunks``, ``multiple_shooting``) or the
+            first curriculum stage.
+        horizon: s, use only the first ``horizon`` seconds of the recording (None = all).
+        dt: s, physics time step.
+        iterations: maximal optimiser steps.
+        lr_height: m, Adam step size of the height offsets.
+        lr_properties: Adam step size of the property logits.
+        fit_stiffness, fit_damping, fit_friction: also fit these per cell.
+        w_position: weight of the mean squared position error (per m^2).
+        w_rotation: weight of the mean squared rotation error (per rad^2).
+        w_smooth: weight of the sum of squared height differences of neighbouring cells
+            in the region (per m^2), normalised by the region's size.
+        w_prior: weight of the mean squared height offset from the start map (per m^2).
+        w_defect: multiple shooting: weight of the chunk-continuity defects.
+        tol: relative loss improvement under which an iteration counts as stalled.
+        patience: stalled iterations in a row after which a sample has converged.
+        start: ``"lidar"`` (hm_geom, holes filled) or ``"flat"``.
+        clip_start: lower the start map inside W_t to the recorded bottom of the robot
+            (the support cannot be above the tracks the robot drove on).
+        region_margin: cells of dilation of W_t where heights are free (bilinear stencil).
+        footprint_margin: m added around the robot footprint for W_t.
+        max_tilt_deg: a recorded pose tilted more than this is a flip (sample skipped).
+        device, dtype: where and in which precision to optimise.
+    """
+
+    strategy: str = "chunks"
+    chunk_duration: float = 1.0
+    horizon: float | None = None
+    dt: float = 0.01
+    iterations: int = 80
+    lr_height: float = 0.02
+    lr_properties: float = 0.1
+    fit_stiffness: bool = False
+    fit_damping: bool = False
+    fit_friction: bool = False
+    w_position: float = 1.0
+    w_rotation: float = 1.0
+    w_smooth: float = 1e-3
+    w_prior: float = 1e-3
+    w_defect: float = 1.0
+    tol: float = 1e-3
+    patience: int = 8
+    start: str = "lidar"
+    clip_start: bool = False
+    region_margin: int = 1
+    footprint_margin: float = 0.0
+    max_tilt_deg: float = 75.0
+    device: str = "cpu"
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.strategy not in STRATEGIES:
+            raise ConfigError(f"FitConfig.strategy must be one of {STRATEGIES}, got {self.strategy!r}")
+        if self.start not in ("lidar", "flat"):
+            raise ConfigError(f"FitConfig.start must be 'lidar' or 'flat', got {self.start!r}")
+        if not (self.chunk_duration > 0 and self.dt > 0 and self.iterations >= 0):
+            raise ConfigError("FitConfig: chunk_duration and dt must be > 0 s and iterations >= 0, got "
+                              f"{self.chunk_duration}, {self.dt}, {self.iterations}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FitConfig":
+        known = {f for f in cls.__dataclass_fields__}
+        bad = set(d) - known
+        if bad:
+            raise ConfigError(f"unknown FitConfig option(s) {sorted(bad)}; known: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class FitBatch:
+    """Recorded data of B samples, padded to common lengths (map frame of each sample).
+
+    Attributes:
+        hm_geom: ``[B, H, W]`` m, lidar heightmap (NaN where unmeasured allowed).
+        hm_geom_mask: ``[B, H, W]`` bool, measured cells (None = finite cells).
+        traj_t: ``[B, T]`` s after the sample time; first pose at t = 0.
+        traj_x: ``[B, T, 3]`` m, base_link positions.
+        traj_R: ``[B, T, 3, 3]`` base_link -> map rotations.
+        traj_valid: ``[B, T]`` bool, real (not padded) poses.
+        control_t: ``[B, Tc]`` s after the sample time.
+        controls: ``[B, Tc, 2]`` (v m/s, omega rad/s) commands.
+        control_valid: ``[B, Tc]`` bool.
+        grid: map grid.
+        truth_height: optional ``[B, H, W]`` m, true support (synthetic data), for evaluation only.
+    """
+
+    hm_geom: torch.Tensor
+    hm_geom_mask: torch.Tensor | None
+    traj_t: torch.Tensor
+    traj_x: torch.Tensor
+    traj_R: torch.Tensor
+    traj_valid: torch.Tensor
+    control_t: torch.Tensor
+    controls: torch.Tensor
+    control_valid: torch.Tensor
+    grid: GridSpec = field(default_factory=GridSpec)
+    truth_height: torch.Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.hm_geom.shape[0]
+
+    @classmethod
+    def from_samples(cls, samples, grid: GridSpec | None = None) -> "FitBatch":
+        """Stack ``monoforce.data.Sample``s (or dicts with the same field names).
+
+        The pose at t = 0 (map origin, rotation ``base_to_map[:3, :3]``) is prepended when
+        the recorded trajectory starts later. Samples without a trajectory get zero valid
+        poses (status ``no_trajectory`` later), never fabricated ones.
+        """
+        get = (lambda s, k, d=None: s.get(k, d)) if samples and isinstance(samples[0], dict) else \
+            (lambda s, k, d=None: getattr(s, k, d))
+        B = len(samples)
+        if B == 0:
+            raise ShapeError("fit_terrain needs at least one sample, got 0")
+        hm0 = get(samples[0], "hm_geom")
+        if grid is None:
+            res = float(get(samples[0], "grid_resolution", None) or 0.1)
+            grid = GridSpec(res, int(hm0.shape[-1]) if hm0 is not None else 128)
+        S = grid.size
+        trajs, ctrls = [], []
+        for s in samples:
+            t, x, R = get(s, "traj_t"), get(s, "traj_x"), get(s, "traj_R")
+            has = get(s, "has_trajectory", True)
+            if t is None or x is None or R is None or not has or len(t) == 0:
+                t, x, R = torch.zeros(0), torch.zeros(0, 3), torch.zeros(0, 3, 3)
+            else:
+                t, x, R = torch.as_tensor(t).double(), torch.as_tensor(x).double(), torch.as_tensor(R).double()
+                if float(t[0]) > 1e-6:
+                    T_bm = get(s, "base_to_map")
+                    R0 = torch.eye(3, dtype=torch.float64) if T_bm is None else torch.as_tensor(T_bm)[:3, :3].double()
+                    t = torch.cat([t.new_zeros(1), t])
+                    x = torch.cat([x.new_zeros(1, 3), x])
+                    R = torch.cat([R0[None], R])
+            trajs.append((t, x, R))
+            ct, c = get(s, "control_t"), get(s, "controls")
+            if ct is None or c is None:
+                ct, c = torch.zeros(0), torch.zeros(0, 2)
+            ctrls.append((torch.as_tensor(ct).double(), torch.as_tensor(c).double()))
+        T = max(2, max(len(t) for t, _, _ in trajs))
+        Tc = max(1, max(len(ct) for ct, _ in ctrls))
+        traj_t = torch.zeros(B, T, dtype=torch.float64)
+        traj_x = torch.zeros(B, T, 3, dtype=torch.float64)
+        traj_R = torch.eye(3, dtype=torch.float64).repeat(B, T, 1, 1)
+        traj_valid = torch.zeros(B, T, dtype=torch.bool)
+        control_t = torch.zeros(B, Tc, dtype=torch.float64)
+        controls = torch.zeros(B, Tc, 2, dtype=torch.float64)
+        control_valid = torch.zeros(B, Tc, dtype=torch.bool)
+        hm = torch.full((B, S, S), float("nan"))
+        hm_mask = torch.zeros(B, S, S, dtype=torch.bool)
+        truth = None
+        for b, s in enumerate(samples):
+            t, x, R = trajs[b]
+            n = len(t)
+            traj_t[b, :n], traj_x[b, :n], traj_R[b, :n], traj_valid[b, :n] = t, x, R, True
+            if n:
+                traj_t[b, n:] = t[-1]
+            ct, c = ctrls[b]
+            m = len(ct)
+            control_t[b, :m], controls[b, :m], control_valid[b, :m] = ct, c, True
+            h = get(s, "hm_geom")
+            if h is not None:
+                h = torch.as_tensor(h).float()
+                if tuple(h.shape) != (S, S):
+                    raise ShapeError(f"samples[{b}].hm_geom must have shape [{S}, {S}], got {list(h.shape)}")
+                hm[b] = h
+                mk = get(s, "hm_geom_mask")
+                hm_mask[b] = torch.isfinite(h) if mk is None else (torch.as_tensor(mk).bool() & torch.isfinite(h))
+            tr = _truth_height(get(s, "truth"))
+            if tr is not None and tuple(tr.shape) == (S, S):
+                if truth is None:
+                    truth = torch.full((B, S, S), float("nan"))
+                truth[b] = tr
+        return cls(hm, hm_mask, traj_t, traj_x, traj_R, traj_valid, control_t, controls, control_valid, grid, truth)
+
+
+def _truth_height(truth):
+    """The true support height ``[H, W]`` from a Sample's ``truth`` (dict of maps) or None."""
+    if truth is None:
+        return None
+    if isinstance(truth, torch.Tensor):
+        return truth.float() if truth.dim() == 2 else None
+    for key in ("support_height", "height", "support", "hm_terrain"):
+        if key in truth and truth[key] is not None:
+            return torch.as_tensor(truth[key]).float()
+    return None
+
+
+@dataclass
+class FitResult:
+    """Fitted labels of B samples (map frame of each sample, the batch's grid).
+
+    Attributes:
+        height: ``[B, H, W]`` m, fitted support height H_t*.
+        mask: ``[B, H, W]`` bool, W_t.
+        stiffness, damping, friction: ``[B, H, W]`` fitted (or default) properties.
+        start_height: ``[B, H, W]`` m, the map the fit started from.
+        report: one dict per sample: ``status``, ``dx_before``/``dx_after`` (m),
+            ``dR_before_deg``/``dR_after_deg`` (full-horizon open-loop rollout from the
+            recorded initial state), ``dx_chunk_before``/``dx_chunk_after`` (1 s chunks
+            from recorded states), ``iterations``, ``converged``, ``seconds`` (this sample's
+            share of the batch time), ``loss_before``/``loss_after``; and when the truth is
+            known, ``truth_err_start_cm``/``truth_err_fit_cm`` (median |h - h_true| in W_t).
+        sim_after: dict of ``x [B, T, 3]``, ``R [B, T, 3, 3]`` full-horizon rollouts on the
+            fitted terrain at the recorded stamps (and ``sim_before`` on the start terrain),
+            for figures.
+        grid: the map grid.
+        config: the FitConfig used.
+        history: per iteration, the ``[B]`` loss (for convergence plots).
+        truth: ``[B, H, W]`` m true support height when the samples carry it, else None.
+        recorded: ``[B, T, 3]`` m recorded positions (with the t = 0 pose).
+    """
+
+    height: torch.Tensor
+    mask: torch.Tensor
+    stiffness: torch.Tensor
+    damping: torch.Tensor
+    friction: torch.Tensor
+    start_height: torch.Tensor
+    report: list
+    sim_before: dict
+    sim_after: dict
+    grid: GridSpec
+    config: FitConfig
+    history: list = field(default_factory=list)
+    truth: torch.Tensor | None = None  # [B, H, W] m true support (synthetic data) or None
+    recorded: torch.Tensor | None = None  # [B, T, 3] m recorded positions (t = 0 prepended)
+
+    def label(self, b: int) -> dict:
+        """The label-file entries of sample ``b`` (numpy), as written by the CLI."""
+        import numpy as np
+
+        out = {
+            "height": self.height[b].detach().cpu().float().numpy(),
+            "mask": self.mask[b].detach().cpu().numpy().astype(np.float32),
+            "stiffness": self.stiffness[b].detach().cpu().float().numpy(),
+            "damping": self.damping[b].detach().cpu().float().numpy(),
+            "friction": self.friction[b].detach().cpu().float().numpy(),
+            "grid_resolution": np.float32(self.grid.resolution),
+            "grid_size": np.int64(self.grid.size),
+        }
+        for k, v in self.report[b].items():
+            if isinstance(v, (bool, int, float, str)) or v is None:
+                out[k] = np.asarray("" if v is None else v)
+        return out
+
+
+# ----------------------------------------------------------------------------- physics adapter
+def _physics():
+    """Import the physics lazily (learn/ sits above physics/; tests can monkeypatch this)."""
+    import monoforce.physics as physics
+
+    return physics
+
+
+def _property_ranges() -> dict:
+    try:
+        from monoforce.physics.terrain import PROPERTY_RANGES
+
+        return {k: (float(v[0]), float(v[1])) for k, v in dict(PROPERTY_RANGES).items()}
+    except Exception:  # noqa: BLE001 - physics may not define it yet
+        return dict(_DEFAULT_RANGES)
+
+
+def _default_properties(height: torch.Tensor, grid: GridSpec) -> dict:
+    """Default stiffness/damping/friction maps of ``Terrain`` for this height (its own defaults)."""
+    T = _physics().Terrain(height, resolution=grid.resolution)
+    out = {}
+    for name in ("stiffness", "damping", "friction"):
+        v = torch.as_tensor(getattr(T, name), dtype=height.dtype, device=height.device)
+        out[name] = v.expand_as(height).clone()
+    return out
+
+
+def _make_state(robot, x, R, v, omega):
+    """Physics state (batch ``[...]``) from base_link pose ``x [..., 3]`` m, ``R [..., 3, 3]`` and
+    base_link velocity ``v [..., 3]`` m/s, ``omega [..., 3]`` rad/s (map frame)."""
+    return _physics().State(x=x, R=R, v=v, omega=omega)
+
+
+def _rollout(robot, height, props, controls, state, dt, grid):
+    """Simulate ``controls [B, K, S, 2]`` from ``state`` (batch ``[B, K]``) on per-sample maps
+    ``height [B, H, W]``; returns base_link ``x [B, K, S, 3]`` m, ``R [B, K, S, 3, 3]`` after each step."""
+    phys = _physics()
+    terrain = phys.Terrain(height, stiffness=props["stiffness"], damping=props["damping"],
+                           friction=props["friction"], resolution=grid.resolution)
+    traj = phys.simulate(robot, terrain, controls, dt=dt, state=state, substeps="auto")
+    return traj.x, traj.R
+
+
+
+
+# ----------------------------------------------------------------------------- helpers
+def fill_holes(hm: torch.Tensor, mask: torch.Tensor, fallback: torch.Tensor | float = 0.0,
+               iterations: int = 400) -> torch.Tensor:
+    """Fill unmeasured cells of ``hm [B, H, W]`` by diffusion from the measured ones.
+
+    Measured cells (``mask [B, H, W]``) are kept; a map with no measured cell becomes
+    ``fallback`` (scalar or ``[B]``). Far holes converge slowly, so after ``iterations``
+    Jacobi sweeps any cell still unreached takes the mean of the measured cells.
+    """
+    B = hm.shape[0]
+    mask = mask.bool() & torch.isfinite(hm)
+    fb = torch.as_tensor(fallback, dtype=hm.dtype, device=hm.device).expand(B)
+    known = mask.float()
+    mean = torch.where(known.sum((1, 2)) > 0,
+                       torch.nan_to_num(hm * known).sum((1, 2)) / known.sum((1, 2)).clamp_min(1), fb)
+    h = torch.where(mask, torch.nan_to_num(hm), mean[:, None, None])
+    w = known.clone()
+    kernel = torch.tensor([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=hm.dtype, device=hm.device)[None, None]
+    for _ in range(iterations):
+        if bool((w > 0).all()):
+            break
+        num = F.conv2d(F.pad((h * (w > 0))[:, None], (1, 1, 1, 1), mode="replicate"), kernel)[:, 0]
+        den = F.conv2d(F.pad((w > 0).to(hm.dtype)[:, None], (1, 1, 1, 1), mode="replicate"), kernel)[:, 0]
+        new = (den > 0) & (w == 0)
+        h = torch.where(new, num / den.clamp_min(1e-9), h)
+        w = torch.where(new, torch.ones_like(w), w)
+    return torch.where(w > 0, h, mean[:, None, None])
+
+
+def resample_controls(control_t, controls, control_valid, t_start, steps, dt):
+    """Zero-order hold of recorded commands on the physics grid.
+
+    Args:
+        control_t: ``[B, Tc]`` s; controls ``[B, Tc, 2]``; control_valid ``[B, Tc]``.
+        t_start: ``[B, K]`` s, start time of each rollout.
+        steps: physics steps per rollout.
+
+    Returns:
+        ``[B, K, steps, 2]``: the latest command at or before each step's start time
+        (the first command before the first stamp; zeros where a sample has none).
+    """
+    B, K = t_start.shape
+    ts = t_start[..., None] + dt * torch.arange(steps, dtype=t_start.dtype, device=t_start.device)  # [B,K,S]
+    big = torch.finfo(control_t.dtype).max
+    ct = torch.where(control_valid, control_t, torch.full_like(control_t, big))
+    # index of the last stamp <= ts (+ half a microsecond against rounding)
+    idx = torch.searchsorted(ct.contiguous(), (ts.reshape(B, -1) + 5e-7).contiguous(), right=True) - 1
+    idx = idx.clamp(0, controls.shape[1] - 1)
+    out = torch.gather(controls, 1, idx[..., None].expand(-1, -1, 2)).reshape(B, K, steps, 2)
+    has = control_valid.any(-1)
+    return torch.where(has[:, None, None, None], out, torch.zeros_like(out))
+
+
+def interpolate_poses(sim_x, sim_R, dt, query_t):
+    """Simulated poses at arbitrary times by linear interpolation between physics steps.
+
+    The physics returns the state after step k at ``t_k = (k+1) dt`` relative to the rollout
+    start; ``query_t [B, K, Q]`` s relative to the rollout start. Rotations are interpolated by
+    ``R_k exp(s log(R_k^T R_{k+1}))`` (the geodesic). Before the first step the start pose is used
+    (``sim_x``/``sim_R`` must then include it at index 0: pass ``t0_included=True`` layouts by
+    prepending it).
+
+    Args:
+        sim_x: ``[B, K, S+1, 3]`` (index 0 = start state, index k = after step k).
+        sim_R: ``[B, K, S+1, 3, 3]``.
+        query_t: ``[B, K, Q]`` s.
+
+    Returns:
+        ``x [B, K, Q, 3]``, ``R [B, K, Q, 3, 3]``.
+    """
+    S1 = sim_x.shape[2]
+    u = (query_t / dt).clamp(0, S1 - 1 - 1e-6)
+    k0 = torch.floor(u).long().clamp(0, S1 - 2)
+    s = (u - k0.to(u.dtype)).to(sim_x.dtype)[..., None]
+    g = lambda a, k: torch.gather(a, 2, k.reshape(*k.shape, *([1] * (a.dim() - 3))).expand(*k.shape, *a.shape[3:]))  # noqa: E731
+    x0, x1 = g(sim_x, k0), g(sim_x, k0 + 1)
+    R0, R1 = g(sim_R, k0), g(sim_R, k0 + 1)
+    x = x0 + s * (x1 - x0)
+    R = R0 @ exp_so3(s * log_so3(R0.transpose(-1, -2) @ R1))
+    return x, R
+
+
+def finite_difference_velocity(t, x, R, valid, index):
+    """Base_link velocity ``[B, K, 3]`` m/s and angular velocity ``[B, K, 3]`` rad/s (map frame)
+    at recorded pose ``index [B, K]``, by central differences (one-sided at the ends)."""
+    B, T = t.shape
+    n = valid.sum(-1, keepdim=True).clamp_min(1)  # [B, 1]
+    i0 = (index - 1).clamp_min(0)
+    i1 = torch.minimum(index + 1, n - 1)
+    g = lambda a, i: torch.gather(a, 1, i.reshape(B, -1, *([1] * (a.dim() - 2))).expand(B, i.shape[1], *a.shape[2:]))  # noqa: E731
+    dt = (g(t, i1) - g(t, i0)).clamp_min(1e-6)
+    v = (g(x, i1) - g(x, i0)) / dt[..., None]
+    Ra, Rb = g(R, i0), g(R, i1)
+    omega = log_so3(Rb @ Ra.transpose(-1, -2)) / dt[..., None]  # world-frame angular velocity
+    single = (i1 == i0)[..., None]
+    return torch.where(single, torch.zeros_like(v), v), torch.where(single, torch.zeros_like(omega), omega)
+
+
+def pose_errors(x, R, x_ref, R_ref, w):
+    """Mean position error (m) and rotation angle (rad) over weighted poses ``w [..., Q]``."""
+    dx = torch.linalg.vector_norm(x - x_ref, dim=-1)
+    dR = rotation_angle(R.transpose(-1, -2) @ R_ref)
+    n = w.sum(-1).clamp_min(1e-9)
+    return (torch.nan_to_num(dx, nan=1e3) * w).sum(-1) / n, (torch.nan_to_num(dR, nan=math.pi) * w).sum(-1) / n
+
+
+def _smoothness(h, region):
+    """Sum of squared neighbour differences of ``h [B, H, W]`` where both cells are in ``region``."""
+    r = region.to(h.dtype)
+    dx = (h[:, 1:] - h[:, :-1]) ** 2 * (r[:, 1:] * r[:, :-1])
+    dy = (h[:, :, 1:] - h[:, :, :-1]) ** 2 * (r[:, :, 1:] * r[:, :, :-1])
+    return dx.sum((1, 2)) + dy.sum((1, 2))
+
+
+def _logit(p, lo, hi):
+    u = ((p - lo) / (hi - lo)).clamp(1e-4, 1 - 1e-4)
+    return torch.log(u) - torch.log1p(-u)
+
+
+# ----------------------------------------------------------------------------- the fit
+class _Problem:
+    """Tensors of one batch fit, precomputed once (everything here is constant)."""
+
+    def __init__(self, batch: FitBatch, robot, cfg: FitConfig, dtype, device):
+        self.cfg, self.robot, self.grid = cfg, robot, batch.grid
+        self.dtype, self.device = dtype, device
+        to = dict(dtype=dtype, device=device)
+        B = batch.batch_size
+        self.B = B
+        t = batch.traj_t.to(device=device, dtype=torch.float64)
+        valid = batch.traj_valid.to(device)
+        if cfg.horizon is not None:
+            valid = valid & (t <= cfg.horizon + 1e-6)
+        self.t = t.to(dtype)
+        self.x = batch.traj_x.to(**to)
+        self.R = batch.traj_R.to(**to)
+        self.valid = valid
+        self.status = [OK] * B
+        finite = torch.isfinite(self.x).all(-1) & torch.isfinite(self.R).flatten(2).all(-1) & torch.isfinite(self.t)
+        ctl_ok = (torch.isfinite(batch.controls).all(-1) | ~batch.control_valid).all(-1) & \
+            (torch.isfinite(batch.control_t) | ~batch.control_valid).all(-1)
+        tilt = self.R[..., 2, 2]
+        for b in range(B):
+            nb = int(valid[b].sum())
+            if nb < 2:
+                self.status[b] = NO_TRAJECTORY
+            elif not bool(finite[b][valid[b]].all()) or not bool(ctl_ok[b]) or not bool(batch.control_valid[b].any()):
+                self.status[b] = BAD_INPUT
+            elif bool((tilt[b][valid[b]] < math.cos(math.radians(cfg.max_tilt_deg))).any()):
+                self.status[b] = FLIPPED
+        self.active = torch.tensor([s == OK for s in self.status], device=device)
+        # sanitise inactive samples so that they simulate harmlessly (their results are discarded)
+        inactive = ~self.active
+        self.x = torch.where(inactive[:, None, None], torch.zeros_like(self.x), self.x)
+        self.R = torch.where(inactive[:, None, None, None], torch.eye(3, **to).expand_as(self.R), self.R)
+        self.t = torch.where(inactive[:, None], torch.arange(self.t.shape[1], **to)[None] * 0.1, self.t)
+        self.valid = torch.where(inactive[:, None], torch.zeros_like(valid), valid)
+        self.valid[:, :2] |= inactive[:, None]
+        self.valid[:, 0] = True
+        ctl = torch.nan_to_num(batch.controls.to(**to))
+        ctl_t = torch.nan_to_num(batch.control_t.to(**to))
+        cval = batch.control_valid.to(device) & self.active[:, None]
+        self.control_t, self.controls, self.control_valid = ctl_t, ctl, cval
+        self.n_valid = self.valid.sum(-1)  # [B]
+        self.t_end = torch.gather(self.t, 1, (self.n_valid - 1)[:, None])[:, 0]  # [B] s
+
+        # W_t and the optimisation region
+        self.box = footprint_box(robot.points, getattr(robot, "part", None))
+        self.mask = footprint_mask(self.x, self.R, self.grid, box=self.box, valid=self.valid,
+                                   margin=cfg.footprint_margin) & self.active[:, None, None]
+        m = cfg.region_margin
+        reg = self.mask[:, None].float()
+        if m > 0:
+            reg = F.max_pool2d(reg, 2 * m + 1, stride=1, padding=m)
+        self.region = reg[:, 0] > 0.5
+
+        # start map
+        bottom = self._robot_bottom()  # [B] m: lowest robot point at t = 0
+        hm = batch.hm_geom.to(**to)
+        hm_mask = (batch.hm_geom_mask if batch.hm_geom_mask is not None else torch.isfinite(batch.hm_geom)).to(device)
+        if cfg.start == "lidar":
+            start = fill_holes(hm, hm_mask & torch.isfinite(hm), fallback=bottom)
+        else:
+            start = bottom[:, None, None].expand(B, self.grid.size, self.grid.size).clone()
+        if cfg.clip_start:
+            start = torch.minimum(start, self._bottom_envelope(start))
+        self.start = start
+        self.truth = None if batch.truth_height is None else batch.truth_height.to(**to)
+
+    def _robot_bottom(self):
+        pts = self.robot.points.to(self.dtype).to(self.device)
+        z = (self.R[:, 0] @ pts.T)[:, 2] + self.x[:, 0, 2:3]  # [B, N]
+        return z.min(-1).values
+
+    def _bottom_envelope(self, start):
+        """Per cell, the lowest z of the robot's contact points over the recorded poses above it."""
+        pts = self.robot.points.to(self.dtype).to(self.device)
+        x0, x1, y0, y1 = self.box
+        sel = (pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1)
+        pts = pts[sel]
+        env = torch.full_like(start, float("inf"))
+        B, T = self.x.shape[:2]
+        q = torch.einsum("btij,nj->btni", self.R, pts) + self.x[:, :, None]  # [B,T,N,3]
+        i, j = self.grid.xy_to_cell(q[..., 0], q[..., 1])
+        ok = self.valid[:, :, None] & (i >= 0) & (i < self.grid.size) & (j >= 0) & (j < self.grid.size)
+        for b in range(B):
+            flat = (i[b][ok[b]] * self.grid.size + j[b][ok[b]])
+            e = env[b].reshape(-1)
+            e.scatter_reduce_(0, flat, q[b][..., 2][ok[b]], reduce="amin")
+        return env
+
+    # --- rollouts --------------------------------------------------------------------------
+    def chunk_layout(self, duration):
+        """Chunk starts ``[B, K]`` (indices of recorded poses) and the compare stamps per chunk."""
+        B = self.B
+        starts = []
+        for b in range(B):
+            tb = self.t[b, : int(self.n_valid[b])].double().cpu()
+            s, k = [0], 0
+            while True:
+                nxt = int(torch.searchsorted(tb, tb[k] + duration - 1e-6))
+                if nxt >= len(tb) - 1:
+                    break
+                s.append(nxt)
+                k = nxt
+            starts.append(s)
+        K = max(len(s) for s in starts)
+        idx = torch.zeros(B, K, dtype=torch.long)
+        live = torch.zeros(B, K, dtype=torch.bool)
+        for b, s in enumerate(starts):
+            idx[b, : len(s)] = torch.tensor(s)
+            idx[b, len(s):] = s[-1]
+            live[b, : len(s)] = True
+        return idx.to(self.device), live.to(self.device)
+
+    def recorded_state(self, idx):
+        """Recorded base_link pose and finite-difference velocities at pose ``idx [B, K]``."""
+        g = lambda a: torch.gather(a, 1, idx.reshape(self.B, -1, *([1] * (a.dim() - 2))).expand(self.B, idx.shape[1], *a.shape[2:]))  # noqa: E731
+        v, w = finite_difference_velocity(self.t, self.x, self.R, self.valid, idx)
+        return g(self.x), g(self.R), v, w, g(self.t)
+
+    def targets(self, t0, duration, live):
+        """Recorded poses in ``(t0, t0 + duration]`` for each rollout: weights ``[B, K, T]``."""
+        rel = self.t[:, None, :] - t0[..., None]  # [B, K, T]
+        w = (rel > 1e-6) & (rel <= duration + 1e-6) & self.valid[:, None, :] & live[..., None]
+        return rel.clamp_min(0), w.to(self.dtype)
+
+    def simulate(self, height, props, x0, R0, v0, w0, t0, steps):
+        """Rollouts from base_link states ``[B, K, ...]`` for ``steps`` steps: ``x [B,K,S+1,3]``, ``R``."""
+        ctl = resample_controls(self.control_t, self.controls, self.control_valid, t0, steps, self.cfg.dt)
+        state = _make_state(self.robot, x0, R0, v0, w0)
+        x, R = _rollout(self.robot, height, props, ctl, state, self.cfg.dt, self.grid)
+        x = torch.cat([x0[:, :, None], x], 2)
+        R = torch.cat([R0[:, :, None], R], 2)
+        return x, R
+
+
+def _evaluate(prob: _Problem, height, props):
+    """Open-loop errors over the whole horizon and over 1 s chunks, no grad.
+
+    Returns dict of ``[B]`` tensors dx (m), dR (rad), dx_chunk, dR_chunk, and the full-horizon
+    poses at the recorded stamps.
+    """
+    cfg = prob.cfg
+    with torch.no_grad():
+        z = torch.zeros(prob.B, 1, dtype=torch.long, device=prob.device)
+        x0, R0, v0, w0, t0 = prob.recorded_state(z)
+        horizon = float(prob.t_end.max())
+        steps = max(1, int(math.ceil(horizon / cfg.dt - 1e-6)))
+        sx, sR = prob.simulate(height, props, x0, R0, v0, w0, t0, steps)
+        rel, w = prob.targets(t0, horizon + 1.0, torch.ones_like(z, dtype=torch.bool))
+        qx, qR = interpolate_poses(sx, sR, cfg.dt, rel)
+        dx, dR = pose_errors(qx, qR, prob.x[:, None], prob.R[:, None], w)
+        idx, live = prob.chunk_layout(1.0)
+        cx0, cR0, cv0, cw0, ct0 = prob.recorded_state(idx)
+        csteps = max(1, int(math.ceil(1.0 / cfg.dt - 1e-6)))
+        csx, csR = prob.simulate(height, props, cx0, cR0, cv0, cw0, ct0, csteps)
+        crel, cw = prob.targets(ct0, 1.0, live)
+        cqx, cqR = interpolate_poses(csx, csR, cfg.dt, crel)
+        cdx, cdR = pose_errors(cqx, cqR, prob.x[:, None], prob.R[:, None], cw)
+        wc = cw.sum(-1)
+        dx_chunk = (cdx * wc).sum(-1) / wc.sum(-1).clamp_min(1e-9)
+        dR_chunk = (cdR * wc).sum(-1) / wc.sum(-1).clamp_min(1e-9)
+    return {"dx": dx[:, 0], "dR": dR[:, 0], "dx_chunk": dx_chunk, "dR_chunk": dR_chunk,
+            "x": qx[:, 0], "R": qR[:, 0]}
+
+
+def fit_terrain(samples, robot, config: FitConfig | None = None, grid: GridSpec | None = None,
+                callback=None) -> FitResult:
+    """Fit terrain labels H_t* (support height and optionally properties) for a batch of samples.
+
+    Args:
+        samples: a list of ``monoforce.data.Sample`` (or dicts with its field names), or a
+            :class:`FitBatch` of padded tensors.
+        robot: the ``monoforce.Robot`` that drove the samples.
+        config: :class:`FitConfig` (defaults: the measured best).
+        grid: map grid (default: inferred from the samples' heightmaps).
+        callback: optional ``callback(iteration, loss [B])`` called every iteration.
+
+    Returns:
+        :class:`FitResult` with maps ``[B, H, W]`` and a report per sample.
+    """
+    cfg = config or FitConfig()
+    t_wall = time.perf_counter()
+    batch = samples if isinstance(samples, FitBatch) else FitBatch.from_samples(list(samples), grid)
+    dtype = getattr(torch, cfg.dtype)
+    device = torch.device(cfg.device)
+    prob = _Problem(batch, robot, cfg, dtype, device)
+    B, S = prob.B, prob.grid.size
+    ranges = _property_ranges()
+    props0 = _default_properties(prob.start, prob.grid)
+    active = prob.active
+
+    # ---- before
+    ev0 = _evaluate(prob, prob.start, props0)
+    for b in range(B):
+        if prob.status[b] == OK and not (math.isfinite(float(ev0["dx"][b])) and float(ev0["dx"][b]) < 1e2):
+            prob.status[b] = SIM_FAILED
+    active = torch.tensor([s == OK for s in prob.status], device=device)
+
+    # ---- parameters
+    region = prob.region & active[:, None, None]
+    regf = region.to(dtype)
+    delta = torch.zeros(B, S, S, dtype=dtype, device=device, requires_grad=True)
+    params = [{"params": [delta], "lr": cfg.lr_height}]
+    logits = {}
+    for name, on in (("stiffness", cfg.fit_stiffness), ("damping", cfg.fit_damping), ("friction", cfg.fit_friction)):
+        if on:
+            lo, hi = ranges[name]
+            logits[name] = _logit(props0[name], lo, hi).detach().clone().requires_grad_(True)
+            params.append({"params": [logits[name]], "lr": cfg.lr_properties})
+    opt = torch.optim.Adam(params)
+
+    def maps():
+        h = prob.start + delta * regf
+        props = {}
+        for name in ("stiffness", "damping", "friction"):
+            if name in logits:
+                lo, hi = ranges[name]
+                p = lo + (hi - lo) * torch.sigmoid(logits[name])
+                props[name] = torch.where(region, p, props0[name])
+            else:
+                props[name] = props0[name]
+        return h, props
+
+    # ---- rollout layout per strategy
+    dur = cfg.chunk_duration
+    horizon = float(prob.t_end.max())
+    if cfg.strategy in ("chunks", "multiple_shooting"):
+        idx, live = prob.chunk_layout(dur)
+        cx0, cR0, cv0, cw0, ct0 = prob.recorded_state(idx)
+        steps_chunk = max(1, int(math.ceil(dur / cfg.dt - 1e-6)))
+        # the last chunk may be shorter; all share `steps_chunk` steps, targets limited by time
+        rel, wts = prob.targets(ct0, dur, live)
+    else:
+        idx = torch.zeros(B, 1, dtype=torch.long, device=device)
+        live = torch.ones(B, 1, dtype=torch.bool, device=device)
+        cx0, cR0, cv0, cw0, ct0 = prob.recorded_state(idx)
+    shoot = None
+    if cfg.strategy == "multiple_shooting":
+        # free start-state corrections for chunks 1..K-1 (chunk 0 starts at the recorded state)
+        K = idx.shape[1]
+        shoot = {k: torch.zeros(B, K, 3, dtype=dtype, device=device, requires_grad=True)
+                 for k in ("dx", "dphi", "dv", "dw")}
+        opt.add_param_group({"params": list(shoot.values()), "lr": 0.01})
+        first = torch.zeros(B, K, 1, dtype=dtype, device=device)
+        first[:, 1:] = 1.0
+        # chunk c's end time is chunk c+1's start time
+        next_t0 = torch.cat([ct0[:, 1:], ct0[:, -1:]], 1)
+        has_next = torch.cat([live[:, 1:], torch.zeros_like(live[:, :1])], 1)
+
+    n_iter = cfg.iterations
+    best = torch.full((B,), float("inf"), dtype=dtype, device=device)
+    best_delta = torch.zeros_like(delta)
+    best_logits = {k: v.detach().clone() for k, v in logits.items()}
+    stall = torch.zeros(B, dtype=torch.long, device=device)
+    done = ~active
+    iters = torch.zeros(B, dtype=torch.long, device=device)
+    history = []
+    loss_first = None
+    n_stages = max(1, int(math.ceil(horizon / dur - 1e-6)))
+    cur_stage = None
+    for it in range(n_iter):
+        if bool(done.all()):
+            break
+        h, props = maps()
+        can_stop = True
+        if cfg.strategy in ("chunks", "multiple_shooting"):
+            x0, R0, v0, w0 = cx0, cR0, cv0, cw0
+            if shoot is not None:
+                x0 = cx0 + first * shoot["dx"]
+                R0 = exp_so3(first * shoot["dphi"]) @ cR0
+                v0 = cv0 + first * shoot["dv"]
+                w0 = cw0 + first * shoot["dw"]
+            sx, sR = prob.simulate(h, props, x0, R0, v0, w0, ct0, steps_chunk)
+            qx, qR = interpolate_poses(sx, sR, cfg.dt, rel)
+            wt = wts
+        else:
+            if cfg.strategy == "curriculum":
+                stage = min(n_stages, 1 + (it * n_stages) // max(1, int(0.7 * n_iter)))
+                hz = min(horizon, stage * dur)
+                can_stop = hz >= horizon - 1e-6
+                if stage != cur_stage:
+                    # losses over different horizons are not comparable: restart the bookkeeping
+                    cur_stage = stage
+                    best = torch.full_like(best, float("inf"))
+                    stall = torch.zeros_like(stall)
+            else:
+                hz = horizon
+            steps = max(1, int(math.ceil(hz / cfg.dt - 1e-6)))
+            sx, sR = prob.simulate(h, props, cx0, cR0, cv0, cw0, ct0, steps)
+            rel, wt = prob.targets(ct0, hz, live)
+            qx, qR = interpolate_poses(sx, sR, cfg.dt, rel)
+        ex = ((qx - prob.x[:, None]) ** 2).sum(-1)  # [B, K, T] m^2
+        eR = ((qR - prob.R[:, None]) ** 2).sum((-1, -2)) * 0.5  # ~ angle^2 for small angles
+        n = wt.sum((1, 2)).clamp_min(1.0)
+        track = (cfg.w_position * ex + cfg.w_rotation * eR) * wt
+        data_loss = track.sum((1, 2)) / n  # [B]
+        loss = data_loss.clone()
+        if shoot is not None:
+            # defect: chunk c simulated at chunk c+1's start vs chunk c+1's start state
+            tq = (next_t0 - ct0)[..., None]
+            ex_, eR_ = interpolate_poses(sx, sR, cfg.dt, tq)
+            nx0 = torch.cat([x0[:, 1:], x0[:, -1:]], 1)
+            nR0 = torch.cat([R0[:, 1:], R0[:, -1:]], 1)
+            hn = has_next.to(dtype)
+            dfx = ((ex_[:, :, 0] - nx0) ** 2).sum(-1) + 0.5 * ((eR_[:, :, 0] - nR0) ** 2).sum((-1, -2))
+            loss = loss + cfg.w_defect * (dfx * hn).sum(-1) / hn.sum(-1).clamp_min(1.0)
+        nreg = regf.sum((1, 2)).clamp_min(1.0)
+        loss = loss + cfg.w_smooth * _smoothness(h, region) / nreg * 100.0
+        loss = loss + cfg.w_prior * ((delta * regf) ** 2).sum((1, 2)) / nreg
+        finite = torch.isfinite(loss)
+        lv = torch.where(finite, loss, torch.full_like(loss, float("inf"))).detach()
+        if loss_first is None:
+            loss_first = lv.clone()
+        # keep the best parameters of each sample (the loss of the current parameters)
+        improved = (lv < best * (1 - cfg.tol)) & active & ~done
+        better = (lv < best) & active
+        best_delta = torch.where(better[:, None, None], delta.detach(), best_delta)
+        for k in logits:
+            best_logits[k] = torch.where(better[:, None, None], logits[k].detach(), best_logits[k])
+        best = torch.where(better, lv, best)
+        stall = torch.where(improved, torch.zeros_like(stall), stall + 1)
+        iters = torch.where(done, iters, iters + 1)
+        if can_stop:
+            done = done | (stall >= cfg.patience)
+        history.append(lv.cpu())
+        if callback is not None:
+            callback(it, lv)
+        opt.zero_grad(set_to_none=False)
+        torch.where(finite & active & ~done, loss, torch.zeros_like(loss)).sum().backward()
+        with torch.no_grad():
+            keep = (finite & active & ~done)
+            for g in opt.param_groups:
+                for p in g["params"]:
+                    if p.grad is not None:
+                        p.grad.nan_to_num_(0.0, 0.0, 0.0)
+                        p.grad.mul_(keep.reshape(B, *([1] * (p.dim() - 1))).to(p.dtype))
+            # a blown-up sample goes back to its best parameters
+            bad = ~finite & active
+            if bool(bad.any()):
+                delta.data = torch.where(bad[:, None, None], best_delta, delta.data)
+        opt.step()
+    # final parameters = best seen (curriculum: best at the final, full horizon)
+    with torch.no_grad():
+        delta.data.copy_(best_delta)
+        for k in logits:
+            logits[k].data.copy_(best_logits[k])
+        h, props = maps()
+        h, props = h.detach(), {k: v.detach() for k, v in props.items()}
+    ev1 = _evaluate(prob, h, props)
+
+    seconds = (time.perf_counter() - t_wall) / max(1, B)
+    report = []
+    for b in range(B):
+        st = prob.status[b]
+        r = {"status": st, "strategy": cfg.strategy}
+        if st in (OK,):
+            converged = bool(stall[b] >= cfg.patience)
+            if not converged:
+                st = NOT_CONVERGED
+            # never return a fit that reproduces the trajectory worse than the start
+            if not (float(ev1["dx"][b]) <= float(ev0["dx"][b]) * 1.5 + 0.05) or not torch.isfinite(h[b]).all():
+                h[b] = prob.start[b]
+                for k in props:
+                    props[k][b] = props0[k][b]
+                st = "fit_worse"
+            r.update(status=st, converged=converged)
+        else:
+            r.update(converged=False)
+            h[b] = prob.start[b]
+        r.update(
+            dx_before=float(ev0["dx"][b]), dx_after=float(ev1["dx"][b]),
+            dR_before_deg=math.degrees(float(ev0["dR"][b])), dR_after_deg=math.degrees(float(ev1["dR"][b])),
+            dx_chunk_before=float(ev0["dx_chunk"][b]), dx_chunk_after=float(ev1["dx_chunk"][b]),
+            dR_chunk_before_deg=math.degrees(float(ev0["dR_chunk"][b])),
+            dR_chunk_after_deg=math.degrees(float(ev1["dR_chunk"][b])),
+            iterations=int(iters[b]), seconds=seconds,
+            loss_before=float(loss_first[b]) if loss_first is not None else float("nan"),
+            loss_after=float(best[b]),
+            mask_cells=int(prob.mask[b].sum()),
+        )
+        if prob.truth is not None and bool(prob.mask[b].any()) and bool(torch.isfinite(prob.truth[b][prob.mask[b]]).all()):
+            m = prob.mask[b]
+            r["truth_err_start_cm"] = 100 * float((prob.start[b][m] - prob.truth[b][m]).abs().median())
+            r["truth_err_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).abs().median())
+        if st not in (OK, NOT_CONVERGED, "fit_worse"):
+            for k in ("dx_after", "dR_after_deg", "dx_chunk_after", "dR_chunk_after_deg"):
+                r[k] = float("nan")
+        report.append(r)
+    return FitResult(height=h, mask=prob.mask, stiffness=props["stiffness"], damping=props["damping"],
+                     friction=props["friction"], start_height=prob.start, report=report,
+                     sim_before={"x": ev0["x"], "R": ev0["R"], "t": prob.t, "valid": prob.valid},
+                     sim_after={"x": ev1["x"], "R": ev1["R"], "t": prob.t, "valid": prob.valid},
+                     grid=prob.grid, config=cfg, history=history, truth=prob.truth,
+                     recorded=prob.x.detach())
+
+
+# ----------------------------------------------------------------------------- a synthetic check
+def synthetic_case(robot=None, batch: int = 2, grid: GridSpec = GridSpec(0.1, 64), duration: float = 3.0,
+                   speed: float = 0.6, grass_height: float = 0.3, grass_drag: float = 0.0,
+                   grass_stiffness: float | None = None, seed: int = 0, dtype=torch.float32):
+    """A known-truth fitting problem: a robot drives through a vegetation patch on gently rolling ground.
+
+    The true support is a slope plus a mound (``support``); the vegetation patch ahead of the robot
+    makes a lidar-like visible height ``support + grass_height`` (+ 1 cm noise, 10 % holes).
+    The robot settles at the world origin, the sample's map frame is its base_link then (x along
+    the heading, z up), and the recording is simulated on the true map-frame terrain with the
+    physics itself (optionally with a velocity-proportional vegetation drag ``grass_drag`` N s/m per
+    kg that the fitted model does not have, and a softer grass ``grass_stiffness`` s^-2).
+
+    Returns:
+        ``(FitBatch, robot)``; ``FitBatch.truth_height`` is the true support ``[B, H, W]`` m.
+    """
+    phys = _physics()
+    from ..geometry import rpy_to_matrix, yaw_matrix
+
+    if robot is None:
+        robot = phys.Robot.preset("marv", dtype=dtype)
+    g = torch.Generator().manual_seed(seed)
+    B, S = batch, grid.size
+    L = grid.half_length
+    # per-sample variation of the ground and of the drive
+    mound_x = 0.45 * L + 0.2 * L * torch.rand(B, generator=g)
+    mound_y = (torch.rand(B, generator=g) - 0.5) * 0.3 * L
+    slope = (torch.rand(B, generator=g) - 0.5) * 0.06
+    turn = (torch.rand(B, generator=g) - 0.5) * 0.3  # rad/s
+    grass_x0 = 0.15 * L + 0.1 * L * torch.rand(B, generator=g)
+
+    def support(xw, yw, b):
+        return (slope[b] * xw + 0.12 * torch.exp(-((xw - mound_x[b]) ** 2 + (yw - mound_y[b]) ** 2) / (0.08 * L * L)))
+
+    def grass(xw, yw, b):
+        return ((xw > grass_x0[b]) & (xw < grass_x0[b] + 0.5 * L) & (yw.abs() < 0.4 * L)).to(dtype)
+
+    xg, yg = grid.meshgrid(dtype=dtype)
+    world_h = torch.stack([support(xg, yg, b) for b in range(B)]).to(dtype)
+    st = phys.initial_state(robot, phys.Terrain(world_h, resolution=grid.resolution), settle=True, settle_time=1.0)
+    yaw = torch.atan2(st.R[:, 1, 0], st.R[:, 0, 0])
+    # the sample's map frame: origin at base_link, x along the heading, z up
+    truth, visible, gmask = [], [], []
+    for b in range(B):
+        Rz = yaw_matrix(yaw[b]).to(dtype)
+        xw = st.x[b, 0] + Rz[0, 0] * xg + Rz[0, 1] * yg
+        yw = st.x[b, 1] + Rz[1, 0] * xg + Rz[1, 1] * yg
+        hs = support(xw, yw, b) - st.x[b, 2]
+        gr = grass(xw, yw, b)
+        truth.append(hs)
+        gmask.append(gr)
+        visible.append(hs + grass_height * gr)
+    truth, visible, gmask = torch.stack(truth), torch.stack(visible), torch.stack(gmask)
+    R0 = yaw_matrix(-yaw).to(dtype) @ st.R  # base_to_map rotation (roll and pitch only)
+    state = phys.State(x=torch.zeros(B, 3, dtype=dtype), R=R0, v=torch.zeros(B, 3, dtype=dtype),
+                       omega=torch.zeros(B, 3, dtype=dtype))
+    dt = 0.01
+    steps = int(round(duration / dt))
+    tc = torch.arange(0, steps, 10, dtype=torch.float64) * dt  # cmd_vel at 10 Hz
+    v = speed * torch.clamp(tc / 0.5, max=1.0)  # gentle start
+    w = turn[:, None] * torch.sin(2 * math.pi * tc / max(duration, 1e-3))[None]
+    cmd = torch.stack([v.expand(B, -1), w], -1).to(dtype)  # [B, Tc, 2]
+    ctl = cmd.repeat_interleave(10, dim=1)[:, :steps]
+    props = {}
+    if grass_stiffness is not None:
+        props["stiffness"] = 3000.0 + (grass_stiffness - 3000.0) * gmask
+    ext = None
+    if grass_drag > 0:
+        masses = robot.point_masses.to(dtype)
+
+        def ext(points, vel, t):  # drag on points inside the grass layer (above support, below tops)
+            R_ = points.shape[0]
+            gi, gj = grid.xy_to_ij(points[..., 0], points[..., 1])
+            ii = gi.round().long().clamp(0, S - 1)
+            jj = gj.round().long().clamp(0, S - 1)
+            bidx = torch.arange(R_)[:, None].expand_as(ii) * B // R_
+            inside = gmask[bidx, ii, jj] * (points[..., 2] < visible[bidx, ii, jj]).to(dtype)
+            return -grass_drag * masses[None, :, None] * vel * inside[..., None]
+    terrain = phys.Terrain(truth, resolution=grid.resolution, **props)
+    traj = phys.simulate(robot, terrain, ctl, dt=dt, state=state, external_force=ext, substeps="auto")
+    keep = torch.arange(9, steps, 10)  # poses at 10 Hz: t = 0.1, 0.2, ...
+    traj_t = torch.cat([torch.zeros(1, dtype=torch.float64), (keep + 1).double() * dt])[None].expand(B, -1)
+    traj_x = torch.cat([state.x[:, None], traj.x[:, keep]], 1)
+    traj_R = torch.cat([R0[:, None], traj.R[:, keep]], 1)
+    holes = torch.rand(B, S, S, generator=g) < 0.1
+    noisy = visible + 0.01 * torch.randn(B, S, S, generator=g).to(dtype)
+    hm = torch.where(holes, torch.full_like(noisy, float("nan")), noisy)
+    fb = FitBatch(hm_geom=hm, hm_geom_mask=~holes, traj_t=traj_t.clone(), traj_x=traj_x.double(),
+                  traj_R=traj_R.double(), traj_valid=torch.ones(B, traj_t.shape[1], dtype=torch.bool),
+                  control_t=tc[None].expand(B, -1).clone(), controls=cmd.double(),
+                  control_valid=torch.ones(B, len(tc), dtype=torch.bool), grid=grid, truth_height=truth)
+    return fb, robot
