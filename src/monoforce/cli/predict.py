@@ -1,0 +1,257 @@
+"""``monoforce predict SEQUENCE``: terrain, trajectory and contact forces from one frame's camera images.
+
+Reads the frame's images and calibration through :mod:`monoforce.data` (a
+synthetic sequence or a real ROUGH folder such as the MARV sample), runs the
+grey-box model (default: the checkpoint shipped with the package), drives the
+robot with the given controls on the predicted terrain and writes, atomically:
+
+* ``terrain.npz`` — ``height_geom``, ``height_diff``, ``height_terrain`` (m), ``stiffness`` (s^-2),
+  ``damping`` (s^-1), ``friction`` as ``[H, W]`` maps in the map frame (first index +x, second +y),
+  plus ``resolution``, ``size``, ``extent``;
+* ``trajectory.npz`` (``t [T]``, ``x [T,3]``, ``R [T,3,3]``, ``v``, ``omega``, ``left_map``) and
+  ``trajectory.csv`` (t, x, y, z, roll, pitch, yaw, vx, vy, vz, wx, wy, wz);
+* ``contact_forces.npz`` — ``forces [T,N,3]`` N and ``points [T,N,3]`` m (map frame) per robot point;
+* ``controls.csv`` — the commands simulated (t, v, w);
+* ``front.png`` — the front image with the predicted terrain and the trajectory projected onto it
+  (plumb_bob distortion), ``view3d.png`` — a 3D view; ``summary.json``.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+import numpy as np
+
+
+def _load_controls(controls, v, w, duration, dt, sample):
+    """``[T, 2]`` commands per physics step and a description."""
+    T = max(1, int(round(duration / dt)))
+    times = dt * np.arange(T)  # control k is held during step k: [k dt, (k+1) dt)
+    if controls is None:
+        return np.tile([[v, w]], (T, 1)).astype(np.float32), f"constant v={v} m/s, w={w} rad/s"
+    if controls == "recorded":
+        if sample.controls is None or not sample.has_controls:
+            raise click.ClickException("--controls recorded: this frame has no recorded controls "
+                                       "(real samples without cmd_vel); give --v/--w or a CSV")
+        ct, cu = sample.control_t.numpy(), sample.controls.numpy()
+        src = "recorded cmd_vel"
+    else:
+        path = Path(controls)
+        if not path.is_file():
+            raise click.ClickException(f"--controls {controls!r}: no such file (give a CSV t,v,w or 'recorded')")
+        try:
+            data = np.genfromtxt(path, delimiter=",", names=True, dtype=float)
+            names = [n.lower() for n in data.dtype.names]
+            cols = {n: data[o] for n, o in zip(names, data.dtype.names)}
+            ct = np.atleast_1d(cols.get("t", cols.get("time", cols.get("stamp"))))
+            cu = np.stack([np.atleast_1d(cols["v"]), np.atleast_1d(cols["w"])], -1)
+        except Exception as exc:
+            raise click.ClickException(f"--controls {path}: expected a CSV with header t,v,w ({exc})") from None
+        ct = ct - ct[0]
+        src = f"csv {path}"
+    idx = np.clip(np.searchsorted(ct, times + 1e-9, side="right") - 1, 0, len(ct) - 1)
+    return cu[idx].astype(np.float32), src
+
+
+def _pick_frame(ds, stamp, index):
+    seq = ds.sequences[0]
+    if stamp is not None:
+        if stamp in seq.frame_names:
+            return seq.frame_names.index(stamp)
+        try:
+            s = float(stamp.replace("_", ".", 1)) if "_" in stamp else float(stamp)
+        except ValueError:
+            raise click.ClickException(f"--stamp {stamp!r} is not a frame of {seq.path} "
+                                       f"(frames: {', '.join(seq.frame_names[:5])}...)") from None
+        k = int(np.argmin(np.abs(seq.stamps - s)))
+        if abs(seq.stamps[k] - s) > 0.05:
+            raise click.ClickException(f"--stamp {stamp}: no frame within 50 ms (nearest {seq.frame_names[k]})")
+        return k
+    if not (-len(seq) <= index < len(seq)):
+        raise click.ClickException(f"--index {index} out of range: the sequence has {len(seq)} frames")
+    return index % len(seq)
+
+
+def _write_csv(path, header, rows):
+    from ..utils.io import atomic_write_text
+
+    atomic_write_text(path, ",".join(header) + "\n" + "".join(",".join(f"{v:.6g}" for v in r) + "\n" for r in rows))
+
+
+def _savez(path, **arrays):
+    from ..utils.io import atomic_write
+
+    with atomic_write(path) as f:
+        np.savez_compressed(f, **arrays)
+
+
+def front_figure(path, sample, maps, traj_x, grid, camera=None):
+    """Front image with the predicted support height (colour) and the trajectory projected onto it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from ..geometry import invert_transform, project_points, transform_points
+    from ..utils.io import atomic_write
+
+    names = list(sample.camera_names)
+    c = names.index(camera) if camera in names else next((i for i, n in enumerate(names) if "front" in n), 0)
+    img = sample.images[c].permute(1, 2, 0).numpy()
+    H, W = img.shape[:2]
+    K, dist = sample.intrinsics[c].double(), sample.distortion[c].double()
+    T_cam_map = invert_transform(sample.base_to_map.double() @ sample.cam_to_base[c].double())
+    gx, gy = grid.meshgrid(dtype=torch.float64)
+    ht = torch.as_tensor(maps["height_terrain"], dtype=torch.float64)
+    step = max(1, grid.size // 64)
+    pts = torch.stack([gx, gy, ht], -1)[::step, ::step].reshape(-1, 3)
+    uv, depth, ok = project_points(transform_points(T_cam_map, pts), K, dist)
+    inside = ok & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H) & (depth < 15)
+    fig, ax = plt.subplots(figsize=(8, 8 * H / W + 0.6))
+    ax.imshow(img)
+    hv = pts[inside, 2].numpy()
+    sc = ax.scatter(uv[inside, 0], uv[inside, 1], c=hv, s=4, cmap="viridis", alpha=0.6)
+    fig.colorbar(sc, ax=ax, fraction=0.03, label="predicted support height H_t [m]")
+    tx = torch.as_tensor(traj_x, dtype=torch.float64)
+    uv_t, d_t, ok_t = project_points(transform_points(T_cam_map, tx), K, dist)
+    in_t = ok_t & (uv_t[:, 0] >= -W) & (uv_t[:, 0] < 2 * W) & (uv_t[:, 1] >= -H) & (uv_t[:, 1] < 2 * H)
+    ax.plot(uv_t[in_t, 0], uv_t[in_t, 1], "r-", lw=2.5, label="predicted trajectory")
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    ax.set_title(f"{names[c]}: terrain and trajectory (plumb_bob projection)")
+    ax.legend(loc="lower right")
+    ax.axis("off")
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+
+
+def view3d_figure(path, maps, traj_x, grid, forces=None, points=None):
+    """3D surface of H_t coloured by friction, with the trajectory and the final contact forces."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import cm
+
+    from ..utils.io import atomic_write
+
+    gx, gy = (a.numpy() for a in grid.meshgrid())
+    ht = np.asarray(maps["height_terrain"])
+    mu = np.asarray(maps["friction"])
+    step = max(1, grid.size // 64)
+    fig = plt.figure(figsize=(9, 7))
+    ax = fig.add_subplot(111, projection="3d")
+    norm = plt.Normalize(float(mu.min()), float(mu.max()) + 1e-9)
+    ax.plot_surface(gx[::step, ::step], gy[::step, ::step], ht[::step, ::step], facecolors=cm.YlGn(norm(mu[::step, ::step])),
+                    rstride=1, cstride=1, linewidth=0, antialiased=False, shade=False, alpha=0.85)
+    ax.plot(traj_x[:, 0], traj_x[:, 1], traj_x[:, 2], "r-", lw=2.5, label="trajectory (base_link)", zorder=10)
+    if forces is not None and points is not None:
+        f, p = forces[-1], points[-1]
+        s = 0.3 / max(float(np.linalg.norm(f, axis=-1).max()), 1e-6)  # longest arrow 0.3 m
+        ax.quiver(p[:, 0], p[:, 1], p[:, 2], s * f[:, 0], s * f[:, 1], s * f[:, 2], color="m", lw=0.6,
+                  label="contact forces (final step)")
+    ax.set_box_aspect((1, 1, 0.35))
+    m = fig.colorbar(cm.ScalarMappable(norm=norm, cmap="YlGn"), ax=ax, shrink=0.6)
+    m.set_label("friction μ")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("H_t [m]")
+    ax.set_title("predicted terrain (support height H_t) and trajectory, map frame")
+    ax.legend(loc="upper left")
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+
+
+@click.command("predict")
+@click.argument("sequence", type=click.Path(exists=True, file_okay=False))
+@click.option("--stamp", default=None, help="Frame stamp ('<sec>_<nsec>' file stem or seconds). Default: --index.")
+@click.option("--index", default=0, show_default=True, help="Frame index in the sequence (negative from the end).")
+@click.option("--checkpoint", default="synthetic", show_default=True,
+              help="Checkpoint path, or 'synthetic' for the one shipped with monoforce.")
+@click.option("--v", "v", default=0.5, show_default=True, help="Constant forward speed command, m/s.")
+@click.option("--w", "w", default=0.0, show_default=True, help="Constant yaw-rate command, rad/s.")
+@click.option("--controls", default=None, help="CSV with header t,v,w (held between rows), or 'recorded'.")
+@click.option("--duration", default=5.0, show_default=True, help="Seconds to simulate.")
+@click.option("--robot", default=None, help="Robot of sequences without meta.yaml (default: the checkpoint's).")
+@click.option("--cameras", default=None, help="Comma-separated camera names (default: all of the sequence).")
+@click.option("--device", default="cpu", show_default=True, help="cpu | cuda | auto")
+@click.option("--out", "out_dir", default="predict_out", show_default=True, type=click.Path(file_okay=False))
+@click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
+def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot, cameras, device, out_dir,
+            no_figures):
+    """Predict terrain maps, the robot trajectory and contact forces from the camera images of one
+    frame of SEQUENCE (a synthetic sequence or a real ROUGH folder, e.g. the MARV sample)."""
+    import torch
+
+    from ..data import MonoforceDataset
+    from ..errors import MonoforceError
+    from ..geometry import matrix_to_rpy
+    from ..learn.train import prepare_images, resolve_device
+    from ..model import MonoForce
+    from ..utils.io import atomic_write_text
+
+    out = Path(out_dir)
+    try:
+        dev = resolve_device(device)
+        model = MonoForce.from_checkpoint(checkpoint, device=dev)
+        ds = MonoforceDataset([sequence], horizon=max(duration, 0.1), grid=model.grid, image_size=None,
+                              cameras=cameras.split(",") if cameras else None, robot=robot or model.robot_name,
+                              heightmap=None)
+        k = _pick_frame(ds, stamp, index)
+        sample = ds[k]
+        if sample.robot != model.robot_name:
+            click.echo(f"warning: the sequence is for robot {sample.robot!r}, the checkpoint for "
+                       f"{model.robot_name!r}; simulating {model.robot_name!r}", err=True)
+        ctrl, ctrl_desc = _load_controls(controls, v, w, duration, model.dt, sample)
+        batch = {name: (getattr(sample, name)[None] if isinstance(getattr(sample, name), torch.Tensor) else None)
+                 for name in ("images", "intrinsics", "distortion", "cam_to_base", "base_to_map")}
+        batch = prepare_images(model, batch, train=False, generator=None)
+        with torch.no_grad():
+            pred = model.predict(batch, torch.as_tensor(ctrl, device=dev)[None])
+    except MonoforceError as exc:
+        raise click.ClickException(str(exc)) from None
+
+    maps = {k2: v2[0].detach().cpu().numpy() for k2, v2 in pred.maps.items()}
+    traj = pred.trajectory
+    t = traj.t.cpu().numpy()
+    x, R = traj.x[0].cpu().numpy(), traj.R[0].cpu().numpy()
+    vel, om = traj.v[0].cpu().numpy(), traj.omega[0].cpu().numpy()
+    rpy = matrix_to_rpy(traj.R[0].double()).cpu().numpy()
+    out.mkdir(parents=True, exist_ok=True)
+    g = model.grid
+    _savez(out / "terrain.npz", **maps, resolution=g.resolution, size=g.size, extent=np.array(g.extent))
+    _savez(out / "trajectory.npz", t=t, x=x, R=R, v=vel, omega=om, left_map=traj.left_map[0].cpu().numpy(),
+           x0=traj.initial.x[0].cpu().numpy(), R0=traj.initial.R[0].cpu().numpy())
+    _write_csv(out / "trajectory.csv", ["t", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "wx", "wy", "wz"],
+               np.concatenate([t[:, None], x, rpy, vel, om], 1))
+    forces = points = None
+    if pred.contact_forces is not None:
+        forces = pred.contact_forces[0].cpu().numpy()
+        points = traj.points[0].cpu().numpy() if getattr(traj, "points", None) is not None else None
+        arrays = {"forces": forces, "t": t}
+        if points is not None:
+            arrays["points"] = points
+        _savez(out / "contact_forces.npz", **arrays)
+    _write_csv(out / "controls.csv", ["t", "v", "w"], np.concatenate([model.dt * np.arange(len(ctrl))[:, None], ctrl], 1))
+    if not no_figures:
+        traj_full = np.concatenate([traj.initial.x[0].cpu().numpy()[None], x], 0)
+        front_figure(out / "front.png", sample, maps, traj_full, g)
+        view3d_figure(out / "view3d.png", maps, traj_full, g, forces, points)
+    summary = {
+        "sequence": str(sequence), "frame": sample.stamp_name, "frame_index": k, "cameras": list(sample.camera_names),
+        "checkpoint": str(checkpoint), "robot": model.robot_name,
+        "grid": {"resolution": g.resolution, "size": g.size}, "controls": ctrl_desc, "duration_s": float(t[-1]),
+        "final_position_m": [float(a) for a in x[-1]],
+        "max_abs_roll_deg": float(np.degrees(np.abs(rpy[:, 0]).max())),
+        "max_abs_pitch_deg": float(np.degrees(np.abs(rpy[:, 1]).max())),
+        "left_map": bool(traj.left_map[0].any()),
+        "files": sorted(p.name for p in out.iterdir() if not p.name.startswith(".")),
+    }
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    click.echo(f"frame {sample.stamp_name} of {sequence}: final position "
+               f"({x[-1, 0]:.2f}, {x[-1, 1]:.2f}, {x[-1, 2]:.2f}) m after {t[-1]:.1f} s; outputs in {out}")
