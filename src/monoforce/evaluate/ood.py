@@ -1,0 +1,121 @@
+"""The paper's out-of-distribution case (Fig. 6): the robot drives straight into a rigid wall.
+
+Training drives rarely (here: never on purpose) push into walls, so the terrain labels H_t* never
+show one. A model that also learned geometry from lidar (L_g) should still represent the wall as
+rigid and predict the crash (the robot stops); a model trained without L_g may predict that the
+robot drives through. The true outcome comes from the world's own physics.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..geometry import GridSpec
+from ..physics import Robot, State, simulate
+from ..physics import initial_state
+
+
+def add_wall(world, x: float, y: float, length: float = 5.0, thickness: float = 0.5, height: float = 1.2):
+    """A copy of ``world`` with an axis-aligned wall (perpendicular to +x) centred at ``(x, y)`` m."""
+    from ..world.materials import MATERIALS, WALL
+
+    X, Y = world.grid.meshgrid(dtype=world.support_height.dtype)
+    inside = ((X - x).abs() < thickness / 2) & ((Y - y).abs() < length / 2)
+    top = world.support_height[inside].max() + height if inside.any() else height
+    support = torch.where(inside, torch.maximum(world.support_height, top), world.support_height)
+    m = MATERIALS[WALL]
+    f = lambda a, v: torch.where(inside, torch.full_like(a, v), a)  # noqa: E731
+    return replace(world, support_height=support, visible_height=torch.maximum(torch.where(inside, support, world.visible_height), support),
+                   stiffness=f(world.stiffness, m.stiffness), damping=f(world.damping, m.damping),
+                   friction=f(world.friction, m.friction), material=torch.where(inside, torch.full_like(world.material, WALL), world.material),
+                   vegetation_stiffness=f(world.vegetation_stiffness, 0.0), vegetation_drag=f(world.vegetation_drag, 0.0),
+                   obstacles=list(world.obstacles) + [{"type": "wall", "x": x, "y": y, "size": length / 2, "height": height, "angle": math.pi / 2}])
+
+
+def _outcome(x: torch.Tensor, R: torch.Tensor, wall_distance: float, thickness: float = 0.5) -> dict:
+    """``blocked``: the base never got past the wall; ``flipped``: tilted more than 70 degrees."""
+    from .metrics import FLIP_ANGLE_RAD
+
+    return {"final_x_m": float(x[-1, 0]), "max_x_m": float(x[:, 0].max()),
+            "blocked": bool(float(x[:, 0].max()) < wall_distance + thickness / 2),
+            "flipped": bool((R[:, 2, 2] < math.cos(FLIP_ANGLE_RAD)).any())}
+
+
+def _batch_from_render(images: dict, rig, base_to_map: torch.Tensor) -> dict:
+    names = [c.name for c in rig.cameras]
+    ims = torch.stack([torch.from_numpy(images[n]).permute(2, 0, 1).float() / 255.0 for n in names])
+    return {
+        "images": ims[None],
+        "intrinsics": torch.stack([c.K.float() for c in rig.cameras])[None],
+        "distortion": torch.stack([c.dist.float() for c in rig.cameras])[None],
+        "cam_to_base": torch.stack([c.T_base_camera.float() for c in rig.cameras])[None],
+        "base_to_map": base_to_map.float()[None],
+        "camera_names": [names],
+    }
+
+
+def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec = GridSpec(), scene: str = "vegetation",
+              seed: int = 7, wall_distance: float = 3.0, speed: float = 0.6, seconds: float = 8.0, dt: float = 0.01) -> dict:
+    """Drive straight at a wall; compare each model's predicted path with the true one.
+
+    Args:
+        models: ``{name: MonoForce}``.
+    Returns:
+        ``{name: {"final_x_m", "max_x_m", "blocked", "flipped"}}`` including ``"truth"``; also writes a figure.
+    """
+    import matplotlib.pyplot as plt
+
+    from ..viz.figures import plot_map, plot_paths, project_paths_on_image, save_figure
+    from ..world.terrain import make_world
+    from ..world.sensors import default_rig, render_cameras
+
+    world = make_world(scene, seed=seed, size=256, clear_radius=2.0)
+    world = add_wall(world, wall_distance, 0.0)
+    true_terrain = world.to_terrain()
+    st = initial_state(robot, true_terrain, x=0.0, y=0.0, yaw=0.0)
+    T_world_base = torch.eye(4)
+    T_world_base[:3, :3] = st.R[0] if st.R.dim() == 3 else st.R
+    T_world_base[:3, 3] = st.x.reshape(-1, 3)[0]
+    rig = default_rig(tuple(image_size))
+    images = render_cameras(world, T_world_base, rig)
+    # map frame = base_link without roll/pitch (yaw is 0 here), origin at the base
+    R = T_world_base[:3, :3]
+    yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
+    c, s = math.cos(yaw), math.sin(yaw)
+    Rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    base_to_map = torch.eye(4)
+    base_to_map[:3, :3] = Rz.T @ R
+    batch = _batch_from_render(images, rig, base_to_map)
+    steps = int(round(seconds / dt))
+    controls = torch.tensor([speed, 0.0]).expand(1, steps, 2)
+    truth = simulate(robot, true_terrain, controls, dt=dt, state=st, substeps="auto")
+    origin = T_world_base[:3, 3]
+    paths = {"recorded": (truth.x[0] - origin) @ Rz}
+    results = {"truth": _outcome(paths["recorded"], truth.R[0], wall_distance)}
+    maps = {}
+    st_map = State(torch.zeros(1, 3), base_to_map[:3, :3][None], torch.zeros(1, 3), torch.zeros(1, 3))
+    for name, model in models.items():
+        with torch.no_grad():
+            pm = model.predict_terrain(batch)
+        terrain = model.terrain({k: v.float() for k, v in pm.items()})
+        traj = simulate(robot, terrain, controls, dt=dt, state=st_map, substeps="auto")
+        paths[name] = traj.x[0]
+        maps[name] = pm["height_terrain"][0]
+        results[name] = _outcome(traj.x[0], traj.R[0], wall_distance)
+    fig = plt.figure(figsize=(4.2 * (len(maps) + 1), 3.8))
+    ax = fig.add_subplot(1, len(maps) + 1, 1)
+    names = batch["camera_names"][0]
+    k = names.index("camera_front") if "camera_front" in names else 0
+    project_paths_on_image(ax, batch["images"][0, k], paths, batch["intrinsics"][0, k], batch["distortion"][0, k],
+                           base_to_map.double() @ batch["cam_to_base"][0, k].double())
+    ax.set_title(f"wall {wall_distance} m ahead (true path dashed)", fontsize=9)
+    for i, (name, m) in enumerate(maps.items()):
+        a = fig.add_subplot(1, len(maps) + 1, i + 2)
+        plot_map(a, m, grid, f"{name}: predicted H_t; blocked={results[name]['blocked']}")
+        plot_paths(a, {"recorded": paths["recorded"], name: paths[name]})
+    save_figure(fig, out_path)
+    return results

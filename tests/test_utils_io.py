@@ -1,0 +1,21 @@
+import os
+import stat
+
+import pytest
+
+from monoforce.utils.io import atomic_write, atomic_write_text
+
+
+def test_atomic_write_replaces_whole_file_and_keeps_old_on_error(tmp_path):
+    p = tmp_path / "a.txt"
+    atomic_write_text(p, "old")
+    with pytest.raises(RuntimeError):
+        with atomic_write(p, "w") as f:
+            f.write("half")
+            raise RuntimeError("interrupted")
+    assert p.read_text() == "old"
+    assert [q.name for q in tmp_path.iterdir()] == ["a.txt"]  # no temporary left behind
+    atomic_write_text(p, "new")
+    assert p.read_text() == "new"
+    mode = stat.S_IMODE(os.stat(p).st_mode)
+    assert mode & stat.S_IRGRP or os.umask(0o022) & 0o040  # readable like a normal file under the umask
