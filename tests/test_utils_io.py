@@ -17,5 +17,6 @@ def test_atomic_write_replaces_whole_file_and_keeps_old_on_error(tmp_path):
     assert [q.name for q in tmp_path.iterdir()] == ["a.txt"]  # no temporary left behind
     atomic_write_text(p, "new")
     assert p.read_text() == "new"
-    mode = stat.S_IMODE(os.stat(p).st_mode)
-    assert mode & stat.S_IRGRP or os.umask(0o022) & 0o040  # readable like a normal file under the umask
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(p).st_mode) == 0o666 & ~mask  # the permissions a plain open() gives
