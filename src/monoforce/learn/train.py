@@ -502,10 +502,12 @@ def train(config: TrainConfig | dict | str | os.PathLike = "default", *, train_d
     if device.type == "cuda":
         torch.cuda.set_device(device)
     is_main = rank == 0
+    threads_before = torch.get_num_threads()
     try:
         return _train(cfg, device, distributed, rank, world_size, is_main, train_dataset, val_dataset,
                       encoder_factory, stop_after_steps)
     finally:
+        torch.set_num_threads(threads_before)
         if created_group:
             dist.destroy_process_group()
 
