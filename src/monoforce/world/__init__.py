@@ -13,19 +13,11 @@ from .sensors import (Camera, CameraRig, LidarConfig, RenderConfig, default_rig,
                       render_cameras)
 
 
-def __getattr__(name):  # drive/dataset import the physics and data layers: load them lazily
-    if name in ("drive", "Drive", "DriveConfig", "vegetation_force"):
-        from . import drive as _d
-
-        return getattr(_d, name if name != "drive" else "drive")
-    if name in ("generate_dataset", "generate_sequence"):
-        from . import dataset as _ds
-
-        return getattr(_ds, name)
-    raise AttributeError(name)
+from .driving import Drive, DriveConfig, drive, slam_noise, vegetation_force
+from .dataset import generate_dataset, generate_sequence
 
 
 __all__ = ["MATERIALS", "MATERIAL_NAMES", "Material", "material_table", "SCENES", "SCENE_CONFIGS", "SceneConfig",
            "World", "make_world", "rasterize_mesh", "Camera", "CameraRig", "LidarConfig", "RenderConfig",
            "default_rig", "lidar_scan", "load_rig", "raycast", "render_cameras", "drive", "Drive", "DriveConfig",
-           "vegetation_force", "generate_dataset", "generate_sequence"]
+           "vegetation_force", "slam_noise", "generate_dataset", "generate_sequence"]

@@ -1,0 +1,238 @@
+"""Drives: a robot driven through a world with smooth random controls, simulated on the TRUE support.
+
+What the recorded drives contain that the learned model (``monoforce.simulate`` on a predicted
+terrain at dt = 0.01 s) does not:
+
+* a finer integration step (default 0.005 s);
+* the vegetation layer's own forces, through ``simulate(external_force=...)``: every robot point
+  inside the layer (support < z < visible top) gets a weak upward spring towards the visible top
+  (``m_i k_veg (h_visible − z)``) and a velocity drag (``−m_i d_veg v_i``);
+* SLAM-like noise on the recorded poses (smooth drift + jitter); sensors see the true pose.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import ConfigError
+from ..geometry import rpy_to_matrix, yaw_matrix
+from .materials import LOG, ROCK, WALL
+from .terrain import World
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """Settings of one drive.
+
+    Attributes:
+        duration: s of driving (>= 10 s recommended).
+        dt: s, simulation step (finer than the model's default 0.01 s).
+        rate: Hz at which poses and controls are recorded.
+        speed: (min, max) commanded forward speed, m/s.
+        turn_rate: max |commanded yaw rate|, rad/s.
+        segment: (min, max) s between new speed/turn targets; the command follows them smoothly.
+        aim_probability: chance that the drive starts heading at an obstacle (rock/log/wall/bush) 3–10 m away.
+        vegetation_forces: apply the vegetation spring/drag (False = plain support physics).
+        drift_rate: m/s^0.5, random-walk strength of the SLAM position drift (yaw: /10 rad).
+        jitter: (m, rad) std of white pose noise.
+        start_margin: m kept between the start and the world edge.
+    """
+
+    duration: float = 15.0
+    dt: float = 0.005
+    rate: float = 10.0
+    speed: tuple = (0.3, 1.0)
+    turn_rate: float = 0.5
+    segment: tuple = (2.0, 4.0)
+    aim_probability: float = 0.5
+    vegetation_forces: bool = True
+    drift_rate: float = 0.004
+    jitter: tuple = (0.01, 0.002)
+    start_margin: float = 10.0
+
+
+@dataclass
+class Drive:
+    """A recorded drive. ``T`` = number of records at ``rate`` Hz.
+
+    Attributes:
+        stamps: ``[T]`` s from the start (0, 0.1, ...).
+        T_world_base_true: ``[T, 4, 4]`` true base_link poses (world frame) — what the sensors see.
+        T_world_base: ``[T, 4, 4]`` recorded (SLAM-noisy) poses.
+        controls: ``[T, 2]`` commanded (v m/s, ω rad/s), held for ``1/rate`` s from each stamp.
+        start: (x m, y m, yaw rad). aimed_at: the obstacle dict aimed at, or None.
+        trajectory: the fine-step :class:`monoforce.physics.Trajectory` (batch 1).
+    """
+
+    stamps: np.ndarray
+    T_world_base_true: np.ndarray
+    T_world_base: np.ndarray
+    controls: np.ndarray
+    start: tuple
+    aimed_at: dict | None = None
+    trajectory: object = None
+    info: dict = field(default_factory=dict)
+
+
+def vegetation_force(world: World, robot, dtype=torch.float32, device=None):
+    """The ``external_force(points [R, N, 3] m, velocities [R, N, 3] m/s, t s) -> [R, N, 3] N`` of the vegetation.
+
+    Points inside the layer (support < z < visible) get ``m_i (−d v_x, −d v_y, k (h_vis − z) − d v_z)``
+    with the layer's ``vegetation_stiffness`` k (s^-2) and ``vegetation_drag`` d (s^-1).
+    """
+    L2 = world.grid.half_length
+    maps = torch.stack([world.visible_height, world.support_height, world.vegetation_stiffness,
+                        world.vegetation_drag])[None].to(device=device, dtype=dtype)
+    masses = robot.point_masses.to(device=device, dtype=dtype)
+
+    def force(q, qd, t):
+        R, N, _ = q.shape
+        g = torch.stack([q[..., 1], q[..., 0]], -1).reshape(1, 1, R * N, 2) / L2
+        hv, hs, k, d = F.grid_sample(maps.to(q.dtype), g, mode="bilinear", padding_mode="border",
+                                     align_corners=False)[0, :, 0].reshape(4, R, N)
+        z = q[..., 2]
+        inside = ((z < hv) & (z > hs - 0.05) & ((hv - hs) > 0.02)).to(q.dtype)
+        depth = (hv - z).clamp_min(0)
+        m = masses.to(q.dtype) * inside
+        f = -(d * m)[..., None] * qd
+        f = f + torch.stack([torch.zeros_like(z), torch.zeros_like(z), m * k * depth], -1)
+        return f
+
+    return force
+
+
+def _smooth_controls(rng: np.random.Generator, n: int, rate: float, cfg: DriveConfig, v0: float | None = None):
+    """Smooth random (v, ω) ``[n, 2]`` at ``rate`` Hz: piecewise targets, first-order followed."""
+    out = np.zeros((n, 2))
+    v_t = rng.uniform(*cfg.speed) if v0 is None else v0
+    w_t = 0.0
+    v, w = 0.0, 0.0
+    next_change = rng.uniform(*cfg.segment)
+    tau = 0.8  # s, time constant with which the command follows its target
+    a = 1.0 - math.exp(-1.0 / (rate * tau))
+    for k in range(n):
+        t = k / rate
+        if t >= next_change:
+            v_t = rng.uniform(*cfg.speed)
+            w_t = rng.uniform(-cfg.turn_rate, cfg.turn_rate) * (rng.random() < 0.7)
+            next_change = t + rng.uniform(*cfg.segment)
+        v += a * (v_t - v)
+        w += a * (w_t - w)
+        out[k] = (v, w)
+    return out
+
+
+def _free_start(world: World, rng: np.random.Generator, margin: float, tries: int = 200):
+    """A start (x, y) away from rigid obstacles and steep ground."""
+    L2 = world.grid.half_length
+    lim = max(L2 - margin, 1.0)
+    mat = world.material
+    best = (0.0, 0.0)
+    for _ in range(tries):
+        x, y = rng.uniform(-lim, lim, size=2)
+        i, j = world.grid.xy_to_cell(np.array(x), np.array(y))
+        r = 10  # 1 m at 0.1 m
+        sl = (slice(max(int(i) - r, 0), int(i) + r + 1), slice(max(int(j) - r, 0), int(j) + r + 1))
+        patch = mat[sl]
+        rigid = (patch == ROCK) | (patch == LOG) | (patch == WALL)
+        sup = world.support_height[sl]
+        if not bool(rigid.any()) and float(sup.max() - sup.min()) < 0.35:
+            return float(x), float(y)
+    return best
+
+
+def drive(world: World, robot="marv", seed: int = 0, duration: float | None = None,
+          config: DriveConfig | None = None, start=None, controls=None, dtype=torch.float32) -> Drive:
+    """Drive ``robot`` (a preset name or :class:`monoforce.Robot`) through ``world``.
+
+    Args:
+        seed: seeds the start, the controls and the pose noise (numpy Generator).
+        duration: s (overrides ``config.duration``).
+        start: optional (x, y, yaw); default a random free spot (heading at an obstacle with
+            probability ``aim_probability``).
+        controls: optional ``[T, 2]`` (v, ω) at ``rate`` Hz instead of the random ones.
+
+    Returns:
+        :class:`Drive` recorded at ``config.rate`` Hz.
+    """
+    from ..physics import Robot, initial_state, simulate
+
+    cfg = config or DriveConfig()
+    if duration is not None:
+        cfg = DriveConfig(**{**cfg.__dict__, "duration": float(duration)})
+    if cfg.duration <= 0 or cfg.dt <= 0 or cfg.rate <= 0:
+        raise ConfigError(f"drive: duration, dt and rate must be > 0, got {cfg.duration}, {cfg.dt}, {cfg.rate}")
+    per = int(round(1.0 / (cfg.rate * cfg.dt)))
+    if abs(per * cfg.dt * cfg.rate - 1.0) > 1e-6:
+        raise ConfigError(f"drive: 1/rate ({1 / cfg.rate} s) must be a multiple of dt ({cfg.dt} s)")
+    rob = Robot.preset(robot, dtype=dtype) if isinstance(robot, str) else robot.to(dtype=dtype)
+    rng = np.random.default_rng(int(seed))
+    n = int(round(cfg.duration * cfg.rate))
+
+    aimed = None
+    if start is None:
+        x, y = _free_start(world, rng, cfg.start_margin)
+        yaw = rng.uniform(-math.pi, math.pi)
+        if rng.random() < cfg.aim_probability and world.obstacles:
+            cands = [o for o in world.obstacles if 3.0 < math.hypot(o["x"] - x, o["y"] - y) < 10.0]
+            if cands:
+                aimed = cands[int(rng.integers(len(cands)))]
+                yaw = math.atan2(aimed["y"] - y, aimed["x"] - x) + rng.normal(0, 0.05)
+    else:
+        x, y, yaw = (float(s) for s in start)
+    if controls is None:
+        ctrl = _smooth_controls(rng, n, cfg.rate, cfg)
+        if aimed is not None:  # head straight for the obstacle until it is reached
+            reach = int(min(n, (math.hypot(aimed["x"] - x, aimed["y"] - y) + 2.0) / max(ctrl[:, 0].mean(), 0.2) * cfg.rate))
+            ctrl[:reach, 1] *= 0.1
+    else:
+        ctrl = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
+        n = ctrl.shape[0]
+
+    terrain = world.to_terrain(dtype=dtype)
+    st = initial_state(rob, terrain, x=x, y=y, yaw=yaw)
+    fine = torch.as_tensor(np.repeat(ctrl, per, axis=0), dtype=dtype)[None]  # zero-order hold
+    ext = vegetation_force(world, rob, dtype) if cfg.vegetation_forces else None
+    traj = simulate(rob, terrain, fine, dt=cfg.dt, state=st, external_force=ext)
+    # records at k / rate: k = 0 is the initial state, k > 0 the state after step k * per - 1
+    xs = torch.cat([st.x.reshape(1, 3), traj.x[0, per - 1::per][: n - 1]])
+    Rs = torch.cat([st.R.reshape(1, 3, 3), traj.R[0, per - 1::per][: n - 1]])
+    T_true = np.tile(np.eye(4), (n, 1, 1))
+    T_true[:, :3, :3] = Rs.double().numpy()
+    T_true[:, :3, 3] = xs.double().numpy()
+    stamps = np.arange(n) / cfg.rate
+    T_rec = slam_noise(T_true, stamps, rng, cfg.drift_rate, cfg.jitter)
+    info = {"start": [x, y, yaw], "aimed_at": aimed["type"] if aimed else None, "dt": cfg.dt,
+            "vegetation_forces": cfg.vegetation_forces, "left_map": bool(traj.left_map.any())}
+    return Drive(stamps, T_true, T_rec, ctrl.astype(np.float64), (x, y, yaw), aimed, traj, info)
+
+
+def slam_noise(T_true: np.ndarray, stamps: np.ndarray, rng: np.random.Generator, drift_rate: float = 0.01,
+               jitter=(0.01, 0.002)) -> np.ndarray:
+    """SLAM-like pose noise: a smooth drift (integrated random walk of position and yaw, starting at
+    zero) applied in the world frame, plus white jitter of position and roll/pitch/yaw.
+
+    ``T_true [T, 4, 4]`` at ``stamps [T]`` s -> noisy ``[T, 4, 4]``.
+    """
+    n = len(stamps)
+    dt = np.diff(stamps, prepend=stamps[0])
+    # drift velocity is a random walk -> position drift is smooth (no jumps)
+    dv = rng.normal(0, drift_rate, size=(n, 4)) * np.sqrt(np.maximum(dt, 0))[:, None]
+    vel = np.cumsum(dv, 0)
+    drift = np.cumsum(vel * dt[:, None], 0)
+    drift[:, 3] *= 0.1  # yaw drift, rad
+    out = T_true.copy()
+    Rz = yaw_matrix(torch.as_tensor(drift[:, 3])).numpy()
+    out[:, :3, :3] = Rz @ T_true[:, :3, :3]
+    p0 = T_true[:1, :3, 3]  # the drift rotates about the start, as a SLAM map anchored there would
+    out[:, :3, 3] = (Rz @ (T_true[:, :3, 3] - p0)[..., None])[..., 0] + p0 + drift[:, :3]
+    jp = rng.normal(0, jitter[0], size=(n, 3))
+    jr = rng.normal(0, jitter[1], size=(n, 3))
+    Rj = rpy_to_matrix(*(torch.as_tensor(jr[:, k]) for k in range(3))).numpy()
+    out[:, :3, :3] = out[:, :3, :3] @ Rj
+    out[:, :3, 3] += jp
+    return out
