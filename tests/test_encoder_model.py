@@ -219,3 +219,15 @@ def test_default_model_is_small():
     n = sum(p.numel() for p in model.parameters())
     assert n < 8e6  # ~4.7 M parameters, ~19 MB float32 checkpoint
     assert cfg.grid.resolution == 0.1 and cfg.grid.size == 128
+
+
+def test_channels_last_gives_the_same_result():
+    torch.manual_seed(0)
+    a = TerrainEncoder(tiny_config(channels_last=True)).eval()
+    b = TerrainEncoder(tiny_config(channels_last=False)).eval()
+    b.load_state_dict(a.state_dict())
+    images, K, dist, T = inputs(2)
+    with torch.no_grad():
+        oa, ob = a(images, K, dist, T), b(images, K, dist, T)
+    for k in OUTPUT_KEYS:
+        torch.testing.assert_close(oa[k], ob[k], rtol=1e-4, atol=1e-4)

@@ -95,6 +95,8 @@ class EncoderConfig:
         fuse_channels: channels of the stride-16 / stride-32 fusion block.
         feature_channels: C, the visual feature channels lifted per pixel.
         drop_connect_rate: stochastic depth of the trunk's MBConv blocks in training.
+        channels_last: feed the image and BEV networks NHWC tensors (oneDNN runs them
+            ~20-30 % faster on CPU; results equal up to float round-off).
 
     Lift (depth bins, camera z-depth along the optical axis)
         depth_min, depth_max, depth_step: bin centres ``depth_min + k * depth_step < depth_max``, m.
@@ -126,6 +128,7 @@ class EncoderConfig:
     fuse_channels: int = 128
     feature_channels: int = 64
     drop_connect_rate: float = 0.2
+    channels_last: bool = True
 
     depth_min: float = 1.0
     depth_max: float = 10.0

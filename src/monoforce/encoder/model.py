@@ -109,6 +109,8 @@ class TerrainEncoder(nn.Module):
         B, N = images.shape[:2]
         x = images.reshape(B * N, *images.shape[2:])
         x = (x - self.image_mean.to(x.dtype)) / self.image_std.to(x.dtype)
+        if self.config.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         logits, feats = self.cam_encoder(x)
         depth = logits.softmax(1)
         fh, fw = depth.shape[-2:]
@@ -166,6 +168,8 @@ class TerrainEncoder(nn.Module):
         else:
             raise ShapeError(f"splat_method must be 'index' or 'cumsum', got {splat_method!r}")
         bev_in, mass, height = self.bev_input(vox, geo)
+        if c.channels_last:
+            bev_in = bev_in.contiguous(memory_format=torch.channels_last)
         out = self.heads(self.bev(bev_in))
         if return_aux:
             out.update(depth=depth, bev_mass=mass, bev_height=height)
