@@ -1,0 +1,200 @@
+"""``monoforce plan``: physics-based traversability cost map and best path to a goal.
+
+Examples::
+
+    monoforce plan --scene wall --out plan_out
+    monoforce plan --heightmap hm.npy --resolution 0.1 --goal 4 1 --friction mu.npy --out plan_out
+
+Writes (each file atomically) into ``--out``: ``costmap.npz`` (expected, worst,
+untraversable, count, height, resolution), ``path.csv`` (t, x, y, z, roll,
+pitch, yaw), ``path.npz`` (positions, rotations, control knots),
+``plan.png`` (height, cost map, path) and ``summary.json``.
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+from pathlib import Path
+
+import click
+
+
+def _load_map(path, name):
+    import numpy as np
+
+    from monoforce.errors import DataFormatError
+
+    p = Path(path)
+    if p.suffix == ".npy":
+        arr = np.load(p)
+        meta = {}
+    elif p.suffix == ".npz":
+        with np.load(p) as z:
+            keys = list(z.keys())
+            key = "height" if "height" in keys else keys[0]
+            arr = z[key]
+            meta = {k: z[k] for k in keys if k != key}
+    else:
+        raise DataFormatError(f"{name} must be a .npy or .npz file, got {p.name!r}")
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise DataFormatError(f"{name} must hold a square [H, W] map, got shape {list(arr.shape)} in {p}")
+    if not np.isfinite(arr).all():
+        raise DataFormatError(f"{name} contains NaN/inf values ({p}); fill holes first")
+    return arr.astype("float32"), meta
+
+
+@click.command("plan")
+@click.option("--scene", default=None, help="Built-in scene: flat, wall, rocks, slope, step, vegetation, rocks_vegetation.")
+@click.option("--heightmap", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Support heightmap [H, W] m (.npy, or .npz with key 'height' and optional stiffness/damping/friction/resolution).")
+@click.option("--resolution", type=float, default=None, help="m per cell of --heightmap (default 0.1 or the .npz value).")
+@click.option("--stiffness", type=click.Path(exists=True, dir_okay=False), default=None, help="Stiffness map .npy (s^-2).")
+@click.option("--damping", type=click.Path(exists=True, dir_okay=False), default=None, help="Damping map .npy (s^-1).")
+@click.option("--friction", type=click.Path(exists=True, dir_okay=False), default=None, help="Friction map .npy (mu).")
+@click.option("--goal", nargs=2, type=float, default=None, help="Goal x y, m (map frame). Default: the scene's goal.")
+@click.option("--start", nargs=3, type=float, default=None, help="Start x y yaw (m, m, rad). Default: scene start / origin.")
+@click.option("--robot", "robot_name", default="tradr", show_default=True, help="Robot preset.")
+@click.option("--points", type=int, default=32, show_default=True, help="Contact points of the planning robot (0 = all).")
+@click.option("--scene-size", type=int, default=96, show_default=True, help="Cells per side of a built-in scene.")
+@click.option("--stride", type=float, default=0.8, show_default=True, help="Spacing of cost-map start poses, m (0 = no dense map).")
+@click.option("--headings", type=int, default=4, show_default=True, help="Start headings per cost-map position.")
+@click.option("--max-expansions", type=int, default=400, show_default=True, help="Search budget (nodes).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="plan_out", show_default=True)
+def plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
+         stride, headings, max_expansions, out_dir):
+    """Roll out motion primitives on a terrain, write a traversability cost map and the best path to a goal."""
+    import numpy as np
+    import torch
+
+    from monoforce.physics import Robot, Terrain
+    from monoforce.plan import MapConfig, PhysicsModel, SearchConfig, make_scene, plan_path, reduced_robot, traversability_map
+    from monoforce.plan.traversability import CostMapAccumulator
+    from monoforce.utils.io import atomic_write, atomic_write_text
+
+    if (scene is None) == (heightmap is None):
+        raise click.UsageError("give exactly one of --scene NAME or --heightmap FILE")
+    if scene is not None:
+        sc = make_scene(scene, size=scene_size)
+        terrain = sc.terrain
+        goal = tuple(goal) if goal else sc.goal
+        start = tuple(start) if start else sc.start
+        source = f"scene:{scene}"
+    else:
+        h, meta = _load_map(heightmap, "--heightmap")
+        res = resolution or float(meta.get("resolution", 0.1))
+        props = {}
+        for name, path in (("stiffness", stiffness), ("damping", damping), ("friction", friction)):
+            if path is not None:
+                arr, _ = _load_map(path, f"--{name}")
+                if arr.shape != h.shape:
+                    raise click.UsageError(f"--{name} has shape {list(arr.shape)}, the heightmap {list(h.shape)}")
+                props[name] = torch.from_numpy(arr)[None]
+            elif name in meta:
+                props[name] = torch.from_numpy(np.asarray(meta[name], dtype="float32"))[None]
+        terrain = Terrain(torch.from_numpy(h)[None], resolution=res, **props)
+        if goal is None:
+            raise click.UsageError("--goal X Y is required with --heightmap")
+        goal = tuple(goal)
+        start = tuple(start) if start else (0.0, 0.0, 0.0)
+        source = str(heightmap)
+    grid = terrain.grid
+    if not bool(grid.contains(torch.tensor(goal[0]), torch.tensor(goal[1]))):
+        raise click.UsageError(f"--goal {goal} lies outside the map {grid.extent}")
+    robot = Robot.preset(robot_name)
+    if points:
+        robot = reduced_robot(robot, points)
+    model = PhysicsModel(robot, terrain)
+    st = model.states_at(torch.tensor([start[:2]]), torch.tensor([start[2]]))
+    acc = CostMapAccumulator(grid)
+    if stride > 0:
+        click.echo(f"cost map: rollouts from start poses every {stride} m x {headings} headings ...")
+        traversability_map(model, MapConfig(stride=stride, n_headings=headings), accumulator=acc)
+    click.echo(f"searching a path from {start[:2]} to {goal} ...")
+    path = plan_path(model, goal, st, SearchConfig(max_expansions=max_expansions))
+    # the cost map combines the dense lattice and every segment the search simulated
+    for attr in ("sum", "bad", "count"):
+        getattr(acc, attr).add_(getattr(_acc_of(path.cost_map), attr))
+    acc.max = torch.maximum(acc.max, _acc_of(path.cost_map).max)
+    cm = acc.result()
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_write(out / "costmap.npz") as f:
+        np.savez(f, expected=cm.expected.numpy(), worst=cm.worst.numpy(), untraversable=cm.untraversable.numpy(),
+                 count=cm.count.numpy(), height=terrain.height[0].detach().numpy(), resolution=grid.resolution)
+    from monoforce.geometry import matrix_to_rpy
+
+    rpy = matrix_to_rpy(path.R)
+    t = np.arange(path.x.shape[0]) * model.sim_dt
+    buf = io.StringIO()
+    buf.write("t,x,y,z,roll,pitch,yaw\n")
+    for k in range(path.x.shape[0]):
+        x, y, z = path.x[k].tolist()
+        r, p, yw = rpy[k].tolist()
+        buf.write(f"{t[k]:.4f},{x:.4f},{y:.4f},{z:.4f},{r:.5f},{p:.5f},{yw:.5f}\n")
+    atomic_write_text(out / "path.csv", buf.getvalue())
+    with atomic_write(out / "path.npz") as f:
+        np.savez(f, t=t, x=path.x.numpy(), R=path.R.numpy(), knots=path.knots.numpy(), control_dt=path.control_dt,
+                 goal=np.asarray(goal), reached=path.reached)
+    summary = {
+        "source": source, "robot": robot_name, "contact_points": robot.num_points, "goal": list(goal), "start": list(start),
+        "reached": bool(path.reached), "final_distance_m": path.final_distance, "path_cost": path.cost,
+        "path_length_m": float(torch.linalg.vector_norm(path.xy[1:] - path.xy[:-1], dim=-1).sum()),
+        "duration_s": float(t[-1]) if len(t) else 0.0, "max_roll_deg": math.degrees(path.max_roll),
+        "max_pitch_deg": math.degrees(path.max_pitch), "expanded_nodes": path.n_expanded,
+        "search_rollouts": path.n_rollouts, "search_s": path.latency,
+        "known_cells_fraction": float((cm.count > 0).float().mean()),
+    }
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    _figure(out / "plan.png", terrain.height[0].detach(), cm, path, grid, goal, start)
+    click.echo(json.dumps(summary, indent=2))
+    click.echo(f"wrote {out}/costmap.npz, path.csv, path.npz, plan.png, summary.json")
+
+
+def _acc_of(cost_map):
+    """Rebuild accumulator sums from a CostMap (to merge the search's map into the dense one)."""
+    import torch
+
+    from monoforce.plan.traversability import CostMapAccumulator
+
+    acc = CostMapAccumulator(cost_map.grid)
+    c = cost_map.count.reshape(-1).double()
+    acc.count = c
+    acc.sum = torch.nan_to_num(cost_map.expected.reshape(-1).double()) * c
+    acc.bad = torch.nan_to_num(cost_map.untraversable.reshape(-1).double()) * c
+    acc.max = torch.where(c > 0, torch.nan_to_num(cost_map.worst.reshape(-1).double()), torch.full_like(c, -math.inf))
+    return acc
+
+
+def _figure(path, height, cm, plan_res, grid, goal, start):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from monoforce.utils.io import atomic_write
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
+    ext = grid.extent
+    im = axes[0].imshow(height.numpy().T, origin="lower", extent=ext, cmap="terrain")
+    fig.colorbar(im, ax=axes[0], label="support height [m]")
+    axes[0].set_title("terrain")
+    cost = cm.expected.numpy().T
+    cmap = plt.get_cmap("magma_r").copy()
+    cmap.set_bad("lightgrey")
+    im = axes[1].imshow(np.ma.masked_invalid(cost), origin="lower", extent=ext, cmap=cmap, vmin=0.0, vmax=2.0)
+    fig.colorbar(im, ax=axes[1], label="expected danger (1 = at a roll/pitch/force limit; grey = unknown)")
+    axes[1].set_title("traversability cost and best path")
+    for ax in axes:
+        xy = plan_res.xy.numpy()
+        ax.plot(xy[:, 0], xy[:, 1], "c-", lw=2, label="path")
+        ax.plot([start[0]], [start[1]], "go", label="start")
+        ax.plot([goal[0]], [goal[1]], "r*", ms=12, label="goal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+    axes[0].legend(loc="upper left", fontsize=8)
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=100)
+    plt.close(fig)
