@@ -92,7 +92,8 @@ class Trajectory:
     initial: State
     dt: float
     contact_forces: Optional[torch.Tensor] = None
-    points: Optional[torch.Tensor] = None  # [..., T, N, 3] m world points (when return_contacts)
+    points: Optional[torch.Tensor] = None  # [..., T, N, 3] m world points where contact_forces[k] act
+    # (the points at the start of step k, i.e. of the state after step k - 1)
 
     @property
     def final(self) -> State:
@@ -162,8 +163,9 @@ class _Model:
     """Per-simulate constants, laid out for the step function."""
 
     def __init__(self, robot: Robot, terrain: Terrain, control_mode: str, interpolation: str, normal_model: str,
-                 accumulate: bool = True):
+                 accumulate: bool = True, max_penetration: float | None = None):
         dtype = terrain.dtype
+        self.max_pen = max_penetration
         self.dtype = dtype
         self.robot = robot
         self.S = terrain.size
@@ -214,9 +216,10 @@ class _Model:
         return h, k, d, mu, hx, hy
 
     # --- forces ----------------------------------------------------------------
-    def point_forces(self, q, qd, u, ex, world_off):
+    def point_forces(self, q, qd, u, ex, world_off, depth_prev=None, dt=0.0):
         """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
-        ``u [R, N]`` m/s, robot forward axis ``ex [R, 1, 3]``."""
+        ``u [R, N]`` m/s, robot forward axis ``ex [R, 1, 3]``; also returns the penetration ``[R, N]`` m.
+        (``depth_prev``/``dt`` are reserved for a penetration-history model; unused.)"""
         h, k, d, mu, hx, hy = self.lookup(q[..., 0], q[..., 1], world_off)
         dh = h - q[..., 2]
         if hx is None:
@@ -228,23 +231,23 @@ class _Model:
             n = torch.stack([-hx * nz, -hy * nz, nz], -1)
             delta = dh * nz
         vn = (qd * n).sum(-1)
-        Nmag = self.m_pts * torch.relu(k * delta - d * vn) * (dh > 0).to(q.dtype)  # [R, N] N
-        # driving direction: forward axis projected on the tangent plane
+        Nmag = self.m_pts * torch.relu(k * delta - d * vn) * (delta > 0).to(q.dtype)  # [R, N] N
+        # track surface velocity: u times the forward axis projected on the tangent plane (not
+        # re-normalised: a face perpendicular to the forward axis, e.g. a wall, gets no drive along it)
         tv = ex - (ex * n).sum(-1, keepdim=True) * n
-        tv = tv * torch.rsqrt((tv * tv).sum(-1, keepdim=True) + 1e-12)
         slip = u.unsqueeze(-1) * tv - (qd - vn.unsqueeze(-1) * n)
         smag = torch.sqrt((slip * slip).sum(-1) + SLIP_EPS * SLIP_EPS)
         ft_scale = mu * Nmag * torch.tanh(smag * (0.5 / self.vs)) / smag  # 2σ(x)-1 = tanh(x/2)
-        return Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip
+        return Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip, delta
 
     # --- one step --------------------------------------------------------------
-    def step(self, xc, vc, Rm, w, u, pb, world_off, dt, t, external_force=None, want_forces=False):
+    def step(self, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, external_force=None, want_forces=False):
         """Semi-implicit Euler step. xc, vc, w ``[R, 3]``; Rm ``[R, 3, 3]``; u ``[R, N]`` m/s;
         pb ``[N, 3]`` or ``[R, N, 3]`` m points relative to the CoG in body axes."""
         r = torch.matmul(pb, Rm.transpose(-1, -2))  # [R, N, 3]
         q = xc.unsqueeze(-2) + r
         qd = vc.unsqueeze(-2) + _cross(w.unsqueeze(-2), r)
-        f = self.point_forces(q, qd, u, Rm[..., :, 0].unsqueeze(-2), world_off)
+        f, depth = self.point_forces(q, qd, u, Rm[..., :, 0].unsqueeze(-2), world_off, depth, dt)
         ftot = f if external_force is None else f + external_force(q, qd, t)
         F = ftot.sum(-2)
         tau = _cross(r, ftot).sum(-2)
@@ -259,7 +262,7 @@ class _Model:
         w = w + dt * wdot
         xc = xc + dt * vc
         Rm = exp_so3(w * dt) @ Rm
-        return xc, vc, Rm, w, (f if want_forces else None), (q if want_forces else None)
+        return xc, vc, Rm, w, depth, (f if want_forces else None), (q if want_forces else None)
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -497,14 +500,15 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     if compile:
         step = _compiled_step(model)
     xs, Rs, vs, ws, fs, qs = [], [], [], [], [], []
+    depth = None  # penetration of the previous step (None: no cap on the first step)
     hdt = dt / n_sub
     for k in range(T):
         pb = (pts_const if fmode != "time" else flipper_points(robot, fl[:, k])) - cog
         u = u_all[:, k]
         for j in range(n_sub):
             want = return_contacts and j == n_sub - 1
-            xc, vc, Rm, w, f, q = step(xc, vc, Rm, w, u, pb, world_off, hdt, (k * n_sub + j) * hdt,
-                                       external_force, want)
+            xc, vc, Rm, w, depth, f, q = step(xc, vc, Rm, w, depth, u, pb, world_off, hdt, (k * n_sub + j) * hdt,
+                                              external_force, want)
         xs.append(xc)
         Rs.append(Rm)
         vs.append(vc)
@@ -543,8 +547,8 @@ def _compiled_step(model: _Model):
     key = (model.interpolation, model.normal_model, model.table.accumulate)
     fn = _COMPILED.get(key)
     if fn is None:
-        def raw(m, xc, vc, Rm, w, u, pb, world_off, dt, t, ext, want):
-            return _Model.step(m, xc, vc, Rm, w, u, pb, world_off, dt, t, ext, want)
+        def raw(m, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, ext, want):
+            return _Model.step(m, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, ext, want)
 
         fn = torch.compile(raw, dynamic=False)
         _COMPILED[key] = fn

@@ -66,7 +66,8 @@ class _Gather(torch.autograd.Function):
         acc = ctx.acc
         if acc.buf is None:
             acc.buf = torch.zeros_like(acc.table)
-        acc.buf.index_add_(0, idx, grad)
+        # index_put_(accumulate) measured faster and steadier than index_add_ (a scatter_add) on 2 cores
+        acc.buf.index_put_((idx,), grad, accumulate=True)
         return torch.zeros(1, dtype=grad.dtype, device=grad.device), None, None
 
 

@@ -1,0 +1,95 @@
+"""``method="adjoint"``: the same forces integrated by torchdiffeq's ``odeint_adjoint``.
+
+The state ``(x_c, v_c, R, ω)`` follows ``ẋ = v, v̇ = F/M, Ṙ = [ω]× R, ω̇ = J_w⁻¹(τ − ω × J_w ω)``
+with torchdiffeq's fixed-step (explicit) ``euler`` solver at ``dt / substeps`` (as the published
+code did). The backward pass solves the adjoint ODE backwards in time, so memory does not grow with
+the horizon, at the price of re-evaluating the dynamics and of small gradient errors (the controls
+are piecewise constant, so the backward solve sees each switch one step early). ``R`` is
+re-orthonormalised (Gram-Schmidt) where it is used and on output, since explicit Euler on ``Ṙ``
+drifts off SO(3).
+"""
+from __future__ import annotations
+
+import torch
+
+from ..geometry import orthonormalize
+from .engine import GRAVITY, Trajectory, _Model, _assemble, _cross
+from .robot import flipper_points
+
+
+class _Dynamics(torch.nn.Module):
+    def __init__(self, model: _Model, u_all, pts_fn, world_off, dt, external_force, T):
+        super().__init__()
+        self.model = model
+        self.u_all = u_all
+        self.pts_fn = pts_fn
+        self.world_off = world_off
+        self.dt = dt
+        self.ext = external_force
+        self.T = T
+
+    def forward(self, t, y):
+        xc, vc, Rf, w = y
+        m = self.model
+        Rn = xc.shape[0]
+        Rm = orthonormalize(Rf.view(Rn, 3, 3))
+        k = min(self.T - 1, max(0, int(float(t.detach()) / self.dt + 1e-6)))
+        u = self.u_all[:, k]
+        pb = self.pts_fn(k)
+        r = torch.matmul(pb, Rm.transpose(-1, -2))
+        q = xc.unsqueeze(-2) + r
+        qd = vc.unsqueeze(-2) + _cross(w.unsqueeze(-2), r)
+        f, _ = m.point_forces(q, qd, u, Rm[..., :, 0].unsqueeze(-2), self.world_off)
+        if self.ext is not None:
+            f = f + self.ext(q, qd, float(t))
+        F = f.sum(-2)
+        tau = _cross(r, f).sum(-2)
+        F = F - torch.stack([torch.zeros_like(m.mass), torch.zeros_like(m.mass), m.mass * GRAVITY])
+        RT = Rm.transpose(-1, -2)
+        wb = (RT @ w.unsqueeze(-1)).squeeze(-1)
+        taub = (RT @ tau.unsqueeze(-1)).squeeze(-1)
+        wdot_b = (taub - _cross(wb, wb @ m.J.T)) @ m.J_inv.T
+        wdot = (Rm @ wdot_b.unsqueeze(-1)).squeeze(-1)
+        Rdot = torch.stack([_cross(w, Rm[..., :, j]) for j in range(3)], -1)  # [ω]× R column by column
+        return vc, F / m.mass, Rdot.reshape(Rn, 9), wdot
+
+
+def simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode, external_force, n_sub,
+                     interpolation, normal_model, lead) -> Trajectory:
+    from torchdiffeq import odeint_adjoint
+
+    model = _Model(robot, terrain, control_mode, interpolation, normal_model, accumulate=False)
+    dtype, device = terrain.dtype, terrain.device
+    T = int(controls.shape[-2])
+    C = controls.shape[-1]
+    Rn = int(torch.Size(lead).numel())
+    B = lead[0]
+    K = lead[1] if len(lead) == 2 else 1
+    S = model.S
+    world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
+    world_off = (world * (S - 1) ** 2)[:, None]
+    ctrl = controls.reshape(Rn, T, C)
+    u_all = ctrl @ model.A
+    cog = model.cog
+    if fmode is None:
+        const = robot.points - cog
+        pts_fn = lambda k: const  # noqa: E731
+    elif fmode == "const":
+        const = flipper_points(robot, fl) - cog
+        pts_fn = lambda k: const  # noqa: E731
+    else:
+        pts_fn = lambda k: flipper_points(robot, fl[:, k]) - cog  # noqa: E731
+    x0 = st0.x.reshape(Rn, 3)
+    R0 = st0.R.reshape(Rn, 3, 3)
+    rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
+    y0 = (x0 + rc, st0.v.reshape(Rn, 3) + _cross(st0.omega.reshape(Rn, 3), rc), R0.reshape(Rn, 9),
+          st0.omega.reshape(Rn, 3))
+    func = _Dynamics(model, u_all, pts_fn, world_off, dt, external_force, T)
+    params = [p for p in (model.table.table, u_all, model.mass, model.J_inv, model.J, model.m_pts, cog, fl)
+              if isinstance(p, torch.Tensor) and p.requires_grad]
+    times = torch.arange(0, T + 1, dtype=dtype, device=device) * dt
+    ys = odeint_adjoint(func, y0, times, method="euler", options={"step_size": dt / n_sub},
+                        adjoint_params=tuple(params) if params else ())
+    xc, vc, Rf, w = (y[1:] for y in ys)  # [T, R, ...]
+    Rm = orthonormalize(Rf.view(T, Rn, 3, 3))
+    return _assemble(robot, model, list(xc), list(Rm), list(vc), list(w), [], [], st0, lead, T, dt, False)
