@@ -15,7 +15,7 @@ from .closed_loop import (
     ClosedLoopResult, GradientController, MPPIController, MPPIGradientController, StraightLineController,
     run_closed_loop,
 )
-from .scenes import SCENES, PlanScene, make_scene
+from .scenes import SCENES, PlanScene, make_scene, scene_from_world
 
 __all__ = [
     "CostConfig", "StepCosts", "step_costs", "soft_traversability_penalty", "tilt_angle",
@@ -25,5 +25,5 @@ __all__ = [
     "MPPI", "MPPIConfig", "MPPIResult", "rollout_costs",
     "GradientConfig", "RefineResult", "refine_controls",
     "ClosedLoopResult", "GradientController", "MPPIController", "MPPIGradientController", "StraightLineController",
-    "run_closed_loop", "SCENES", "PlanScene", "make_scene",
+    "run_closed_loop", "SCENES", "PlanScene", "make_scene", "scene_from_world",
 ]

@@ -11,7 +11,8 @@ off the straight line), ``rocks`` (boulders on and around the straight line),
 ``slope`` (a 30 deg side slope on the straight line, flat detour),
 ``step`` (a 0.35 m step), ``vegetation`` (a 0.5 m tall soft patch across the
 route: support at ground level, visible height 0.5 m, viscous drag),
-``rocks_vegetation`` (both).
+``rocks_vegetation`` (both). :func:`scene_from_world` cuts a problem out of
+the synthetic world (``monoforce.world.make_world``).
 """
 from __future__ import annotations
 
@@ -48,6 +49,7 @@ class PlanScene:
     goal: tuple
     drag: float = 0.0
     extras: dict = field(default_factory=dict)
+    world: object = None  # the monoforce.world.World this scene was cut from, if any
 
     @property
     def grid(self) -> GridSpec:
@@ -57,9 +59,15 @@ class PlanScene:
         """The terrain a planner sees from geometry alone (vegetation tops as rigid support)."""
         return self.terrain.replace(height=self.visible_height[None].to(self.terrain.height))
 
-    def external_force(self, point_masses: torch.Tensor):
-        """Vegetation drag for ``simulate(external_force=...)``: ``-drag m_i v_i`` on points inside vegetation
-        (below the visible height), ``None`` when the scene has no vegetation."""
+    def external_force(self, robot):
+        """Vegetation forces for ``simulate(external_force=...)`` on ``robot``: for world scenes
+        ``monoforce.world.vegetation_force``; for the built-in ones ``-drag m_i v_i`` on points inside
+        the vegetation (below the visible height). ``None`` when the scene has no vegetation."""
+        if self.world is not None:
+            from ..world import vegetation_force
+
+            return vegetation_force(self.world, robot, dtype=self.terrain.dtype)
+        point_masses = robot.point_masses
         if self.drag <= 0 or not bool(self.vegetation.any()):
             return None
         grid, veg, vis = self.grid, self.vegetation, self.visible_height
@@ -74,6 +82,46 @@ class PlanScene:
             return -drag * m[..., None] * qd * inside[..., None].to(q.dtype)
 
         return force
+
+
+def scene_from_world(scene: str = "rigid", seed: int = 0, size: int = 96, difficulty: float = 0.5,
+                     resolution: float = 0.1) -> PlanScene:
+    """A planning problem on ``monoforce.world.make_world(scene, seed)`` (support, visible height, materials).
+
+    Start and goal are placed near ``x = -/+ (L/2 - 1.2)`` at the ``y`` (within +-1.5 m) where the
+    support is flattest, so neither sits on a rock; the route between them crosses whatever the
+    world put there.
+    """
+    from ..physics import Terrain
+    from ..world import make_world
+
+    w = make_world(scene, seed=seed, difficulty=difficulty, size=size, resolution=resolution)
+    grid = w.grid
+    h = w.support_height
+    gx = torch.zeros_like(h)
+    gx[1:-1] = (h[2:] - h[:-2]).abs()
+    gx[:, 1:-1] = torch.maximum(gx[:, 1:-1], (h[:, 2:] - h[:, :-2]).abs())
+    L = grid.half_length
+
+    def flattest(x):
+        ys = torch.linspace(-1.5, 1.5, 13)
+        i, _ = grid.xy_to_cell(torch.tensor(x), torch.tensor(0.0))
+        best, by = None, 0.0
+        for y in ys.tolist():
+            _, j = grid.xy_to_cell(torch.tensor(x), torch.tensor(y))
+            r = 6
+            patch = gx[max(0, int(i) - r):int(i) + r, max(0, int(j) - r):int(j) + r]
+            rough = float(patch.max()) + 0.02 * abs(y) + float(((w.visible_height - h)[int(i), int(j)]).clamp_min(0))
+            if best is None or rough < best:
+                best, by = rough, y
+        return by
+
+    sx, gxg = -L + 1.2, L - 1.2
+    start = (sx, flattest(sx), 0.0)
+    goal = (gxg, flattest(gxg))
+    terrain = Terrain(h[None], w.stiffness[None], w.damping[None], w.friction[None], resolution)
+    veg = (w.visible_height - h) > 0.02
+    return PlanScene(f"world-{scene}-{seed}", terrain, w.visible_height.clone(), veg, start, goal, 0.0, world=w)
 
 
 def make_scene(name: str = "wall", size: int = 96, resolution: float = 0.1, dtype=torch.float32, seed: int = 0) -> PlanScene:
