@@ -444,3 +444,35 @@ def make_world(scene: str = "mixed", seed: int = 0, difficulty: float = 0.5, siz
                  stiffness=k.contiguous(), damping=d.contiguous(), friction=mu.contiguous(),
                  material=material.contiguous(), vegetation_stiffness=vk, vegetation_drag=vd,
                  scene=scene, seed=int(seed), difficulty=float(difficulty), obstacles=obstacles)
+
+
+def uniform_world(material: int = SOIL, size: int = 128, resolution: float = 0.1, vegetation_height: float = 0.5,
+                  height: float = 0.0, seed: int = 0) -> World:
+    """A flat world of one material (for tests and demos). Grass/bush get ``vegetation_height`` m
+    (with +-20% per-cell blade jitter) above the flat support."""
+    grid = GridSpec(resolution, size)
+    gen = torch.Generator().manual_seed(int(seed))
+    sup = torch.full((size, size), float(height))
+    mat = torch.full((size, size), int(material), dtype=torch.long)
+    vis = sup.clone()
+    if material in (GRASS, BUSH):
+        vis = sup + vegetation_height * (0.8 + 0.4 * torch.rand(size, size, generator=gen))
+    f = lambda name: material_table(name)[mat].contiguous()  # noqa: E731
+    return World(grid, sup, vis, f("stiffness"), f("damping"), f("friction"), mat, f("vegetation_stiffness"),
+                 f("vegetation_drag"), scene="uniform", seed=int(seed), difficulty=0.0)
+
+
+def add_box(world: World, x0: float, x1: float, y0: float, y1: float, height: float, material: int = WALL) -> World:
+    """A copy of ``world`` with a rigid box (wall, rock block) of ``height`` m above the ground on [x0,x1]x[y0,y1] m."""
+    X, Y = world.grid.meshgrid()
+    inside = (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
+    sup = torch.where(inside, world.support_height + height, world.support_height)
+    mat = torch.where(inside, torch.full_like(world.material, material), world.material)
+    tab = lambda name, old: torch.where(inside, material_table(name)[material], old)  # noqa: E731
+    return replace(world, support_height=sup, visible_height=torch.where(inside, sup, world.visible_height), material=mat,
+                   stiffness=tab("stiffness", world.stiffness), damping=tab("damping", world.damping),
+                   friction=tab("friction", world.friction),
+                   vegetation_stiffness=tab("vegetation_stiffness", world.vegetation_stiffness),
+                   vegetation_drag=tab("vegetation_drag", world.vegetation_drag),
+                   obstacles=list(world.obstacles) + [{"type": "box", "x": 0.5 * (x0 + x1), "y": 0.5 * (y0 + y1),
+                                                       "size": 0.5 * max(x1 - x0, y1 - y0), "height": height}])

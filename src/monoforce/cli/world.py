@@ -1,0 +1,204 @@
+"""``monoforce world``: generate and inspect the synthetic off-road world."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+
+def _parse_size(text: str):
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise click.BadParameter(f"expected HxW, e.g. 256x416, got {text!r}") from exc
+    if h < 8 or w < 8:
+        raise click.BadParameter(f"image size must be at least 8x8, got {text!r}")
+    return h, w
+
+
+@click.group("world")
+def world():
+    """Generate and inspect the synthetic off-road world (docs/world.md)."""
+
+
+@world.command("generate")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output folder (one sub-folder per sequence).")
+@click.option("--sequences", default=2, show_default=True, type=click.IntRange(1), help="Number of sequences (one world each).")
+@click.option("--scene", default="mixed", show_default=True, type=click.Choice(["vegetation", "rigid", "mixed"]))
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--frames", default=100, show_default=True, type=click.IntRange(1), help="Sensor frames per sequence (10 Hz).")
+@click.option("--robot", default="marv", show_default=True, help="Robot preset (marv, tradr, husky).")
+@click.option("--image-size", default="256x416", show_default=True, help="Camera image size HxW px.")
+@click.option("--difficulty", default=0.5, show_default=True, type=click.FloatRange(0.0, 1.0))
+@click.option("--duration", default=None, type=float, help="Seconds of driving (default frames/10 + 5).")
+@click.option("--image-every", default=1, show_default=True, type=click.IntRange(1), help="Render images every k-th frame.")
+@click.option("--world-size", default=512, show_default=True, type=click.IntRange(32), help="World cells per side (0.1 m).")
+@click.option("--support-mesh", default=None, type=click.Path(dir_okay=False, exists=True),
+              help="OBJ mesh used as the rigid ground shape (e.g. /work/shared/data/terrain-mesh/terrain.obj).")
+@click.option("--lidar-beams", default=32, show_default=True, type=click.IntRange(1))
+@click.option("--lidar-azimuths", default=1024, show_default=True, type=click.IntRange(8))
+def generate(out, sequences, scene, seed, frames, robot, image_size, difficulty, duration, image_every, world_size,
+             support_mesh, lidar_beams, lidar_azimuths):
+    """Generate sequences in the ROUGH layout with true terrain maps."""
+    from ..world import LidarConfig, generate_dataset
+
+    hw = _parse_size(image_size)
+    t0 = time.perf_counter()
+    paths = generate_dataset(out, sequences=sequences, scene=scene, seed=seed, frames=frames, robot=robot,
+                             image_size=hw, progress=True, difficulty=difficulty, duration=duration,
+                             image_every=image_every, world_size=world_size, support_mesh=support_mesh,
+                             lidar=LidarConfig(beams=lidar_beams, azimuths=lidar_azimuths))
+    dt = time.perf_counter() - t0
+    for p in paths:
+        click.echo(str(p))
+    click.echo(f"{len(paths)} sequence(s) x {frames} frames in {dt:.1f} s ({dt / (len(paths) * frames):.2f} s/frame)")
+
+
+@world.command("show")
+@click.argument("dataset", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", "out", default=None, type=click.Path(file_okay=False), help="Figure folder (default DATASET/figures).")
+@click.option("--frames", "frame_list", default=None, help="Comma-separated frame indices (default first and middle).")
+@click.option("--horizon", default=5.0, show_default=True, type=float, help="Seconds of future trajectory drawn.")
+def show(dataset, out, frame_list, horizon):
+    """Figures of a generated dataset (a sequence folder or a folder of sequences):
+    camera images with lidar points and the future trajectory projected, and the true maps."""
+    from ..data import load_sequence
+    from ..data.sequence import find_sequences
+
+    root = Path(dataset)
+    seqs = find_sequences(root)
+    if not seqs:
+        raise click.ClickException(f"no sequence (meta.yaml) found under {root}")
+    out = Path(out) if out else (root / "figures")
+    out.mkdir(parents=True, exist_ok=True)
+    for sp in seqs:
+        seq = load_sequence(sp)
+        ks = [int(k) for k in frame_list.split(",")] if frame_list else sorted({0, len(seq) // 2})
+        for k in ks:
+            if not 0 <= k < len(seq):
+                raise click.ClickException(f"{sp.name}: frame {k} out of range 0..{len(seq) - 1}")
+            f = out / f"{sp.name}_frame{k:04d}_cameras.png"
+            plot_cameras(seq, k, f, horizon)
+            click.echo(str(f))
+        if seq.truth is not None:
+            f = out / f"{sp.name}_maps.png"
+            plot_maps(seq, f)
+            click.echo(str(f))
+
+
+def plot_cameras(seq, k: int, path, horizon: float = 5.0):
+    """Camera images of frame ``k`` with the lidar points (coloured by range) and the future base_link
+    trajectory (recorded poses, next ``horizon`` s, drawn at ground level under the robot) projected."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import torch
+
+    from ..geometry import project_points
+
+    names = seq.camera_names
+    imgs = [seq.load_images(k, [c])[0] if (seq.image_path(k, c)).exists() else None for c in names]
+    cloud = seq.cloud_base(k)
+    T_wb, ok = seq.pose_at([seq.stamps[k]])
+    fut_t = seq.pose_stamps[(seq.pose_stamps > seq.stamps[k]) & (seq.pose_stamps <= seq.stamps[k] + horizon)] \
+        if seq.pose_stamps is not None else np.zeros(0)
+    fut = None
+    if ok[0] and len(fut_t):
+        T_f, okf = seq.pose_at(fut_t)
+        # the path of the point under base_link at the track bottom (lowest robot point), in the
+        # current base frame
+        try:
+            from ..physics import Robot
+
+            drop = -float(Robot.preset(seq.robot).points[:, 2].min())
+        except Exception:  # unknown robot name: a typical track bottom
+            drop = 0.1
+        p_w = T_f[okf, :3, 3] - T_f[okf, :3, 2] * drop
+        Tinv = np.linalg.inv(T_wb[0])
+        fut = p_w @ Tinv[:3, :3].T + Tinv[:3, 3]
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.2))
+    axes = np.atleast_1d(axes)
+    for ax, name, img in zip(axes, names, imgs):
+        cal = seq.cameras[name]
+        if img is None:
+            ax.set_title(f"{name} (no image this frame)")
+            ax.axis("off")
+            continue
+        ax.imshow(img)
+        Tcb = np.linalg.inv(cal.T_base_camera)
+        K = torch.as_tensor(cal.K, dtype=torch.float64)
+        dist = torch.as_tensor(cal.dist, dtype=torch.float64)
+        if cloud is not None and len(cloud):
+            pc = torch.as_tensor(cloud.astype(np.float64) @ Tcb[:3, :3].T + Tcb[:3, 3])
+            uv, z, val = project_points(pc, K, dist)
+            uv, z, val = uv.numpy(), z.numpy(), val.numpy()
+            val &= (uv[:, 0] >= 0) & (uv[:, 0] < cal.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cal.height) & (z < 30)
+            ax.scatter(uv[val, 0], uv[val, 1], c=z[val], s=0.4, cmap="turbo", vmin=0, vmax=15, alpha=0.7)
+        if fut is not None:
+            pc = torch.as_tensor(fut @ Tcb[:3, :3].T + Tcb[:3, 3])
+            uv, z, val = project_points(pc, K, dist)
+            uv, val = uv.numpy(), val.numpy()
+            val &= (uv[:, 0] > -cal.width) & (uv[:, 0] < 2 * cal.width) & (uv[:, 1] > -cal.height) & (uv[:, 1] < 2 * cal.height)
+            if val.any():
+                ax.plot(uv[val, 0], uv[val, 1], "-", color="magenta", lw=2)
+        ax.set_xlim(0, cal.width)
+        ax.set_ylim(cal.height, 0)
+        ax.set_title(name, fontsize=9)
+        ax.axis("off")
+    fig.suptitle(f"{Path(seq.path).name} frame {k}: lidar (colour = depth m), future {horizon:.0f} s path (magenta)",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_maps(seq, path):
+    """Visible height, support height, vegetation height (visible − support) and material, with the drive."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.colors import ListedColormap
+
+    from ..geometry import GridSpec
+
+    tr = seq.truth
+    S = tr.size
+    grid = GridSpec(tr.resolution, S)
+    vis, sup, mat = tr.maps["visible_height"], tr.maps["support_height"], tr.maps["material"]
+    names = tr.material_names or [str(i) for i in range(int(mat.max()) + 1)]
+    try:
+        from ..world.materials import MATERIALS
+
+        colours = [m.color for m in MATERIALS][:len(names)]
+    except Exception:  # pragma: no cover
+        colours = plt.cm.tab10.colors[:len(names)]
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.6))
+    lo, hi = float(np.percentile(sup, 1)), float(np.percentile(vis, 99.5))
+    panels = [(vis, "visible height (m)", "terrain", (lo, hi)), (sup, "support height (m)", "terrain", (lo, hi)),
+              (vis - sup, "vegetation height visible − support (m)", "Greens", (0, max(float((vis - sup).max()), 0.1)))]
+    for ax, (m, title, cmap, (a, b)) in zip(axes, panels):
+        im = ax.imshow(m.T, origin="lower", extent=grid.extent, cmap=cmap, vmin=a, vmax=b)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+        ax.set_title(title, fontsize=9)
+    im = axes[3].imshow(mat.T, origin="lower", extent=grid.extent, cmap=ListedColormap(colours),
+                        vmin=-0.5, vmax=len(names) - 0.5, interpolation="nearest")
+    cb = fig.colorbar(im, ax=axes[3], shrink=0.8, ticks=range(len(names)))
+    cb.ax.set_yticklabels(names, fontsize=8)
+    axes[3].set_title("material", fontsize=9)
+    if seq.T_world_base is not None:
+        p = seq.T_world_base[:, :3, 3]
+        for ax in axes:
+            ax.plot(p[:, 0], p[:, 1], "-", color="magenta", lw=1.2)
+            ax.plot(p[:1, 0], p[:1, 1], "o", color="magenta", ms=4)
+    for ax in axes:
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    fig.suptitle(f"{Path(seq.path).name}: true maps (world frame), recorded drive (magenta)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
