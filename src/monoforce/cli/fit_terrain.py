@@ -61,15 +61,16 @@ def _load_config(config, overrides: dict):
     return FitConfig.from_dict(d)
 
 
-def _samples(seq: Path, horizon: float | None):
-    """(dataset, robot name) of one sequence via ``monoforce.data.MonoforceDataset``."""
+def _samples(seq: Path, horizon: float | None, grid=None):
+    """The ``monoforce.data.MonoforceDataset`` of one sequence (no images: fitting needs none)."""
     from monoforce.data import MonoforceDataset
 
-    kwargs = {}
+    kwargs = {"load_images": False}
     if horizon is not None:
         kwargs["horizon"] = horizon
-    ds = MonoforceDataset([seq], **kwargs)
-    return ds
+    if grid is not None:
+        kwargs["grid"] = grid
+    return MonoforceDataset([seq], **kwargs)
 
 
 def _stamp_name(sample) -> str:
@@ -181,11 +182,14 @@ def plot_fit(res, b: int, out: Path, title: str = "") -> None:
               help="Horizon strategy (default: chunks, the measured best).")
 @click.option("--iterations", type=int, default=None, help="Maximal optimiser steps per batch.")
 @click.option("--horizon", type=float, default=None, help="Trajectory horizon in s (default: the dataset's).")
+@click.option("--grid-size", type=int, default=128, show_default=True, help="Map cells per side.")
+@click.option("--resolution", type=float, default=0.1, show_default=True, help="Map cell size, m.")
 @click.option("--batch-size", type=int, default=4, show_default=True, help="Samples fitted together.")
 @click.option("--limit", type=int, default=None, help="Fit at most N samples (not counting skipped ones).")
 @click.option("--overwrite", is_flag=True, help="Refit samples that already have a label file.")
 @click.option("--figures", is_flag=True, help="Also write SEQ/labels/figures/<stamp>.png per sample.")
-def fit_terrain(dataset, config, strategy, iterations, horizon, batch_size, limit, overwrite, figures):
+def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resolution, batch_size, limit, overwrite,
+                figures):
     """Fit terrain labels H_t* and W_t through the physics for every sample of DATASET."""
     import torch
     from tqdm import tqdm
@@ -193,7 +197,10 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, batch_size, limi
     from monoforce import Robot
     from monoforce.learn import fit_terrain as fit
 
+    from monoforce.geometry import GridSpec
+
     cfg = _load_config(config, {"strategy": strategy, "iterations": iterations})
+    grid = GridSpec(resolution, grid_size)
     seqs = find_sequences(dataset)
     if not seqs:
         raise click.ClickException(f"no sequence folder (with meta.yaml or calibration/) found in {dataset}")
@@ -201,12 +208,13 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, batch_size, limi
     todo, skipped = [], 0
     datasets = {}
     for seq in seqs:
-        ds = _samples(seq, horizon)
+        ds = _samples(seq, horizon, grid)
         datasets[seq] = ds
-        names = getattr(ds, "stamp_names", None)
         for i in range(len(ds)):
-            name = names[i] if names is not None else None
-            if name is None:
+            try:  # the frame's stamp name without building the sample (that costs a heightmap)
+                s_, k_ = ds.index[i]
+                name = ds.sequences[s_].frame_names[k_]
+            except (AttributeError, IndexError, TypeError):
                 name = _stamp_name(ds[i])
             if not overwrite and _label_path(seq, name).exists():
                 skipped += 1
@@ -240,7 +248,7 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, batch_size, limi
         if rname not in robots:
             robots[rname] = Robot.preset(rname)
         try:
-            res = fit(samples, robots[rname], cfg)
+            res = fit(samples, robots[rname], cfg, grid=grid)
         except Exception as exc:  # noqa: BLE001
             for name in names:
                 failures.append(f"{seq.name}/{name}: fit failed: {type(exc).__name__}: {exc}")

@@ -267,7 +267,11 @@ def _truth_height(truth):
         return truth.float() if truth.dim() == 2 else None
     for key in ("support_height", "height", "support", "hm_terrain"):
         if key in truth and truth[key] is not None:
-            return torch.as_tensor(truth[key]).float()
+            h = torch.as_tensor(truth[key]).float()
+            valid = truth.get("valid")
+            if valid is not None:  # outside the true map the values are edge-replicated: unknown
+                h = torch.where(torch.as_tensor(valid).bool(), h, torch.full_like(h, float("nan")))
+            return h
     return None
 
 
@@ -321,7 +325,7 @@ class FitResult:
             "stiffness": self.stiffness[b].detach().cpu().float().numpy(),
             "damping": self.damping[b].detach().cpu().float().numpy(),
             "friction": self.friction[b].detach().cpu().float().numpy(),
-            "grid_resolution": np.float32(self.grid.resolution),
+            "grid_resolution": np.float64(self.grid.resolution),
             "grid_size": np.int64(self.grid.size),
         }
         for k, v in self.report[b].items():
@@ -649,6 +653,9 @@ def _evaluate(prob: _Problem, height, props):
         qx, qR = interpolate_poses(sx, sR, cfg.dt, rel)
         dx, dR = pose_errors(qx, qR, prob.x[:, None], prob.R[:, None], w)
         idx, live = prob.chunk_layout(1.0)
+        if idx.shape[1] == 1 and horizon <= 1.0 + 1e-6:  # one chunk == the whole horizon: no second rollout
+            return {"dx": dx[:, 0], "dR": dR[:, 0], "dx_chunk": dx[:, 0], "dR_chunk": dR[:, 0],
+                    "x": qx[:, 0], "R": qR[:, 0]}
         cx0, cR0, cv0, cw0, ct0 = prob.recorded_state(idx)
         csteps = max(1, int(math.ceil(1.0 / cfg.dt - 1e-6)))
         csx, csR = prob.simulate(height, props, cx0, cR0, cv0, cw0, ct0, csteps)
@@ -845,7 +852,7 @@ def fit_terrain(samples, robot, config: FitConfig | None = None, grid: GridSpec 
             logits[k].data.copy_(best_logits[k])
         h, props = maps()
         h, props = h.detach(), {k: v.detach() for k, v in props.items()}
-    ev1 = _evaluate(prob, h, props)
+    ev1 = ev0 if int(iters.max()) == 0 else _evaluate(prob, h, props)
 
     seconds = (time.perf_counter() - t_wall) / max(1, B)
     report = []
@@ -877,10 +884,12 @@ def fit_terrain(samples, robot, config: FitConfig | None = None, grid: GridSpec 
             loss_after=float(best[b]),
             mask_cells=int(prob.mask[b].sum()),
         )
-        if prob.truth is not None and bool(prob.mask[b].any()) and bool(torch.isfinite(prob.truth[b][prob.mask[b]]).all()):
-            m = prob.mask[b]
-            r["truth_err_start_cm"] = 100 * float((prob.start[b][m] - prob.truth[b][m]).abs().median())
-            r["truth_err_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).abs().median())
+        if prob.truth is not None:
+            m = prob.mask[b] & torch.isfinite(prob.truth[b])
+            if bool(m.any()):
+                r["truth_err_start_cm"] = 100 * float((prob.start[b][m] - prob.truth[b][m]).abs().median())
+                r["truth_err_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).abs().median())
+                r["truth_bias_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).median())
         if st not in (OK, NOT_CONVERGED, "fit_worse"):
             for k in ("dx_after", "dR_after_deg", "dx_chunk_after", "dR_chunk_after_deg"):
                 r[k] = float("nan")
