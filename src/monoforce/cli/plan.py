@@ -182,8 +182,7 @@ def _figure(path, height, cm, plan_res, grid, goal, start):
     fig.colorbar(im, ax=axes[0], label="support height [m]")
     axes[0].set_title("terrain")
     cost = cm.expected.numpy().T
-    cmap = plt.get_cmap("magma_r").copy()
-    cmap.set_bad("lightgrey")
+    cmap = plt.get_cmap("magma_r").with_extremes(bad="lightgrey")
     im = axes[1].imshow(np.ma.masked_invalid(cost), origin="lower", extent=ext, cmap=cmap, vmin=0.0, vmax=2.0)
     fig.colorbar(im, ax=axes[1], label="expected danger (1 = at a roll/pitch/force limit; grey = unknown)")
     axes[1].set_title("traversability cost and best path")

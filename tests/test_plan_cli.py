@@ -1,0 +1,50 @@
+"""`monoforce plan` on a heightmap file writes a cost map, a path and a figure."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from monoforce.cli import main
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_plan_cli_on_a_heightmap_file(tmp_path):
+    size = 48
+    h = np.zeros((size, size), np.float32)
+    h[22:26, :20] = 0.6  # a wall across x = 0 for y < -0.4 (first index along +x)
+    np.save(tmp_path / "hm.npy", h)
+    np.save(tmp_path / "mu.npy", np.full((size, size), 0.7, np.float32))
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["plan", "--heightmap", str(tmp_path / "hm.npy"), "--friction", str(tmp_path / "mu.npy"),
+                                  "--goal", "1.6", "-1.2", "--start", "-1.6", "-1.2", "0", "--stride", "0",
+                                  "--max-expansions", "150", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    for name in ("costmap.npz", "path.csv", "path.npz", "plan.png", "summary.json"):
+        assert (out / name).stat().st_size > 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["reached"]
+    path = np.loadtxt(out / "path.csv", delimiter=",", skiprows=1)
+    # it went around the wall's end (y > -0.4 when crossing x = 0), never over it
+    k = np.argmin(np.abs(path[:, 1]))
+    assert path[k, 2] > -0.45
+    assert path[:, 3].max() < 0.2
+    with np.load(out / "costmap.npz") as z:
+        assert z["expected"].shape == (size, size) and np.isnan(z["expected"]).any()
+    assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporaries
+
+
+def test_plan_cli_rejects_bad_input(tmp_path):
+    np.save(tmp_path / "bad.npy", np.zeros((4, 5), np.float32))
+    r = CliRunner().invoke(main, ["plan", "--heightmap", str(tmp_path / "bad.npy"), "--goal", "0", "0"])
+    assert r.exit_code != 0 and "square" in str(r.exception) + r.output
+    r = CliRunner().invoke(main, ["plan", "--scene", "flat", "--goal", "50", "0", "--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "outside the map" in r.output
