@@ -166,6 +166,16 @@ def bilinear(m: torch.Tensor, grid: GridSpec, x: torch.Tensor, y: torch.Tensor) 
     return (h00 * (1 - b) + h01 * b) * (1 - a) + (h10 * (1 - b) + h11 * b) * a
 
 
+def bevel(h: torch.Tensor) -> torch.Tensor:
+    """3x3 mean of an obstacle height map ``[S, S]`` (edges rounded over one cell on each side)."""
+    return F.avg_pool2d(F.pad(h[None, None], (1, 1, 1, 1), mode="replicate"), 3, 1)[0, 0]
+
+
+def _dilate_labels(lab: torch.Tensor) -> torch.Tensor:
+    """Each cell takes the largest label of its 3x3 neighbourhood (labels >= 0; -1 = none)."""
+    return (F.max_pool2d(lab[None, None].float() + 1, 3, 1, 1)[0, 0] - 1).long()
+
+
 def smooth_noise(gen: torch.Generator, size: int, cells: int) -> torch.Tensor:
     """Band-limited Gaussian noise ``[size, size]`` with about ``cells`` features per side, std ~1."""
     cells = max(int(cells), 1)
@@ -419,6 +429,11 @@ def make_world(scene: str = "mixed", seed: int = 0, difficulty: float = 0.5, siz
         add(prof, WALL)
         obstacles.append({"type": "wall", "x": x, "y": y, "size": length / 2, "height": h, "angle": a})
 
+    # [choice] bevel obstacle edges over one cell (3x3 mean): a 1 m cliff within one 0.1 m bilinear
+    # cell lets a point at 1 m/s pass the face before the contact stops it and get launched by the
+    # top's full-depth penetration; with a 0.3 m ramp the robot rears up and stops as a real one does.
+    obst_h = bevel(obst_h)
+    obst_m = torch.where((obst_m < 0) & (obst_h > 0.03), _dilate_labels(obst_m), obst_m)
     solid = obst_m >= 0
     support = ground + obst_h
     # obstacles override vegetation on their footprint (visible = support there)
@@ -463,10 +478,13 @@ def uniform_world(material: int = SOIL, size: int = 128, resolution: float = 0.1
 
 
 def add_box(world: World, x0: float, x1: float, y0: float, y1: float, height: float, material: int = WALL) -> World:
-    """A copy of ``world`` with a rigid box (wall, rock block) of ``height`` m above the ground on [x0,x1]x[y0,y1] m."""
+    """A copy of ``world`` with a rigid box (wall, rock block) of ``height`` m above the ground on [x0,x1]x[y0,y1] m
+    (edges bevelled over one cell, see :func:`bevel`)."""
     X, Y = world.grid.meshgrid()
-    inside = (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
-    sup = torch.where(inside, world.support_height + height, world.support_height)
+    box = ((X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)).float() * height
+    box = bevel(box)  # same one-cell bevel as make_world's obstacles
+    inside = box > 0.03
+    sup = world.support_height + box
     mat = torch.where(inside, torch.full_like(world.material, material), world.material)
     tab = lambda name, old: torch.where(inside, material_table(name)[material], old)  # noqa: E731
     return replace(world, support_height=sup, visible_height=torch.where(inside, sup, world.visible_height), material=mat,
