@@ -192,3 +192,34 @@ def test_model_splat_index_cache_and_methods_agree():
         torch.testing.assert_close(a[key], b[key])
         torch.testing.assert_close(a[key], c[key], rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(a[key], explicit[key])
+
+
+MARV = __import__("pathlib").Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "rough-sample" / "marv"
+
+
+@pytest.mark.skipif(not (MARV / "calibration").exists(), reason="real MARV sample not available")
+def test_real_marv_rig_lifts_each_camera_to_its_side():
+    """The real 4-camera calibration (plumb_bob): each camera's rays go out on its own side of the map."""
+    import numpy as np
+    import yaml
+
+    tr = yaml.safe_load((MARV / "calibration" / "transformations.yaml").read_text())
+    names = ["camera_front", "camera_left", "camera_rear", "camera_right"]
+    Ks, ds, Ts = [], [], []
+    for name in names:
+        info = yaml.safe_load((MARV / "calibration" / "cameras" / f"{name}.yaml").read_text())
+        Ks.append(np.array(info["camera_matrix"]["data"]).reshape(3, 3))
+        ds.append(np.array(info["distortion_coefficients"]["data"]))
+        Ts.append(np.array([float(v) for v in tr[f"T_base_link__{name}"]["data"]]).reshape(4, 4))
+        src = (int(info["image_height"]), int(info["image_width"]))
+    K, dist, T = (torch.tensor(np.stack(a), dtype=torch.float64)[None] for a in (Ks, ds, Ts))
+    aug = __import__("monoforce.encoder", fromlist=["sample_augmentation"]).sample_augmentation(src, (256, 416))
+    pr, pt = post_transform(src, (256, 416), aug, dtype=torch.float64)
+    fr = frustum((256, 416), 16, torch.tensor([2.0, 5.0], dtype=torch.float64))
+    pts = frustum_to_map(fr, K, dist, T, pr.expand(1, 4, 3, 3), pt.expand(1, 4, 3))
+    centre = pts[0, :, 1, 8, 13]  # 5 m along the optical axis of each camera (roughly the image centre)
+    directions = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0], [0, -1.0, 0]], dtype=torch.float64)
+    cos = (centre[:, :2] * directions[:, :2]).sum(-1) / centre[:, :2].norm(dim=-1)
+    assert bool((cos > 0.95).all()), cos
+    index = build_splat_index(pts, GridSpec(), -2.0, 2.0, 1)
+    assert index.num_points > 0
