@@ -184,85 +184,146 @@ class _Model:
 
     # --- lookup --------------------------------------------------------------
     def lookup(self, qx, qy, world_off):
-        """Properties at points ``qx, qy [R, N]`` m -> h, k, d, mu, hx, hy (each ``[R, N]``)."""
-        S, res = self.S, self.res
-        s = 0.5 * S - 0.5
-        fi_raw = qx / res + s
-        fj_raw = qy / res + s
-        fi = fi_raw.clamp(0.0, S - 1.0)
-        fj = fj_raw.clamp(0.0, S - 1.0)
-        i0 = torch.floor(fi.detach()).clamp(max=S - 2)
-        j0 = torch.floor(fj.detach()).clamp(max=S - 2)
-        a = fi - i0
-        b = fj - j0
-        idx = world_off + i0.long() * (S - 1) + j0.long()  # [R, N]
-        vals = self.table.gather(idx.reshape(-1)).view(*qx.shape, 4, 4)  # [R, N, channel, corner]
-        if self.interpolation == "nearest":
-            a = (a.detach() >= 0.5).to(a.dtype)
-            b = (b.detach() >= 0.5).to(b.dtype)
-        a1, b1 = 1 - a, 1 - b
-        w = torch.stack([a1 * b1, a * b1, a1 * b, a * b], -1)  # [R, N, 4]
-        props = (vals * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
-        h, k, d, mu = props.unbind(-1)
-        if self.interpolation == "nearest" or self.normal_model == "vertical":
-            return h, k, d, mu, None, None
-        hc = vals[..., 0, :]
-        h00, h10, h01, h11 = hc.unbind(-1)
-        # analytic slope of the bilinear interpolant, zero where the lookup is clamped (edge replicate)
-        hx = ((h10 - h00) * b1 + (h11 - h01) * b) / res
-        hy = ((h01 - h00) * a1 + (h11 - h10) * a) / res
-        hx = torch.where((fi_raw >= 0) & (fi_raw <= S - 1), hx, torch.zeros_like(hx))
-        hy = torch.where((fj_raw >= 0) & (fj_raw <= S - 1), hy, torch.zeros_like(hy))
-        return h, k, d, mu, hx, hy
+        """Properties at points ``qx, qy [R, N]`` m -> h, k, d, mu, hx, hy (each ``[R, N]``; hx, hy None for
+        the nearest/vertical options)."""
+        cell, a, b, inx, iny = grid_coords(qx, qy, self.S, self.res)
+        vals = self.table.gather((world_off + cell).reshape(-1)).view(*qx.shape, 4, 4)
+        return interpolate(vals, a, b, inx, iny, self.res, self.interpolation == "nearest",
+                           self.normal_model == "vertical")
 
     # --- forces ----------------------------------------------------------------
     def point_forces(self, q, qd, u, ex, world_off, depth_prev=None, dt=0.0):
         """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
-        ``u [R, N]`` m/s, robot forward axis ``ex [R, 1, 3]``; also returns the penetration ``[R, N]`` m.
-        (``depth_prev``/``dt`` are reserved for a penetration-history model; unused.)"""
+        ``u [R, N]`` m/s, robot forward axis ``ex [R, 1, 3]``; also returns the penetration ``[R, N]`` m."""
         h, k, d, mu, hx, hy = self.lookup(q[..., 0], q[..., 1], world_off)
-        dh = h - q[..., 2]
-        if hx is None:
-            n = torch.zeros_like(q)
-            n[..., 2] = 1.0
-            delta = dh
-        else:
-            nz = torch.rsqrt(1.0 + hx * hx + hy * hy)
-            n = torch.stack([-hx * nz, -hy * nz, nz], -1)
-            delta = dh * nz
-        vn = (qd * n).sum(-1)
-        Nmag = self.m_pts * torch.relu(k * delta - d * vn) * (delta > 0).to(q.dtype)  # [R, N] N
-        # track surface velocity: u times the forward axis projected on the tangent plane (not
-        # re-normalised: a face perpendicular to the forward axis, e.g. a wall, gets no drive along it)
-        tv = ex - (ex * n).sum(-1, keepdim=True) * n
-        slip = u.unsqueeze(-1) * tv - (qd - vn.unsqueeze(-1) * n)
-        smag = torch.sqrt((slip * slip).sum(-1) + SLIP_EPS * SLIP_EPS)
-        ft_scale = mu * Nmag * torch.tanh(smag * (0.5 / self.vs)) / smag  # 2σ(x)-1 = tanh(x/2)
-        return Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip, delta
+        return terrain_forces(h, k, d, mu, hx, hy, q, qd, u, ex, self.m_pts, self.vs)
 
     # --- one step --------------------------------------------------------------
-    def step(self, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, external_force=None, want_forces=False):
+    def step(self, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, external_force=None, want_forces=False,
+             compiled=False):
         """Semi-implicit Euler step. xc, vc, w ``[R, 3]``; Rm ``[R, 3, 3]``; u ``[R, N]`` m/s;
-        pb ``[N, 3]`` or ``[R, N, 3]`` m points relative to the CoG in body axes."""
-        r = torch.matmul(pb, Rm.transpose(-1, -2))  # [R, N, 3]
-        q = xc.unsqueeze(-2) + r
-        qd = vc.unsqueeze(-2) + _cross(w.unsqueeze(-2), r)
-        f, depth = self.point_forces(q, qd, u, Rm[..., :, 0].unsqueeze(-2), world_off, depth, dt)
-        ftot = f if external_force is None else f + external_force(q, qd, t)
-        F = ftot.sum(-2)
-        tau = _cross(r, ftot).sum(-2)
-        F = F - torch.stack([torch.zeros_like(self.mass), torch.zeros_like(self.mass), self.mass * GRAVITY])
-        # Euler's equation in body axes: J ω̇_b = τ_b - ω_b × J ω_b
-        RT = Rm.transpose(-1, -2)
-        wb = (RT @ w.unsqueeze(-1)).squeeze(-1)
-        taub = (RT @ tau.unsqueeze(-1)).squeeze(-1)
-        wdot_b = (taub - _cross(wb, wb @ self.J.T)) @ self.J_inv.T
-        wdot = (Rm @ wdot_b.unsqueeze(-1)).squeeze(-1)
-        vc = vc + dt * F / self.mass
-        w = w + dt * wdot
-        xc = xc + dt * vc
-        Rm = exp_so3(w * dt) @ Rm
-        return xc, vc, Rm, w, depth, (f if want_forces else None), (q if want_forces else None)
+        pb ``[N, 3]`` or ``[R, N, 3]`` m points relative to the CoG in body axes.
+
+        Three stages: kinematics (points, grid cells), the gather of the corner table (custom autograd,
+        accumulated map gradient), dynamics (forces, integration). With ``compiled`` the first and last
+        run as ``torch.compile``d graphs."""
+        kin, dyn = (_compiled_kin(), _compiled_dyn()) if compiled else (kinematics, dynamics)
+        r, q, qd, cell, a, b, inx, iny = kin(xc, vc, Rm, w, pb, self.S, self.res)
+        vals = self.table.gather((world_off + cell).reshape(-1)).view(*cell.shape, 4, 4)
+        ext = None if external_force is None else external_force(q, qd, t)
+        xc, vc, Rm, w, f = dyn(vals, a, b, inx, iny, r, q, qd, u, ext, xc, vc, Rm, w, self.m_pts, self.mass,
+                               self.J, self.J_inv, self.vs, self.res, dt, self.interpolation == "nearest",
+                               self.normal_model == "vertical")
+        return xc, vc, Rm, w, None, (f if want_forces else None), (q if want_forces else None)
+
+
+# ----------------------------------------------------------------------------- stage functions
+def grid_coords(qx, qy, S: int, res: float):
+    """Cell index ``[R, N]`` long (into one map's corner table), fractional offsets a, b and
+    inside-the-nodes masks for points ``qx, qy [R, N]`` m (edge-replicated outside)."""
+    s = 0.5 * S - 0.5
+    fi_raw = qx / res + s
+    fj_raw = qy / res + s
+    fi = fi_raw.clamp(0.0, S - 1.0)
+    fj = fj_raw.clamp(0.0, S - 1.0)
+    i0 = torch.floor(fi.detach()).clamp(max=S - 2)
+    j0 = torch.floor(fj.detach()).clamp(max=S - 2)
+    a = fi - i0
+    b = fj - j0
+    cell = (i0 * (S - 1) + j0).long()
+    inx = (fi_raw >= 0) & (fi_raw <= S - 1)
+    iny = (fj_raw >= 0) & (fj_raw <= S - 1)
+    return cell, a, b, inx, iny
+
+
+def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool):
+    """Bilinear (or nearest-node) properties from gathered corners ``vals [R, N, 4 ch, 4 corners]``;
+    slopes hx, hy of the bilinear height (zero outside the nodes), or None."""
+    if nearest:
+        a = (a.detach() >= 0.5).to(a.dtype)
+        b = (b.detach() >= 0.5).to(b.dtype)
+    a1, b1 = 1 - a, 1 - b
+    w = torch.stack([a1 * b1, a * b1, a1 * b, a * b], -1)  # [R, N, 4]
+    props = (vals * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
+    h, k, d, mu = props.unbind(-1)
+    if nearest or vertical:
+        return h, k, d, mu, None, None
+    h00, h10, h01, h11 = vals[..., 0, :].unbind(-1)
+    # analytic slope of the bilinear interpolant, zero where the lookup is clamped (edge replicate)
+    hx = ((h10 - h00) * b1 + (h11 - h01) * b) * (inx.to(a.dtype) / res)
+    hy = ((h01 - h00) * a1 + (h11 - h10) * a) * (iny.to(a.dtype) / res)
+    return h, k, d, mu, hx, hy
+
+
+def terrain_forces(h, k, d, mu, hx, hy, q, qd, u, ex, m_pts, vs: float):
+    """Normal spring-damper + friction-circle traction per point (docs/physics.md) -> ``f [R, N, 3]`` N,
+    penetration ``δ [R, N]`` m."""
+    dh = h - q[..., 2]
+    if hx is None:
+        n = torch.zeros_like(q)
+        n[..., 2] = 1.0
+        delta = dh
+    else:
+        nz = torch.rsqrt(1.0 + hx * hx + hy * hy)
+        n = torch.stack([-hx * nz, -hy * nz, nz], -1)
+        delta = dh * nz
+    vn = (qd * n).sum(-1)
+    Nmag = m_pts * torch.relu(k * delta - d * vn) * (delta > 0).to(q.dtype)  # [R, N] N
+    # track surface velocity: u times the forward axis projected on the tangent plane (not
+    # re-normalised: a face perpendicular to the forward axis, e.g. a wall, gets no drive along it)
+    tv = ex - (ex * n).sum(-1, keepdim=True) * n
+    slip = u.unsqueeze(-1) * tv - (qd - vn.unsqueeze(-1) * n)
+    smag = torch.sqrt((slip * slip).sum(-1) + SLIP_EPS * SLIP_EPS)
+    ft_scale = mu * Nmag * torch.tanh(smag * (0.5 / vs)) / smag  # 2σ(x)-1 = tanh(x/2)
+    return Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip, delta
+
+
+def kinematics(xc, vc, Rm, w, pb, S: int, res: float):
+    """World points ``q``, velocities ``qd``, lever arms ``r`` ``[R, N, 3]`` and grid coordinates."""
+    r = torch.matmul(pb, Rm.transpose(-1, -2))  # [R, N, 3]
+    q = xc.unsqueeze(-2) + r
+    qd = vc.unsqueeze(-2) + _cross(w.unsqueeze(-2), r)
+    cell, a, b, inx, iny = grid_coords(q[..., 0], q[..., 1], S, res)
+    return r, q, qd, cell, a, b, inx, iny
+
+
+def dynamics(vals, a, b, inx, iny, r, q, qd, u, ext, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs: float, res: float,
+             dt: float, nearest: bool, vertical: bool):
+    """Forces from the gathered corners, then one semi-implicit Euler step -> xc, vc, Rm, w, f."""
+    h, k, d, mu, hx, hy = interpolate(vals, a, b, inx, iny, res, nearest, vertical)
+    f, _ = terrain_forces(h, k, d, mu, hx, hy, q, qd, u, Rm[..., :, 0].unsqueeze(-2), m_pts, vs)
+    ftot = f if ext is None else f + ext
+    F = ftot.sum(-2)
+    tau = _cross(r, ftot).sum(-2)
+    gz = torch.zeros(3, dtype=F.dtype, device=F.device)
+    gz[2] = GRAVITY
+    F = F - mass * gz
+    # Euler's equation in body axes: J ω̇_b = τ_b - ω_b × J ω_b
+    RT = Rm.transpose(-1, -2)
+    wb = (RT @ w.unsqueeze(-1)).squeeze(-1)
+    taub = (RT @ tau.unsqueeze(-1)).squeeze(-1)
+    wdot_b = (taub - _cross(wb, wb @ J.T)) @ J_inv.T
+    wdot = (Rm @ wdot_b.unsqueeze(-1)).squeeze(-1)
+    vc = vc + dt * F / mass
+    w = w + dt * wdot
+    xc = xc + dt * vc
+    Rm = exp_so3(w * dt) @ Rm
+    return xc, vc, Rm, w, f
+
+
+_COMPILED = {}
+
+
+def _compiled_kin():
+    if "kin" not in _COMPILED:
+        _COMPILED["kin"] = torch.compile(kinematics, dynamic=False)
+    return _COMPILED["kin"]
+
+
+def _compiled_dyn():
+    if "dyn" not in _COMPILED:
+        _COMPILED["dyn"] = torch.compile(dynamics, dynamic=False)
+    return _COMPILED["dyn"]
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -497,8 +558,6 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
     xc, vc, Rm, w = x0 + rc, v0 + _cross(w0, rc), R0, w0
     step = model.step
-    if compile:
-        step = _compiled_step(model)
     xs, Rs, vs, ws, fs, qs = [], [], [], [], [], []
     depth = None  # penetration of the previous step (None: no cap on the first step)
     hdt = dt / n_sub
@@ -508,7 +567,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         for j in range(n_sub):
             want = return_contacts and j == n_sub - 1
             xc, vc, Rm, w, depth, f, q = step(xc, vc, Rm, w, depth, u, pb, world_off, hdt, (k * n_sub + j) * hdt,
-                                              external_force, want)
+                                              external_force, want, compile)
         xs.append(xc)
         Rs.append(Rm)
         vs.append(vc)
@@ -538,18 +597,3 @@ def _assemble(robot, model, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_con
         out.points = torch.stack(qs, 1).reshape(*lead, T, N, 3)
     return out
 
-
-_COMPILED = {}
-
-
-def _compiled_step(model: _Model):
-    """torch.compile'd step (cached per model configuration)."""
-    key = (model.interpolation, model.normal_model, model.table.accumulate)
-    fn = _COMPILED.get(key)
-    if fn is None:
-        def raw(m, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, ext, want):
-            return _Model.step(m, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, ext, want)
-
-        fn = torch.compile(raw, dynamic=False)
-        _COMPILED[key] = fn
-    return lambda *a: fn(model, *a)
