@@ -77,7 +77,7 @@ def run(args):
             cost, bad = geometric_cell_cost(pterrain.height[0], pterrain.grid)
             field = distance_field(sc.goal, pterrain.grid, cost, bad)
             for cname, ctrl in build_controllers(model, field, args).items():
-                if cname not in args.controllers or (vname == "visible" and cname == "straight"):
+                if cname not in args.controllers or (vname == "visible" and cname != "mppi"):
                     continue
                 t0 = time.perf_counter()
                 res = run_closed_loop(ctrl, true_model, sc.goal, start, max_time=args.max_time,
@@ -123,12 +123,12 @@ def latency(args):
 
     sc = make_scene("rocks", size=args.size)
     out = []
-    for pts in (args.points, 0):
+    for pts, Ks in ((args.points, args.latency_samples), (0, args.latency_samples[:1])):
         rob = Robot.preset("tradr")
         rob = reduced_robot(rob, pts) if pts else rob
         model = PhysicsModel(rob, sc.terrain)
         st = model.states_at(torch.tensor([sc.start[:2]]), torch.tensor([sc.start[2]]))
-        for K in args.latency_samples:
+        for K in Ks:
             mppi = MPPI(model, MPPIConfig(num_samples=K, horizon=3.0))
             t0 = time.perf_counter()
             mppi.plan(st, sc.goal)
@@ -154,7 +154,7 @@ def main(argv=None):
     ap.add_argument("--max-time", type=float, default=20.0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--geometric", action="store_true", help="also plan on the visible height in vegetation scenes")
+    ap.add_argument("--geometric", action="store_true", help="also run MPPI planning on the visible height in vegetation scenes")
     ap.add_argument("--quick", action="store_true", help="1 trial, fewer controllers on world scenes")
     ap.add_argument("--latency-only", action="store_true")
     ap.add_argument("--latency-samples", nargs="+", type=int, default=[128, 1024])

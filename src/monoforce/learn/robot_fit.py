@@ -54,8 +54,9 @@ class RobotFitConfig:
         lr: learning rate of the log-mass, log-moments and axis rotation.
         lr_cog: learning rate of the CoG offset, m.
         dt: physics time step, s (the controls are given at this rate).
-        position_scale: s_x, m (a position error of s_x weighs like a rotation error of 1 rad^2... see loss).
-        w_rotation: weight of the rotation term.
+        position_scale: s_x, m: position errors are measured in units of s_x.
+        w_rotation: weight of the rotation term (``|ΔR|_F^2 / 2 ≈ angle^2``, divided by s_x so that
+            1 cm of position error weighs like 0.01 rad of rotation error at the defaults).
         prior_weight: optional pull towards the nominal parameters (0 = none).
         cog_bound: the CoG offset is clamped to +- this, m.
         simulate_kwargs: extra keyword arguments for ``monoforce.simulate``.
@@ -192,10 +193,9 @@ def fit_robot_parameters(
         opt.zero_grad(set_to_none=True)
         mass, cog, J = build()
         rb = robot.replace(mass=mass, cog=cog, inertia=J)
-        st = state
-        traj = monoforce.simulate(rb, terrain, controls, dt=cfg.dt, state=st, **cfg.simulate_kwargs)
+        traj = monoforce.simulate(rb, terrain, controls, dt=cfg.dt, state=state, **cfg.simulate_kwargs)
         t_sim = torch.cat([torch.zeros(1, dtype=traj.t.dtype, device=traj.t.device), traj.t])
-        xs = torch.cat([traj.initial_x[:, None], traj.x], 1) if hasattr(traj, "initial_x") else _with_initial(traj, "x")
+        xs = _with_initial(traj, "x")  # [B, T + 1, 3], base_link, t = 0 first
         Rs = _with_initial(traj, "R")
         xi, Ri = _interp_poses(t_sim, xs, Rs, times.to(t_sim))
         pos = ((xi - x) ** 2).sum(-1).mean() / cfg.position_scale**2
@@ -227,9 +227,7 @@ def fit_robot_parameters(
 
 
 def _with_initial(traj, name: str) -> torch.Tensor:
-    """Trajectory field with the initial state's value prepended at t = 0: ``[B, T+1, ...]``."""
+    """Trajectory field ``x`` or ``R`` with the initial state's (base_link) value prepended at t = 0: ``[B, T+1, ...]``."""
     seq = getattr(traj, name)
-    init = getattr(traj.initial, name, None) if getattr(traj, "initial", None) is not None else None
-    if init is None or init.shape[-len(seq.shape[2:]) or None:] != seq.shape[2:]:
-        return torch.cat([seq[:, :1], seq], 1)  # fallback: repeat the first state
-    return torch.cat([init.reshape(seq.shape[0], 1, *seq.shape[2:]), seq], 1)
+    init = getattr(traj.initial, name)
+    return torch.cat([init.reshape(seq.shape[0], 1, *seq.shape[2:]).to(seq), seq], 1)

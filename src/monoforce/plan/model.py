@@ -14,7 +14,6 @@ of points, and a planner rarely needs all of them.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch

@@ -26,7 +26,6 @@ Method (Williams et al., "Information theoretic MPC", 2017), in the form used he
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 

@@ -49,7 +49,7 @@ import torch
 from ..errors import ShapeError
 from ..geometry.grid import GridSpec
 from .costs import CostConfig, step_costs
-from .model import PhysicsModel, Rollout
+from .model import PhysicsModel
 
 
 # --------------------------------------------------------------------------------------------
