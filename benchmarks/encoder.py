@@ -180,6 +180,10 @@ def main(argv=None):
         res["infer_index_s"], res["infer_cumsum_s"] = timeit_pair(
             lambda: model(images, K, dist, T, post_rot, post_tran),
             lambda: model(images, K, dist, T, post_rot, post_tran, splat_method="cumsum"), args.repeats)
+        fused = model.fused_for_inference()
+        res["infer_index_s2"], res["infer_fused_s"] = timeit_pair(
+            lambda: model(images, K, dist, T, post_rot, post_tran),
+            lambda: fused(images, K, dist, T, post_rot, post_tran), args.repeats)
         res["infer_cam_encoder_s"] = timeit(lambda: model.encode_images(images), args.repeats)
         bev_in = torch.randn(1, model.bev_in_channels, cfg.grid_size, cfg.grid_size)
         res["infer_bev_heads_s"] = timeit(lambda: model.heads(model.bev(bev_in)), args.repeats)
@@ -191,6 +195,8 @@ def main(argv=None):
     print(f"| BEV net + heads | {res['infer_bev_heads_s'] * 1e3:.0f} |")
     print(f"| **encoder forward, indexed splat (cached index)** | **{res['infer_index_s'] * 1e3:.0f}** |")
     print(f"| encoder forward, cumsum splat | {res['infer_cumsum_s'] * 1e3:.0f} |")
+    print(f"| encoder forward, indexed splat, second run (pair of the next row) | {res['infer_index_s2'] * 1e3:.0f} |")
+    print(f"| encoder forward, indexed splat, BN folded (`fused_for_inference()`) | {res['infer_fused_s'] * 1e3:.0f} |")
 
     if args.train:
         model.train()

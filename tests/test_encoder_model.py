@@ -231,3 +231,19 @@ def test_channels_last_gives_the_same_result():
         oa, ob = a(images, K, dist, T), b(images, K, dist, T)
     for k in OUTPUT_KEYS:
         torch.testing.assert_close(oa[k], ob[k], rtol=1e-4, atol=1e-4)
+
+
+def test_fused_for_inference_equals_eval_model():
+    torch.manual_seed(0)
+    model = TerrainEncoder(tiny_config()).train()
+    images, K, dist, T = inputs(2)
+    with torch.no_grad():
+        model(images, K, dist, T)  # move the BN running statistics away from their init
+    model.eval()
+    fused = model.fused_for_inference()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # original untouched
+    with torch.no_grad():
+        a, b = model(images, K, dist, T), fused(images, K, dist, T)
+    for k in OUTPUT_KEYS:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-4)

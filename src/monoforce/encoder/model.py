@@ -9,7 +9,7 @@ import torch.nn as nn
 from ..errors import ShapeError
 from ..utils.checks import check_shape
 from .backbone import CamEncoder
-from .bev import BEVNet, TerrainHeads
+from .bev import BEVNet, ResBlock, TerrainHeads
 from .config import EncoderConfig
 from .frustum import check_camera_inputs, depth_bins, frustum, frustum_to_map
 from .splat import SplatIndex, build_splat_index, splat, splat_cumsum, splat_geometry, splat_geometry_cumsum
@@ -187,6 +187,48 @@ class TerrainEncoder(nn.Module):
         B, Z, C, S, _ = vox.shape
         x = torch.cat([vox, torch.log1p(mass)[:, :, None], height[:, :, None]], 2)
         return x.reshape(B, Z * (C + 2), S, S), mass, height
+
+    # ------------------------------------------------------------------ inference
+    def fused_for_inference(self) -> "TerrainEncoder":
+        """A copy in eval mode with every BatchNorm folded into the convolution before it.
+
+        Same outputs up to float round-off, fewer ops (BatchNorm is ~15-20 % of the trunk's
+        CPU time). For prediction only: the copy must not be trained (its BN layers are gone),
+        and its state dict differs from the original's (save the original).
+        """
+        import copy
+
+        from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+        model = copy.deepcopy(self).eval()
+        model._splat_cache = OrderedDict()
+        pairs = []
+        trunk = model.cam_encoder.trunk
+        pairs.append((trunk, "conv_stem", trunk, "bn0"))
+        for block in trunk.blocks:
+            if hasattr(block, "_expand_conv"):
+                pairs.append((block, "_expand_conv", block, "_bn0"))
+            pairs.append((block, "_depthwise_conv", block, "_bn1"))
+            pairs.append((block, "_project_conv", block, "_bn2"))
+        for mod in model.modules():
+            if isinstance(mod, nn.Sequential) and len(mod) >= 2 and isinstance(mod[0], nn.Conv2d) \
+                    and isinstance(mod[1], nn.BatchNorm2d):
+                pairs.append((mod, "0", mod, "1"))
+            if isinstance(mod, ResBlock):
+                pairs += [(mod, "c1", mod, "b1"), (mod, "c2", mod, "b2")]
+        def get(mod, name):
+            return mod[int(name)] if name.isdigit() else getattr(mod, name)
+
+        def put(mod, name, value):
+            if name.isdigit():
+                mod[int(name)] = value
+            else:
+                setattr(mod, name, value)
+
+        for cmod, cname, bmod, bname in pairs:
+            put(cmod, cname, fuse_conv_bn_eval(get(cmod, cname), get(bmod, bname)))
+            put(bmod, bname, nn.Identity())
+        return model
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint(self) -> dict:
