@@ -146,7 +146,8 @@ def _free_start(world: World, rng: np.random.Generator, margin: float, tries: in
 
 
 def drive(world: World, robot="marv", seed: int = 0, duration: float | None = None,
-          config: DriveConfig | None = None, start=None, controls=None, dtype=torch.float32) -> Drive:
+          config: DriveConfig | None = None, start=None, controls=None, dtype=torch.float32,
+          threads: int | None = 1) -> Drive:
     """Drive ``robot`` (a preset name or :class:`monoforce.Robot`) through ``world``.
 
     Args:
@@ -158,7 +159,16 @@ def drive(world: World, robot="marv", seed: int = 0, duration: float | None = No
 
     Returns:
         :class:`Drive` recorded at ``config.rate`` Hz.
+
+    ``threads``: torch intra-op threads during the simulation (small tensors: 1 is fastest here).
     """
+    from .sensors import intra_op_threads
+
+    with intra_op_threads(threads):
+        return _drive(world, robot, seed, duration, config, start, controls, dtype)
+
+
+def _drive(world, robot, seed, duration, config, start, controls, dtype):
     from ..physics import Robot, initial_state, simulate
 
     cfg = config or DriveConfig()

@@ -8,6 +8,7 @@ step) can be missed; near the robot nothing is.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field
 from importlib import resources
@@ -22,6 +23,25 @@ from ..errors import CalibrationError, ShapeError
 from ..geometry import invert_transform, orthonormalize, pixel_rays, project_points, transform_points
 from .materials import BUSH, GRASS, LOG, MATERIALS, MUD, ROCK, SOIL, WALL, material_table
 from .terrain import World, bilinear
+
+@contextlib.contextmanager
+def intra_op_threads(n: int | None = 1):
+    """Run torch with ``n`` intra-op threads inside the block (None: leave as is).
+
+    [choice] The ray marcher runs hundreds of small element-wise ops per frame; on a shared 2-core
+    machine OpenMP threads spin-waiting for each other made one frame 15x slower with 2 threads
+    than with 1 (measured 35 s vs 2 s wall). Parallelise over sequences instead.
+    """
+    if n is None:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
 
 # --------------------------------------------------------------------------------------------
 # calibration
@@ -443,12 +463,19 @@ def _shade(world: World, p: torch.Tensor, d: torch.Tensor, t: torch.Tensor, cfg:
 
 
 def render_cameras(world: World, T_world_base, rig: CameraRig | None = None, config: RenderConfig | None = None,
-                   seed: int = 0) -> dict:
+                   seed: int = 0, threads: int | None = 1) -> dict:
     """Render every camera of ``rig`` at the robot pose ``T_world_base [4, 4]``.
+
+    ``threads``: torch intra-op threads while rendering (see :func:`intra_op_threads`).
 
     Returns:
         ``{camera name: uint8 [H, W, 3]}`` numpy images.
     """
+    with intra_op_threads(threads):
+        return _render_cameras(world, T_world_base, rig, config, seed)
+
+
+def _render_cameras(world, T_world_base, rig, config, seed):
     rig = rig or default_rig()
     cfg = config or RenderConfig()
     T = torch.as_tensor(T_world_base, dtype=torch.float32)
@@ -507,7 +534,7 @@ def lidar_rays(config: LidarConfig) -> tuple:
 
 
 def lidar_scan(world: World, T_world_base, T_base_lidar=None, config: LidarConfig | None = None,
-               seed: int = 0) -> np.ndarray:
+               seed: int = 0, threads: int | None = 1) -> np.ndarray:
     """One lidar revolution at the robot pose ``T_world_base [4, 4]`` (no motion distortion).
 
     Beams hit the visible surface; a beam hitting vegetation passes into it with the material's
@@ -518,6 +545,11 @@ def lidar_scan(world: World, T_world_base, T_base_lidar=None, config: LidarConfi
         structured numpy array with fields ``x, y, z, intensity`` (float32, lidar frame, m) and
         ``ring`` (uint16) of the returns (no-returns dropped).
     """
+    with intra_op_threads(threads):
+        return _lidar_scan(world, T_world_base, T_base_lidar, config, seed)
+
+
+def _lidar_scan(world, T_world_base, T_base_lidar, config, seed):
     cfg = config or LidarConfig()
     gen = torch.Generator().manual_seed(int(seed))
     T = torch.as_tensor(T_world_base, dtype=torch.float32)

@@ -288,7 +288,7 @@ def _fill_holes(hm: torch.Tensor, known: torch.Tensor) -> torch.Tensor:
 
 def make_world(scene: str = "mixed", seed: int = 0, difficulty: float = 0.5, size: int = 512,
                resolution: float = 0.1, support_mesh=None, config: SceneConfig | None = None,
-               clear_radius: float = 0.0) -> World:
+               clear_radius: float = 0.0, threads: int | None = 1) -> World:
     """Generate a reproducible world (same arguments, same world).
 
     Args:
@@ -301,7 +301,18 @@ def make_world(scene: str = "mixed", seed: int = 0, difficulty: float = 0.5, siz
             rasterised as the rigid ground shape instead of the procedural hills.
         config: override the scene's :class:`SceneConfig`.
         clear_radius: m; no rigid obstacle within this distance of the origin.
+        threads: torch intra-op threads while generating (1 is fastest on a shared machine).
     """
+    old = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        return _make_world(scene, seed, difficulty, size, resolution, support_mesh, config, clear_radius)
+    finally:
+        torch.set_num_threads(old)
+
+
+def _make_world(scene, seed, difficulty, size, resolution, support_mesh, config, clear_radius) -> World:
     if scene not in SCENE_CONFIGS and config is None:
         raise ConfigError(f"scene must be one of {SCENES}, got {scene!r}")
     if not (0.0 <= difficulty <= 1.0):
