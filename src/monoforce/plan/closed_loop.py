@@ -9,8 +9,9 @@ Controllers:
 
 * :class:`MPPIController` -- :class:`monoforce.plan.mppi.MPPI`.
 * :class:`GradientController` -- Adam through the physics
-  (:func:`monoforce.plan.gradient.refine_controls`), warm-started from its
-  previous plan (first plan: the straight-line baseline's knots).
+  (:func:`monoforce.plan.gradient.refine_controls`) on a few starts at once
+  (its previous plan, that plan turning left/right, the straight-line plan),
+  keeping the best refined one.
 * :class:`MPPIGradientController` -- MPPI, then a few gradient iterations on
   MPPI's mean; keeps whichever of the two has the lower (MPPI) cost.
 * :class:`StraightLineController` -- terrain-blind baseline: turn towards the
@@ -87,9 +88,12 @@ class GradientController:
     """Receding-horizon gradient refinement through the physics (warm-started)."""
 
     def __init__(self, model: PhysicsModel, cfg: GradientConfig | None = None, horizon: float = 3.0,
-                 first_iterations: int | None = None, cost_to_go: torch.Tensor | None = None):
+                 first_iterations: int | None = None, cost_to_go: torch.Tensor | None = None,
+                 candidates: int = 4, turn_offset: float = 0.6):
         self.model = model
         self.cost_to_go = cost_to_go
+        self.candidates = candidates
+        self.turn_offset = turn_offset
         self.cfg = cfg or GradientConfig()
         self.control_dt = self.cfg.control_dt
         self.num_knots = max(1, int(round(horizon / self.control_dt)))
@@ -105,15 +109,23 @@ class GradientController:
             n = min(n, self.knots.shape[0])
             self.knots = torch.cat([self.knots[n:], self.knots[-1:].expand(n, 2)], 0)
 
+    def _candidates(self, state, goal) -> torch.Tensor:
+        """``[C, Tk, 2]``: the warm start, it with +-turn_offset on omega, and the straight-line plan."""
+        base = StraightLineController(horizon=self.num_knots * self.control_dt, control_dt=self.control_dt)
+        straight = base.plan(state, goal).to(self.model.dtype)
+        warm = straight if self.knots is None else self.knots
+        off = torch.tensor([0.0, self.turn_offset], dtype=warm.dtype)
+        cands = [warm, warm + off, warm - off, straight]
+        return torch.stack(cands[: max(1, self.candidates)], 0)
+
     def plan(self, state, goal) -> torch.Tensor:
         cfg = self.cfg
-        if self.knots is None:
-            base = StraightLineController(horizon=self.num_knots * self.control_dt, control_dt=self.control_dt)
-            self.knots = base.plan(state, goal).to(self.model.dtype)
-            if self.first_iterations is not None:
-                cfg = GradientConfig(**{**cfg.__dict__, "iterations": self.first_iterations})
-        self.last = refine_controls(self.model, state, self.knots, goal, cfg, self.cost_to_go)
-        self.knots = self.last.knots.detach()
+        if self.knots is None and self.first_iterations is not None:
+            cfg = GradientConfig(**{**cfg.__dict__, "iterations": self.first_iterations})
+        # several starts refined in one batched rollout: gradients alone stay in their local basin
+        self.last = refine_controls(self.model, state, self._candidates(state, goal), goal, cfg, self.cost_to_go)
+        best = int(torch.argmin(self.last.cost))
+        self.knots = self.last.knots[best].detach()
         return self.knots
 
 
