@@ -34,7 +34,7 @@ def run(batch, robot, cfg, label):
     rep = res.report
     row = {
         "config": label, "n": len(rep), "strategy": cfg.strategy,
-        "truth_start_cm": _med(rep, "truth_err_start_cm"), "truth_fit_cm": _med(rep, "truth_err_fit_cm"),
+        "truth_lidar_cm": _med(rep, "truth_err_lidar_cm"), "truth_start_cm": _med(rep, "truth_err_start_cm"), "truth_fit_cm": _med(rep, "truth_err_fit_cm"),
         "dx_before": _med(rep, "dx_before"), "dx_after": _med(rep, "dx_after"),
         "dR_before": _med(rep, "dR_before_deg"), "dR_after": _med(rep, "dR_after_deg"),
         "dx_chunk_before": _med(rep, "dx_chunk_before"), "dx_chunk_after": _med(rep, "dx_chunk_after"),
@@ -85,7 +85,7 @@ def main():
         case = (f"synthetic vegetation, B={a.batch}, {a.size}x{a.size} @ 0.1 m, {a.duration} s, grass {a.grass} m, "
                 f"drag {a.drag} (generated in {time.perf_counter() - t0:.1f} s)")
     print(f"# {case}; {a.threads} threads; torch {torch.__version__}", flush=True)
-    print("| config | truth err start -> fit (cm, median in W_t) | dx before -> after (m) | dR before -> after (deg) "
+    print("| config | truth err lidar / start -> fit (cm, median in W_t) | dx before -> after (m) | dR before -> after (deg) "
           "| 1 s chunk dx before -> after (m) | iterations | s / sample | status |", flush=True)
     print("|---|---|---|---|---|---|---|---|", flush=True)
     for strat in a.strategies.split(","):
@@ -97,7 +97,7 @@ def main():
             label = f"{strat}{' +clip' if cfg.clip_start else ''}"
             r = run(batch, robot, cfg, label)
             r["case"] = case
-            print(f"| {label} | {r['truth_start_cm']:.1f} -> {r['truth_fit_cm']:.1f} | {r['dx_before']:.3f} -> "
+            print(f"| {label} | {r['truth_lidar_cm']:.1f} / {r['truth_start_cm']:.1f} -> {r['truth_fit_cm']:.1f} | {r['dx_before']:.3f} -> "
                   f"{r['dx_after']:.3f} | {r['dR_before']:.2f} -> {r['dR_after']:.2f} | {r['dx_chunk_before']:.3f} -> "
                   f"{r['dx_chunk_after']:.3f} | {r['iterations']:.0f} | {r['seconds_per_sample']:.1f} | "
                   f"{','.join(r['status'])} |", flush=True)

@@ -128,10 +128,18 @@ def test_fit_finds_the_support_under_vegetation(vegetation_case):
     res = fit_terrain(batch, robot, FitConfig(iterations=12))
     r = res.report[0]
     assert r["status"] in ("ok", "not_converged"), r
-    assert r["truth_err_start_cm"] > 20.0  # the lidar sees the grass tops
-    assert r["truth_err_fit_cm"] < 0.35 * r["truth_err_start_cm"], r
-    assert r["dx_chunk_after"] < 0.5 * r["dx_chunk_before"], r
+    m, truth, lidar = res.mask[0], batch.truth_height[0], res.start_height.new_tensor(0) + ft.fill_holes(
+        batch.hm_geom, batch.hm_geom_mask)[0]
+    grass = m & (lidar - truth > 0.15)
+    assert int(grass.sum()) > 20  # the drive crosses the vegetation patch
+    lidar_err = float((lidar - truth)[grass].abs().median())
+    fit_err = float((res.height[0] - truth)[grass].abs().median())
+    assert lidar_err > 0.25  # the lidar sees the grass tops, 0.3 m above the support
+    assert fit_err < 0.05, (fit_err, r)  # within 5 cm of the true support under the grass
+    assert float((res.height[0] - truth)[m].abs().median()) < 0.05, r
+    # the fitted terrain reproduces the recorded trajectory better than the lidar map does
     assert r["dx_after"] < r["dx_before"] and r["dR_after_deg"] < r["dR_before_deg"], r
+    assert r["dx_after"] < 0.05, r
     # only cells near W_t change; outside, the label is the start map
     far = ~torch.nn.functional.max_pool2d(res.mask[:, None].float(), 5, 1, 2)[:, 0].bool()
     assert torch.equal(res.height[far], res.start_height[far])
@@ -172,6 +180,5 @@ def test_strategies_on_a_longer_drive(strategy):
     batch, robot = ft.synthetic_case(batch=1, grid=GridSpec(0.1, 64), duration=4.0, seed=2)
     res = fit_terrain(batch, robot, FitConfig(strategy=strategy, iterations=30))
     r = res.report[0]
-    assert r["truth_err_fit_cm"] < r["truth_err_start_cm"]
-    if strategy == "chunks":
-        assert r["truth_err_fit_cm"] < 0.3 * r["truth_err_start_cm"], r
+    assert r["truth_err_fit_cm"] < 0.3 * r["truth_err_lidar_cm"], r
+    assert r["dx_after"] <= r["dx_before"], r

@@ -108,8 +108,8 @@ def summary_table(reports: list[dict], failures: list[str]) -> str:
         ("median 1 s chunk dx before -> after (m)", f"{med('dx_chunk_before'):.3f} -> {med('dx_chunk_after'):.3f}"),
     ]
     if any("truth_err_fit_cm" in r for r in reports):
-        rows.append(("median |h - h_true| in W_t: start -> fit (cm)",
-                     f"{med('truth_err_start_cm'):.1f} -> {med('truth_err_fit_cm'):.1f}"))
+        rows.append(("median |h - h_true| in W_t: lidar -> fit (cm)",
+                     f"{med('truth_err_lidar_cm'):.1f} -> {med('truth_err_fit_cm'):.1f}"))
     rows += [
         ("median time per sample (s)", f"{med('seconds'):.2f}"),
         ("failures (status != ok/not_converged)", f"{n - len(ok)}"),

@@ -97,8 +97,10 @@ class FitConfig:
         tol: relative loss improvement under which an iteration counts as stalled.
         patience: stalled iterations in a row after which a sample has converged.
         start: ``"lidar"`` (hm_geom, holes filled) or ``"flat"``.
-        clip_start: lower the start map inside W_t to the recorded bottom of the robot
-            (the support cannot be above the tracks the robot drove on).
+        clip_start: lower the start map under the recorded poses to the lowest robot point above
+            each cell (the support cannot be above the tracks the robot drove on). Measured: without
+            it the fit starts with the robot launched by 0.3 m of penetration into the grass tops
+            and ends 11-13 cm off the truth after 20-30 iterations; with it, ~2 cm (docs/terrain_fitting.md).
         region_margin: cells of dilation of W_t where heights are free (bilinear stencil).
         footprint_margin: m added around the robot footprint for W_t.
         max_tilt_deg: a recorded pose tilted more than this is a flip (sample skipped).
@@ -123,7 +125,7 @@ class FitConfig:
     tol: float = 1e-3
     patience: int = 8
     start: str = "lidar"
-    clip_start: bool = False
+    clip_start: bool = True
     region_margin: int = 1
     footprint_margin: float = 0.0
     max_tilt_deg: float = 75.0
@@ -286,7 +288,7 @@ class FitResult:
         start_height: ``[B, H, W]`` m, the map the fit started from.
         report: one dict per sample: ``status``, ``dx_before``/``dx_after`` (m),
             ``dR_before_deg``/``dR_after_deg`` (full-horizon open-loop rollout from the
-            recorded initial state), ``dx_chunk_before``/``dx_chunk_after`` (1 s chunks
+            recorded initial state; "before" on the lidar map as it is, holes filled), ``dx_chunk_before``/``dx_chunk_after`` (1 s chunks
             from recorded states), ``iterations``, ``converged``, ``seconds`` (this sample's
             share of the batch time), ``loss_before``/``loss_after``; and when the truth is
             known, ``truth_err_start_cm``/``truth_err_fit_cm`` (median |h - h_true| in W_t).
@@ -563,6 +565,7 @@ class _Problem:
             start = fill_holes(hm, hm_mask & torch.isfinite(hm), fallback=bottom)
         else:
             start = bottom[:, None, None].expand(B, self.grid.size, self.grid.size).clone()
+        self.lidar_start = start  # before the kinematic clip (for the report)
         if cfg.clip_start:
             start = torch.minimum(start, self._bottom_envelope(start))
         self.start = start
@@ -695,12 +698,8 @@ def fit_terrain(samples, robot, config: FitConfig | None = None, grid: GridSpec 
     props0 = _default_properties(prob.start, prob.grid)
     active = prob.active
 
-    # ---- before
-    ev0 = _evaluate(prob, prob.start, props0)
-    for b in range(B):
-        if prob.status[b] == OK and not (math.isfinite(float(ev0["dx"][b])) and float(ev0["dx"][b]) < 1e2):
-            prob.status[b] = SIM_FAILED
-    active = torch.tensor([s == OK for s in prob.status], device=device)
+    # ---- before: the lidar map as it is (what the physics does without labels)
+    ev0 = _evaluate(prob, prob.lidar_start, props0)
 
     # ---- parameters
     region = prob.region & active[:, None, None]
@@ -854,6 +853,9 @@ def fit_terrain(samples, robot, config: FitConfig | None = None, grid: GridSpec 
         h, props = h.detach(), {k: v.detach() for k, v in props.items()}
     ev1 = ev0 if int(iters.max()) == 0 else _evaluate(prob, h, props)
 
+    for b in range(B):  # a rollout that was never finite on the start map cannot be fitted
+        if prob.status[b] == OK and int(iters[b]) > 0 and not math.isfinite(float(best[b])):
+            prob.status[b] = SIM_FAILED
     seconds = (time.perf_counter() - t_wall) / max(1, B)
     report = []
     for b in range(B):
@@ -887,6 +889,7 @@ def fit_terrain(samples, robot, config: FitConfig | None = None, grid: GridSpec 
         if prob.truth is not None:
             m = prob.mask[b] & torch.isfinite(prob.truth[b])
             if bool(m.any()):
+                r["truth_err_lidar_cm"] = 100 * float((prob.lidar_start[b][m] - prob.truth[b][m]).abs().median())
                 r["truth_err_start_cm"] = 100 * float((prob.start[b][m] - prob.truth[b][m]).abs().median())
                 r["truth_err_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).abs().median())
                 r["truth_bias_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).median())
