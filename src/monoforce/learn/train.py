@@ -263,13 +263,29 @@ def build_datasets(cfg: TrainConfig):
         except TypeError as exc:
             raise ConfigError(f"data.dataset_kwargs / data fields rejected by MonoforceDataset: {exc}") from None
 
+    kwargs.setdefault("cache_dir", str(Path(cfg.out_dir) / "hm_cache"))  # lidar heightmaps, computed once
     train_ds, val_ds = make(train_seqs), make(val_seqs)
+    for ds in (train_ds, val_ds):
+        _drop_frames_without_images(ds)
     if train_ds is None or len(train_ds) == 0:
         raise DataFormatError(f"no training samples in {cfg.data.train}")
     train_ds = _cap(train_ds, cfg.data.max_samples, cfg.seed)
     if val_ds is not None:
         val_ds = _cap(val_ds, cfg.data.max_samples, cfg.seed + 1)
     return train_ds, val_ds
+
+
+def _drop_frames_without_images(ds) -> None:
+    """Keep only frames whose camera images exist (the world generator may render every k-th frame)."""
+    if ds is None or not hasattr(ds, "index") or not hasattr(ds, "sequences"):
+        return
+    keep = []
+    for s, k in ds.index:
+        seq = ds.sequences[s]
+        cams = ds.cameras or seq.camera_names
+        if all(seq.image_path(k, c).is_file() for c in cams):
+            keep.append((s, k))
+    ds.index = keep
 
 
 def _collate_for(dataset):
