@@ -67,7 +67,7 @@ def simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode,
     K = lead[1] if len(lead) == 2 else 1
     S = model.S
     world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
-    world_off = (world * (S - 1) ** 2)[:, None]
+    world_off = (world * S * S)[:, None]
     ctrl = controls.reshape(Rn, T, C)
     u_all = ctrl @ model.A
     cog = model.cog

@@ -187,9 +187,16 @@ class _Model:
         """Properties at points ``qx, qy [R, N]`` m -> h, k, d, mu, hx, hy (each ``[R, N]``; hx, hy None for
         the nearest/vertical options)."""
         cell, a, b, inx, iny = grid_coords(qx, qy, self.S, self.res)
-        vals = self.table.gather((world_off + cell).reshape(-1)).view(*qx.shape, 4, 4)
+        vals = self.gather_corners(cell, world_off)
         return interpolate(vals, a, b, inx, iny, self.res, self.interpolation == "nearest",
                            self.normal_model == "vertical")
+
+    def gather_corners(self, cell, world_off):
+        """Node rows of the 4 corners of each point's cell -> ``[R, N, 4 channels, 4 corners]``."""
+        S = self.S
+        n00 = world_off + cell
+        idx = torch.stack([n00, n00 + S, n00 + 1, n00 + S + 1], -1)  # corners 00, 10, 01, 11
+        return self.table.gather(idx.reshape(-1)).view(*cell.shape, 4, 4).transpose(-1, -2)
 
     # --- forces ----------------------------------------------------------------
     def point_forces(self, q, qd, u, ex, world_off, depth_prev=None, dt=0.0):
@@ -209,7 +216,7 @@ class _Model:
         run as ``torch.compile``d graphs."""
         kin, dyn = (_compiled_kin(), _compiled_dyn()) if compiled else (kinematics, dynamics)
         r, q, qd, cell, a, b, inx, iny = kin(xc, vc, Rm, w, pb, self.S, self.res)
-        vals = self.table.gather((world_off + cell).reshape(-1)).view(*cell.shape, 4, 4)
+        vals = self.gather_corners(cell, world_off)
         ext = None if external_force is None else external_force(q, qd, t)
         xc, vc, Rm, w, f = dyn(vals, a, b, inx, iny, r, q, qd, u, ext, xc, vc, Rm, w, self.m_pts, self.mass,
                                self.J, self.J_inv, self.vs, self.res, dt, self.interpolation == "nearest",
@@ -219,7 +226,7 @@ class _Model:
 
 # ----------------------------------------------------------------------------- stage functions
 def grid_coords(qx, qy, S: int, res: float):
-    """Cell index ``[R, N]`` long (into one map's corner table), fractional offsets a, b and
+    """Node index ``[R, N]`` long of each cell's (i, j) corner (``i S + j``), fractional offsets a, b and
     inside-the-nodes masks for points ``qx, qy [R, N]`` m (edge-replicated outside)."""
     s = 0.5 * S - 0.5
     fi_raw = qx / res + s
@@ -230,7 +237,7 @@ def grid_coords(qx, qy, S: int, res: float):
     j0 = torch.floor(fj.detach()).clamp(max=S - 2)
     a = fi - i0
     b = fj - j0
-    cell = (i0 * (S - 1) + j0).long()
+    cell = (i0 * S + j0).long()
     inx = (fi_raw >= 0) & (fi_raw <= S - 1)
     iny = (fj_raw >= 0) & (fj_raw <= S - 1)
     return cell, a, b, inx, iny
@@ -399,7 +406,7 @@ def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flip
         pts = pts.expand(B, *pts.shape)
     Ryaw = yaw_matrix(yaw)  # [B, 3, 3]
     model = _Model(robot, terrain, "twist", "bilinear", "normal", accumulate=False)
-    world_off = (torch.arange(B, device=device) * (model.S - 1) ** 2)[:, None]
+    world_off = (torch.arange(B, device=device) * model.S ** 2)[:, None]
     # plane fit of terrain heights under the points' xy footprint
     pw = pts @ Ryaw.transpose(-1, -2)
     qx, qy = pw[..., 0] + x[:, None], pw[..., 1] + y[:, None]
@@ -543,7 +550,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     model = _Model(robot, terrain, control_mode, interpolation, normal_model)
     S = model.S
     world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
-    world_off = (world * (S - 1) ** 2)[:, None]  # [R, 1]
+    world_off = (world * S * S)[:, None]  # [R, 1] first node row of each rollout's map
     ctrl = controls.reshape(Rn, T, C)
     u_all = ctrl @ model.A  # [R, T, N] per-point track speeds (cheap: one matmul for the whole horizon)
     cog = model.cog

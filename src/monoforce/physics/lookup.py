@@ -1,10 +1,10 @@
 """Terrain property lookup at robot points, with a map gradient accumulated once per rollout.
 
-The four property maps are re-laid out once per :func:`simulate` call into a *corner table*
-``[B * (S-1)^2, 16]``: row ``(b, i, j)`` holds the 4 channels (height, stiffness, damping,
-friction) at the 4 nodes ``(i, j), (i+1, j), (i, j+1), (i+1, j+1)`` of cell ``(i, j)``. One
-``index_select`` per step then fetches everything a point needs for bilinear interpolation and for
-the analytic slope of the bilinear height.
+The four property maps are re-laid out once per :func:`simulate` call into a *node table*
+``[B * S * S, 4]`` (row ``b S^2 + i S + j`` holds height, stiffness, damping, friction of node
+``(i, j)``). One ``index_select`` per step of the 4 corner rows of every point's cell fetches
+everything a point needs for bilinear interpolation and for the analytic slope of the bilinear
+height.
 
 Backward: a plain ``index_select`` (or ``grid_sample``) allocates and zero-fills a table-sized
 gradient at every step (PERFORMANCE.md: the dominant cost). :class:`CornerTable` instead adds each
@@ -18,14 +18,10 @@ import torch
 
 
 def corner_table(stacked: torch.Tensor) -> torch.Tensor:
-    """``[B, C, S, S]`` maps -> ``[B * (S-1)^2, C * 4]`` corner table (channel-major, corner-minor)."""
+    """``[B, C, S, S]`` maps -> ``[B * S * S, C]`` node table (row ``b S^2 + i S + j``); the four
+    corners of a cell are rows ``n, n + S, n + 1, n + S + 1``."""
     B, C, S, _ = stacked.shape
-    c00 = stacked[:, :, :-1, :-1]
-    c10 = stacked[:, :, 1:, :-1]
-    c01 = stacked[:, :, :-1, 1:]
-    c11 = stacked[:, :, 1:, 1:]
-    t = torch.stack([c00, c10, c01, c11], 2)  # [B, C, 4, S-1, S-1]
-    return t.permute(0, 3, 4, 1, 2).reshape(B * (S - 1) * (S - 1), C * 4).contiguous()
+    return stacked.permute(0, 2, 3, 1).reshape(B * S * S, C).contiguous()
 
 
 class _Accumulator:
