@@ -180,13 +180,13 @@ class Robot:
             pts = _farthest_point_sample(cand, n_points)
         elif method == "voxel":
             area = 0.5 * torch.linalg.vector_norm(torch.linalg.cross(b - a, c - a, dim=-1), dim=-1)
-            tri = torch.multinomial(area / area.sum(), 200 * n_points, replacement=True, generator=g)
+            tri = torch.multinomial(area / area.sum(), 60 * n_points, replacement=True, generator=g)
             r1 = torch.rand(tri.numel(), 1, generator=g, dtype=torch.float64).sqrt()
             r2 = torch.rand(tri.numel(), 1, generator=g, dtype=torch.float64)
             cand = (1 - r1) * a[tri] + r1 * (1 - r2) * b[tri] + r1 * r2 * c[tri]
             total_area = float(area.sum())
             size = math.sqrt(total_area / n_points)
-            for _ in range(30):  # adjust the voxel size until the count is close to n_points
+            for _ in range(12):  # adjust the voxel size until the count is close to n_points
                 keys = torch.unique(torch.floor(cand / size).long(), dim=0)
                 if abs(keys.shape[0] - n_points) <= max(2, n_points // 50):
                     break
