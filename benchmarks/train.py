@@ -127,7 +127,7 @@ def _run(cmd):
 
 
 #: world generation of the shipped checkpoint (small: rendering costs seconds per frame on 2 CPU cores)
-WORLD_ARGS = ["--sequences", "3", "--frames", "16", "--image-size", "96x160", "--world-size", "256",
+WORLD_ARGS = ["--sequences", "6", "--frames", "24", "--image-size", "96x160", "--world-size", "256",
               "--lidar-azimuths", "512"]
 #: terrain labels H_t* for the vegetation world (the rigid world's support is its geometry: L_g suffices)
 FIT_ARGS = ["--iterations", "15", "--horizon", "2", "--batch-size", "8"]

@@ -2,7 +2,7 @@
 # (the paper's RobinGas stage). Model selection by validation L = L_t + lambda_g L_g.
 seed: 0
 device: auto
-threads: 2
+threads: 1            # the machine is shared: one thread is faster than two contending ones
 out_dir: runs/ship_finetune
 init_from: runs/ship_pretrain/best.pt
 grid: {resolution: 0.1, size: 128}
@@ -25,5 +25,5 @@ model:
     bev_width: 32
     head_width: 32
 loss: {lambda_g: 1.0, lambda_d: 0.01, traj_weight: 0.0}
-optim: {lr: 5.0e-4, weight_decay: 1.0e-4, epochs: 4, scheduler: cosine, warmup_steps: 10}
+optim: {lr: 5.0e-4, weight_decay: 1.0e-4, epochs: 2, scheduler: cosine, warmup_steps: 5}
 log: {every_steps: 10, progress: true}

@@ -2,7 +2,7 @@
 # Produced by: .venv/bin/python benchmarks/train.py --produce-checkpoint  (see docs/training.md)
 seed: 0
 device: auto
-threads: 2
+threads: 1            # the machine is shared: one thread is faster than two contending ones
 out_dir: runs/ship_pretrain
 grid: {resolution: 0.1, size: 128}
 data:
@@ -24,5 +24,5 @@ model:
     bev_width: 32
     head_width: 32
 loss: {lambda_g: 1.0, lambda_d: 0.01, traj_weight: 0.0}
-optim: {lr: 2.0e-3, weight_decay: 1.0e-4, epochs: 6, scheduler: cosine, warmup_steps: 20}
+optim: {lr: 2.0e-3, weight_decay: 1.0e-4, epochs: 3, scheduler: cosine, warmup_steps: 10}
 log: {every_steps: 10, progress: true}
