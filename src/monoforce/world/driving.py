@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from ..errors import ConfigError
 from ..geometry import rpy_to_matrix, yaw_matrix
-from .materials import LOG, ROCK, WALL
+from .materials import LOG, ROCK, VEGETATION_MAX_LIFT, WALL
 from .terrain import World
 
 
@@ -78,11 +78,12 @@ class Drive:
     info: dict = field(default_factory=dict)
 
 
-def vegetation_force(world: World, robot, dtype=torch.float32, device=None):
+def vegetation_force(world: World, robot, dtype=torch.float32, device=None, max_lift: float = VEGETATION_MAX_LIFT):
     """The ``external_force(points [R, N, 3] m, velocities [R, N, 3] m/s, t s) -> [R, N, 3] N`` of the vegetation.
 
-    Points inside the layer (support < z < visible) get ``m_i (−d v_x, −d v_y, k (h_vis − z) − d v_z)``
-    with the layer's ``vegetation_stiffness`` k (s^-2) and ``vegetation_drag`` d (s^-1).
+    Points inside the layer (support − 5 cm < z < visible) get
+    ``m_i (−d v_x, −d v_y, min(k (h_vis − z), max_lift) − d v_z)`` with the layer's
+    ``vegetation_stiffness`` k (s^-2), ``vegetation_drag`` d (s^-1) and ``max_lift`` m/s^2.
     """
     L2 = world.grid.half_length
     maps = torch.stack([world.visible_height, world.support_height, world.vegetation_stiffness,
@@ -99,7 +100,8 @@ def vegetation_force(world: World, robot, dtype=torch.float32, device=None):
         depth = (hv - z).clamp_min(0)
         m = masses.to(q.dtype) * inside
         f = -(d * m)[..., None] * qd
-        f = f + torch.stack([torch.zeros_like(z), torch.zeros_like(z), m * k * depth], -1)
+        lift = m * (k * depth).clamp(max=max_lift)
+        f = f + torch.stack([torch.zeros_like(z), torch.zeros_like(z), lift], -1)
         return f
 
     return force

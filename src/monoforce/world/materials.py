@@ -9,7 +9,8 @@ the mass fraction in contact (about 0.3–0.5 for a tracked robot), so
 The **vegetation layer** (grass, bush) is *not* part of the support contact:
 the support below it is soil. Its own effect is a weak upward spring
 (``vegetation_stiffness`` s^-2, per unit mass, on the depth of a point below
-the visible top) plus a velocity drag (``vegetation_drag`` s^-1), applied by
+the visible top, capped at ``VEGETATION_MAX_LIFT`` per unit mass so vegetation never carries the
+robot) plus a velocity drag (``vegetation_drag`` s^-1), applied by
 :mod:`monoforce.world.drive` through ``simulate(external_force=...)``. The
 learned model has neither.
 """
@@ -59,9 +60,9 @@ class Material:
 # slippery. Stable with dt = 0.01 s (dt^2 k + 2 dt d <= 1.0 for the stiffest).
 MATERIALS: tuple[Material, ...] = (
     Material("soil", 2000.0, 60.0, 0.8, 0.0, 0.0, 0.0, 0.45, (0.45, 0.37, 0.26), (0.33, 0.30, 0.18)),
-    Material("grass", 1500.0, 50.0, 0.7, 10.0, 1.0, 0.55, 0.65, (0.36, 0.55, 0.16), (0.62, 0.66, 0.25),
+    Material("grass", 1500.0, 50.0, 0.7, 4.0, 1.0, 0.55, 0.65, (0.36, 0.55, 0.16), (0.62, 0.66, 0.25),
              deformable=True),
-    Material("bush", 1500.0, 50.0, 0.7, 25.0, 2.5, 0.35, 0.60, (0.13, 0.32, 0.10), (0.28, 0.45, 0.12),
+    Material("bush", 1500.0, 50.0, 0.7, 6.0, 2.0, 0.35, 0.60, (0.13, 0.32, 0.10), (0.28, 0.45, 0.12),
              deformable=True),
     Material("mud", 250.0, 25.0, 0.35, 0.0, 0.0, 0.0, 0.15, (0.26, 0.20, 0.14), (0.16, 0.13, 0.10)),
     Material("rock", 4000.0, 80.0, 0.9, 0.0, 0.0, 0.0, 0.55, (0.50, 0.49, 0.47), (0.30, 0.29, 0.28),
@@ -71,6 +72,10 @@ MATERIALS: tuple[Material, ...] = (
     Material("wall", 4000.0, 80.0, 0.6, 0.0, 0.0, 0.0, 0.70, (0.66, 0.64, 0.60), (0.50, 0.48, 0.45),
              rigid_obstacle=True),
 )
+
+#: m/s^2: the vegetation spring's upward force per unit point mass saturates here (0.3 g) [choice]:
+#: an uncapped spring of a 1 m bush lifted the robot onto it.
+VEGETATION_MAX_LIFT = 3.0
 
 MATERIAL_NAMES: tuple[str, ...] = tuple(m.name for m in MATERIALS)
 SOIL, GRASS, BUSH, MUD, ROCK, LOG, WALL = range(len(MATERIALS))
