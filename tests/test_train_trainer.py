@@ -156,3 +156,14 @@ def test_shipped_configs_load_and_override():
     cfg = load_config("default", overrides=["optim.lr=1e-4", "data.batch_size=3"])
     assert cfg.optim.lr == 1e-4 and cfg.data.batch_size == 3
     assert load_config("finetune_vegetation").init_from
+
+
+def test_resuming_a_finished_run_is_a_no_op(tmp_path):
+    ds = FakeDataset(4)
+    kw = dict(train_dataset=ds, val_dataset=ds, encoder_factory=tiny_encoder_factory)
+    first = train(tiny_config(tmp_path, optim={"epochs": 1}), **kw)
+    again = train(tiny_config(tmp_path, optim={"epochs": 1}), **kw)
+    assert again.step == first.step and again.best_val == first.best_val
+    # a different model config in the same out_dir is refused instead of silently mixing runs
+    with pytest.raises(ConfigError, match="different model"):
+        train(tiny_config(tmp_path, optim={"epochs": 1}, model={"robot": "husky"}), **kw)

@@ -537,9 +537,7 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
         torch.use_deterministic_algorithms(True, warn_only=True)
         torch.backends.cudnn.benchmark = False
     seed_everything(cfg.seed)
-    out_dir = Path(cfg.out_dir)
-    if cfg.base_dir and not out_dir.is_absolute() and False:  # outputs go relative to the cwd
-        out_dir = Path(cfg.base_dir) / out_dir
+    out_dir = Path(cfg.out_dir)  # relative to the working directory (data paths may be config-relative)
     if is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
 
@@ -616,6 +614,7 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
         atomic_save_torch(payload, path)
 
     stopped = False
+    epoch = start_epoch
     last_val = history[-1] if history else None
     t_start = time.perf_counter()
     for epoch in range(start_epoch, cfg.optim.epochs):
@@ -700,7 +699,7 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
                 os.replace(tmp, out_dir / "best.pt")
     if tb is not None:
         tb.close()
-    return TrainResult(out_dir=out_dir, step=step, epoch=epoch if cfg.optim.epochs else 0, best_val=best_val,
+    return TrainResult(out_dir=out_dir, step=step, epoch=epoch, best_val=best_val,
                        last_val=last_val, history=history, stopped_early=stopped)
 
 
