@@ -58,6 +58,7 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dataset", default=None, help="a folder of sequences (world generate) instead of the synthetic case")
     ap.add_argument("--limit", type=int, default=4)
+    ap.add_argument("--every", type=int, default=10, help="dataset: take every k-th frame")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -70,8 +71,8 @@ def main():
 
         samples, seq0 = [], None
         for seq in find_sequences(a.dataset):
-            ds = _samples(seq, a.duration)
-            for i in range(len(ds)):
+            ds = _samples(seq, a.duration, GridSpec(0.1, a.size))
+            for i in range(0, len(ds), a.every):
                 if len(samples) < a.limit:
                     samples.append(ds[i])
                     seq0 = seq0 or seq

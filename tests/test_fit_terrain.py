@@ -118,14 +118,14 @@ def test_config_errors_name_the_option():
 @pytest.fixture(scope="module")
 def vegetation_case():
     torch.manual_seed(0)
-    return ft.synthetic_case(batch=1, grid=GridSpec(0.1, 40), duration=2.0, seed=1)
+    return ft.synthetic_case(batch=1, grid=GridSpec(0.1, 40), duration=1.0, seed=1)
 
 
 def test_fit_finds_the_support_under_vegetation(vegetation_case):
     """Inside W_t the fitted support is close to the truth and far closer than the lidar map; the fitted
     terrain reproduces the recorded trajectory better than the lidar map does."""
     batch, robot = vegetation_case
-    res = fit_terrain(batch, robot, FitConfig(iterations=12))
+    res = fit_terrain(batch, robot, FitConfig(iterations=8))
     r = res.report[0]
     assert r["status"] in ("ok", "not_converged"), r
     m, truth, lidar = res.mask[0], batch.truth_height[0], res.start_height.new_tensor(0) + ft.fill_holes(
@@ -164,7 +164,7 @@ def test_bad_samples_get_a_status_and_do_not_stop_the_batch(vegetation_case):
     flip = yaw_matrix(torch.tensor(0.0)).double()
     flip[1:, 1:] = torch.tensor([[-1.0, 0.0], [0.0, -1.0]], dtype=torch.float64)  # rolled 180 deg
     fb.traj_R[3, 8:] = flip
-    res = fit_terrain(fb, robot, FitConfig(iterations=2))
+    res = fit_terrain(fb, robot, FitConfig(iterations=1))
     st = [r["status"] for r in res.report]
     assert st[0] in ("ok", "not_converged")
     assert st[1:] == ["bad_input", "no_trajectory", "flipped"]

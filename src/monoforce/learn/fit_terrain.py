@@ -405,6 +405,8 @@ def fill_holes(hm: torch.Tensor, mask: torch.Tensor, fallback: torch.Tensor | fl
         num = F.conv2d(F.pad((h * (w > 0))[:, None], (1, 1, 1, 1), mode="replicate"), kernel)[:, 0]
         den = F.conv2d(F.pad((w > 0).to(hm.dtype)[:, None], (1, 1, 1, 1), mode="replicate"), kernel)[:, 0]
         new = (den > 0) & (w == 0)
+        if not bool(new.any()):  # nothing measured to grow from
+            break
         h = torch.where(new, num / den.clamp_min(1e-9), h)
         w = torch.where(new, torch.ones_like(w), w)
     return torch.where(w > 0, h, mean[:, None, None])
