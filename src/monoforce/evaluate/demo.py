@@ -47,13 +47,14 @@ class DemoConfig:
     batch_size: int = 4
     completion_steps: int = 300
     init_from_shipped: bool = True  # start the image models from the shipped checkpoint if compatible
+    freeze_backbone: bool = True  # train depth/feature head, BEV net and heads on the frozen ImageNet trunk
     difficulty: float = 0.5
 
     @staticmethod
     def quick() -> "DemoConfig":
         return DemoConfig(train_sequences=1, test_sequences=1, frames=16, drive_seconds=8.0, image_size=(64, 96),
                           label_horizon=3.0, label_iterations=25, label_every=2, eval_horizon=3.0, pretrain_steps=15,
-                          finetune_steps=15, batch_size=2, completion_steps=80, grid_size=64)
+                          finetune_steps=15, batch_size=2, completion_steps=80)
 
     @property
     def grid(self) -> GridSpec:
@@ -163,7 +164,7 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
             "grid": {"resolution": cfg.resolution, "size": cfg.grid_size},
             "data": {"train": [str(s) for s in seqs], "val_fraction": 0.0 if len(seqs) < 2 else 0.5,
                      "image_size": list(cfg.image_size), "batch_size": cfg.batch_size, "horizon": cfg.label_horizon},
-            "model": {"robot": cfg.robot, "encoder": {"grid_size": cfg.grid_size, "resolution": cfg.resolution}},
+            "model": {"robot": cfg.robot, "encoder": {"freeze_backbone": cfg.freeze_backbone}},
             "loss": {**loss, "traj_weight": 0.0},
             "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": "constant"},
             "log": {"progress": True},
