@@ -570,7 +570,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     hdt = dt / n_sub
     for k in range(T):
         pb = (pts_const if fmode != "time" else flipper_points(robot, fl[:, k])) - cog
-        u = u_all[:, k]
+        u = u_all[:, k].contiguous()  # same strides for every horizon (no torch.compile recompiles)
         for j in range(n_sub):
             want = return_contacts and j == n_sub - 1
             xc, vc, Rm, w, depth, f, q = step(xc, vc, Rm, w, depth, u, pb, world_off, hdt, (k * n_sub + j) * hdt,
