@@ -133,10 +133,10 @@ def plot_fit(res, b: int, out: Path, title: str = "") -> None:
 
     g = res.grid
     m = res.mask[b].cpu().numpy()
-    start = res.start_height[b].cpu().numpy()
+    start = (res.lidar_height if res.lidar_height is not None else res.start_height)[b].cpu().numpy()
     fitted = res.height[b].detach().cpu().numpy()
     truth = None if res.truth is None else res.truth[b].cpu().numpy()
-    panels = [("start (lidar) map", start), ("fitted H_t*", fitted)]
+    panels = [("lidar map", start), ("fitted H_t*", fitted)]
     if truth is not None:
         panels.append(("true support", truth))
     vals = np.concatenate([p[m] for _, p in panels if m.any()]) if m.any() else start.ravel()
@@ -151,6 +151,11 @@ def plot_fit(res, b: int, out: Path, title: str = "") -> None:
                    m.T.astype(float), levels=[0.5], colors="k", linewidths=0.5)
         ax.plot(rec[:, 0], rec[:, 1], "b-", lw=1)
         ax.set_title(f"{name} in W_t")
+        if m.any():  # zoom on W_t
+            ii, jj = np.nonzero(m)
+            xs, ys = g.cell_centers().numpy()[ii], g.cell_centers().numpy()[jj]
+            ax.set_xlim(xs.min() - 0.5, xs.max() + 0.5)
+            ax.set_ylim(ys.min() - 0.5, ys.max() + 0.5)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
     fig.colorbar(im, ax=axes[:-1], shrink=0.8, label="height [m]")
@@ -208,7 +213,11 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resol
     todo, skipped = [], 0
     datasets = {}
     for seq in seqs:
-        ds = _samples(seq, horizon, grid)
+        try:
+            ds = _samples(seq, horizon, grid)
+        except Exception as exc:  # noqa: BLE001 - one unreadable sequence must not stop the others
+            click.echo(f"skipping sequence {seq}: {type(exc).__name__}: {exc}", err=True)
+            continue
         datasets[seq] = ds
         for i in range(len(ds)):
             try:  # the frame's stamp name without building the sample (that costs a heightmap)

@@ -111,7 +111,7 @@ class FitConfig:
     chunk_duration: float = 1.0
     horizon: float | None = None
     dt: float = 0.01
-    iterations: int = 80
+    iterations: int = 40
     lr_height: float = 0.02
     lr_properties: float = 0.1
     fit_stiffness: bool = False
@@ -123,7 +123,7 @@ class FitConfig:
     w_prior: float = 1e-3
     w_defect: float = 1.0
     tol: float = 1e-3
-    patience: int = 8
+    patience: int = 6
     start: str = "lidar"
     clip_start: bool = True
     region_margin: int = 1
@@ -316,6 +316,7 @@ class FitResult:
     history: list = field(default_factory=list)
     truth: torch.Tensor | None = None  # [B, H, W] m true support (synthetic data) or None
     recorded: torch.Tensor | None = None  # [B, T, 3] m recorded positions (t = 0 prepended)
+    lidar_height: torch.Tensor | None = None  # [B, H, W] m the lidar map, holes filled (before the clip)
 
     def label(self, b: int) -> dict:
         """The label-file entries of sample ``b`` (numpy), as written by the CLI."""
@@ -904,7 +905,7 @@ def fit_terrain(samples, robot, config: FitConfig | None = None, grid: GridSpec 
                      sim_before={"x": ev0["x"], "R": ev0["R"], "t": prob.t, "valid": prob.valid},
                      sim_after={"x": ev1["x"], "R": ev1["R"], "t": prob.t, "valid": prob.valid},
                      grid=prob.grid, config=cfg, history=history, truth=prob.truth,
-                     recorded=prob.x.detach())
+                     recorded=prob.x.detach(), lidar_height=prob.lidar_start)
 
 
 # ----------------------------------------------------------------------------- a synthetic check
