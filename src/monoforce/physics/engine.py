@@ -534,14 +534,21 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                 f"s^-1 need dt <= {dt_max:.4g} s (largest stable dt; safety {safety}); use dt <= {dt_max:.4g}, "
                 f"substeps >= {int(math.ceil(dt / dt_max))} or substeps='auto'")
     # --- initial state
+    fmode, fl = _flipper_schedule(robot, flippers, lead, T, dtype, device)
     if state is None:
-        st0 = place_on_terrain(robot, terrain)
-        st0 = _broadcast_state(st0 if terrain.batch_size == B else st0.expand(B), lead, dtype, device)
+        fl0 = None
+        if fmode is not None:  # place with the first step's flipper angles of each world's first sequence
+            F = robot.num_flippers
+            fl0 = (fl if fmode == "const" else fl[:, 0]).reshape(B, K, F)[:, 0]
+            fl0 = fl0[:1] if terrain.batch_size == 1 else fl0
+        st0 = place_on_terrain(robot, terrain, flippers=fl0)
+        if terrain.batch_size != B:
+            st0 = st0.expand(B)
+        st0 = _broadcast_state(st0, lead, dtype, device)
     else:
         if not isinstance(state, State):
             raise ConfigError(f"state must be a monoforce.physics.State or None, got {type(state).__name__}")
         st0 = _broadcast_state(state, lead, dtype, device)
-    fmode, fl = _flipper_schedule(robot, flippers, lead, T, dtype, device)
     if method == "adjoint":
         from .adjoint import simulate_adjoint
 
