@@ -214,6 +214,12 @@ class _Model:
         Three stages: kinematics (points, grid cells), the gather of the corner table (custom autograd,
         accumulated map gradient), dynamics (forces, integration). With ``compiled`` the first and last
         run as ``torch.compile``d graphs."""
+        if compiled and not self.table.accumulate and external_force is None:
+            # no map gradient needed: one graph with the gather inside (Inductor fuses the loads)
+            xc, vc, Rm, w, f, q = _compiled_full()(self.table.table, world_off, xc, vc, Rm, w, u, pb, self.m_pts,
+                                                   self.mass, self.J, self.J_inv, self.vs, self.S, self.res, dt,
+                                                   self.interpolation == "nearest", self.normal_model == "vertical")
+            return xc, vc, Rm, w, None, (f if want_forces else None), (q if want_forces else None)
         kin, dyn = (_compiled_kin(), _compiled_dyn()) if compiled else (kinematics, dynamics)
         r, q, qd, cell, a, b, inx, iny = kin(xc, vc, Rm, w, pb, self.S, self.res)
         vals = self.gather_corners(cell, world_off)
@@ -318,7 +324,25 @@ def dynamics(vals, a, b, inx, iny, r, q, qd, u, ext, xc, vc, Rm, w, m_pts, mass,
     return xc, vc, Rm, w, f
 
 
+def full_step(table, world_off, xc, vc, Rm, w, u, pb, m_pts, mass, J, J_inv, vs: float, S: int, res: float, dt: float,
+              nearest: bool, vertical: bool):
+    """Kinematics, plain gather and dynamics in one function (the no-map-gradient compiled path)."""
+    r, q, qd, cell, a, b, inx, iny = kinematics(xc, vc, Rm, w, pb, S, res)
+    n00 = world_off + cell
+    idx = torch.stack([n00, n00 + S, n00 + 1, n00 + S + 1], -1)
+    vals = table[idx].transpose(-1, -2)  # [R, N, 4 channels, 4 corners]
+    xc, vc, Rm, w, f = dynamics(vals, a, b, inx, iny, r, q, qd, u, None, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs,
+                                res, dt, nearest, vertical)
+    return xc, vc, Rm, w, f, q
+
+
 _COMPILED = {}
+
+
+def _compiled_full():
+    if "full" not in _COMPILED:
+        _COMPILED["full"] = torch.compile(full_step, dynamic=False)
+    return _COMPILED["full"]
 
 
 def _compiled_kin():
