@@ -57,12 +57,14 @@ def _load_map(path, name):
 @click.option("--robot", "robot_name", default="tradr", show_default=True, help="Robot preset.")
 @click.option("--points", type=int, default=32, show_default=True, help="Contact points of the planning robot (0 = all).")
 @click.option("--scene-size", type=int, default=96, show_default=True, help="Cells per side of a built-in scene.")
-@click.option("--stride", type=float, default=0.8, show_default=True, help="Spacing of cost-map start poses, m (0 = no dense map).")
+@click.option("--stride", type=float, default=1.0, show_default=True, help="Spacing of cost-map start poses, m (0 = no dense map).")
 @click.option("--headings", type=int, default=4, show_default=True, help="Start headings per cost-map position.")
 @click.option("--max-expansions", type=int, default=400, show_default=True, help="Search budget (nodes).")
+@click.option("--threads", type=int, default=0, show_default=True,
+              help="torch intra-op threads (0 = torch's default). On a busy shared machine 1 is often much faster.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="plan_out", show_default=True)
 def plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
-         stride, headings, max_expansions, out_dir):
+         stride, headings, max_expansions, threads, out_dir):
     """Roll out motion primitives on a terrain, write a traversability cost map and the best path to a goal."""
     import numpy as np
     import torch
@@ -72,6 +74,8 @@ def plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start
     from monoforce.plan.traversability import CostMapAccumulator
     from monoforce.utils.io import atomic_write, atomic_write_text
 
+    if threads > 0:
+        torch.set_num_threads(threads)
     if (scene is None) == (heightmap is None):
         raise click.UsageError("give exactly one of --scene NAME or --heightmap FILE")
     if scene is not None:
