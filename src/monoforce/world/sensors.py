@@ -274,52 +274,53 @@ def raycast(world: World, origins: torch.Tensor, dirs: torch.Tensor, max_range: 
     N = origins.shape[0]
     t_out = torch.full((N,), float("inf"))
     d = dirs.float()
-    # packed state, one gather per compaction: o(3) d(3) t(1) 1/|d_xy|(1) 1/max(-dz,eps)(1) id(1) frac(1)
-    st = torch.cat([origins.float(), d, torch.full((N, 1), float(min_range)),
-                    1.0 / d[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-6),
-                    1.0 / (-d[:, 2:3]).clamp_min(1e-6),
-                    torch.arange(N, dtype=torch.float32)[:, None],  # exact below 2^24 rays
-                    torch.zeros(N, 1) if frac is None else frac.float()[:, None]], 1)
+    # packed state [11, N] (rows contiguous, one index_select per compaction):
+    # o(3) d(3) t(1) 1/|d_xy|(1) 1/max(-dz,eps)(1) id(1) frac(1)
     if N >= 2**24:
         raise ShapeError(f"raycast: at most {2**24 - 1} rays per call, got {N}")
-    t_prev = st[:, 6].clone()
+    st = torch.cat([origins.float().T, d.T, torch.full((1, N), float(min_range)),
+                    1.0 / d[:, :2].norm(dim=-1)[None].clamp_min(1e-6),
+                    1.0 / (-d[:, 2])[None].clamp_min(1e-6),
+                    torch.arange(N, dtype=torch.float32)[None],  # exact below 2^24 rays
+                    torch.zeros(1, N) if frac is None else frac.float()[None]], 0).contiguous()
+    t_prev = st[6].clone()
     radii = torch.tensor(sc.clear_radii)[:, None]
     use_frac = frac is not None
     with torch.no_grad():
         for _ in range(4000):
-            if st.shape[0] == 0:
+            if st.shape[1] == 0:
                 break
-            o, dd, t = st[:, 0:3], st[:, 3:6], st[:, 6]
-            p = torch.addcmul(o, t[:, None], dd)
-            pz = p[:, 2]
-            fr = st[:, 10] if use_frac else None
-            hit = pz <= _height(sc, p[:, 0], p[:, 1], fr)
-            outside = (p[:, :2].abs().amax(1) > L2) | (t > max_range) | ((dd[:, 2] >= 0) & (pz > sc.hmax))
+            o, dd, t = st[0:3], st[3:6], st[6]
+            p = torch.addcmul(o, t[None], dd)
+            pz = p[2]
+            fr = st[10] if use_frac else None
+            hit = pz <= _height(sc, p[0], p[1], fr)
+            outside = (p[:2].abs().amax(0) > L2) | (t > max_range) | ((dd[2] >= 0) & (pz > sc.hmax))
             if bool(hit.any()):
-                hi_, lo_ = t[hit], t_prev[hit]
-                oh, dh = o[hit], dd[hit]
-                fh = fr[hit] if use_frac else None
+                hidx = torch.nonzero(hit).squeeze(1)
+                hi_, lo_ = t[hidx], t_prev[hidx]
+                oh, dh = o[:, hidx], dd[:, hidx]
+                fh = fr[hidx] if use_frac else None
                 for _ in range(7):
                     mid = 0.5 * (lo_ + hi_)
-                    q = torch.addcmul(oh, mid[:, None], dh)
-                    below = q[:, 2] <= _height(sc, q[:, 0], q[:, 1], fh)
+                    q = torch.addcmul(oh, mid[None], dh)
+                    below = q[2] <= _height(sc, q[0], q[1], fh)
                     hi_ = torch.where(below, mid, hi_)
                     lo_ = torch.where(below, lo_, mid)
-                t_out[st[hit, 9].long()] = hi_
+                t_out[st[9, hidx].long()] = hi_
             done = hit | outside
             if bool(done.any()):
                 keep = torch.nonzero(~done).squeeze(1)
-                st, p = st[keep], p[keep]
-                if st.shape[0] == 0:
+                st, p = st.index_select(1, keep), p.index_select(1, keep)
+                if st.shape[1] == 0:
                     break
-                t, pz = st[:, 6], p[:, 2]
+                t, pz = st[6], p[2]
             # empty-space skip: above the window max, advance until leaving the window or reaching the max
-            cl = _sample(sc.clear, L2, p[:, 0], p[:, 1], mode="nearest")  # [3, N]
-            safe = torch.minimum(radii * st[:, 7], (pz - cl) * st[:, 8])  # [3, N]
-            safe = safe.amax(0)  # negative where the ray is below every window max
+            cl = _sample(sc.clear, L2, p[0], p[1], mode="nearest")  # [3, N]
+            safe = torch.minimum(radii * st[7], (pz - cl) * st[8]).amax(0)  # < 0 where below every max
             fine = (rel_step * t).clamp_min(min_step)
             t_prev = t.clone()
-            st[:, 6] = t + torch.maximum(fine, safe)
+            st[6] = t + torch.maximum(fine, safe)
     return t_out
 
 
