@@ -186,7 +186,7 @@ def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
     out_dir = Path(out_dir)
     log = Log()
     atomic_write_text(out_dir / "demo_config.json", json.dumps(dataclasses.asdict(cfg), indent=2))
-    per_seed, figures = [], []
+    per_seed, figures, ood_results = [], [], []
     for seed in cfg.seeds:
         root = out_dir / f"seed{seed}"
         data = generate_worlds(cfg, root / "world", seed, log)
@@ -200,13 +200,22 @@ def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
         res = evaluate_splits({"rigid": data[("rigid", "test")], "vegetation": data[("vegetation", "test")]},
                               models, root, grid=cfg.grid, config=EvalConfig(horizon=cfg.eval_horizon))
         per_seed.append(res)
+        log("out-of-distribution case: driving into a wall (Fig. 6)")
+        from .ood import wall_case
+
+        ood = wall_case({k: getattr(models, k) for k in ("monoforce", "monoforce_no_geom", "lss_geom")},
+                        models.robot, root / "figures" / "ood_wall.png", cfg.image_size, grid=cfg.grid, seed=seed + 7)
+        ood_results.append(ood)
+        figures.append((f"Out-of-distribution: a wall 3 m ahead, seed {seed} (cf. paper Fig. 6)",
+                        f"seed{seed}/figures/ood_wall.png"))
         figures += [(f"Qualitative comparison, {s} test split, seed {seed} (cf. paper Fig. 5)",
                      f"seed{seed}/figures/qualitative_{s}.png") for s in ("rigid", "vegetation")]
     agg = aggregate_seeds(per_seed)
     write_tables(agg, out_dir)
     metrics = metrics_json(agg)
     atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True))
-    _write_demo_report(out_dir, cfg, agg, figures, log)
+    atomic_write_text(out_dir / "ood_wall.json", json.dumps(ood_results, indent=2))
+    _write_demo_report(out_dir, cfg, agg, figures, log, ood_results)
     log(f"done: {out_dir / 'report.html'}")
     return metrics
 
@@ -229,7 +238,18 @@ def _claim(agg: dict) -> str:
     return "\n\n".join(lines) or "No comparable results."
 
 
-def _write_demo_report(out_dir: Path, cfg: DemoConfig, agg: dict, figures: list, log):
+def _ood_markdown(ood_results: list) -> str:
+    if not ood_results:
+        return "Not run."
+    lines = ["| seed | source | blocked by the wall | flipped | max x [m] |", "|---|---|---|---|---|"]
+    for seed, res in enumerate(ood_results):
+        for name, r in res.items():
+            lines.append(f"| {seed} | {name} | {r['blocked']} | {r['flipped']} | {r['max_x_m']:.2f} |")
+    return "The robot drives straight at 0.6 m/s toward a 1.2 m wall 3 m ahead (truth = the world's physics).\n\n" + \
+        "\n".join(lines)
+
+
+def _write_demo_report(out_dir: Path, cfg: DemoConfig, agg: dict, figures: list, log, ood_results=()):
     from .report import ablation_markdown, table_markdown, write_report
 
     tables = "\n".join([table_markdown(agg, s) for s in ("rigid", "vegetation") if s in agg] +
@@ -241,5 +261,6 @@ def _write_demo_report(out_dir: Path, cfg: DemoConfig, agg: dict, figures: list,
                          f"evaluation horizon {cfg.eval_horizon} s. Spread (±) is the standard deviation over seeds."),
         ("The claim", _claim(agg)),
         ("Tables", tables),
+        ("Out-of-distribution: a wall", _ood_markdown(list(ood_results))),
     ]
     write_report(out_dir, "MonoForce demo on the synthetic off-road world", sections, figures)
