@@ -24,6 +24,8 @@ model:
     depth_step: 0.5
     bev_width: 32
     head_width: 32
-loss: {lambda_g: 1.0, lambda_d: 0.01, traj_weight: 0.0}
+# L_t where fit-terrain labels exist, L_g from lidar, and the end-to-end trajectory loss through the
+# physics on one 1 s chunk per sample (paper: 1 s chunks), which is what sees the support under vegetation
+loss: {lambda_g: 1.0, lambda_d: 0.01, traj_weight: 0.1, traj_chunk: 1.0, traj_max_chunks: 1}
 optim: {lr: 5.0e-4, weight_decay: 1.0e-4, epochs: 2, scheduler: cosine, warmup_steps: 5}
 log: {every_steps: 10, progress: true}
