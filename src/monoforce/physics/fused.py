@@ -1,0 +1,262 @@
+"""Fused Euler rollout: the whole rollout is ONE ``torch.autograd.Function``.
+
+Same model as :func:`monoforce.physics.engine.simulate` with ``method="euler"`` (it calls the
+engine's stage functions :func:`~monoforce.physics.engine.kinematics`,
+:func:`~monoforce.physics.engine.dynamics` -- which call ``grid_coords``, ``interpolate`` and
+``terrain_forces`` -- never copies of them), but without per-step autograd graphs:
+
+* forward: a plain loop over the steps under ``no_grad``; it keeps only the per-step rigid-body
+  states (CoG position/velocity, rotation, angular velocity: 18 numbers per rollout and step);
+* backward: a reverse loop; each step re-runs its kinematics, gathers its 4 corner rows of the node
+  table and takes the vector-Jacobian product of the pure step function with ``torch.func.vjp``
+  (the gathered corner values ``[R, N, 4 ch, 4 corners]`` are a primal, so the map gradient is
+  ``index_put_(accumulate=True)``-ed into ONE table-sized buffer for the whole rollout; nothing
+  map-sized is allocated per step);
+* with ``compile=True`` the forward step and the backward (re-run + VJP) step are each one
+  ``torch.compile``d graph (cold compile tens of seconds on a 2-core CPU, warm a few seconds).
+
+Gradients flow to the terrain tensors (height, stiffness, damping, friction), the controls, the
+initial state (x, R, v, omega) and the robot's ``mass``, ``cog`` and ``inertia`` (not to
+``point_masses`` or the body points). Supported: bilinear interpolation, normal force model,
+``twist`` or ``tracks`` controls ``[B, T, C]`` / ``[B, K, T, C]``, one sub-step, no flippers, no
+external force, no contact output; anything else falls back to :func:`engine.simulate`.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+
+from ..errors import ConfigError
+from ..utils.checks import check_finite
+from . import engine
+from .engine import State, Trajectory, dynamics, kinematics
+from .lookup import corner_table
+from .robot import Robot
+from .terrain import Terrain
+
+__all__ = ["simulate_fused", "fused_supported"]
+
+
+# ----------------------------------------------------------------------------- per-step pure functions
+def _corner_rows(cell, world_off, S: int):
+    """``[R, N, 4]`` node-table rows of the corners 00, 10, 01, 11 of each point's cell (as the engine)."""
+    n00 = world_off + cell
+    return torch.stack([n00, n00 + S, n00 + 1, n00 + S + 1], -1)
+
+
+def _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, S: int, res: float, dt: float, vs: float):
+    """One semi-implicit Euler step with the corner values ``vals [R, N, 4, 4]`` given (the cells are a
+    piecewise-constant function of the state, so treating the gathered values as an input is exact)."""
+    r, q, qd, cell, a, b, inx, iny = kinematics(xc, vc, Rm, w, pb, S, res)
+    xc, vc, Rm, w, _ = dynamics(vals, a, b, inx, iny, r, q, qd, u, None, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs,
+                                res, dt, False, False)
+    return xc, vc, Rm, w
+
+
+def _forward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, S: int, res: float, dt: float,
+                  vs: float):
+    """Kinematics, plain gather, dynamics (no autograd) -> next ``xc, vc, Rm, w``."""
+    cell = kinematics(xc, vc, Rm, w, pb, S, res)[3]
+    vals = table[_corner_rows(cell, world_off, S)].transpose(-1, -2)  # [R, N, 4 ch, 4 corners]
+    return _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, S, res, dt, vs)
+
+
+def _backward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, gxc, gvc, gR, gw, S: int,
+                   res: float, dt: float, vs: float, want_params: bool):
+    """VJP of one step at the state ``(xc, vc, Rm, w)`` for the cotangents of its outputs.
+
+    Returns the state cotangents, the corner-value cotangents flattened to table rows
+    (``rows [R N 4]``, ``g_rows [R N 4, C]``), ``g_u [R, N]`` and, with ``want_params``, the cotangents of
+    ``pb [N, 3]``, ``mass``, ``J``, ``J_inv`` (else None)."""
+    cell = kinematics(xc, vc, Rm, w, pb, S, res)[3]
+    rows = _corner_rows(cell, world_off, S)
+    vals = table[rows].transpose(-1, -2)
+    f = functools.partial(_step, m_pts=m_pts, S=S, res=res, dt=dt, vs=vs)
+    if want_params:
+        _, vjp = torch.func.vjp(f, xc, vc, Rm, w, vals, u, pb, mass, J, J_inv)
+        g = vjp((gxc, gvc, gR, gw))
+        g_par = g[6:]
+    else:
+        _, vjp = torch.func.vjp(lambda *p: f(*p, pb, mass, J, J_inv), xc, vc, Rm, w, vals, u)
+        g = vjp((gxc, gvc, gR, gw))
+        g_par = None
+    g_rows = g[4].transpose(-1, -2).reshape(-1, table.shape[-1])
+    return g[0], g[1], g[2], g[3], rows.reshape(-1), g_rows, g[5], g_par
+
+
+_COMPILED = {}
+
+
+def _get(name: str, compile_: bool):
+    fn = {"fwd": _forward_step, "bwd": _backward_step}[name]
+    if not compile_:
+        return fn
+    if name not in _COMPILED:
+        _COMPILED[name] = torch.compile(fn, dynamic=False)
+    return _COMPILED[name]
+
+
+# ----------------------------------------------------------------------------- the rollout function
+class _Rollout(torch.autograd.Function):
+    """``(table, u [T, R, N], xc0, vc0, R0, w0, pb, mass, J, J_inv)`` -> ``xc, vc [T, R, 3], Rm [T, R, 3, 3],
+    w [T, R, 3]`` (the states after each step)."""
+
+    @staticmethod
+    def forward(ctx, cfg, table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts):
+        S, res, dt, vs, compile_ = cfg
+        step = _get("fwd", compile_)
+        T = u.shape[0]
+        xs, vcs, Rs, ws = [], [], [], []
+        xc, vc, Rm, w = xc0, vc0, R0, w0
+        for k in range(T):
+            xc, vc, Rm, w = step(table, world_off, xc, vc, Rm, w, u[k], pb, mass, J, J_inv, m_pts, S, res, dt, vs)
+            xs.append(xc)
+            vcs.append(vc)
+            Rs.append(Rm)
+            ws.append(w)
+        out = (torch.stack(xs), torch.stack(vcs), torch.stack(Rs), torch.stack(ws))
+        ctx.cfg = cfg
+        ctx.save_for_backward(table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, *out)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_x, g_v, g_R, g_w):
+        S, res, dt, vs, compile_ = ctx.cfg
+        (table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, X, V, Rt, W) = ctx.saved_tensors
+        need = ctx.needs_input_grad  # (cfg, table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts)
+        want_params = any(need[8:12])
+        step = _get("bwd", compile_)
+        T = u.shape[0]
+
+        def z(g, like):
+            return torch.zeros_like(like) if g is None else g
+
+        g_x, g_v, g_R, g_w = z(g_x, X), z(g_v, V), z(g_R, Rt), z(g_w, W)
+        buf = torch.zeros_like(table) if need[1] else None  # ONE map-sized gradient for the whole rollout
+        g_u = torch.empty_like(u) if need[3] else None
+        par = [torch.zeros_like(t) for t in (pb, mass, J, J_inv)] if want_params else None
+        cx, cv, cR, cw = (torch.zeros_like(t) for t in (xc0, vc0, R0, w0))  # cotangent of the state after step k
+        for k in range(T - 1, -1, -1):
+            cx, cv, cR, cw = cx + g_x[k], cv + g_v[k], cR + g_R[k], cw + g_w[k]
+            if k == 0:
+                s = (xc0, vc0, R0, w0)
+            else:
+                s = (X[k - 1], V[k - 1], Rt[k - 1], W[k - 1])
+            cx, cv, cR, cw, rows, g_rows, gu_k, g_par = step(table, world_off, *s, u[k], pb, mass, J, J_inv, m_pts,
+                                                              cx, cv, cR, cw, S, res, dt, vs, want_params)
+            if buf is not None:
+                buf.index_put_((rows,), g_rows, accumulate=True)
+            if g_u is not None:
+                g_u[k] = gu_k
+            if want_params:
+                for acc, g in zip(par, g_par):
+                    acc.add_(g)
+        gp = par if want_params else [None] * 4
+        return (None, buf, None, g_u, cx, cv, cR, cw, gp[0], gp[1], gp[2], gp[3], None)
+
+
+# ----------------------------------------------------------------------------- public entry point
+def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None, control_mode: str = "twist",
+                    external_force=None, return_contacts: bool = False, substeps=1, interpolation: str = "bilinear",
+                    normal_model: str = "normal") -> bool:
+    """Whether :func:`simulate_fused` runs these settings itself (else it calls ``engine.simulate``)."""
+    return (interpolation == "bilinear" and normal_model == "normal" and external_force is None
+            and not return_contacts and substeps in (1, "auto") and control_mode in ("twist", "tracks")
+            and (flippers is None or robot.num_flippers == 0))
+
+
+def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: State | None = None,
+                   compile: bool = False, **kwargs) -> Trajectory:
+    """:func:`monoforce.simulate` (``method="euler"``) as one fused autograd function.
+
+    Args and result as :func:`engine.simulate`: ``controls [B, T, C]`` or ``[B, K, T, C]``, ``dt`` s,
+    ``state`` initial :class:`State` or None (placed on the terrain). ``compile``: run the forward and
+    backward step through ``torch.compile`` (much faster per step; cold compile tens of seconds on CPU).
+    ``kwargs`` (``flippers``, ``control_mode``, ``external_force``, ``return_contacts``, ``substeps``,
+    ``interpolation``, ``normal_model``, ``safety``) are those of ``engine.simulate``; settings this
+    rollout does not support (see :func:`fused_supported`) or a ``dt`` needing sub-steps run
+    ``engine.simulate`` instead (same result, slower backward).
+
+    Returns:
+        :class:`Trajectory` with rollout shape ``[B]`` or ``[B, K]`` (no contact forces).
+    """
+    opts = {k: kwargs[k] for k in ("flippers", "control_mode", "external_force", "return_contacts", "substeps",
+                                   "interpolation", "normal_model") if k in kwargs}
+    unknown = set(kwargs) - set(opts) - {"safety"}
+    if unknown:
+        raise ConfigError(f"simulate_fused got unknown arguments {sorted(unknown)}")
+    if kwargs.get("method", "euler") != "euler":
+        raise ConfigError("simulate_fused is the 'euler' method")
+    if not isinstance(robot, Robot):
+        raise ConfigError(f"robot must be a monoforce.Robot, got {type(robot).__name__}")
+    if not isinstance(terrain, Terrain):
+        raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
+
+    def fallback():
+        return engine.simulate(robot, terrain, controls, dt=dt, state=state, method="euler", compile=compile,
+                               **kwargs)
+
+    if not fused_supported(robot, terrain, **opts):
+        return fallback()
+    dtype, device = terrain.dtype, terrain.device
+    robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
+    dt = float(dt)
+    if not (dt > 0) or not math.isfinite(dt):
+        raise ConfigError(f"dt must be a positive number of seconds, got {dt}")
+    safety = kwargs.get("safety", engine.DEFAULT_SAFETY)
+    if dt > engine.max_stable_dt(robot, terrain, safety):
+        # sub-steps needed ("auto") or an UnstableTimeStepError to raise: the engine does both
+        return fallback()
+    control_mode = opts.get("control_mode", "twist")
+    ctrl_in = engine._as_tensor(controls, dtype, device)
+    C = 2 if control_mode == "twist" else robot.num_parts
+    if ctrl_in.dim() not in (3, 4) or ctrl_in.shape[-1] != C or ctrl_in.shape[-2] < 1:
+        return fallback()  # the engine raises the ShapeError with its message
+    check_finite("controls", ctrl_in)
+    lead = tuple(ctrl_in.shape[:-2])
+    T = int(ctrl_in.shape[-2])
+    B = lead[0]
+    K = lead[1] if len(lead) == 2 else 1
+    Rn = B * K
+    if terrain.batch_size not in (1, B):
+        return fallback()  # ShapeError from the engine
+    if state is None:
+        st0 = engine.place_on_terrain(robot, terrain)
+        if terrain.batch_size != B:
+            st0 = st0.expand(B)
+        st0 = engine._broadcast_state(st0, lead, dtype, device)
+    else:
+        if not isinstance(state, State):
+            raise ConfigError(f"state must be a monoforce.physics.State or None, got {type(state).__name__}")
+        st0 = engine._broadcast_state(state, lead, dtype, device)
+
+    S = terrain.size
+    res = float(terrain.resolution)
+    table = corner_table(terrain.stacked())  # [B S S, 4], autograd to the terrain tensors outside the Function
+    world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(
+        Rn, dtype=torch.long, device=device)
+    world_off = (world * S * S)[:, None]
+    A = robot.drive_matrix(control_mode).to(dtype)
+    u = (ctrl_in.reshape(Rn, T, C) @ A).transpose(0, 1).contiguous()  # [T, R, N] m/s, one contiguous slice a step
+    mass, cog, J = robot.mass.to(dtype), robot.cog.to(dtype), robot.inertia.to(dtype)
+    J_inv = torch.linalg.inv(J)
+    pb = robot.points.to(dtype) - cog
+    x0, R0 = st0.x.reshape(Rn, 3), st0.R.reshape(Rn, 3, 3)
+    v0, w0 = st0.v.reshape(Rn, 3), st0.omega.reshape(Rn, 3)
+    rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
+    xc0, vc0 = x0 + rc, v0 + engine._cross(w0, rc)
+    cfg = (S, res, dt, float(robot.slip_scale), bool(compile))
+    m_pts = robot.point_masses.to(dtype).detach()
+    X, V, Rt, W = _Rollout.apply(cfg, table, world_off, u, xc0.contiguous(), vc0.contiguous(), R0.contiguous(),
+                                 w0.contiguous(), pb, mass, J, J_inv, m_pts)
+
+    class _M:  # what engine._assemble reads from the engine's model
+        pass
+
+    model = _M()
+    model.cog, model.half = cog, 0.5 * S * res
+    seq = lambda Y: list(Y.unbind(0))  # noqa: E731  [T, R, ...] -> T tensors [R, ...]
+    return engine._assemble(robot, model, seq(X), seq(Rt), seq(V), seq(W), [], [], st0, lead, T, dt, False)
