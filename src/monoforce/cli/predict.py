@@ -106,14 +106,17 @@ def front_figure(path, sample, maps, traj_x, grid, camera=None):
     T_cam_map = invert_transform(sample.base_to_map.double() @ sample.cam_to_base[c].double())
     gx, gy = grid.meshgrid(dtype=torch.float64)
     ht = torch.as_tensor(maps["height_terrain"], dtype=torch.float64)
-    step = max(1, grid.size // 64)
-    pts = torch.stack([gx, gy, ht], -1)[::step, ::step].reshape(-1, 3)
+    pts = torch.stack([gx, gy, ht], -1).reshape(-1, 3)  # every cell centre
     uv, depth, ok = project_points(transform_points(T_cam_map, pts), K, dist)
     inside = ok & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H) & (depth < 15)
     fig, ax = plt.subplots(figsize=(8, 8 * H / W + 0.6))
     ax.imshow(img)
     hv = pts[inside, 2].numpy()
-    sc = ax.scatter(uv[inside, 0], uv[inside, 1], c=hv, s=4, cmap="viridis", alpha=0.6)
+    # marker area ~ the cell's footprint in the image (near cells are large, far ones small)
+    # (cell edge in image px) * (figure px per image px, 8 in at 100 dpi) * (points per figure px), squared
+    edge_pt = grid.resolution * float(K[0, 0]) / depth[inside].numpy() * (800.0 / W) * 0.72
+    size = np.clip(edge_pt**2, 0.3, 60.0)
+    sc = ax.scatter(uv[inside, 0], uv[inside, 1], c=hv, s=size, cmap="viridis", alpha=0.45, linewidths=0)
     fig.colorbar(sc, ax=ax, fraction=0.03, label="predicted support height H_t [m]")
     tx = torch.as_tensor(traj_x, dtype=torch.float64)
     uv_t, d_t, ok_t = project_points(transform_points(T_cam_map, tx), K, dist)
