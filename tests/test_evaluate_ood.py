@@ -26,7 +26,7 @@ def test_add_wall_is_rigid_and_visible():
 
     w = add_wall(make_world("vegetation", seed=3, size=128), 2.0, 0.0, height=1.0)
     i, j = w.grid.xy_to_cell(torch.tensor(2.0), torch.tensor(0.0))
-    assert w.support_height[i, j] == w.visible_height[i, j]
+    assert torch.isclose(w.support_height[i, j], w.visible_height[i, j])
     assert w.support_height[i, j] > w.support_height[i - 10, j] + 0.8
     assert w.vegetation_drag[i, j] == 0
 

@@ -20,20 +20,11 @@ from ..physics import initial_state
 
 
 def add_wall(world, x: float, y: float, length: float = 5.0, thickness: float = 0.5, height: float = 1.2):
-    """A copy of ``world`` with an axis-aligned wall (perpendicular to +x) centred at ``(x, y)`` m."""
-    from ..world.materials import MATERIALS, WALL
+    """A copy of ``world`` with a wall perpendicular to +x centred at ``(x, y)`` m
+    (:func:`monoforce.world.terrain.add_box`: rigid, visible, edges bevelled like the world's own walls)."""
+    from ..world.terrain import add_box
 
-    X, Y = world.grid.meshgrid(dtype=world.support_height.dtype)
-    inside = ((X - x).abs() < thickness / 2) & ((Y - y).abs() < length / 2)
-    top = world.support_height[inside].max() + height if inside.any() else height
-    support = torch.where(inside, torch.maximum(world.support_height, top), world.support_height)
-    m = MATERIALS[WALL]
-    f = lambda a, v: torch.where(inside, torch.full_like(a, v), a)  # noqa: E731
-    return replace(world, support_height=support, visible_height=torch.maximum(torch.where(inside, support, world.visible_height), support),
-                   stiffness=f(world.stiffness, m.stiffness), damping=f(world.damping, m.damping),
-                   friction=f(world.friction, m.friction), material=torch.where(inside, torch.full_like(world.material, WALL), world.material),
-                   vegetation_stiffness=f(world.vegetation_stiffness, 0.0), vegetation_drag=f(world.vegetation_drag, 0.0),
-                   obstacles=list(world.obstacles) + [{"type": "wall", "x": x, "y": y, "size": length / 2, "height": height, "angle": math.pi / 2}])
+    return add_box(world, x - thickness / 2, x + thickness / 2, y - length / 2, y + length / 2, height)
 
 
 def _outcome(x: torch.Tensor, R: torch.Tensor, wall_distance: float, thickness: float = 0.5) -> dict:
