@@ -28,9 +28,9 @@ def _med(reports, key):
 
 def run(batch, robot, cfg, label):
     ft = importlib.import_module("monoforce.learn.fit_terrain")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = ft.fit_terrain(batch, robot, cfg)
-    sec = time.perf_counter() - t0
+    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
     rep = res.report
     row = {
         "config": label, "n": len(rep), "strategy": cfg.strategy,
@@ -39,7 +39,7 @@ def run(batch, robot, cfg, label):
         "dR_before": _med(rep, "dR_before_deg"), "dR_after": _med(rep, "dR_after_deg"),
         "dx_chunk_before": _med(rep, "dx_chunk_before"), "dx_chunk_after": _med(rep, "dx_chunk_after"),
         "iterations": statistics.median([r["iterations"] for r in rep]),
-        "seconds_per_sample": sec / len(rep), "status": [r["status"] for r in rep],
+        "seconds_per_sample": sec / len(rep), "cpu_seconds_per_sample": cpu / len(rep), "status": [r["status"] for r in rep],
     }
     return row
 
@@ -87,7 +87,7 @@ def main():
                 f"drag {a.drag} (generated in {time.perf_counter() - t0:.1f} s)")
     print(f"# {case}; {a.threads} threads; torch {torch.__version__}", flush=True)
     print("| config | truth err lidar / start -> fit (cm, median in W_t) | dx before -> after (m) | dR before -> after (deg) "
-          "| 1 s chunk dx before -> after (m) | iterations | s / sample | status |", flush=True)
+          "| 1 s chunk dx before -> after (m) | iterations | wall (cpu) s / sample | status |", flush=True)
     print("|---|---|---|---|---|---|---|---|", flush=True)
     for strat in a.strategies.split(","):
         for clip in a.clip.split(","):
@@ -100,7 +100,7 @@ def main():
             r["case"] = case
             print(f"| {label} | {r['truth_lidar_cm']:.1f} / {r['truth_start_cm']:.1f} -> {r['truth_fit_cm']:.1f} | {r['dx_before']:.3f} -> "
                   f"{r['dx_after']:.3f} | {r['dR_before']:.2f} -> {r['dR_after']:.2f} | {r['dx_chunk_before']:.3f} -> "
-                  f"{r['dx_chunk_after']:.3f} | {r['iterations']:.0f} | {r['seconds_per_sample']:.1f} | "
+                  f"{r['dx_chunk_after']:.3f} | {r['iterations']:.0f} | {r['seconds_per_sample']:.1f} ({r['cpu_seconds_per_sample']:.1f} cpu) | "
                   f"{','.join(r['status'])} |", flush=True)
             if a.out:
                 with open(a.out, "a") as f:
