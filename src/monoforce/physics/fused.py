@@ -107,6 +107,8 @@ class _Rollout(torch.autograd.Function):
     def forward(ctx, cfg, table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts):
         S, res, dt, vs, compile_ = cfg
         step = _get("fwd", compile_)
+        table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv = (
+            t.detach() for t in (table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv))
         T = u.shape[0]
         xs, vcs, Rs, ws = [], [], [], []
         xc, vc, Rm, w = xc0, vc0, R0, w0
@@ -125,7 +127,9 @@ class _Rollout(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_x, g_v, g_R, g_w):
         S, res, dt, vs, compile_ = ctx.cfg
-        (table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, X, V, Rt, W) = ctx.saved_tensors
+        # detached: the compiled step then sees the same requires_grad flags at every step (no recompiles)
+        (table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, X, V, Rt, W) = (
+            t.detach() for t in ctx.saved_tensors)
         need = ctx.needs_input_grad  # (cfg, table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts)
         want_params = any(need[8:12])
         step = _get("bwd", compile_)
