@@ -23,6 +23,7 @@ external force, no contact output; anything else falls back to :func:`engine.sim
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 
@@ -60,20 +61,21 @@ def _forward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts,
     """Kinematics, plain gather, dynamics (no autograd) -> next ``xc, vc, Rm, w``."""
     cell = kinematics(xc, vc, Rm, w, pb, S, res)[3]
     vals = table[_corner_rows(cell, world_off, S)].transpose(-1, -2)  # [R, N, 4 ch, 4 corners]
-    return _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, S, res, dt, vs)
+    # the cells are kept (int32) so the backward gathers the same corners without re-running kinematics
+    return _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, S, res, dt, vs) + (cell.to(torch.int32),)
 
 
-def _backward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, gxc, gvc, gR, gw, S: int,
+def _backward_step(vals, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, gxc, gvc, gR, gw, ox, ov, oR, ow, S: int,
                    res: float, dt: float, vs: float, want_params: bool):
-    """VJP of one step at the state ``(xc, vc, Rm, w)`` for the cotangents of its outputs.
+    """VJP of one step at the state ``(xc, vc, Rm, w)`` with its gathered corners ``vals [R, N, 4, 4]``,
+    for the cotangents ``g* + o*`` of its outputs (``g*`` from the next step, ``o*`` from the loss; the gather stays outside: Inductor's CPU code for indirect loads
+    is scalar and would de-vectorize the whole graph).
 
-    Returns the state cotangents, the corner-value cotangents flattened to table rows
-    (``rows [R N 4]``, ``g_rows [R N 4, C]``), ``g_u [R, N]`` and, with ``want_params``, the cotangents of
-    ``pb [N, 3]``, ``mass``, ``J``, ``J_inv`` (else None)."""
-    cell = kinematics(xc, vc, Rm, w, pb, S, res)[3]
-    rows = _corner_rows(cell, world_off, S)
-    vals = table[rows].transpose(-1, -2)
+    Returns the state cotangents, the corner-value cotangents as table rows ``[R N 4, C]`` (corner order
+    of :func:`_corner_rows`), ``g_u [R, N]`` and, with ``want_params``, the cotangents of ``pb [N, 3]``,
+    ``mass``, ``J``, ``J_inv`` (else None)."""
     f = functools.partial(_step, m_pts=m_pts, S=S, res=res, dt=dt, vs=vs)
+    gxc, gvc, gR, gw = gxc + ox, gvc + ov, gR + oR, gw + ow
     if want_params:
         _, vjp = torch.func.vjp(f, xc, vc, Rm, w, vals, u, pb, mass, J, J_inv)
         g = vjp((gxc, gvc, gR, gw))
@@ -82,11 +84,20 @@ def _backward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts
         _, vjp = torch.func.vjp(lambda *p: f(*p, pb, mass, J, J_inv), xc, vc, Rm, w, vals, u)
         g = vjp((gxc, gvc, gR, gw))
         g_par = None
-    g_rows = g[4].transpose(-1, -2).reshape(-1, table.shape[-1])
-    return g[0], g[1], g[2], g[3], rows.reshape(-1), g_rows, g[5], g_par
+    g_rows = g[4].transpose(-1, -2).reshape(-1, vals.shape[-2])
+    return g[0], g[1], g[2], g[3], g_rows, g[5], g_par
 
 
 _COMPILED = {}
+
+
+def _fast_guards(compile_: bool, k: int):
+    """After the first call of a loop (full guards: picks or compiles the graph for these shapes), the
+    remaining calls see identical shapes, dtypes and flags: evaluate only the guards that tell the cached
+    graphs apart (the per-call guard check otherwise costs about as much as a small kernel)."""
+    if compile_ and k > 0:
+        return torch.compiler.set_stance("default", skip_guard_eval_unsafe=True)
+    return contextlib.nullcontext()
 
 
 def _get(name: str, compile_: bool):
@@ -110,17 +121,20 @@ class _Rollout(torch.autograd.Function):
         table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv = (
             t.detach() for t in (table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv))
         T = u.shape[0]
-        xs, vcs, Rs, ws = [], [], [], []
+        xs, vcs, Rs, ws, cells = [], [], [], [], []
         xc, vc, Rm, w = xc0, vc0, R0, w0
         for k in range(T):
-            xc, vc, Rm, w = step(table, world_off, xc, vc, Rm, w, u[k], pb, mass, J, J_inv, m_pts, S, res, dt, vs)
+            with _fast_guards(compile_, k):
+                xc, vc, Rm, w, cell = step(table, world_off, xc, vc, Rm, w, u[k], pb, mass, J, J_inv, m_pts, S, res,
+                                           dt, vs)
+            cells.append(cell)
             xs.append(xc)
             vcs.append(vc)
             Rs.append(Rm)
             ws.append(w)
         out = (torch.stack(xs), torch.stack(vcs), torch.stack(Rs), torch.stack(ws))
         ctx.cfg = cfg
-        ctx.save_for_backward(table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, *out)
+        ctx.save_for_backward(table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, torch.stack(cells), *out)
         return out
 
     @staticmethod
@@ -128,7 +142,7 @@ class _Rollout(torch.autograd.Function):
     def backward(ctx, g_x, g_v, g_R, g_w):
         S, res, dt, vs, compile_ = ctx.cfg
         # detached: the compiled step then sees the same requires_grad flags at every step (no recompiles)
-        (table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, X, V, Rt, W) = (
+        (table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, cells, X, V, Rt, W) = (
             t.detach() for t in ctx.saved_tensors)
         need = ctx.needs_input_grad  # (cfg, table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts)
         want_params = any(need[8:12])
@@ -138,19 +152,23 @@ class _Rollout(torch.autograd.Function):
         def z(g, like):
             return torch.zeros_like(like) if g is None else g
 
-        g_x, g_v, g_R, g_w = z(g_x, X), z(g_v, V), z(g_R, Rt), z(g_w, W)
+        g_x, g_v, g_R, g_w = (z(g, t).contiguous() for g, t in ((g_x, X), (g_v, V), (g_R, Rt), (g_w, W)))
         buf = torch.zeros_like(table) if need[1] else None  # ONE map-sized gradient for the whole rollout
         g_u = torch.empty_like(u) if need[3] else None
         par = [torch.zeros_like(t) for t in (pb, mass, J, J_inv)] if want_params else None
+        C = table.shape[-1]
+        corner_off = torch.tensor([0, S, 1, S + 1], dtype=torch.long, device=table.device)  # as _corner_rows
         cx, cv, cR, cw = (torch.zeros_like(t) for t in (xc0, vc0, R0, w0))  # cotangent of the state after step k
         for k in range(T - 1, -1, -1):
-            cx, cv, cR, cw = cx + g_x[k], cv + g_v[k], cR + g_R[k], cw + g_w[k]
             if k == 0:
                 s = (xc0, vc0, R0, w0)
             else:
                 s = (X[k - 1], V[k - 1], Rt[k - 1], W[k - 1])
-            cx, cv, cR, cw, rows, g_rows, gu_k, g_par = step(table, world_off, *s, u[k], pb, mass, J, J_inv, m_pts,
-                                                              cx, cv, cR, cw, S, res, dt, vs, want_params)
+            rows = ((cells[k].to(torch.long) + world_off).unsqueeze(-1) + corner_off).reshape(-1)  # [R N 4]
+            vals = table.index_select(0, rows).view(*cells.shape[1:], 4, C).transpose(-1, -2)
+            with _fast_guards(compile_, T - 1 - k):
+                cx, cv, cR, cw, g_rows, gu_k, g_par = step(vals, *s, u[k], pb, mass, J, J_inv, m_pts, cx, cv, cR, cw,
+                                                           g_x[k], g_v[k], g_R[k], g_w[k], S, res, dt, vs, want_params)
             if buf is not None:
                 buf.index_put_((rows,), g_rows, accumulate=True)
             if g_u is not None:
