@@ -48,3 +48,23 @@ def test_plan_cli_rejects_bad_input(tmp_path):
     assert r.exit_code != 0 and "square" in str(r.exception) + r.output
     r = CliRunner().invoke(main, ["plan", "--scene", "flat", "--goal", "50", "0", "--out", str(tmp_path / "o")])
     assert r.exit_code != 0 and "outside the map" in r.output
+
+
+def test_plan_cli_bad_input_gives_one_line_errors(tmp_path):
+    """Unknown names, unreadable files and out-of-range options end in a one-line error, never a traceback."""
+    (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04 truncated")
+    np.save(tmp_path / "hm.npy", np.zeros((16, 16), np.float32))
+    cases = [
+        (["--scene", "bogus"], "unknown scene 'bogus'"),
+        (["--scene", "flat", "--robot", "bogus"], "unknown robot preset 'bogus'"),
+        (["--heightmap", str(tmp_path / "cut.npz"), "--goal", "0.5", "0"], "cut.npz is not a readable .npz"),
+        (["--heightmap", str(tmp_path / "hm.npy"), "--goal", "0.5", "0", "--points", "-3"], "--points"),
+        (["--scene", "flat", "--headings", "0"], "--headings"),
+    ]
+    for args, expected in cases:
+        r = CliRunner().invoke(main, ["plan", *args, "--out", str(tmp_path / "o")])
+        assert r.exit_code != 0 and isinstance(r.exception, SystemExit), (args, r.exception)
+        assert expected in r.output, (args, r.output)
+    r = CliRunner().invoke(main, ["plan", "--scene", "flat", "--goal", "50", "0", "--out", str(tmp_path / "o")])
+    assert "(50, 0)" in r.output and "0000000" not in r.output  # no float noise in the message
+    assert not (tmp_path / "o").exists()

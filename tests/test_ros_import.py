@@ -208,3 +208,29 @@ def test_cli_import_export_info(tmp_path):
     assert frame == "map" and np.allclose(px, x) and pns[-1] == 1_400_000_000
     r = CliRunner().invoke(main, ["ros", "example-config"])
     assert r.exit_code == 0 and yaml.safe_load(r.output)["cloud"] == "/points"
+
+
+def test_cli_bad_input_gives_one_line_errors(tmp_path):
+    """Something that is not a bag, an unreadable or incomplete npz: a one-line error naming it, no traceback."""
+    from monoforce.cli import main
+
+    (tmp_path / "empty_folder").mkdir()
+    np.save(tmp_path / "map.npy", np.zeros((4, 4), np.float32))
+    (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04 truncated")
+    np.savez(tmp_path / "no_layers.npz", resolution=0.1)
+    np.savez(tmp_path / "no_rotation.npz", x=np.zeros((5, 3)))
+    cases = [
+        (["info", str(tmp_path / "map.npy")], "cannot read"),
+        (["info", str(tmp_path / "empty_folder")], "cannot read"),
+        (["import-bag", str(tmp_path / "empty_folder"), str(tmp_path / "seq"), "--no-progress"], "cannot read"),
+        (["import-bag", str(tmp_path / "map.npy"), str(tmp_path / "seq"), "--no-progress"], "as a ROS 1 .bag file"),
+        (["export", str(tmp_path / "b1"), "--maps", str(tmp_path / "cut.npz")], "cut.npz is not a readable .npz"),
+        (["export", str(tmp_path / "b2"), "--maps", str(tmp_path / "map.npy")], "must be an .npz file"),
+        (["export", str(tmp_path / "b3"), "--maps", str(tmp_path / "no_layers.npz")], "holds no [H, W]"),
+        (["export", str(tmp_path / "b4"), "--traj", str(tmp_path / "no_rotation.npz")], "'R' [T, 3, 3] or 'q' [T, 4]"),
+    ]
+    for args, expected in cases:
+        r = CliRunner().invoke(main, ["ros", *args])
+        assert r.exit_code == 1 and isinstance(r.exception, SystemExit), (args, r.exception)
+        assert expected in r.output and len(r.output.strip().splitlines()) == 1, (args, r.output)
+    assert not (tmp_path / "seq").exists()

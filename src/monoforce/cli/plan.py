@@ -26,17 +26,24 @@ def _load_map(path, name):
     from monoforce.errors import DataFormatError
 
     p = Path(path)
-    if p.suffix == ".npy":
-        arr = np.load(p)
-        meta = {}
-    elif p.suffix == ".npz":
-        with np.load(p) as z:
-            keys = list(z.keys())
-            key = "height" if "height" in keys else keys[0]
-            arr = z[key]
-            meta = {k: z[k] for k in keys if k != key}
-    else:
+    if p.suffix not in (".npy", ".npz"):
         raise DataFormatError(f"{name} must be a .npy or .npz file, got {p.name!r}")
+    try:
+        if p.suffix == ".npy":
+            arr = np.load(p)
+            meta = {}
+        else:
+            with np.load(p) as z:
+                keys = list(z.keys())
+                if not keys:
+                    raise DataFormatError(f"{name} {p} holds no arrays")
+                key = "height" if "height" in keys else keys[0]
+                arr = z[key]
+                meta = {k: z[k] for k in keys if k != key}
+    except DataFormatError:
+        raise
+    except Exception as exc:  # truncated zip, bad header, pickled object array ...
+        raise DataFormatError(f"{name} {p} is not a readable {p.suffix} file ({type(exc).__name__}: {exc})") from None
     if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
         raise DataFormatError(f"{name} must hold a square [H, W] map, got shape {list(arr.shape)} in {p}")
     if not np.isfinite(arr).all():
@@ -55,17 +62,33 @@ def _load_map(path, name):
 @click.option("--goal", nargs=2, type=float, default=None, help="Goal x y, m (map frame). Default: the scene's goal.")
 @click.option("--start", nargs=3, type=float, default=None, help="Start x y yaw (m, m, rad). Default: scene start / origin.")
 @click.option("--robot", "robot_name", default="tradr", show_default=True, help="Robot preset.")
-@click.option("--points", type=int, default=32, show_default=True, help="Contact points of the planning robot (0 = all).")
-@click.option("--scene-size", type=int, default=96, show_default=True, help="Cells per side of a built-in scene.")
-@click.option("--stride", type=float, default=1.0, show_default=True, help="Spacing of cost-map start poses, m (0 = no dense map).")
-@click.option("--headings", type=int, default=4, show_default=True, help="Start headings per cost-map position.")
-@click.option("--max-expansions", type=int, default=400, show_default=True, help="Search budget (nodes).")
-@click.option("--threads", type=int, default=0, show_default=True,
+@click.option("--points", type=click.IntRange(min=0), default=32, show_default=True, help="Contact points of the planning robot (0 = all).")
+@click.option("--scene-size", type=click.IntRange(min=8), default=96, show_default=True, help="Cells per side of a built-in scene.")
+@click.option("--stride", type=click.FloatRange(min=0.0), default=1.0, show_default=True, help="Spacing of cost-map start poses, m (0 = no dense map).")
+@click.option("--headings", type=click.IntRange(min=1), default=4, show_default=True, help="Start headings per cost-map position.")
+@click.option("--max-expansions", type=click.IntRange(min=1), default=400, show_default=True, help="Search budget (nodes).")
+@click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
               help="torch intra-op threads (0 = torch's default). On a busy shared machine 1 is often much faster.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="plan_out", show_default=True)
 def plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
          stride, headings, max_expansions, threads, out_dir):
     """Roll out motion primitives on a terrain, write a traversability cost map and the best path to a goal."""
+    from monoforce.errors import MonoforceError
+
+    try:
+        _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
+              stride, headings, max_expansions, threads, out_dir)
+    except MonoforceError as exc:  # bad scene/robot name, unreadable map, ...: one line, no traceback
+        raise click.ClickException(f"{type(exc).__name__}: {exc}") from None
+
+
+def _fmt(values):
+    """(x, y[, yaw]) as '(-3.6, 0)' rather than '(-3.6000000000000005, 0.0)'."""
+    return "(" + ", ".join(f"{float(v):.4g}" for v in values) + ")"
+
+
+def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
+          stride, headings, max_expansions, threads, out_dir):
     import numpy as np
     import torch
 
@@ -104,7 +127,7 @@ def plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start
         source = str(heightmap)
     grid = terrain.grid
     if not bool(grid.contains(torch.tensor(goal[0]), torch.tensor(goal[1]))):
-        raise click.UsageError(f"--goal {goal} lies outside the map {grid.extent}")
+        raise click.UsageError(f"--goal {_fmt(goal)} lies outside the map: x and y in {_fmt(grid.extent[:2])} m")
     robot = Robot.preset(robot_name)
     if points:
         robot = reduced_robot(robot, points)
@@ -114,7 +137,7 @@ def plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start
     if stride > 0:
         click.echo(f"cost map: rollouts from start poses every {stride} m x {headings} headings ...")
         traversability_map(model, MapConfig(stride=stride, n_headings=headings), accumulator=acc)
-    click.echo(f"searching a path from {start[:2]} to {goal} ...")
+    click.echo(f"searching a path from {_fmt(start[:2])} to {_fmt(goal)} ...")
     path = plan_path(model, goal, st, SearchConfig(max_expansions=max_expansions))
     # the cost map combines the dense lattice and every segment the search simulated
     for attr in ("sum", "bad", "count"):

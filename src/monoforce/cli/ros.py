@@ -6,6 +6,28 @@ import sys
 import click
 
 
+def _bag_error(bag, exc):
+    """A one-line error for a BAG that rosbags cannot open (not a bag, a ROS 2 folder without metadata.yaml ...)."""
+    return click.ClickException(f"cannot read {bag} as a ROS 1 .bag file or a ROS 2 bag folder "
+                                f"({type(exc).__name__}: {exc})")
+
+
+def _load_npz(path, option):
+    """All arrays of the npz file at PATH, or a one-line error naming OPTION."""
+    import numpy as np
+
+    try:
+        d = np.load(path)
+        if not hasattr(d, "files"):  # a .npy: one array, no layer names
+            raise click.ClickException(f"{option} {path} must be an .npz file of named arrays, got a single array")
+        with d:
+            return {k: d[k] for k in d.files}
+    except click.ClickException:
+        raise
+    except Exception as exc:  # truncated zip, not an npz, pickled objects
+        raise click.ClickException(f"{option} {path} is not a readable .npz file ({type(exc).__name__}: {exc})") from None
+
+
 @click.group("ros")
 def ros():
     """ROS 1/2 bag import (to the dataset layout) and export (GridMap, Path)."""
@@ -31,6 +53,12 @@ def import_bag_cmd(bag, out, config_path, robot, overwrite, progress):
         report = import_bag(bag, out, cfg, overwrite=overwrite, progress=progress)
     except MonoforceError as exc:
         raise click.ClickException(str(exc)) from None
+    except Exception as exc:
+        # rosbags' own errors for something that is not a bag (AnyReaderError, a ROS 2 folder without
+        # metadata.yaml -> FileNotFoundError); anything else is a bug and keeps its traceback
+        if type(exc).__module__.startswith("rosbags") or isinstance(exc, FileNotFoundError):
+            raise _bag_error(bag, exc) from None
+        raise
     click.echo(str(report))
 
 
@@ -53,11 +81,18 @@ def info(bag):
     from monoforce.ros import typestore
 
     p = Path(bag)
-    with AnyReader([p], default_typestore=typestore(1 if p.suffix == ".bag" else 2)) as reader:
+    try:  # both the constructor and open() raise for something that is not a bag
+        reader = AnyReader([p], default_typestore=typestore(1 if p.suffix == ".bag" else 2))
+        reader.open()
+    except Exception as exc:
+        raise _bag_error(bag, exc) from None
+    try:
         click.echo(f"{p}: ROS {1 if p.suffix == '.bag' else 2}, {reader.duration * 1e-9:.3f} s, "
                    f"{reader.message_count} messages")
         for topic, ti in sorted(reader.topics.items()):
             click.echo(f"  {topic:40s} {ti.msgtype:40s} {ti.msgcount}")
+    finally:
+        reader.close()
 
 
 @ros.command("export")
@@ -87,11 +122,13 @@ def export(out, maps_path, traj_path, resolution, frame_id, stamp, prefix, ros_v
     topics = {}
     try:
         if maps_path:
-            with np.load(maps_path) as d:
-                arrays = {k: d[k] for k in d.files}
+            arrays = _load_npz(maps_path, "--maps")
             res = resolution or float(arrays.pop("resolution", 0.1))
             stamps = arrays.pop("stamps", None)
             layers = {k: a for k, a in arrays.items() if a.ndim in (2, 3)}
+            if not layers:
+                raise click.ClickException(f"--maps {maps_path} holds no [H, W] or [N, H, W] layer; arrays: "
+                                           + ", ".join(f"{k} {list(a.shape)}" for k, a in arrays.items()))
             batched = next(iter(layers.values())).ndim == 3
             n = len(next(iter(layers.values()))) if batched else 1
             stamps = np.full(n, stamp) if stamps is None else np.asarray(stamps, dtype=np.float64).reshape(-1)
@@ -99,8 +136,10 @@ def export(out, maps_path, traj_path, resolution, frame_id, stamp, prefix, ros_v
                 gridmap_message({k: (a[b] if batched else a) for k, a in layers.items()}, res, frame_id,
                                 stamp=float(stamps[b]), ros_version=v) for b in range(n)]
         if traj_path:
-            with np.load(traj_path) as d:
-                tr = {k: d[k] for k in d.files}
+            tr = _load_npz(traj_path, "--traj")
+            if "x" not in tr or ("R" not in tr and "q" not in tr):
+                raise click.ClickException(f"--traj {traj_path} must hold 'x' [T, 3] and 'R' [T, 3, 3] or 'q' [T, 4]; "
+                                           f"it has {sorted(tr)}")
             x = tr["x"]
             rot = tr["R"] if "R" in tr else tr["q"]
             batched = x.ndim == 3
