@@ -165,7 +165,7 @@ def plot_fit(res, b: int, out: Path, title: str = "") -> None:
     xb = res.sim_before["x"][b].cpu().numpy()
     xa = res.sim_after["x"][b].cpu().numpy()
     ax.plot(t[v], rec[v, 2], "b-", label="recorded z")
-    ax.plot(t[v], xb[v, 2], "g--", label="start map z")
+    ax.plot(t[v], xb[v, 2], "g--", label="lidar map z")
     ax.plot(t[v], xa[v, 2], "r-", label="fitted map z")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("z [m]")
