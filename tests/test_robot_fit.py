@@ -74,3 +74,19 @@ def test_fit_input_checks():
         fit_robot_parameters(robot, terrain, c, times, x, R, fit=("wheel_radius",))
     with pytest.raises(ShapeError, match="R must"):
         fit_robot_parameters(robot, terrain, c, times, x, R[:, :, :2], fit=("mass",))
+
+
+def test_fit_rejects_nan_poses_and_stamps_past_the_controls():
+    """NaN recorded poses used to end in 'cannot unpack NoneType'; stamps past the horizon were silently clamped."""
+    from monoforce.errors import NonFiniteError
+
+    robot, truth, terrain, c, times, x, R = _problem(duration=0.2)
+    cfg = RobotFitConfig(iterations=0)
+    x_nan = x.clone()
+    x_nan[0, 1, 2] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"x contains 1 NaN/inf value\(s\); first at index \[0, 1, 2\]"):
+        fit_robot_parameters(robot, terrain, c, times, x_nan, R, fit=("mass",), cfg=cfg)
+    with pytest.raises(ConfigError, match=r"times must lie in \[0, 0.2\] s"):
+        fit_robot_parameters(robot, terrain, c, times + 1.0, x, R, fit=("mass",), cfg=cfg)
+    res = fit_robot_parameters(robot, terrain, c, times, x, R, fit=("mass",), cfg=cfg)  # the valid call still works
+    assert torch.isfinite(res.mass)

@@ -41,6 +41,7 @@ import torch
 
 from ..errors import ConfigError, ShapeError
 from ..geometry.rotation import exp_so3
+from ..utils.checks import check_finite
 
 FITTABLE = ("mass", "cog", "inertia")
 
@@ -162,6 +163,14 @@ def fit_robot_parameters(
         times = times[None].expand(B, -1)
     if times.shape != (B, Tr):
         raise ShapeError(f"times must have shape [{Tr}] or [{B}, {Tr}], got {list(times.shape)}")
+    # NaN poses would make every loss NaN (no best iterate, nothing to return); stamps past the simulated
+    # horizon would silently be compared with the last simulated pose
+    for name, value in (("controls", controls), ("times", times), ("x", x), ("R", R)):
+        check_finite(name, value)
+    horizon = controls.shape[1] * cfg.dt
+    if bool((times < -1e-9).any()) or bool((times > horizon + 1e-6).any()):
+        raise ConfigError(f"times must lie in [0, {horizon:.4g}] s (controls: {controls.shape[1]} steps of "
+                          f"dt = {cfg.dt} s), got [{float(times.min()):.4g}, {float(times.max()):.4g}] s")
 
     dtype, device = robot.dtype, robot.device
     m0 = robot.mass.detach().to(dtype)
