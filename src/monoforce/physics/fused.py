@@ -89,6 +89,8 @@ def _backward_step(vals, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, gxc, gvc, 
 
 
 _COMPILED = {}
+#: Inductor options of the two compiled step graphs (e.g. ``{"cpp_wrapper": True}``); set before the first call.
+COMPILE_OPTIONS: dict = {}
 
 
 def _fast_guards(compile_: bool, k: int):
@@ -105,7 +107,7 @@ def _get(name: str, compile_: bool):
     if not compile_:
         return fn
     if name not in _COMPILED:
-        _COMPILED[name] = torch.compile(fn, dynamic=False)
+        _COMPILED[name] = torch.compile(fn, dynamic=False, options=dict(COMPILE_OPTIONS) or None)
     return _COMPILED[name]
 
 
