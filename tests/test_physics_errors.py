@@ -96,3 +96,39 @@ def test_track_speed_control_mode_matches_twist():
     speeds = torch.where(sides > 0, torch.tensor(left), torch.tensor(right))
     tk = mf.simulate(R, TERR, speeds.repeat(1, 60, 1), control_mode="tracks")
     assert torch.allclose(tw.x, tk.x, atol=1e-6)
+
+
+def test_robot_yaml_unknown_key_and_bad_syntax_are_clear(tmp_path):
+    import pytest
+
+    from monoforce import Robot
+    from monoforce.errors import ConfigError
+
+    p = tmp_path / "r.yaml"
+    p.write_text("name: r\nmasss: 3\nbody: {size: [0.5, 0.4, 0.2]}\n")
+    with pytest.raises(ConfigError, match="unknown key"):
+        Robot.from_yaml(p)
+    p.write_text("name: r\nbody: {size: [0.5, 0.4, 0.2]}\n")
+    with pytest.raises(ConfigError, match="mass"):
+        Robot.from_yaml(p)
+    p.write_text("name: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        Robot.from_yaml(p)
+
+
+def test_simulate_cli_rejects_truncated_heightmap_and_bad_options(tmp_path):
+    import numpy as np
+    from click.testing import CliRunner
+
+    from monoforce.cli import main
+
+    good = tmp_path / "h.npz"
+    np.savez(good, height=np.zeros((32, 32), np.float32))
+    bad = tmp_path / "t.npz"
+    bad.write_bytes(good.read_bytes()[:40])
+    r = CliRunner().invoke(main, ["simulate", "--heightmap", str(bad), "--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "cannot read heightmap" in r.output
+    r = CliRunner().invoke(main, ["simulate", "--duration", "-1", "--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "--duration" in r.output
+    r = CliRunner().invoke(main, ["simulate", "--start", "1,2", "--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "x,y,yaw" in r.output

@@ -48,6 +48,10 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
     from monoforce.geometry import matrix_to_rpy
     from monoforce.utils.io import atomic_write
 
+    if not duration > 0:
+        raise click.BadParameter(f"--duration must be > 0 s, got {duration}")
+    if not dt > 0:
+        raise click.BadParameter(f"--dt must be > 0 s, got {dt}")
     try:
         robot = Robot.from_yaml(robot_name) if robot_name.endswith((".yaml", ".yml")) else Robot.preset(robot_name)
         if heightmap is not None:
@@ -64,7 +68,10 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
         fl = None
         if flippers is not None:
             fl = torch.tensor([float(a) for a in flippers.split(",")])
-        sx, sy, syaw = (float(a) for a in start.split(","))
+        parts = start.split(",")
+        if len(parts) != 3:
+            raise ValueError(f"--start must be 'x,y,yaw' (three numbers), got {start!r}")
+        sx, sy, syaw = (float(a) for a in parts)
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from exc
     except ConfigError as exc:
@@ -92,8 +99,11 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
         with atomic_write(out / "figure.png") as f:
             f.write(png)
     fin = tr.x[0, -1].numpy()
+    tilt = float(np.degrees(np.arccos(np.clip(tr.R[0, :, 2, 2].numpy(), -1, 1))).max())
     click.echo(f"{robot.name} on {scene_name}: {T} steps of {dt} s; final position "
-               f"({fin[0]:.2f}, {fin[1]:.2f}, {fin[2]:.2f}) m; left map: {bool(tr.left_map[0].any())}; wrote {out}/")
+               f"({fin[0]:.2f}, {fin[1]:.2f}, {fin[2]:.2f}) m; max |roll| {np.abs(rpy[:, 0]).max():.2f} rad, "
+               f"max |pitch| {np.abs(rpy[:, 1]).max():.2f} rad; {'TIPPED OVER; ' if tilt > 70 else ''}"
+               f"left map: {bool(tr.left_map[0].any())}; wrote {out}/")
 
 
 def _load_heightmap(path, resolution):
@@ -104,17 +114,21 @@ def _load_heightmap(path, resolution):
     from monoforce.physics import Terrain
 
     path = Path(path)
-    if path.suffix == ".npy":
-        data = {"height": np.load(path)}
-    elif path.suffix == ".npz":
-        with np.load(path) as z:
-            data = {k: z[k] for k in z.files}
+    if path.suffix not in (".npy", ".npz"):
+        raise ConfigError(f"{path}: heightmap must be .npy or .npz")
+    try:
+        if path.suffix == ".npy":
+            data = {"height": np.load(path)}
+        else:
+            with np.load(path) as z:
+                data = {k: z[k] for k in z.files}
+    except Exception as exc:  # truncated/corrupt files: zipfile.BadZipFile, EOFError, ValueError, ...
+        raise ConfigError(f"{path}: cannot read heightmap ({type(exc).__name__}: {exc})") from None
+    if path.suffix == ".npz":
         if "height" not in data:
             if len(data) != 1:
                 raise ConfigError(f"{path}: .npz must contain a 'height' array (has {sorted(data)})")
             data = {"height": next(iter(data.values()))}
-    else:
-        raise ConfigError(f"{path}: heightmap must be .npy or .npz")
     props = {k: torch.as_tensor(np.asarray(v, dtype=np.float32)) for k, v in data.items()
              if k in ("height", "stiffness", "damping", "friction")}
     if "resolution" in data:

@@ -137,8 +137,11 @@ class Robot:
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"robot YAML {str(path)!r} does not exist")
-        with open(path) as f:
-            desc = yaml.safe_load(f)
+        try:
+            with open(path) as f:
+                desc = yaml.safe_load(f)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"robot YAML {str(path)!r} is not valid YAML: {exc}") from None
         if not isinstance(desc, dict):
             raise ConfigError(f"robot YAML {str(path)!r} must contain a mapping, got {type(desc).__name__}")
         return Robot.from_dict(desc, dtype=dtype, device=device, source=str(path))
@@ -407,7 +410,16 @@ def _flipper(joint, direction, length, r_joint, r_tip, n, width, n_across):
     return pts + torch.tensor(joint, dtype=torch.float64)
 
 
+ROBOT_KEYS = ("name", "mass", "body", "tracks", "wheels", "flippers", "points", "points_mass_fraction",
+              "track_width", "slip_scale")
+
+
 def _build_from_description(desc, dtype, device, source):
+    unknown = sorted(set(desc) - set(ROBOT_KEYS))
+    if unknown:
+        raise ConfigError(f"robot description {source}: unknown key(s) {unknown}; valid keys are {list(ROBOT_KEYS)}")
+    if "mass" not in desc:
+        raise ConfigError(f"robot description {source}: missing required key 'mass' (total kg)")
     try:
         name = str(desc.get("name", Path(source).stem))
         mass = float(desc["mass"])
