@@ -28,7 +28,6 @@ body: {size: [0.4, 0.4, 0.2], center: [0, 0, 0.1], spacing: 0.2}
 tracks:
   - {name: left_track, side: 1, center: [0, 0.2, 0], length: 0.3, radius: 0.05, n_along: 10, mass_fraction: 0.25}
   - {name: right_track, side: -1, center: [0, -0.2, 0], length: 0.3, radius: 0.05, n_along: 10, mass_fraction: 0.25}
-body_mass_fraction_note: ignored
 """)
     with pytest.raises(ConfigError):
         mf.Robot.from_yaml(tmp_path / "missing.yaml")
