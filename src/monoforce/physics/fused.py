@@ -5,15 +5,25 @@ engine's stage functions :func:`~monoforce.physics.engine.kinematics`,
 :func:`~monoforce.physics.engine.dynamics` -- which call ``grid_coords``, ``interpolate`` and
 ``terrain_forces`` -- never copies of them), but without per-step autograd graphs:
 
-* forward: a plain loop over the steps under ``no_grad``; it keeps only the per-step rigid-body
-  states (CoG position/velocity, rotation, angular velocity: 18 numbers per rollout and step);
-* backward: a reverse loop; each step re-runs its kinematics, gathers its 4 corner rows of the node
-  table and takes the vector-Jacobian product of the pure step function with ``torch.func.vjp``
-  (the gathered corner values ``[R, N, 4 ch, 4 corners]`` are a primal, so the map gradient is
+* forward: a plain loop over the steps (autograd off inside the Function); it keeps only the
+  per-step rigid-body states (CoG position/velocity, rotation, angular velocity: 18 numbers per
+  rollout and step) and each point's grid cell (int32, ``[T, R, N]``);
+* backward: a reverse loop; each step gathers its 4 corner rows of the node table
+  (``index_select``, outside any compiled graph) and takes the vector-Jacobian product of the pure
+  step function (which re-runs the step's kinematics and dynamics) with ``torch.func.vjp``. The
+  gathered corner values ``[R, N, 4 ch, 4 corners]`` are a primal, so the map gradient is
   ``index_put_(accumulate=True)``-ed into ONE table-sized buffer for the whole rollout; nothing
-  map-sized is allocated per step);
-* with ``compile=True`` the forward step and the backward (re-run + VJP) step are each one
-  ``torch.compile``d graph (cold compile tens of seconds on a 2-core CPU, warm a few seconds).
+  map-sized is allocated per step;
+* with ``compile=True`` the forward step (gather inside) and the backward VJP step are each one
+  ``torch.compile``d graph (cold compile 20-60 s on the shared 2-core CPU, warm about 10 s).
+  Without ``compile`` the eager ``torch.func.vjp`` is slower than the engine's autograd: use it for
+  tests and small cases only.
+
+Measured (``benchmarks/physics_fused.py --threads 1``, B = 64, marv, loaded 2-core machine,
+compile=True, side by side in one process): fwd+bwd 2.6-3.3x faster than the straightforward
+baseline and 2.6-4.8x faster than the eager engine (the issue's 10x is not reached: the two
+Inductor graphs themselves, about 3 ms forward and 5 ms backward per step for 12 k points, dominate).
+Not twice differentiable (``once_differentiable``).
 
 Gradients flow to the terrain tensors (height, stiffness, damping, friction), the controls, the
 initial state (x, R, v, omega) and the robot's ``mass``, ``cog`` and ``inertia`` (not to
@@ -68,8 +78,9 @@ def _forward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts,
 def _backward_step(vals, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, gxc, gvc, gR, gw, ox, ov, oR, ow, S: int,
                    res: float, dt: float, vs: float, want_params: bool):
     """VJP of one step at the state ``(xc, vc, Rm, w)`` with its gathered corners ``vals [R, N, 4, 4]``,
-    for the cotangents ``g* + o*`` of its outputs (``g*`` from the next step, ``o*`` from the loss; the gather stays outside: Inductor's CPU code for indirect loads
-    is scalar and would de-vectorize the whole graph).
+    for the cotangents ``g* + o*`` of its outputs (``g*`` from the next step, ``o*`` from the loss). The
+    gather stays outside: Inductor's CPU code for indirect loads is scalar and de-vectorizes the graph
+    around it (measured: 7 ms per step with it inside, 4.5 ms without).
 
     Returns the state cotangents, the corner-value cotangents as table rows ``[R N 4, C]`` (corner order
     of :func:`_corner_rows`), ``g_u [R, N]`` and, with ``want_params``, the cotangents of ``pb [N, 3]``,
