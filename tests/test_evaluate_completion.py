@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from monoforce.evaluate.completion import CompletionTrainConfig, LidarCompletionNet, hide_blocks, train_completion
@@ -31,6 +32,14 @@ def test_hide_blocks_only_hides_measured_cells():
     assert not (hidden & ~m).any() and hidden.any()
 
 
+def test_training_reduces_the_masked_reconstruction_loss():
+    torch.set_num_threads(1)
+    h, m = _maps(8, 16)
+    net, losses = train_completion(h, m, CompletionTrainConfig(steps=60, batch_size=4, width=4, block=4))
+    assert sum(losses[-10:]) < 0.6 * sum(losses[:10])
+
+
+@pytest.mark.slow
 def test_training_learns_to_fill_holes_better_than_zero():
     h, m = _maps(24, 32)
     net, losses = train_completion(h, m, CompletionTrainConfig(steps=250, batch_size=8, width=8, lr=3e-3))

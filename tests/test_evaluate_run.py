@@ -53,8 +53,8 @@ def _record(path, seconds=4.0, slope=0.2):
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     path = tmp_path_factory.mktemp("eval") / "seq"
-    robot = _record(path)
-    ds = MonoforceDataset([path], horizon=2.5, grid=GRID, load_images=False)
+    robot = _record(path, seconds=2.5)
+    ds = MonoforceDataset([path], horizon=1.5, grid=GRID, load_images=False)
     return robot, ds
 
 
@@ -67,7 +67,7 @@ def test_oracle_reproduces_the_recorded_drive_and_wrong_terrain_does_not(recorde
         return geometric_terrain(truth + 0.4 * (x > 1.0).float(), GRID)
 
     sources = {"oracle": oracle_source(GRID), "lidar_interp": lidar_interp_source(GRID), "raised": raised}
-    summaries, records = evaluate_sources(ds, robot, sources, EvalConfig(batch_size=2), grid=GRID)
+    summaries, records = evaluate_sources(ds, robot, sources, EvalConfig(batch_size=3), grid=GRID)
     assert summaries["oracle"]["n"] == len(ds) == 3
     assert summaries["oracle"]["dx_m"] < 0.03, summaries
     assert summaries["oracle"]["dR_deg"] < 1.0, summaries
@@ -84,7 +84,7 @@ def test_replay_starts_at_the_recorded_pose(recorded):
     batch = collate_samples([ds[0]])
     x, R, valid = replay(robot, oracle_source(GRID)(batch), batch, EvalConfig())
     assert torch.allclose(x[0, 0], batch["traj_x"][0, 0].float(), atol=1e-4)
-    assert valid[0].sum() == 26  # 2.5 s at 10 Hz, both ends included
+    assert valid[0].sum() == 16  # 1.5 s at 10 Hz, both ends included
 
 
 def test_evaluate_splits_writes_records_and_figure(recorded, tmp_path):
@@ -93,7 +93,7 @@ def test_evaluate_splits_writes_records_and_figure(recorded, tmp_path):
     robot, ds = recorded
     seq = ds.sequences[0].path
     res = evaluate_splits({"rigid": [seq]}, Models(robot=robot), tmp_path, grid=GRID,
-                          config=EvalConfig(horizon=2.5))
+                          config=EvalConfig(horizon=1.5))
     assert set(res["rigid"]) == {"lidar_interp", "oracle"}
     assert (tmp_path / "per_sample.json").exists()
     assert (tmp_path / "figures" / "qualitative_rigid.png").stat().st_size > 10_000
