@@ -182,6 +182,8 @@ def test_fallback_settings_use_engine():
     assert got.contact_forces is not None
     with pytest.raises(mf.errors.ShapeError):
         simulate_fused(robot, terr, torch.zeros(1, 8, 3, dtype=dtype))
+    with pytest.raises(mf.errors.ShapeError):  # flippers for a robot without flippers: the engine's error
+        simulate_fused(robot, terr, ctrl, flippers=[0.1])
     with pytest.raises(mf.errors.UnstableTimeStepError):
         simulate_fused(robot, terr, ctrl, dt=0.1)
 

@@ -200,7 +200,7 @@ def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None
     """Whether :func:`simulate_fused` runs these settings itself (else it calls ``engine.simulate``)."""
     return (interpolation == "bilinear" and normal_model == "normal" and external_force is None
             and not return_contacts and substeps in (1, "auto") and control_mode in ("twist", "tracks")
-            and (flippers is None or robot.num_flippers == 0))
+            and flippers is None)
 
 
 def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: State | None = None,
