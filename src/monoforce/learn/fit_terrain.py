@@ -36,7 +36,10 @@ Method (see docs/terrain_fitting.md for the measurements behind each choice):
   ``"multiple_shooting"`` (chunks whose start states are free and tied to
   the previous chunk's end by a defect penalty), ``"curriculum"`` (single
   shooting with a horizon that grows from one chunk to the whole horizon).
-  The default is the one that measured best (docs/terrain_fitting.md).
+  Measured (docs/terrain_fitting.md): with the kinematic clip all reach ~2 cm;
+  single shooting is slightly the most accurate at 4 s but costs horizon/dt
+  sequential steps per iteration, chunks 1 s/dt whatever the horizon; the
+  default is chunks, for the paper's 10 s horizon on CPU.
 
 A bad sample (NaN input, no trajectory, a recorded flip, a simulation that
 blows up) gets a ``status`` string and its start map back; it never stops the
@@ -76,7 +79,7 @@ _DEFAULT_RANGES = {
 
 @dataclass
 class FitConfig:
-    """How to fit H_t*. The defaults are the measured best on the synthetic vegetation scene.
+    """How to fit H_t*. Defaults: clip + 1 s chunks (accurate and cheapest; docs/terrain_fitting.md).
 
     Attributes:
         strategy: horizon strategy, one of ``STRATEGIES``.
@@ -99,8 +102,9 @@ class FitConfig:
         start: ``"lidar"`` (hm_geom, holes filled) or ``"flat"``.
         clip_start: lower the start map under the recorded poses to the lowest robot point above
             each cell (the support cannot be above the tracks the robot drove on). Measured: without
-            it the fit starts with the robot launched by 0.3 m of penetration into the grass tops
-            and ends 11-13 cm off the truth after 20-30 iterations; with it, ~2 cm (docs/terrain_fitting.md).
+            it chunked fits start with the robot launched by 0.3 m of penetration into the grass tops
+            and end 11-13 cm off the truth after 20-30 iterations (single shooting 4 cm); with it,
+            ~2 cm for every strategy (docs/terrain_fitting.md).
         region_margin: cells of dilation of W_t where heights are free (bilinear stencil).
         footprint_margin: m added around the robot footprint for W_t.
         max_tilt_deg: a recorded pose tilted more than this is a flip (sample skipped).
