@@ -213,3 +213,16 @@ def test_compiled_matches_engine():
     st = place_on_terrain(robot, mf.Terrain(maps[0]))
     ref, got = both(robot, maps, controls(B, T, dtype), st, {"compile": True})
     assert_same(ref, got, 3e-4)
+
+
+def test_simulate_method_fused_is_wired():
+    import torch
+
+    from monoforce import Robot, Terrain, simulate
+
+    robot = Robot.preset("husky")
+    terrain = Terrain.flat(batch=1, size=32)
+    c = torch.tensor([0.5, 0.2]).expand(1, 20, 2)
+    a = simulate(robot, terrain, c, method="euler")
+    b = simulate(robot, terrain, c, method="fused")
+    assert torch.allclose(a.x, b.x, atol=1e-4)

@@ -495,8 +495,11 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
             placement, :func:`place_on_terrain`).
         flippers: rad (positive raises the tip), ``[F]``, ``[B, F]``, ``[B, K, F]`` (constant) or
             ``[B, T, F]`` / ``[B, K, T, F]`` (per step). Robots with flippers default to 0.
-        method: ``"euler"`` (semi-implicit, fixed step, default) or ``"adjoint"`` (torchdiffeq
-            ``odeint_adjoint`` with its fixed-step euler solver; memory constant in the horizon).
+        method: ``"euler"`` (semi-implicit, fixed step, default), ``"adjoint"`` (torchdiffeq
+            ``odeint_adjoint`` with its fixed-step euler solver; memory constant in the horizon) or
+            ``"fused"`` (the same Euler model as one autograd Function with a per-step VJP and one
+            accumulated map gradient, :mod:`monoforce.physics.fused`; with ``compile=True`` about 3x
+            faster forward+backward; unsupported options fall back to ``"euler"``).
         external_force: ``f(points [R, N, 3] m, velocities [R, N, 3] m/s, t float s) -> [R, N, 3] N``
             added per point (R = all rollouts flattened).
         return_contacts: also return ``contact_forces [..., T, N, 3]`` N and world ``points``.
@@ -518,8 +521,15 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
     dtype, device = terrain.dtype, terrain.device
     robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
-    if method not in ("euler", "adjoint"):
-        raise ConfigError(f"method must be 'euler' or 'adjoint', got {method!r}")
+    if method not in ("euler", "adjoint", "fused"):
+        raise ConfigError(f"method must be 'euler', 'adjoint' or 'fused', got {method!r}")
+    if method == "fused":
+        from .fused import simulate_fused
+
+        return simulate_fused(robot, terrain, controls, dt=dt, state=state, compile=compile, flippers=flippers,
+                              control_mode=control_mode, external_force=external_force,
+                              return_contacts=return_contacts, substeps=substeps, interpolation=interpolation,
+                              normal_model=normal_model, safety=safety)
     if interpolation not in ("bilinear", "nearest"):
         raise ConfigError(f"interpolation must be 'bilinear' or 'nearest', got {interpolation!r}")
     if normal_model not in ("normal", "vertical"):
