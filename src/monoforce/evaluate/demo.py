@@ -96,10 +96,13 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
 def fit_labels(cfg: DemoConfig, seqs: list, log):
     from ..cli.fit_terrain import fit_terrain as fit_cmd
 
+    args = ["--iterations", str(cfg.label_iterations), "--horizon", str(cfg.label_horizon), "--batch-size", "8",
+            "--grid-size", str(cfg.grid_size), "--resolution", str(cfg.resolution)]
+    if "every" in {p.name for p in fit_cmd.params}:
+        args += ["--every", str(cfg.label_every)]
     for seq in seqs:
         log(f"fitting terrain labels H_t* for {seq.name}")
-        fit_cmd.main([str(seq), "--iterations", str(cfg.label_iterations), "--horizon", str(cfg.label_horizon),
-                      "--every", str(cfg.label_every), "--batch-size", "8"], standalone_mode=False)
+        fit_cmd.main([str(seq)] + args, standalone_mode=False)
 
 
 def train_completion_net(cfg: DemoConfig, seqs: list, path: Path, log):
