@@ -35,12 +35,13 @@ class DemoConfig:
     test_sequences: int = 1  # per scene
     frames: int = 40  # camera/lidar frames per sequence (10 Hz)
     drive_seconds: float = 12.0  # length of each drive (>= frames / 10 + horizon)
-    image_size: tuple = (128, 192)  # (h, w) rendered and fed to the encoder
+    image_size: tuple = (96, 160)  # (h, w) rendered and fed to the encoder (the shipped checkpoint's)
     grid_size: int = 128
     resolution: float = 0.1
     label_horizon: float = 5.0  # s of trajectory the labels are fitted to
     label_iterations: int = 60
     label_every: int = 2  # fit every k-th frame's sample
+    label_batch: int = 32  # samples fitted together
     eval_horizon: float = 5.0  # s of trajectory predicted in the evaluation
     pretrain_steps: int = 120  # optimizer steps on the rigid world
     finetune_steps: int = 120  # optimizer steps on the vegetation world
@@ -52,7 +53,7 @@ class DemoConfig:
 
     @staticmethod
     def quick() -> "DemoConfig":
-        return DemoConfig(train_sequences=1, test_sequences=1, frames=16, drive_seconds=8.0, image_size=(64, 96),
+        return DemoConfig(train_sequences=1, test_sequences=1, frames=16, drive_seconds=8.0,
                           label_horizon=3.0, label_iterations=25, label_every=2, eval_horizon=3.0, pretrain_steps=15,
                           finetune_steps=15, batch_size=2, completion_steps=80)
 
@@ -96,7 +97,9 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
 def fit_labels(cfg: DemoConfig, seqs: list, log):
     from ..cli.fit_terrain import fit_terrain as fit_cmd
 
-    args = ["--iterations", str(cfg.label_iterations), "--horizon", str(cfg.label_horizon), "--batch-size", "8",
+    args = ["--iterations", str(cfg.label_iterations), "--horizon", str(cfg.label_horizon),
+            # the physics is dispatch-bound: one batch of all samples costs about as much as one sample
+            "--batch-size", str(cfg.label_batch),
             "--grid-size", str(cfg.grid_size), "--resolution", str(cfg.resolution)]
     if "every" in {p.name for p in fit_cmd.params}:
         args += ["--every", str(cfg.label_every)]
@@ -153,8 +156,18 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
     """Pretrain on the rigid world, fine-tune on the vegetation world; returns the best checkpoint."""
     from ..learn.train import train
 
-    init = _shipped_compatible(cfg) if cfg.init_from_shipped else None
+    # the ablation without L_g never starts from the shipped checkpoint: that one has seen L_g
+    init = _shipped_compatible(cfg) if cfg.init_from_shipped and name != "monoforce_no_geom" else None
     loss = dict(VARIANTS[name])
+    # the shipped model's (small, CPU-friendly) architecture for every variant, so rows compare like with like
+    encoder = {"pretrained": True, "fuse_channels": 64, "feature_channels": 32, "depth_min": 1.0, "depth_max": 10.0,
+               "depth_step": 0.5, "bev_width": 32, "head_width": 32, "freeze_backbone": cfg.freeze_backbone}
+    if init is not None:
+        from ..model import load_checkpoint
+
+        encoder = {k: v for k, v in load_checkpoint(init)["encoder_config"].items()
+                   if k not in ("image_size", "grid_size", "grid_resolution")}
+        encoder["freeze_backbone"] = cfg.freeze_backbone
     stages = [("pretrain", data[("rigid", "train")], cfg.pretrain_steps),
               ("finetune", data[("vegetation", "train")], cfg.finetune_steps)]
     if init is not None:
@@ -167,7 +180,7 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
             "grid": {"resolution": cfg.resolution, "size": cfg.grid_size},
             "data": {"train": [str(s) for s in seqs], "val_fraction": 0.0 if len(seqs) < 2 else 0.5,
                      "image_size": list(cfg.image_size), "batch_size": cfg.batch_size, "horizon": cfg.label_horizon},
-            "model": {"robot": cfg.robot, "encoder": {"freeze_backbone": cfg.freeze_backbone}},
+            "model": {"robot": cfg.robot, "encoder": encoder},
             "loss": {**loss, "traj_weight": 0.0},
             "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": "constant"},
             "log": {"progress": True},
