@@ -35,3 +35,12 @@ def test_cli_writes_labels_resumes_and_summarises(tmp_path):
     # everything labelled: nothing to do
     r = CliRunner().invoke(main, args, catch_exceptions=False)
     assert "0 sample(s) to fit, 3 already labelled" in r.output
+
+
+def test_cli_every_fits_every_kth_frame(tmp_path):
+    seq = write_toy_sequence(tmp_path / "seq0", frames=4, image_wh=(16, 10))
+    args = ["fit-terrain", str(seq), "--grid-size", "32", "--horizon", "0.5", "--iterations", "0", "--every", "2"]
+    r = CliRunner().invoke(main, args, catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    assert "2 sample(s) to fit" in r.output
+    assert len(list((seq / "labels").glob("*.npz"))) == 2

@@ -191,10 +191,12 @@ def plot_fit(res, b: int, out: Path, title: str = "") -> None:
 @click.option("--resolution", type=float, default=0.1, show_default=True, help="Map cell size, m.")
 @click.option("--batch-size", type=int, default=4, show_default=True, help="Samples fitted together.")
 @click.option("--limit", type=int, default=None, help="Fit at most N samples (not counting skipped ones).")
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Fit only every k-th frame of each sequence (the others stay unlabelled; L_t skips them).")
 @click.option("--overwrite", is_flag=True, help="Refit samples that already have a label file.")
 @click.option("--figures", is_flag=True, help="Also write SEQ/labels/figures/<stamp>.png per sample.")
-def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resolution, batch_size, limit, overwrite,
-                figures):
+def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resolution, batch_size, limit, every,
+                overwrite, figures):
     """Fit terrain labels H_t* and W_t through the physics for every sample of DATASET."""
     import torch
     from tqdm import tqdm
@@ -220,6 +222,8 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resol
             continue
         datasets[seq] = ds
         for i in range(len(ds)):
+            if i % every:
+                continue
             try:  # the frame's stamp name without building the sample (that costs a heightmap)
                 s_, k_ = ds.index[i]
                 name = ds.sequences[s_].frame_names[k_]
