@@ -38,13 +38,13 @@ class DemoConfig:
     image_size: tuple = (96, 160)  # (h, w) rendered and fed to the encoder (the shipped checkpoint's)
     grid_size: int = 128
     resolution: float = 0.1
-    label_horizon: float = 5.0  # s of trajectory the labels are fitted to
-    label_iterations: int = 60
+    label_horizon: float = 4.0  # s of trajectory the labels are fitted to
+    label_iterations: int = 30
     label_every: int = 2  # fit every k-th frame's sample
     label_batch: int = 32  # samples fitted together
     eval_horizon: float = 5.0  # s of trajectory predicted in the evaluation
-    pretrain_steps: int = 120  # optimizer steps on the rigid world
-    finetune_steps: int = 120  # optimizer steps on the vegetation world
+    pretrain_steps: int = 60  # optimizer steps on the rigid world
+    finetune_steps: int = 80  # optimizer steps on the vegetation world
     batch_size: int = 4
     completion_steps: int = 300
     init_from_shipped: bool = True  # start the image models from the shipped checkpoint if compatible
