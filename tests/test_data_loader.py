@@ -173,3 +173,26 @@ def test_root_folder_expands_and_workers_can_load(root):
 
     ds2 = pickle.loads(pickle.dumps(ds))  # DataLoader workers get a copy
     assert torch.equal(ds2[4].hm_geom, ds[4].hm_geom)
+
+
+def test_lidar_only_frames_load_without_images(tmp_path):
+    """``world generate --image-every k`` writes scans every frame but images only every k-th."""
+    import numpy as np
+
+    from monoforce.data import MonoforceDataset, load_sequence
+    from monoforce.data.format import SequenceWriter
+    from monoforce.data.testing import T_BASE_LIDAR, toy_cameras, toy_cloud, toy_poses
+
+    cams = toy_cameras(16, 10)
+    stamps = 10.0 + np.arange(4) / 10.0
+    T = toy_poses(stamps)
+    w = SequenceWriter(tmp_path / "s", robot="marv", cameras=cams, T_base_lidar=T_BASE_LIDAR)
+    for k in range(4):
+        imgs = {c.name: np.zeros((c.height, c.width, 3), np.uint8) for c in cams} if k % 2 == 0 else {}
+        w.add_frame(stamps[k], imgs, toy_cloud(T[k], n=500, seed=k))
+    w.write_base_poses(stamps, T)
+    w.close()
+    seq = load_sequence(tmp_path / "s")
+    assert [seq.has_images(k) for k in range(4)] == [True, False, True, False]
+    ds = MonoforceDataset([tmp_path / "s"], horizon=0.2)
+    assert ds[0].images is not None and ds[1].images is None

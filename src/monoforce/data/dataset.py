@@ -179,7 +179,7 @@ def make_sample(seq: Sequence, k: int, ds: MonoforceDataset) -> Sample:
         cals = [c.resized(ds.image_size[1], ds.image_size[0]) for c in cals]
     image_hw = (cals[0].height, cals[0].width) if cals else (0, 0)
     images = None
-    if ds.load_images and cams:
+    if ds.load_images and cams and seq.has_images(k):
         imgs = seq.load_images(k, cams, ds.image_size)
         images = torch.from_numpy(imgs).permute(0, 3, 1, 2).to(dt) / 255.0
         image_hw = tuple(images.shape[-2:])

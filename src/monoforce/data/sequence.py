@@ -57,9 +57,14 @@ class Sequence:
     control_stamps: np.ndarray | None = None
     controls: np.ndarray | None = None
     truth: Truth | None = None
+    image_frames: frozenset = frozenset()  # frame names that have camera images (all cameras)
 
     def __len__(self) -> int:
         return len(self.frame_names)
+
+    def has_images(self, k: int) -> bool:
+        """Whether frame ``k`` has camera images (lidar-only frames have none)."""
+        return self.frame_names[k] in self.image_frames
 
     # ---------------------------------------------------------------- paths
     def image_path(self, k: int, camera: str) -> Path:
@@ -236,8 +241,11 @@ def load_sequence(path, robot: str | None = None, validate: bool = False) -> Seq
         cameras[cam] = fmt.read_camera_info(cam_file, transforms[cam], name=cam)
     camera_names = list(cameras)
     frame_set = set(frame_names)
+    # frames with no image at all are lidar-only frames (``world generate --image-every k``); a frame
+    # with some cameras but not others is an error
+    any_image = set().union(*images_per_cam.values()) if images_per_cam else set()
     for cam in camera_names:
-        missing = sorted(frame_set - images_per_cam[cam])
+        missing = sorted((frame_set & any_image) - images_per_cam[cam])
         if missing:
             raise DataFormatError(f"{path}: missing image file images/{missing[0]}_{cam}.png "
                                   f"({len(missing)} frame(s) lack camera {cam!r})")
@@ -260,7 +268,8 @@ def load_sequence(path, robot: str | None = None, validate: bool = False) -> Seq
     seq = Sequence(path=path, robot=str(robot), source=str(source), meta=meta, frame_names=frame_names,
                    stamps=np.array([fmt.str_to_stamp(n) for n in frame_names]), cameras=cameras,
                    camera_names=camera_names, transforms=transforms, lidar_frame=lidar_frame,
-                   T_base_lidar=T_base_lidar, has_clouds=has_clouds)
+                   T_base_lidar=T_base_lidar, has_clouds=has_clouds,
+                   image_frames=frozenset(n for n in frame_names if n in any_image))
 
     # --- poses (stored as lidar poses; we keep base_link poses)
     pose_file = path / "poses" / "lidar_poses.csv"
