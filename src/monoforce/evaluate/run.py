@@ -131,7 +131,7 @@ def replay(robot, terrain: Terrain, batch, config: EvalConfig = EvalConfig()):
         ``x_pred [B,T,3]``, ``R_pred [B,T,3,3]`` at the recorded stamps ``batch["traj_t"]`` and the
         mask ``valid [B,T]`` of recorded poses inside the horizon.
     """
-    from ..learn.fit_terrain import interpolate_poses, resample_controls
+    from ..learn.fit_terrain import resample_controls
 
     t, valid = batch["traj_t"].float(), batch["traj_valid"].bool()
     if config.horizon is not None:
@@ -143,10 +143,8 @@ def replay(robot, terrain: Terrain, batch, config: EvalConfig = EvalConfig()):
                                  torch.zeros(B, 1), steps, config.dt)[:, 0]
     state = recorded_initial_state(batch)
     traj = simulate(robot, terrain, controls, dt=config.dt, state=state, substeps=config.substeps)
-    sim_x = torch.cat([traj.initial.x[:, None], traj.x], 1)
-    sim_R = torch.cat([traj.initial.R[:, None], traj.R], 1)
-    x, R = interpolate_poses(sim_x[:, None], sim_R[:, None], config.dt, t[:, None])
-    return x[:, 0], R[:, 0], valid
+    x, R = traj.interpolate(t)  # per-sample recorded stamps
+    return x, R, valid
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -458,16 +458,9 @@ def interpolate_poses(sim_x, sim_R, dt, query_t):
     Returns:
         ``x [B, K, Q, 3]``, ``R [B, K, Q, 3, 3]``.
     """
-    S1 = sim_x.shape[2]
-    u = (query_t / dt).clamp(0, S1 - 1 - 1e-6)
-    k0 = torch.floor(u).long().clamp(0, S1 - 2)
-    s = (u - k0.to(u.dtype)).to(sim_x.dtype)[..., None]
-    g = lambda a, k: torch.gather(a, 2, k.reshape(*k.shape, *([1] * (a.dim() - 3))).expand(*k.shape, *a.shape[3:]))  # noqa: E731
-    x0, x1 = g(sim_x, k0), g(sim_x, k0 + 1)
-    R0, R1 = g(sim_R, k0), g(sim_R, k0 + 1)
-    x = x0 + s * (x1 - x0)
-    R = R0 @ exp_so3(s * log_so3(R0.transpose(-1, -2) @ R1))
-    return x, R
+    from ..physics.engine import interpolate_states
+
+    return interpolate_states(sim_x[..., 0, :], sim_R[..., 0, :, :], sim_x[..., 1:, :], sim_R[..., 1:, :, :], dt, query_t)
 
 
 def finite_difference_velocity(t, x, R, valid, index):

@@ -225,7 +225,7 @@ def make_trajectory_chunks(batch, chunk: float = 1.0, dt: float = 0.01, max_chun
 
 
 def interpolate_rollout(x0, R0, x, R, dt: float, times):
-    """Pose of simulated rollouts at arbitrary per-rollout times.
+    """Pose of simulated rollouts at per-rollout times (``monoforce.physics.engine.interpolate_states``).
 
     Args:
         x0 ``[N,3]``, R0 ``[N,3,3]``: state at t = 0; ``x [N,S,3]``, ``R [N,S,3,3]``
@@ -234,19 +234,9 @@ def interpolate_rollout(x0, R0, x, R, dt: float, times):
     Returns:
         ``x [N,M,3]`` (linear) and ``R [N,M,3,3]`` (geodesic between neighbours).
     """
-    N, S = x.shape[:2]
-    xs = torch.cat([x0[:, None], x], 1)  # [N, S+1, 3] at k dt, k = 0..S
-    Rs = torch.cat([R0[:, None], R], 1)
-    f = (times / dt).clamp(0, S)
-    k = f.floor().long().clamp(max=S - 1)
-    a = (f - k.to(f.dtype))[..., None]  # [N, M, 1]
-    gather = lambda y, idx: torch.gather(y, 1, idx.view(N, -1, *([1] * (y.dim() - 2))).expand(-1, -1, *y.shape[2:]))
-    xa, xb = gather(xs, k), gather(xs, k + 1)
-    Ra, Rb = gather(Rs, k), gather(Rs, k + 1)
-    from ..geometry import exp_so3
+    from ..physics.engine import interpolate_states
 
-    rel = log_so3(Ra.transpose(-1, -2) @ Rb)  # body-frame increment
-    return xa + a * (xb - xa), Ra @ exp_so3(a * rel)
+    return interpolate_states(x0, R0, x, R, dt, times)
 
 
 def trajectory_loss_terms(x_pred, R_pred, x_true, R_true, mask):

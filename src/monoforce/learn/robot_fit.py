@@ -102,20 +102,6 @@ def _principal(J: torch.Tensor):
     return p.clamp_min(1e-9), Q
 
 
-def _interp_poses(t_sim: torch.Tensor, x: torch.Tensor, R: torch.Tensor, times: torch.Tensor):
-    """Linear interpolation of ``x [B, T, 3]`` and (elementwise) ``R [B, T, 3, 3]`` at ``times [B, Tr]`` s."""
-    B, T = x.shape[:2]
-    tt = times.clamp(float(t_sim[0]), float(t_sim[-1]))
-    idx = torch.searchsorted(t_sim.contiguous(), tt.contiguous()).clamp(1, T - 1)  # [B, Tr]
-    t0, t1 = t_sim[idx - 1], t_sim[idx]
-    w = ((tt - t0) / (t1 - t0).clamp_min(1e-12)).unsqueeze(-1)
-    gx = lambda a, i: torch.gather(a, 1, i[..., None].expand(*i.shape, a.shape[-1]))  # noqa: E731
-    xi = gx(x, idx - 1) * (1 - w) + gx(x, idx) * w
-    Rf = R.reshape(B, T, 9)
-    Ri = (gx(Rf, idx - 1) * (1 - w) + gx(Rf, idx) * w).reshape(*idx.shape, 3, 3)
-    return xi, Ri
-
-
 def fit_robot_parameters(
     robot,
     terrain,
@@ -203,10 +189,7 @@ def fit_robot_parameters(
         mass, cog, J = build()
         rb = robot.replace(mass=mass, cog=cog, inertia=J)
         traj = monoforce.simulate(rb, terrain, controls, dt=cfg.dt, state=state, **cfg.simulate_kwargs)
-        t_sim = torch.cat([torch.zeros(1, dtype=traj.t.dtype, device=traj.t.device), traj.t])
-        xs = _with_initial(traj, "x")  # [B, T + 1, 3], base_link, t = 0 first
-        Rs = _with_initial(traj, "R")
-        xi, Ri = _interp_poses(t_sim, xs, Rs, times.to(t_sim))
+        xi, Ri = traj.interpolate(times.to(traj.t))  # per-rollout stamps, geodesic in rotation
         pos = ((xi - x) ** 2).sum(-1).mean() / cfg.position_scale**2
         rot = ((Ri - R) ** 2).sum((-1, -2)).mean() * 0.5
         loss = pos + cfg.w_rotation * rot / cfg.position_scale
@@ -233,10 +216,3 @@ def fit_robot_parameters(
     mass, cog, J = best[1]
     fitted = robot.replace(mass=mass, cog=cog, inertia=J)
     return RobotFitResult(fitted, mass, cog, J, history, rmse_hist, time.perf_counter() - t_start)
-
-
-def _with_initial(traj, name: str) -> torch.Tensor:
-    """Trajectory field ``x`` or ``R`` with the initial state's (base_link) value prepended at t = 0: ``[B, T+1, ...]``."""
-    seq = getattr(traj, name)
-    init = getattr(traj.initial, name)
-    return torch.cat([init.reshape(seq.shape[0], 1, *seq.shape[2:]).to(seq), seq], 1)

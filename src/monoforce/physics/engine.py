@@ -107,23 +107,40 @@ class Trajectory:
         """Pose at arbitrary times, using the initial state at t = 0.
 
         Args:
-            times: ``[M]`` s (clamped to ``[0, t[-1]]``).
+            times: ``[M]`` s shared by all rollouts, or ``[..., M]`` s per rollout (clamped to
+                ``[0, t[-1]]``).
         Returns:
             ``x [..., M, 3]`` m (linear) and ``R [..., M, 3, 3]`` (geodesic between neighbouring steps).
         """
-        times = torch.as_tensor(times, dtype=self.x.dtype, device=self.x.device).reshape(-1)
-        xs = torch.cat([self.initial.x.unsqueeze(-2).expand(*self.x.shape[:-2], 1, 3), self.x], -2)
-        Rs = torch.cat([self.initial.R.unsqueeze(-3).expand(*self.R.shape[:-3], 1, 3, 3), self.R], -3)
-        T = self.x.shape[-2]
-        s = (times / self.dt).clamp(0, T)
-        k0 = torch.floor(s).long().clamp(max=T - 1)
-        a = (s - k0.to(s.dtype))
-        x0, x1 = xs[..., k0, :], xs[..., k0 + 1, :]
-        x = x0 + a[:, None] * (x1 - x0)
-        R0, R1 = Rs[..., k0, :, :], Rs[..., k0 + 1, :, :]
-        rel = log_so3(R0.transpose(-1, -2) @ R1)
-        R = R0 @ exp_so3(a[:, None] * rel)
-        return x, R
+        return interpolate_states(self.initial.x, self.initial.R, self.x, self.R, self.dt, times)
+
+
+def interpolate_states(x0, R0, x, R, dt: float, times) -> tuple[torch.Tensor, torch.Tensor]:
+    """Poses of rollouts at arbitrary times — the one implementation every replay uses.
+
+    Args:
+        x0 ``[..., 3]``, R0 ``[..., 3, 3]``: the state at t = 0.
+        x ``[..., S, 3]``, R ``[..., S, 3, 3]``: the states at ``t_k = (k + 1) dt`` (Trajectory convention).
+        times: ``[M]`` s (shared) or ``[..., M]`` s (per rollout), clamped to ``[0, S dt]``.
+    Returns:
+        ``x [..., M, 3]`` (linear) and ``R [..., M, 3, 3]`` (``R_k exp(a log(R_kᵀ R_{k+1}))``).
+    """
+    lead = x.shape[:-2]
+    S = x.shape[-2]
+    times = torch.as_tensor(times, dtype=x.dtype, device=x.device)
+    if times.dim() == 1:
+        times = times.expand(*lead, times.shape[0])
+    xs = torch.cat([x0.unsqueeze(-2).expand(*lead, 1, 3), x], -2)  # [..., S+1, 3] at k dt
+    Rs = torch.cat([R0.unsqueeze(-3).expand(*lead, 1, 3, 3), R], -3)
+    s = (times / dt).clamp(0, S)
+    k0 = torch.floor(s).long().clamp(max=S - 1)  # [..., M]
+    a = (s - k0.to(s.dtype)).unsqueeze(-1)
+    take = lambda y, k: torch.gather(y, len(lead), k.reshape(*k.shape, *([1] * (y.dim() - len(lead) - 1)))  # noqa: E731
+                                     .expand(*k.shape, *y.shape[len(lead) + 1:]))
+    x_a, x_b = take(xs, k0), take(xs, k0 + 1)
+    R_a, R_b = take(Rs, k0), take(Rs, k0 + 1)
+    rel = log_so3(R_a.transpose(-1, -2) @ R_b)
+    return x_a + a * (x_b - x_a), R_a @ exp_so3(a * rel)
 
 
 # ----------------------------------------------------------------------------- helpers
