@@ -22,7 +22,7 @@ from typing import Sequence
 
 import torch
 
-from ..errors import ConfigError, ShapeError
+from ..errors import ConfigError, DataFormatError, ShapeError
 from ..utils.checks import check_finite
 
 ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
@@ -168,7 +168,12 @@ class Robot:
             track_width: m; default = distance between the mean y of the left and right drive points.
             seed: sampling seed (same seed, same robot).
         """
-        verts, faces = _read_obj(path)
+        from ..geometry.mesh import read_obj
+
+        try:
+            verts, faces = read_obj(path)
+        except DataFormatError as exc:
+            raise ConfigError(str(exc)) from None
         g = torch.Generator().manual_seed(int(seed))
         v = torch.as_tensor(verts, dtype=torch.float64)
         fc = torch.as_tensor(faces, dtype=torch.long)
@@ -485,25 +490,6 @@ def _build_from_description(desc, dtype, device, source):
         if isinstance(exc, (ConfigError, ShapeError)):
             raise
         raise ConfigError(f"invalid robot description {source}: {exc!r}") from exc
-
-
-def _read_obj(path):
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"mesh file {str(path)!r} does not exist")
-    verts, faces = [], []
-    with open(path) as f:
-        for line in f:
-            if line.startswith("v "):
-                verts.append([float(x) for x in line.split()[1:4]])
-            elif line.startswith("f "):
-                idx = [int(tok.split("/")[0]) for tok in line.split()[1:]]
-                idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
-                for k in range(1, len(idx) - 1):  # fan-triangulate polygons
-                    faces.append([idx[0], idx[k], idx[k + 1]])
-    if not verts or not faces:
-        raise ConfigError(f"mesh file {str(path)!r} has no vertices or faces")
-    return verts, faces
 
 
 def _farthest_point_sample(cand: torch.Tensor, n: int) -> torch.Tensor:

@@ -215,23 +215,9 @@ def rasterize_mesh(path, grid: GridSpec) -> torch.Tensor:
     """
     import numpy as np
 
-    path = Path(path)
-    if not path.is_file():
-        raise DataFormatError(f"support_mesh: no such file {path}")
-    verts, faces = [], []
-    with open(path) as fh:
-        for line in fh:
-            if line.startswith("v "):
-                verts.append([float(a) for a in line.split()[1:4]])
-            elif line.startswith("f "):
-                idx = [int(a.split("/")[0]) for a in line.split()[1:]]
-                for k in range(1, len(idx) - 1):  # fan-triangulate polygons
-                    faces.append([idx[0], idx[k], idx[k + 1]])
-    if not verts or not faces:
-        raise DataFormatError(f"support_mesh: {path} has no vertices/faces")
-    V = np.asarray(verts, np.float64)
-    Fc = np.asarray(faces, np.int64)
-    Fc = np.where(Fc < 0, Fc + len(V) + 1, Fc) - 1  # OBJ is 1-based, negatives count from the end
+    from ..geometry.mesh import read_obj
+
+    V, Fc = read_obj(path, what="support_mesh")
     centre = 0.5 * (V[:, :2].min(0) + V[:, :2].max(0))
     V[:, :2] -= centre
     S, res, L2 = grid.size, grid.resolution, grid.half_length
