@@ -20,9 +20,13 @@ import click
               help="Lidar completion network (.pt written by the demo).")
 @click.option("--horizon", type=float, default=5.0, show_default=True, help="Seconds of trajectory to predict.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="eval_out", show_default=True)
-@click.option("--no-figures", is_flag=True)
+@click.option("--no-figures", is_flag=True, help="Skip the qualitative figures and the wall case.")
 def evaluate(rigid, vegetation, model_ckpt, lss_ckpt, nogeom_ckpt, completion_path, horizon, out_dir, no_figures):
-    """Evaluate every terrain source through the same physics on the given test splits."""
+    """Evaluate every terrain source through the same physics on the given test splits.
+
+    Writes OUT/tables.md and tables.json (Tables I-III), OUT/metrics.json, OUT/per_sample.json,
+    OUT/figures/qualitative_<split>.png (Fig. 5) and OUT/figures/ood_wall.png + ood_wall.json (Fig. 6).
+    """
     import torch
 
     from monoforce.evaluate.completion import LidarCompletionNet
@@ -45,6 +49,15 @@ def evaluate(rigid, vegetation, model_ckpt, lss_ckpt, nogeom_ckpt, completion_pa
     grid = models.monoforce.grid
     res = evaluate_splits(splits, models, Path(out_dir), grid=grid, config=EvalConfig(horizon=horizon),
                           figures=not no_figures)
+    if not no_figures:
+        from monoforce.evaluate.ood import wall_case
+
+        imgs = [m for m in (models.monoforce, models.monoforce_no_geom, models.lss_geom) if m is not None]
+        ood = wall_case({k: getattr(models, k) for k in ("monoforce", "monoforce_no_geom", "lss_geom")
+                         if getattr(models, k) is not None}, models.monoforce.robot,
+                        Path(out_dir) / "figures" / "ood_wall.png", imgs[0].image_size or (96, 160), grid=grid)
+        atomic_write_text(Path(out_dir) / "ood_wall.json", json.dumps(ood, indent=2))
+        click.echo("wall case (Fig. 6): " + ", ".join(f"{k}: blocked={v['blocked']}" for k, v in ood.items()))
     agg = aggregate_seeds([res])
     write_tables(agg, Path(out_dir))
     atomic_write_text(Path(out_dir) / "metrics.json", json.dumps(metrics_json(agg), indent=2, sort_keys=True))
