@@ -97,3 +97,22 @@ def test_evaluate_splits_writes_records_and_figure(recorded, tmp_path):
     assert set(res["rigid"]) == {"lidar_interp", "oracle"}
     assert (tmp_path / "per_sample.json").exists()
     assert (tmp_path / "figures" / "qualitative_rigid.png").stat().st_size > 10_000
+
+
+def test_evaluate_cli_with_the_shipped_model(recorded, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from monoforce.cli import main
+    from monoforce.model import shipped_checkpoint_path
+
+    if not shipped_checkpoint_path("synthetic").exists():
+        pytest.skip("no shipped checkpoint")
+    robot, ds = recorded
+    r = CliRunner().invoke(main, ["evaluate", "--rigid", str(ds.sequences[0].path), "--horizon", "1.5",
+                                  "--no-figures", "--out", str(tmp_path)], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert {"lidar_interp", "monoforce", "oracle"} <= set(metrics["rigid"])
+    assert "Table I" in (tmp_path / "tables.md").read_text()
