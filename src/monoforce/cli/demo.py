@@ -10,8 +10,10 @@ import click
 @click.option("--quick", is_flag=True, help="A much smaller run (about 2 minutes on 2 CPU cores).")
 @click.option("--seeds", default="0", show_default=True, help="Comma-separated seeds; the report shows the spread.")
 @click.option("--robot", default="marv", show_default=True, help="Robot preset.")
-@click.option("--no-shipped", is_flag=True, help="Train the image models from the ImageNet trunk, not the shipped checkpoint.")
-def demo(out_dir, quick, seeds, robot, no_shipped):
+@click.option("--from-shipped", is_flag=True,
+              help="Fine-tune the shipped checkpoint (MonoForce and LSS rows) instead of training every image model "
+                   "from the ImageNet trunk with the same budget (the default, a fair comparison).")
+def demo(out_dir, quick, seeds, robot, from_shipped):
     """Generate a world, fit terrain labels, train, evaluate, and write DIR/report.html + DIR/metrics.json.
 
     Re-running with the same DIR resumes: finished steps are skipped.
@@ -24,7 +26,7 @@ def demo(out_dir, quick, seeds, robot, no_shipped):
     except ValueError:
         raise click.BadParameter(f"--seeds must be comma-separated integers, got {seeds!r}")
     cfg.robot = robot
-    cfg.init_from_shipped = not no_shipped
+    cfg.init_from_shipped = from_shipped
     metrics = run_demo(out_dir, cfg)
     for split, methods in metrics.items():
         click.echo(f"{split}: " + ", ".join(f"{m} Δx {r['dx_m']:.3f} m ΔR {r['dR_deg']:.2f}°" for m, r in methods.items()))

@@ -47,7 +47,9 @@ class DemoConfig:
     finetune_steps: int = 80  # optimizer steps on the vegetation world
     batch_size: int = 4
     completion_steps: int = 300
-    init_from_shipped: bool = True  # start the image models from the shipped checkpoint if compatible
+    # False: all three image models start from the ImageNet trunk with the same budget (a fair
+    # comparison); True: MonoForce and LSS fine-tune the shipped checkpoint (which has seen L_t)
+    init_from_shipped: bool = False
     freeze_backbone: bool = True  # train depth/feature head, BEV net and heads on the frozen ImageNet trunk
     difficulty: float = 0.5
 
@@ -158,6 +160,9 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
 
     # the ablation without L_g never starts from the shipped checkpoint: that one has seen L_g
     init = _shipped_compatible(cfg) if cfg.init_from_shipped and name != "monoforce_no_geom" else None
+    if init is not None:
+        log(f"note: {name} fine-tunes the shipped checkpoint, which was trained with L_t + L_g + L_tau; "
+            "rows are then not an independent comparison")
     loss = dict(VARIANTS[name])
     # the shipped model's (small, CPU-friendly) architecture for every variant, so rows compare like with like
     encoder = {"pretrained": True, "fuse_channels": 64, "feature_channels": 32, "depth_min": 1.0, "depth_max": 10.0,
