@@ -241,16 +241,21 @@ def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
     return metrics
 
 
-def _claim(agg: dict) -> str:
-    veg = agg.get("vegetation", {})
-    rig = agg.get("rigid", {})
+def _claim(agg: dict, margin: float = 0.1) -> str:
+    """The paper's claim, checked: on vegetation MonoForce beats every other source by > ``margin``
+    (relative) in both Δx and ΔR; on rigid terrain all sources are comparable."""
+    veg, rig = agg.get("vegetation", {}), agg.get("rigid", {})
     lines = []
-    if "monoforce" in veg and "lidar_interp" in veg:
-        m, l_ = veg["monoforce"], veg["lidar_interp"]
-        better = m["dx_m"] < l_["dx_m"] and m["dR_deg"] < l_["dR_deg"]
-        lines.append(f"Vegetation split: MonoForce Δx {m['dx_m']:.3f} m / ΔR {m['dR_deg']:.2f}° vs lidar interpolation "
-                     f"{l_['dx_m']:.3f} m / {l_['dR_deg']:.2f}° — the paper's claim (MonoForce clearly better on "
-                     f"vegetation) {'holds' if better else 'does NOT hold'} in this run.")
+    if "monoforce" in veg:
+        m = veg["monoforce"]
+        for other in ("lidar_interp", "lidar_completion", "lss_geom"):
+            if other not in veg:
+                continue
+            o = veg[other]
+            better = m["dx_m"] < (1 - margin) * o["dx_m"] and m["dR_deg"] < (1 - margin) * o["dR_deg"]
+            lines.append(f"Vegetation, MonoForce vs {other}: Δx {m['dx_m']:.3f} vs {o['dx_m']:.3f} m, ΔR "
+                         f"{m['dR_deg']:.2f} vs {o['dR_deg']:.2f}° — {'clearly better' if better else 'NOT clearly better'} "
+                         f"(> {margin:.0%} in both).")
     if rig:
         dxs = {k: v["dx_m"] for k, v in rig.items() if k != "oracle" and math.isfinite(v["dx_m"])}
         if dxs:
