@@ -200,7 +200,8 @@ def make_trajectory_chunks(batch, chunk: float = 1.0, dt: float = 0.01, max_chun
             span = (t[kb] - t[ka]).clamp_min(1e-6)
             v0 = (x[kb] - x[ka]) / span
             omega0 = log_so3(R[kb] @ R[ka].transpose(-1, -2)) / span  # world frame: R_b = exp(ω Δt) R_a
-            sim_t = t0 + dt * torch.arange(1, steps + 1, dtype=t.dtype, device=t.device)
+            # control k is held during step k (physics convention): the command at the step's start
+            sim_t = t0 + dt * torch.arange(0, steps, dtype=t.dtype, device=t.device)
             rows.append(dict(sample=b, x0=x[k0], R0=R[k0], v0=v0, omega0=omega0,
                              controls=hold_controls(ct, cu, sim_t), times=t[sel] - t0, x=x[sel], R=R[sel]))
     if not rows:
