@@ -50,11 +50,13 @@ def _batch_from_render(images: dict, rig, base_to_map: torch.Tensor) -> dict:
 
 
 def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec = GridSpec(), scene: str = "vegetation",
-              seed: int = 7, wall_distance: float = 3.0, speed: float = 0.6, seconds: float = 8.0, dt: float = 0.01) -> dict:
+              seed: int = 7, wall_distance: float = 3.0, speed: float = 0.6, seconds: float = 8.0, dt: float = 0.01,
+              geometry_only: tuple = ("lss_geom",)) -> dict:
     """Drive straight at a wall; compare each model's predicted path with the true one.
 
     Args:
         models: ``{name: MonoForce}``.
+        geometry_only: names whose H_g (with default properties) is simulated, as in the evaluation.
     Returns:
         ``{name: {"final_x_m", "max_x_m", "blocked", "flipped"}}`` including ``"truth"``; also writes a figure.
     """
@@ -92,10 +94,15 @@ def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec =
     for name, model in models.items():
         with torch.no_grad():
             pm = model.predict_terrain(batch)
-        terrain = model.terrain({k: v.float() for k, v in pm.items()})
+        if name in geometry_only:
+            from .run import geometric_terrain
+
+            terrain = geometric_terrain(pm["height_geom"].float(), grid)
+        else:
+            terrain = model.terrain({k: v.float() for k, v in pm.items()})
         traj = simulate(robot, terrain, controls, dt=dt, state=st_map, substeps="auto")
         paths[name] = traj.x[0]
-        maps[name] = pm["height_terrain"][0]
+        maps[name] = terrain.height[0]
         results[name] = _outcome(traj.x[0], traj.R[0], wall_distance)
     fig = plt.figure(figsize=(4.2 * (len(maps) + 1), 3.8))
     ax = fig.add_subplot(1, len(maps) + 1, 1)
@@ -106,7 +113,8 @@ def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec =
     ax.set_title(f"wall {wall_distance} m ahead (true path dashed)", fontsize=9)
     for i, (name, m) in enumerate(maps.items()):
         a = fig.add_subplot(1, len(maps) + 1, i + 2)
-        plot_map(a, m, grid, f"{name}: predicted H_t; blocked={results[name]['blocked']}")
+        kind = "H_g" if name in geometry_only else "H_t"
+        plot_map(a, m, grid, f"{name}: predicted {kind}; blocked={results[name]['blocked']}")
         plot_paths(a, {"recorded": paths["recorded"], name: paths[name]})
     save_figure(fig, out_path)
     return results
