@@ -7,16 +7,6 @@ import torch
 from monoforce.encoder import AugmentationConfig, ImageAugmentation, apply_augmentation, augment_images, post_transform
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors gain nothing from threads, and on a shared, oversubscribed 2-core machine
-    OpenMP barriers make 2 threads many times slower than 1 (see docs/encoder.md)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def dot_image(H, W, u, v, sigma=2.0):
     """[3, H, W] with a Gaussian blob at pixel (u, v) (pixel-centre coordinates)."""
     vv, uu = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")

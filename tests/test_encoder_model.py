@@ -17,16 +17,6 @@ from monoforce.errors import ConfigError, ShapeError
 from test_encoder_splat import rig
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors gain nothing from threads, and on a shared, oversubscribed 2-core machine
-    OpenMP barriers make 2 threads many times slower than 1 (see docs/encoder.md)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny_config(**kw):
     base = dict(image_size=(64, 96), pretrained=False, feature_channels=6, fuse_channels=8, depth_min=1.0,
                 depth_max=6.0, depth_step=0.5, grid_resolution=0.2, grid_size=32, bev_width=4, head_width=4,

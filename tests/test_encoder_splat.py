@@ -22,16 +22,6 @@ from monoforce.geometry import GridSpec, invert_transform, project_points, trans
 R_BASE_OPT = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors gain nothing from threads, and on a shared, oversubscribed 2-core machine
-    OpenMP barriers make 2 threads many times slower than 1 (see docs/encoder.md)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def rig(n_cams, height=1.0, dtype=torch.float64, y_offset=0.0, pitch_down=0.0):
     """cam_to_map [1, n, 4, 4]: cameras at (0, y_offset, height) facing yaw = k * 2 pi / n."""
     T = torch.zeros(1, n_cams, 4, 4, dtype=dtype)

@@ -13,15 +13,6 @@ from monoforce.learn.losses import (geometric_loss, hold_controls, interpolate_r
                                     trajectory_loss_terms)
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    # the machine is shared: one intra-op thread is much faster than two contending ones here
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_masked_mse_is_the_mean_over_measured_cells_and_ignores_nan():
     pred = torch.zeros(2, 4, 4)
     target = torch.full((2, 4, 4), float("nan"))

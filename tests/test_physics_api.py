@@ -6,15 +6,6 @@ import monoforce as mf
 from monoforce.physics import State, initial_state, PROPERTY_RANGES
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    # the machine is shared: one intra-op thread is much faster than two contending ones here
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.mark.parametrize("name", ["marv", "tradr", "husky"])
 def test_presets_have_expected_size_and_mass(name):
     r = mf.Robot.preset(name)

@@ -1,18 +1,8 @@
 """``monoforce simulate`` writes a trajectory (npz + csv) and a figure."""
 import numpy as np
-import pytest
-import torch
 from click.testing import CliRunner
 
 from monoforce.cli.simulate import simulate
-
-
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_simulate_cli_scene_and_heightmap(tmp_path):

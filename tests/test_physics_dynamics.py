@@ -11,15 +11,6 @@ from monoforce.physics import GRAVITY, State, initial_state, place_on_terrain
 torch.manual_seed(0)
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    # the machine is shared: one intra-op thread is much faster than two contending ones here
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def plane(slope_x=0.0, slope_y=0.0, size=64, res=0.1, offset=0.0, dtype=torch.float32):
     X, Y = GridSpec(res, size).meshgrid(dtype=dtype)
     return (slope_x * X + slope_y * Y + offset)[None]

@@ -9,14 +9,6 @@ from monoforce.errors import ConfigError, NonFiniteError, ShapeError, UnstableTi
 from monoforce.physics import State, max_stable_dt
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 R = mf.Robot.preset("husky")
 TERR = mf.Terrain.flat(size=16)
 

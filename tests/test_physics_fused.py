@@ -21,14 +21,6 @@ def _no_silent_fallback(request, monkeypatch):
     yield
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def small_robot(dtype):
     """A 12-point box robot, 0.6 x 0.4 x 0.2 m, with two 'tracks' along the bottom edges."""
     pts, part = [], []

@@ -8,14 +8,6 @@ from monoforce.geometry import GridSpec
 from monoforce.physics import State
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 S = 12
 DT = torch.float64
 

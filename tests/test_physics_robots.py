@@ -10,14 +10,6 @@ from monoforce.errors import ConfigError
 MESH = Path(__file__).resolve().parents[2] / "shared" / "robots" / "tradr.obj"
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_from_yaml_roundtrip(tmp_path):
     y = tmp_path / "r.yaml"
     y.write_text("""

@@ -10,14 +10,6 @@ from monoforce.physics import place_on_terrain
 from monoforce.physics.engine import _Model
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _lookup(terr, x, y, interpolation="bilinear", normal_model="normal"):
     m = _Model(mf.Robot.preset("husky").to(terr.dtype), terr, "twist", interpolation, normal_model, accumulate=False)
     off = torch.zeros(1, 1, dtype=torch.long)

@@ -2,19 +2,9 @@
 import json
 
 import numpy as np
-import pytest
-import torch
 from click.testing import CliRunner
 
 from monoforce.cli import main
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_plan_cli_on_a_heightmap_file(tmp_path):

@@ -12,14 +12,6 @@ from monoforce.plan.adapters import (PhysicsDynamics, TraversabilityRunningCost,
 from monoforce.plan.gradient import differentiable_cost
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def robot():
     return reduced_robot(Robot.preset("tradr"), 32)

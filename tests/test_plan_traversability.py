@@ -11,15 +11,6 @@ from monoforce.plan import (CostConfig, MapConfig, PhysicsModel, SearchConfig, m
 from monoforce.plan.field import distance_field, geometric_cell_cost, lookup_field
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # the rollouts are small; on a shared 2-core machine one intra-op thread is several times faster
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def robot():
     return reduced_robot(Robot.preset("tradr"), 32)

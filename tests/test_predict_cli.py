@@ -16,14 +16,6 @@ from monoforce.learn.train import build_model
 from monoforce.utils.io import atomic_save_torch
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    # the machine is shared: one intra-op thread is much faster than two contending ones here
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "rough-sample" / "marv"
 TINY_ENCODER = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,
                 "depth_step": 1.0, "drop_connect_rate": 0.0}

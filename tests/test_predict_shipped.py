@@ -10,14 +10,6 @@ SHIPPED = shipped_checkpoint_path("synthetic")
 pytestmark = pytest.mark.skipif(not SHIPPED.is_file(), reason="shipped checkpoint not produced yet")
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_shipped_checkpoint_is_small_fp16_and_complete():
     assert SHIPPED.stat().st_size < 40e6
     ck = load_checkpoint("synthetic")

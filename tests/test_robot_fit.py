@@ -8,14 +8,6 @@ from monoforce.plan import reduced_robot
 from monoforce.learn.robot_fit import RobotFitConfig, fit_robot_parameters
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _problem(duration=2.0, dt=0.01):
     robot = reduced_robot(Robot.preset("tradr"), 32)
     g = Terrain.flat(size=48).grid

@@ -12,14 +12,6 @@ from monoforce.learn.config import config_from_dict
 from monoforce.learn.train import build_model, compute_losses, prepare_images
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    # the machine is shared: one intra-op thread is much faster than two contending ones here
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 GRID = {"resolution": 0.2, "size": 32}
 IMAGE = [32, 64]
 TINY_ENCODER = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,

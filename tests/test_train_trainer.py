@@ -14,15 +14,6 @@ from monoforce.model import MonoForce, load_checkpoint
 from test_train_fakes import FakeDataset, TinyEncoder, tiny_config, tiny_encoder_factory
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    # the machine is shared: one intra-op thread is much faster than two contending ones here
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _weights(path):
     return load_checkpoint(path)["model"]
 

@@ -129,25 +129,17 @@ class GradientController:
         return self.knots
 
 
-class MPPIGradientController:
+class MPPIGradientController(MPPIController):
     """MPPI for the global choice, gradient refinement of its mean for the local polish."""
 
     def __init__(self, model: PhysicsModel, mppi_cfg: MPPIConfig | None = None, grad_cfg: GradientConfig | None = None,
                  cost_to_go: torch.Tensor | None = None):
-        self.mppi = MPPI(model, mppi_cfg, cost_to_go=cost_to_go)
+        super().__init__(model, mppi_cfg, cost_to_go=cost_to_go)
         self.cost_to_go = cost_to_go
         self.model = model
         g = grad_cfg or GradientConfig(iterations=5)
         g.control_dt = self.mppi.control_dt
         self.grad_cfg = g
-        self.control_dt = self.mppi.control_dt
-        self.last = None
-
-    def reset(self):
-        self.mppi.reset()
-
-    def shift(self, n: int = 1):
-        self.mppi.shift(n)
 
     def plan(self, state, goal) -> torch.Tensor:
         res = self.mppi.plan(state, goal)
