@@ -497,7 +497,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
              flippers=None, method: str = "euler", control_mode: str = "twist",
              external_force: Callable | None = None, return_contacts: bool = False, substeps=1,
              interpolation: str = "bilinear", normal_model: str = "normal", safety: float = DEFAULT_SAFETY,
-             compile: bool = False) -> Trajectory:
+             compile: bool = False, backend: str = "auto") -> Trajectory:
     """Simulate robots driving over terrain.
 
     Args:
@@ -524,7 +524,13 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         interpolation: ``"bilinear"`` (default) or ``"nearest"`` (piecewise constant, vertical normals).
         normal_model: ``"normal"`` (force along the surface normal, default) or ``"vertical"``.
         safety: fraction of the explicit stability limit allowed (see :func:`max_stable_dt`).
-        compile: run the step through ``torch.compile`` (warm-up cost; see BENCHMARKS.md).
+        compile: run the torch engine's step through ``torch.compile`` (warm-up cost; see BENCHMARKS.md).
+        backend: how ``method="euler"`` is computed — ``"auto"`` (default): the compiled C rollout kernel
+            (:mod:`monoforce.physics.kernel`, forward and hand-derived reverse pass, parallel over
+            rollouts) when the call is on the CPU and uses only what it supports, else the torch engine;
+            ``"kernel"``: the kernel or a ConfigError saying why not; ``"torch"``: the torch engine
+            (autograd through every step; the reference the kernel is tested against). Same model and
+            results (to float rounding) either way.
 
     Returns:
         :class:`Trajectory` with rollout shape ``[B]`` or ``[B, K]``.
@@ -540,6 +546,10 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
     if method not in ("euler", "adjoint", "fused"):
         raise ConfigError(f"method must be 'euler', 'adjoint' or 'fused', got {method!r}")
+    if backend not in ("auto", "torch", "kernel"):
+        raise ConfigError(f"backend must be 'auto', 'kernel' or 'torch', got {backend!r}")
+    if backend == "kernel" and method != "euler":
+        raise ConfigError(f"backend='kernel' computes method='euler', not {method!r}")
     if method == "fused":
         from .fused import simulate_fused
 
@@ -600,6 +610,23 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         if not isinstance(state, State):
             raise ConfigError(f"state must be a monoforce.physics.State or None, got {type(state).__name__}")
         st0 = _broadcast_state(state, lead, dtype, device)
+    if method == "euler" and backend != "torch":
+        from . import kernel
+
+        why = kernel.unsupported_reason(robot, terrain, flippers=None if fmode is None else flippers,
+                                        external_force=external_force, return_contacts=return_contacts,
+                                        interpolation=interpolation, normal_model=normal_model,
+                                        control_mode=control_mode)
+        if why is None:
+            cog = robot.cog.to(dtype)
+            x0, R0 = st0.x.reshape(Rn, 3), st0.R.reshape(Rn, 3, 3)
+            v0, w0 = st0.v.reshape(Rn, 3), st0.omega.reshape(Rn, 3)
+            rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
+            xc, vc, Rm, w = kernel.rollout(robot, terrain, controls.reshape(Rn, T, C), dt, x0 + rc, v0 + _cross(w0, rc),
+                                           R0, w0, n_sub, control_mode, K)
+            return _trajectory(robot, cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
+        if backend == "kernel":
+            raise ConfigError(f"backend='kernel' cannot run this call: {why}")
     if method == "adjoint":
         from .adjoint import simulate_adjoint
 
@@ -644,21 +671,22 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
 
 
 def _assemble(robot, model, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_contacts) -> Trajectory:
-    xc = torch.stack(xs, 1)  # [R, T, 3]
-    Rm = torch.stack(Rs, 1)
-    vc = torch.stack(vs, 1)
-    w = torch.stack(ws, 1)
-    rc = (Rm @ model.cog.unsqueeze(-1)).squeeze(-1)
-    xb = xc - rc
-    vb = vc - _cross(w, rc)
-    half = model.half
-    left = (xc[..., 0].abs() >= half) | (xc[..., 1].abs() >= half)
-    N = robot.num_points
-    t = torch.arange(1, T + 1, dtype=xb.dtype, device=xb.device) * dt
-    out = Trajectory(t=t, x=xb.reshape(*lead, T, 3), R=Rm.reshape(*lead, T, 3, 3), v=vb.reshape(*lead, T, 3),
-                     omega=w.reshape(*lead, T, 3), left_map=left.reshape(*lead, T), initial=st0, dt=dt)
+    out = _trajectory(robot, model.cog, model.half, torch.stack(xs, 1), torch.stack(Rs, 1), torch.stack(vs, 1),
+                      torch.stack(ws, 1), st0, lead, T, dt)
     if return_contacts:
+        N = robot.num_points
         out.contact_forces = torch.stack(fs, 1).reshape(*lead, T, N, 3)
         out.points = torch.stack(qs, 1).reshape(*lead, T, N, 3)
     return out
+
+
+def _trajectory(robot, cog, half, xc, Rm, vc, w, st0, lead, T, dt) -> Trajectory:
+    """CoG states ``xc, vc, w [R, T, 3]``, ``Rm [R, T, 3, 3]`` -> the base_link :class:`Trajectory`."""
+    rc = (Rm @ cog.unsqueeze(-1)).squeeze(-1)
+    xb = xc - rc
+    vb = vc - _cross(w, rc)
+    left = (xc[..., 0].abs() >= half) | (xc[..., 1].abs() >= half)
+    t = torch.arange(1, T + 1, dtype=xb.dtype, device=xb.device) * dt
+    return Trajectory(t=t, x=xb.reshape(*lead, T, 3), R=Rm.reshape(*lead, T, 3, 3), v=vb.reshape(*lead, T, 3),
+                      omega=w.reshape(*lead, T, 3), left_map=left.reshape(*lead, T), initial=st0, dt=dt)
 

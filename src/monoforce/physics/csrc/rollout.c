@@ -1,0 +1,694 @@
+/* Whole-rollout kernel of the monoforce contact engine: forward and hand-derived reverse pass.
+ *
+ * The model is exactly the one of monoforce/physics/engine.py with method="euler",
+ * interpolation="bilinear", normal_model="normal" (docs/physics.md has the formulas):
+ *
+ *   per point i:  r = R pb_i, q = x_c + r, q' = v_c + w x r
+ *                 bilinear h, k, d, mu of the 4 corners of q's cell (edge-replicated outside),
+ *                 analytic slopes hx, hy (zero where the lookup is clamped),
+ *                 n = (-hx, -hy, 1) / sqrt(1 + hx^2 + hy^2), delta = (h - q_z) n_z,
+ *                 N = m_i relu(k delta - d (q'.n)) [delta > 0],
+ *                 slip = u_i (e_x - (e_x.n) n) - (q' - (q'.n) n),
+ *                 f = N n + mu N tanh(|slip|_eps / (2 v_s)) slip / |slip|_eps
+ *   per rollout:  F = sum f - M g e_z, tau = sum r x f,
+ *                 J wdot_b = R^T tau - w_b x J w_b,
+ *                 v_c += dt F / M, w += dt R wdot_b, x_c += dt v_c, R = exp(dt w) R.
+ *
+ * Written as plain C (no torch headers: it compiles in about a second) and called through ctypes
+ * by monoforce/physics/kernel.py. REAL is float or double; the file is compiled once per type.
+ * Parallel over rollouts with pthreads (each rollout's whole horizon is one thread's serial loop,
+ * so its state stays in registers and the map rows it touches stay in cache).
+ *
+ * Points not in contact contribute nothing to the forces nor to any gradient (N = 0 makes every
+ * term of the force's vector-Jacobian product vanish), so the reverse pass visits only the points
+ * that were in contact.
+ */
+#include <tgmath.h> /* sqrt, sin, ... of the REAL type */
+#include <pthread.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifndef REAL
+#define REAL double
+#endif
+#ifndef SUFFIX
+#define SUFFIX f64
+#endif
+#define CAT2(a, b) a##_##b
+#define CAT(a, b) CAT2(a, b)
+#define NAME(x) CAT(x, SUFFIX)
+
+typedef REAL real;
+
+#define GRAVITY 9.81
+#define SLIP_EPS 1e-6
+
+/* Arguments, mirrored by kernel.py's ctypes Structure (keep the field order in sync). */
+typedef struct {
+    int64_t R, T, N, C, S, K, Bw, nthreads, substeps;
+    int64_t want_table, want_ctrl, want_params;
+    double res, dt, vs, mass;
+    const void *table;  /* [Bw S S, 4]: h, k, d, mu per node (row b S^2 + i S + j) */
+    const void *ctrl;   /* [R, T, C] controls */
+    const void *A;      /* [C, N] drive matrix: u_i = sum_c ctrl_c A[c, i] */
+    const void *xc0, *vc0, *R0, *w0; /* [R, 3], [R, 3], [R, 9], [R, 3] CoG state at t = 0 */
+    const void *pb;     /* [N, 3] points relative to the CoG, body axes */
+    const void *m_pts;  /* [N] point masses */
+    const void *J, *Jinv; /* [9] inertia about the CoG and its inverse (body axes) */
+    void *X, *V, *Rt, *W; /* [R, T, 3|9] states after each step (forward output, backward input) */
+    const void *gX, *gV, *gR, *gW; /* [R, T, 3|9] cotangents of those (backward) */
+    void *g_table;      /* [Bw S S, 4] */
+    void *g_ctrl;       /* [R, T, C] */
+    void *g_xc0, *g_vc0, *g_R0, *g_w0; /* [R, 3|9] */
+    void *g_pb, *g_m_pts, *g_mass, *g_J, *g_Jinv; /* [N, 3], [N], [1], [9], [9] */
+} mf_args;
+
+typedef struct {
+    real xc[3], vc[3], R[9], w[3];
+} state_t;
+
+/* ------------------------------------------------------------------ small linear algebra */
+static inline void cross(const real *a, const real *b, real *c) {
+    c[0] = a[1] * b[2] - a[2] * b[1];
+    c[1] = a[2] * b[0] - a[0] * b[2];
+    c[2] = a[0] * b[1] - a[1] * b[0];
+}
+static inline void matvec(const real *M, const real *v, real *o) { /* o = M v */
+    for (int a = 0; a < 3; a++) o[a] = M[3 * a] * v[0] + M[3 * a + 1] * v[1] + M[3 * a + 2] * v[2];
+}
+static inline void matTvec(const real *M, const real *v, real *o) { /* o = M^T v */
+    for (int a = 0; a < 3; a++) o[a] = M[a] * v[0] + M[3 + a] * v[1] + M[6 + a] * v[2];
+}
+
+/* Rodrigues: E = I + a K + b K^2, as geometry.exp_so3 (Taylor below theta^2 = 1e-8). */
+typedef struct {
+    real phi[3], K[9], K2[9], a, b, x;
+    int small;
+} expmap_t;
+
+static void expmap(const real *phi, expmap_t *e, real *E) {
+    real x = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2];
+    e->x = x;
+    e->small = x < 1e-8;
+    if (e->small) {
+        e->a = 1.0 - x / 6.0;
+        e->b = 0.5 - x / 24.0;
+    } else {
+        real th = sqrt(x);
+        e->a = sin(th) / th;
+        e->b = (1.0 - cos(th)) / x;
+    }
+    real *K = e->K;
+    K[0] = 0; K[1] = -phi[2]; K[2] = phi[1];
+    K[3] = phi[2]; K[4] = 0; K[5] = -phi[0];
+    K[6] = -phi[1]; K[7] = phi[0]; K[8] = 0;
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            e->K2[3 * i + j] = K[3 * i] * K[j] + K[3 * i + 1] * K[3 + j] + K[3 * i + 2] * K[6 + j];
+    for (int i = 0; i < 9; i++) E[i] = e->a * K[i] + e->b * e->K2[i];
+    E[0] += 1; E[4] += 1; E[8] += 1;
+    memcpy(e->phi, phi, sizeof(e->phi));
+}
+
+/* Vector-Jacobian product of expmap: gE [9] -> gphi [3]. */
+static void expmap_vjp(const expmap_t *e, const real *gE, real *gphi) {
+    const real *K = e->K;
+    real ga = 0, gb = 0, gK[9];
+    for (int i = 0; i < 9; i++) {
+        ga += gE[i] * K[i];
+        gb += gE[i] * e->K2[i];
+    }
+    /* d(K K) : gE -> gE K^T + K^T gE */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            real s = 0;
+            for (int l = 0; l < 3; l++) s += gE[3 * i + l] * K[3 * j + l] + K[3 * l + i] * gE[3 * l + j];
+            gK[3 * i + j] = e->a * gE[3 * i + j] + e->b * s;
+        }
+    gphi[0] = gK[7] - gK[5];
+    gphi[1] = gK[2] - gK[6];
+    gphi[2] = gK[3] - gK[1];
+    real x = e->x, da, db;
+    if (e->small) {
+        da = -1.0 / 6.0;
+        db = -1.0 / 24.0;
+    } else if (x < 1e-4) { /* series: the closed forms cancel catastrophically here */
+        da = -1.0 / 6.0 + x / 60.0 - x * x / 1680.0;
+        db = -1.0 / 24.0 + x / 360.0 - x * x / 13440.0;
+    } else {
+        real th = sqrt(x);
+        da = (cos(th) - e->a) / (2.0 * x);
+        db = (0.5 * e->a - e->b) / x;
+    }
+    real s = 2.0 * (ga * da + gb * db);
+    for (int i = 0; i < 3; i++) gphi[i] += s * e->phi[i];
+}
+
+/* ------------------------------------------------------------------ per-thread context */
+typedef struct {
+    const mf_args *p;
+    int64_t r0, r1;        /* rollouts [r0, r1) */
+    real *g_table;         /* where this thread accumulates the map gradient */
+    real *g_pb, *g_m_pts;  /* [N, 3], [N] private */
+    real g_mass, g_J[9], g_Jinv[9];
+    /* scratch [N] */
+    real *rx, *ry, *rz, *fa, *fb, *dh;
+    int64_t *base;
+    int *contact;
+    state_t *sub;          /* [substeps] sub-step start states (backward) */
+} worker_t;
+
+typedef struct {
+    real F[3], tau[3];
+    int ncontact;
+} forces_t;
+
+/* Phase 1 over all points: lever arms, grid coordinates and the penetration of the bilinear
+ * height; phase 2 over the points below the surface: full contact force, summed into F, tau. */
+static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *u, forces_t *out) {
+    const mf_args *p = wk->p;
+    const int64_t N = p->N, S = p->S;
+    const real *pb = (const real *)p->pb, *m_pts = (const real *)p->m_pts;
+    const real inv_res = 1.0 / p->res, off = 0.5 * S - 0.5, top = (real)(S - 1);
+    const real *R = s->R;
+    int nc = 0;
+    for (int64_t i = 0; i < N; i++) {
+        real px = pb[3 * i], py = pb[3 * i + 1], pz = pb[3 * i + 2];
+        real rx = R[0] * px + R[1] * py + R[2] * pz;
+        real ry = R[3] * px + R[4] * py + R[5] * pz;
+        real rz = R[6] * px + R[7] * py + R[8] * pz;
+        real fi = (s->xc[0] + rx) * inv_res + off, fj = (s->xc[1] + ry) * inv_res + off;
+        /* fmax/fmin map NaN to the bound: never an out-of-range index (NaN still propagates via q) */
+        real ci = fmin(fmax(fi, 0), top), cj = fmin(fmax(fj, 0), top);
+        int64_t i0 = (int64_t)ci, j0 = (int64_t)cj;
+        if (i0 > S - 2) i0 = S - 2;
+        if (j0 > S - 2) j0 = S - 2;
+        real a = ci - i0, b = cj - j0;
+        int64_t n00 = 4 * (i0 * S + j0);
+        real h = (1 - a) * (1 - b) * tab[n00] + a * (1 - b) * tab[n00 + 4 * S] + (1 - a) * b * tab[n00 + 4] +
+                 a * b * tab[n00 + 4 * S + 4];
+        real dh = h - (s->xc[2] + rz);
+        wk->rx[i] = rx; wk->ry[i] = ry; wk->rz[i] = rz;
+        wk->fa[i] = a; wk->fb[i] = b; wk->base[i] = n00; wk->dh[i] = dh;
+        /* the in-map masks are needed for the slopes: encode them in the sign-free flags below */
+        if (dh > 0) wk->contact[nc++] = (int)i | ((fi >= 0 && fi <= top) ? 1 << 29 : 0) | ((fj >= 0 && fj <= top) ? 1 << 30 : 0);
+    }
+    real F[3] = {0, 0, 0}, tau[3] = {0, 0, 0};
+    const real ex[3] = {R[0], R[3], R[6]};
+    const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
+    int kept = 0;
+    for (int t = 0; t < nc; t++) {
+        int code = wk->contact[t];
+        int64_t i = code & ((1 << 29) - 1);
+        real sx = (code & (1 << 29)) ? inv_res : 0, sy = (code & (1 << 30)) ? inv_res : 0;
+        real a = wk->fa[i], b = wk->fb[i], dh = wk->dh[i];
+        const real *v00 = tab + wk->base[i], *v10 = v00 + 4 * S, *v01 = v00 + 4, *v11 = v00 + 4 * S + 4;
+        real w00 = (1 - a) * (1 - b), w10 = a * (1 - b), w01 = (1 - a) * b, w11 = a * b;
+        real kk = w00 * v00[1] + w10 * v10[1] + w01 * v01[1] + w11 * v11[1];
+        real dd = w00 * v00[2] + w10 * v10[2] + w01 * v01[2] + w11 * v11[2];
+        real mu = w00 * v00[3] + w10 * v10[3] + w01 * v01[3] + w11 * v11[3];
+        real hx = ((v10[0] - v00[0]) * (1 - b) + (v11[0] - v01[0]) * b) * sx;
+        real hy = ((v01[0] - v00[0]) * (1 - a) + (v11[0] - v10[0]) * a) * sy;
+        real nz = 1.0 / sqrt(1.0 + hx * hx + hy * hy);
+        real n[3] = {-hx * nz, -hy * nz, nz};
+        real delta = dh * nz;
+        real r[3] = {wk->rx[i], wk->ry[i], wk->rz[i]};
+        real qd[3];
+        cross(s->w, r, qd);
+        qd[0] += s->vc[0]; qd[1] += s->vc[1]; qd[2] += s->vc[2];
+        real vn = qd[0] * n[0] + qd[1] * n[1] + qd[2] * n[2];
+        real Nraw = kk * delta - dd * vn;
+        if (!(Nraw > 0)) continue;
+        wk->contact[kept++] = code; /* the reverse pass visits only the points with a force */
+        real Nm = m_pts[i] * Nraw;
+        real en = ex[0] * n[0] + ex[1] * n[1] + ex[2] * n[2];
+        real slip[3], s2 = 0;
+        for (int l = 0; l < 3; l++) {
+            slip[l] = u[i] * (ex[l] - en * n[l]) - qd[l] + vn * n[l];
+            s2 += slip[l] * slip[l];
+        }
+        real smag = sqrt(s2 + eps2);
+        real ft = mu * Nm * tanh(smag * c) / smag;
+        real f[3] = {Nm * n[0] + ft * slip[0], Nm * n[1] + ft * slip[1], Nm * n[2] + ft * slip[2]};
+        real rf[3];
+        cross(r, f, rf);
+        for (int l = 0; l < 3; l++) {
+            F[l] += f[l];
+            tau[l] += rf[l];
+        }
+    }
+    memcpy(out->F, F, sizeof(F));
+    memcpy(out->tau, tau, sizeof(tau));
+    out->ncontact = kept;
+}
+
+/* Rigid-body intermediates of one step, kept for its reverse pass. */
+typedef struct {
+    real F[3], tau[3], wb[3], Jw[3], y[3], wdb[3], wdot[3], vn[3], wn[3];
+    expmap_t e;
+    real E[9];
+} body_t;
+
+static void body_step(const mf_args *p, const state_t *s, const forces_t *fo, real dt, state_t *o, body_t *bt) {
+    const real *J = (const real *)p->J, *Ji = (const real *)p->Jinv;
+    const real M = p->mass;
+    memcpy(bt->F, fo->F, sizeof(bt->F));
+    bt->F[2] -= M * GRAVITY;
+    memcpy(bt->tau, fo->tau, sizeof(bt->tau));
+    real taub[3], c[3];
+    matTvec(s->R, s->w, bt->wb);
+    matTvec(s->R, bt->tau, taub);
+    matvec(J, bt->wb, bt->Jw);
+    cross(bt->wb, bt->Jw, c);
+    for (int l = 0; l < 3; l++) bt->y[l] = taub[l] - c[l];
+    matvec(Ji, bt->y, bt->wdb);
+    matvec(s->R, bt->wdb, bt->wdot);
+    real phi[3];
+    for (int l = 0; l < 3; l++) {
+        o->vc[l] = s->vc[l] + dt * bt->F[l] / M;
+        o->w[l] = s->w[l] + dt * bt->wdot[l];
+        o->xc[l] = s->xc[l] + dt * o->vc[l];
+        phi[l] = o->w[l] * dt;
+    }
+    expmap(phi, &bt->e, bt->E);
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            o->R[3 * i + j] = bt->E[3 * i] * s->R[j] + bt->E[3 * i + 1] * s->R[3 + j] + bt->E[3 * i + 2] * s->R[6 + j];
+}
+
+static inline const real *world_table(const mf_args *p, const real *table, int64_t r) {
+    int64_t w = p->Bw == 1 ? 0 : r / p->K;
+    return table + w * p->S * p->S * 4;
+}
+
+static void load_state(const mf_args *p, int64_t r, state_t *s) {
+    memcpy(s->xc, (const real *)p->xc0 + 3 * r, 3 * sizeof(real));
+    memcpy(s->vc, (const real *)p->vc0 + 3 * r, 3 * sizeof(real));
+    memcpy(s->R, (const real *)p->R0 + 9 * r, 9 * sizeof(real));
+    memcpy(s->w, (const real *)p->w0 + 3 * r, 3 * sizeof(real));
+}
+
+static void saved_state(const mf_args *p, int64_t r, int64_t k, state_t *s) { /* state after step k */
+    int64_t T = p->T;
+    memcpy(s->xc, (const real *)p->X + 3 * (r * T + k), 3 * sizeof(real));
+    memcpy(s->vc, (const real *)p->V + 3 * (r * T + k), 3 * sizeof(real));
+    memcpy(s->R, (const real *)p->Rt + 9 * (r * T + k), 9 * sizeof(real));
+    memcpy(s->w, (const real *)p->W + 3 * (r * T + k), 3 * sizeof(real));
+}
+
+static void track_speeds(const mf_args *p, int64_t r, int64_t k, real *u) {
+    const real *ctrl = (const real *)p->ctrl + (r * p->T + k) * p->C, *A = (const real *)p->A;
+    for (int64_t i = 0; i < p->N; i++) u[i] = 0;
+    for (int64_t c = 0; c < p->C; c++) {
+        real v = ctrl[c];
+        if (v == 0) continue;
+        for (int64_t i = 0; i < p->N; i++) u[i] += v * A[c * p->N + i];
+    }
+}
+
+/* ------------------------------------------------------------------ forward */
+static void *forward_worker(void *arg) {
+    worker_t *wk = (worker_t *)arg;
+    const mf_args *p = wk->p;
+    const int64_t T = p->T;
+    const real dt = p->dt / p->substeps;
+    real *u = (real *)malloc(sizeof(real) * p->N);
+    for (int64_t r = wk->r0; r < wk->r1; r++) {
+        const real *tab = world_table(p, (const real *)p->table, r);
+        state_t s, o;
+        load_state(p, r, &s);
+        for (int64_t k = 0; k < T; k++) {
+            track_speeds(p, r, k, u);
+            for (int64_t j = 0; j < p->substeps; j++) {
+                forces_t fo;
+                body_t bt;
+                point_forces(wk, tab, &s, u, &fo);
+                body_step(p, &s, &fo, dt, &o, &bt);
+                s = o;
+            }
+            memcpy((real *)p->X + 3 * (r * T + k), s.xc, 3 * sizeof(real));
+            memcpy((real *)p->V + 3 * (r * T + k), s.vc, 3 * sizeof(real));
+            memcpy((real *)p->Rt + 9 * (r * T + k), s.R, 9 * sizeof(real));
+            memcpy((real *)p->W + 3 * (r * T + k), s.w, 3 * sizeof(real));
+        }
+    }
+    free(u);
+    return NULL;
+}
+
+/* ------------------------------------------------------------------ reverse */
+/* Reverse pass of one (sub-)step at the start state s: the cotangent g of its output state is
+ * replaced by the cotangent of s; gu [N] receives the track-speed cotangents; the map, point and
+ * parameter gradients are accumulated into the worker's buffers. */
+static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s, const real *u, real dt,
+                     state_t *g, real *gu) {
+    const mf_args *p = wk->p;
+    const int64_t S = p->S;
+    const real M = p->mass;
+    const real *J = (const real *)p->J, *Ji = (const real *)p->Jinv;
+    const real *pb = (const real *)p->pb, *m_pts = (const real *)p->m_pts;
+    forces_t fo;
+    body_t bt;
+    state_t o;
+    point_forces(wk, tab, s, u, &fo);
+    body_step(p, s, &fo, dt, &o, &bt);
+    const real *R = s->R;
+    state_t gi; /* cotangent of the start state */
+    real gvp[3], gwp[3], gE[9], gphi[3];
+    /* x' = x + dt v' */
+    for (int l = 0; l < 3; l++) {
+        gi.xc[l] = g->xc[l];
+        gvp[l] = g->vc[l] + dt * g->xc[l];
+    }
+    /* R' = E R */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            gi.R[3 * i + j] = bt.E[i] * g->R[j] + bt.E[3 + i] * g->R[3 + j] + bt.E[6 + i] * g->R[6 + j];
+            gE[3 * i + j] = g->R[3 * i] * R[3 * j] + g->R[3 * i + 1] * R[3 * j + 1] + g->R[3 * i + 2] * R[3 * j + 2];
+        }
+    expmap_vjp(&bt.e, gE, gphi);
+    real gwdot[3], gF[3], FgV = 0;
+    for (int l = 0; l < 3; l++) {
+        gwp[l] = g->w[l] + dt * gphi[l];
+        gi.w[l] = gwp[l];           /* w' = w + dt wdot */
+        gwdot[l] = dt * gwp[l];
+        gi.vc[l] = gvp[l];          /* v' = v + dt F / M */
+        gF[l] = dt / M * gvp[l];
+        FgV += bt.F[l] * gvp[l];
+    }
+    wk->g_mass += -dt / (M * M) * FgV - GRAVITY * gF[2];
+    /* wdot = R wdb */
+    real gwdb[3], gy[3], gwb[3], gJw[3], gtau[3], tmp[3];
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) gi.R[3 * a + b] += gwdot[a] * bt.wdb[b];
+    matTvec(R, gwdot, gwdb);
+    /* wdb = Jinv y */
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) wk->g_Jinv[3 * a + b] += gwdb[a] * bt.y[b];
+    matTvec(Ji, gwdb, gy);
+    /* y = R^T tau - wb x Jw */
+    cross(bt.Jw, gy, gwb);
+    cross(gy, bt.wb, gJw);
+    for (int l = 0; l < 3; l++) { gwb[l] = -gwb[l]; gJw[l] = -gJw[l]; }
+    matTvec(J, gJw, tmp);
+    for (int l = 0; l < 3; l++) gwb[l] += tmp[l];
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) wk->g_J[3 * a + b] += gJw[a] * bt.wb[b];
+    matvec(R, gy, gtau);
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) gi.R[3 * a + b] += bt.tau[a] * gy[b] + s->w[a] * gwb[b];
+    matvec(R, gwb, tmp);
+    for (int l = 0; l < 3; l++) gi.w[l] += tmp[l];
+
+    /* per contact point: f = N n + ft slip; F += f; tau += r x f */
+    const real inv_res = 1.0 / p->res;
+    const real ex[3] = {R[0], R[3], R[6]};
+    const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
+    real gex[3] = {0, 0, 0};
+    for (int t = 0; t < fo.ncontact; t++) {
+        int code = wk->contact[t];
+        int64_t i = code & ((1 << 29) - 1);
+        real sx = (code & (1 << 29)) ? inv_res : 0, sy = (code & (1 << 30)) ? inv_res : 0;
+        real a = wk->fa[i], b = wk->fb[i], dh = wk->dh[i];
+        int64_t n00 = wk->base[i];
+        const real *v00 = tab + n00, *v10 = v00 + 4 * S, *v01 = v00 + 4, *v11 = v00 + 4 * S + 4;
+        real w00 = (1 - a) * (1 - b), w10 = a * (1 - b), w01 = (1 - a) * b, w11 = a * b;
+        real kk = w00 * v00[1] + w10 * v10[1] + w01 * v01[1] + w11 * v11[1];
+        real dd = w00 * v00[2] + w10 * v10[2] + w01 * v01[2] + w11 * v11[2];
+        real mu = w00 * v00[3] + w10 * v10[3] + w01 * v01[3] + w11 * v11[3];
+        real hx = ((v10[0] - v00[0]) * (1 - b) + (v11[0] - v01[0]) * b) * sx;
+        real hy = ((v01[0] - v00[0]) * (1 - a) + (v11[0] - v10[0]) * a) * sy;
+        real nz = 1.0 / sqrt(1.0 + hx * hx + hy * hy);
+        real n[3] = {-hx * nz, -hy * nz, nz};
+        real delta = dh * nz;
+        real r[3] = {wk->rx[i], wk->ry[i], wk->rz[i]};
+        real qd[3];
+        cross(s->w, r, qd);
+        for (int l = 0; l < 3; l++) qd[l] += s->vc[l];
+        real vn = qd[0] * n[0] + qd[1] * n[1] + qd[2] * n[2];
+        real Nraw = kk * delta - dd * vn;
+        real mi = m_pts[i];
+        real Nm = mi * Nraw;
+        real en = ex[0] * n[0] + ex[1] * n[1] + ex[2] * n[2];
+        real tv[3], slip[3], s2 = 0;
+        for (int l = 0; l < 3; l++) {
+            tv[l] = ex[l] - en * n[l];
+            slip[l] = u[i] * tv[l] - qd[l] + vn * n[l];
+            s2 += slip[l] * slip[l];
+        }
+        real smag = sqrt(s2 + eps2);
+        real th = tanh(smag * c), G = th / smag;
+        real ft = mu * Nm * G;
+        real f[3] = {Nm * n[0] + ft * slip[0], Nm * n[1] + ft * slip[1], Nm * n[2] + ft * slip[2]};
+        /* cotangent of f: from F and from tau = sum r x f */
+        real gf[3], gr[3];
+        cross(gtau, r, gf);
+        for (int l = 0; l < 3; l++) gf[l] += gF[l];
+        cross(f, gtau, gr);
+        /* f = Nm n + ft slip */
+        real gNm = gf[0] * n[0] + gf[1] * n[1] + gf[2] * n[2];
+        real gft = gf[0] * slip[0] + gf[1] * slip[1] + gf[2] * slip[2];
+        real gn[3], gslip[3], gqd[3];
+        for (int l = 0; l < 3; l++) { gn[l] = Nm * gf[l]; gslip[l] = ft * gf[l]; }
+        /* ft = mu Nm G, G = tanh(c smag) / smag */
+        real gmu = gft * Nm * G;
+        gNm += gft * mu * G;
+        real gG = gft * mu * Nm;
+        real gsmag = gG * (c * (1 - th * th) - G) / smag;
+        for (int l = 0; l < 3; l++) gslip[l] += gsmag * slip[l] / smag;
+        /* slip = u tv - qd + vn n */
+        gu[i] += gslip[0] * tv[0] + gslip[1] * tv[1] + gslip[2] * tv[2];
+        real gvn = gslip[0] * n[0] + gslip[1] * n[1] + gslip[2] * n[2];
+        real gtv[3];
+        for (int l = 0; l < 3; l++) {
+            gtv[l] = u[i] * gslip[l];
+            gqd[l] = -gslip[l];
+            gn[l] += vn * gslip[l];
+        }
+        /* tv = ex - (ex.n) n */
+        real gtn = gtv[0] * n[0] + gtv[1] * n[1] + gtv[2] * n[2];
+        for (int l = 0; l < 3; l++) {
+            gex[l] += gtv[l] - gtn * n[l];
+            gn[l] += -en * gtv[l] - gtn * ex[l];
+        }
+        /* Nm = m (kk delta - dd vn) */
+        wk->g_m_pts[i] += gNm * Nraw;
+        real gNraw = mi * gNm;
+        real gkk = gNraw * delta, gdelta = gNraw * kk, gdd = -gNraw * vn;
+        gvn += -gNraw * dd;
+        /* vn = qd . n */
+        for (int l = 0; l < 3; l++) {
+            gqd[l] += gvn * n[l];
+            gn[l] += gvn * qd[l];
+        }
+        /* delta = dh nz; n = (-hx, -hy, 1) nz; nz = (1 + hx^2 + hy^2)^(-1/2) */
+        real gdh = gdelta * nz;
+        real gnz = gdelta * dh - gn[0] * hx - gn[1] * hy + gn[2];
+        real nz3 = nz * nz * nz;
+        real ghx = -gn[0] * nz - gnz * hx * nz3;
+        real ghy = -gn[1] * nz - gnz * hy * nz3;
+        /* dh = h - q_z */
+        real gh = gdh;
+        real gq[3] = {0, 0, -gdh};
+        /* slopes */
+        real gHx = ghx * sx, gHy = ghy * sy;
+        real ga = gHy * ((v11[0] - v10[0]) - (v01[0] - v00[0]));
+        real gb = gHx * ((v11[0] - v01[0]) - (v10[0] - v00[0]));
+        /* bilinear properties */
+        const real gp[4] = {gh, gkk, gdd, gmu};
+        for (int ch = 0; ch < 4; ch++) {
+            ga += gp[ch] * ((1 - b) * (v10[ch] - v00[ch]) + b * (v11[ch] - v01[ch]));
+            gb += gp[ch] * ((1 - a) * (v01[ch] - v00[ch]) + a * (v11[ch] - v10[ch]));
+        }
+        if (gtab) {
+            real *g00 = gtab + n00, *g10 = g00 + 4 * S, *g01 = g00 + 4, *g11 = g00 + 4 * S + 4;
+            for (int ch = 0; ch < 4; ch++) {
+                g00[ch] += gp[ch] * w00;
+                g10[ch] += gp[ch] * w10;
+                g01[ch] += gp[ch] * w01;
+                g11[ch] += gp[ch] * w11;
+            }
+            g00[0] += -gHx * (1 - b) - gHy * (1 - a);
+            g10[0] += gHx * (1 - b) - gHy * a;
+            g01[0] += -gHx * b + gHy * (1 - a);
+            g11[0] += gHx * b + gHy * a;
+        }
+        gq[0] += ga * sx;
+        gq[1] += gb * sy;
+        /* q = xc + r, qd = vc + w x r, r = R pb */
+        real t1[3], t2[3];
+        cross(r, gqd, t1);
+        cross(gqd, s->w, t2);
+        for (int l = 0; l < 3; l++) {
+            gi.xc[l] += gq[l];
+            gi.vc[l] += gqd[l];
+            gi.w[l] += t1[l];
+            gr[l] += gq[l] + t2[l];
+        }
+        const real *pbi = pb + 3 * i;
+        real *gpbi = wk->g_pb + 3 * i;
+        for (int a2 = 0; a2 < 3; a2++)
+            for (int b2 = 0; b2 < 3; b2++) {
+                gi.R[3 * a2 + b2] += gr[a2] * pbi[b2];
+                gpbi[b2] += R[3 * a2 + b2] * gr[a2];
+            }
+    }
+    for (int l = 0; l < 3; l++) gi.R[3 * l] += gex[l]; /* ex = R[:, 0] */
+    *g = gi;
+}
+
+static void *backward_worker(void *arg) {
+    worker_t *wk = (worker_t *)arg;
+    const mf_args *p = wk->p;
+    const int64_t T = p->T, N = p->N, C = p->C, nsub = p->substeps;
+    const real dt = p->dt / nsub;
+    const real *A = (const real *)p->A;
+    real *u = (real *)malloc(sizeof(real) * N), *gu = (real *)malloc(sizeof(real) * N);
+    for (int64_t r = wk->r0; r < wk->r1; r++) {
+        const real *tab = world_table(p, (const real *)p->table, r);
+        real *gtab = wk->g_table ? (real *)world_table(p, wk->g_table, r) : NULL;
+        state_t g, s;
+        memset(&g, 0, sizeof(g));
+        for (int64_t k = T - 1; k >= 0; k--) {
+            /* cotangent of the state after step k: from step k + 1 and from the loss */
+            const real *ox = (const real *)p->gX + 3 * (r * T + k), *ov = (const real *)p->gV + 3 * (r * T + k);
+            const real *oR = (const real *)p->gR + 9 * (r * T + k), *ow = (const real *)p->gW + 3 * (r * T + k);
+            for (int l = 0; l < 3; l++) { g.xc[l] += ox[l]; g.vc[l] += ov[l]; g.w[l] += ow[l]; }
+            for (int l = 0; l < 9; l++) g.R[l] += oR[l];
+            if (k == 0) load_state(p, r, &s);
+            else saved_state(p, r, k - 1, &s);
+            track_speeds(p, r, k, u);
+            memset(gu, 0, sizeof(real) * N);
+            /* sub-step start states, recomputed from the step's start */
+            wk->sub[0] = s;
+            for (int64_t j = 1; j < nsub; j++) {
+                forces_t fo;
+                body_t bt;
+                point_forces(wk, tab, &wk->sub[j - 1], u, &fo);
+                body_step(p, &wk->sub[j - 1], &fo, dt, &wk->sub[j], &bt);
+            }
+            for (int64_t j = nsub - 1; j >= 0; j--) step_vjp(wk, tab, gtab, &wk->sub[j], u, dt, &g, gu);
+            if (p->want_ctrl) {
+                real *gc = (real *)p->g_ctrl + (r * T + k) * C;
+                for (int64_t cc = 0; cc < C; cc++) {
+                    real acc = 0;
+                    for (int64_t i = 0; i < N; i++) acc += gu[i] * A[cc * N + i];
+                    gc[cc] = acc;
+                }
+            }
+        }
+        memcpy((real *)p->g_xc0 + 3 * r, g.xc, 3 * sizeof(real));
+        memcpy((real *)p->g_vc0 + 3 * r, g.vc, 3 * sizeof(real));
+        memcpy((real *)p->g_R0 + 9 * r, g.R, 9 * sizeof(real));
+        memcpy((real *)p->g_w0 + 3 * r, g.w, 3 * sizeof(real));
+    }
+    free(u);
+    free(gu);
+    return NULL;
+}
+
+/* ------------------------------------------------------------------ entry points */
+static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, int reverse) {
+    memset(wk, 0, sizeof(*wk));
+    wk->p = p;
+    wk->r0 = r0;
+    wk->r1 = r1;
+    int64_t N = p->N;
+    wk->rx = (real *)malloc(sizeof(real) * N * 6);
+    wk->base = (int64_t *)malloc(sizeof(int64_t) * N);
+    wk->contact = (int *)malloc(sizeof(int) * N);
+    wk->sub = (state_t *)malloc(sizeof(state_t) * (p->substeps > 0 ? p->substeps : 1));
+    if (reverse) {
+        wk->g_pb = (real *)calloc(N * 4, sizeof(real));
+        if (!wk->g_pb) return -1;
+        wk->g_m_pts = wk->g_pb + 3 * N;
+    }
+    if (!wk->rx || !wk->base || !wk->contact || !wk->sub) return -1;
+    wk->ry = wk->rx + N; wk->rz = wk->rx + 2 * N; wk->fa = wk->rx + 3 * N; wk->fb = wk->rx + 4 * N;
+    wk->dh = wk->rx + 5 * N;
+    return 0;
+}
+
+static void free_worker(worker_t *wk) {
+    free(wk->rx);
+    free(wk->base);
+    free(wk->contact);
+    free(wk->sub);
+    free(wk->g_pb);
+}
+
+static int run(const mf_args *p, int reverse) {
+    int64_t nt = p->nthreads < 1 ? 1 : p->nthreads;
+    if (nt > p->R) nt = p->R;
+    if (p->N >= (1 << 29)) return -2;
+    /* partition: whole worlds per thread when there are enough worlds (no shared map rows in the
+     * reverse pass), else rollouts, each thread then accumulating the map gradient privately */
+    int by_world = reverse && p->Bw > 1 && p->Bw >= nt;
+    int private_table = reverse && p->want_table && !by_world && nt > 1;
+    int64_t table_len = p->Bw * p->S * p->S * 4;
+    worker_t *wk = (worker_t *)calloc(nt, sizeof(worker_t));
+    pthread_t *th = (pthread_t *)calloc(nt, sizeof(pthread_t));
+    if (!wk || !th) { free(wk); free(th); return -1; }
+    int err = 0;
+    for (int64_t t = 0; t < nt; t++) {
+        int64_t r0, r1;
+        if (by_world) {
+            r0 = (p->Bw * t / nt) * p->K;
+            r1 = (p->Bw * (t + 1) / nt) * p->K;
+        } else {
+            r0 = p->R * t / nt;
+            r1 = p->R * (t + 1) / nt;
+        }
+        if (init_worker(&wk[t], p, r0, r1, reverse)) err = -1;
+        if (reverse && p->want_table) {
+            if (private_table && t > 0) {
+                wk[t].g_table = (real *)calloc(table_len, sizeof(real));
+                if (!wk[t].g_table) err = -1;
+            } else {
+                wk[t].g_table = (real *)p->g_table;
+            }
+        }
+    }
+    if (!err) {
+        void *(*fn)(void *) = reverse ? backward_worker : forward_worker;
+        int64_t started = 0;
+        for (int64_t t = 1; t < nt; t++) {
+            if (pthread_create(&th[t], NULL, fn, &wk[t])) break;
+            started = t;
+        }
+        /* threads that could not be started run here, serially */
+        for (int64_t t = started + 1; t < nt; t++) fn(&wk[t]);
+        fn(&wk[0]);
+        for (int64_t t = 1; t <= started; t++) pthread_join(th[t], NULL);
+        if (reverse) {
+            real *g_table = (real *)p->g_table;
+            for (int64_t t = 0; t < nt; t++) {
+                if (private_table && t > 0) {
+                    for (int64_t i = 0; i < table_len; i++) g_table[i] += wk[t].g_table[i];
+                }
+                if (p->want_params) {
+                    real *gpb = (real *)p->g_pb, *gm = (real *)p->g_m_pts;
+                    for (int64_t i = 0; i < 3 * p->N; i++) gpb[i] += wk[t].g_pb[i];
+                    for (int64_t i = 0; i < p->N; i++) gm[i] += wk[t].g_m_pts[i];
+                    ((real *)p->g_mass)[0] += wk[t].g_mass;
+                    for (int i = 0; i < 9; i++) {
+                        ((real *)p->g_J)[i] += wk[t].g_J[i];
+                        ((real *)p->g_Jinv)[i] += wk[t].g_Jinv[i];
+                    }
+                }
+            }
+        }
+    }
+    for (int64_t t = 0; t < nt; t++) {
+        if (private_table && t > 0) free(wk[t].g_table);
+        free_worker(&wk[t]);
+    }
+    free(wk);
+    free(th);
+    return err;
+}
+
+int NAME(mf_forward)(const mf_args *p) { return run(p, 0); }
+int NAME(mf_backward)(const mf_args *p) { return run(p, 1); }
+int NAME(mf_args_size)(void) { return (int)sizeof(mf_args); }
