@@ -8,6 +8,9 @@ import monoforce as mf
 from monoforce.geometry import GridSpec, rotation_angle
 from monoforce.physics import GRAVITY, State, initial_state, place_on_terrain
 
+# every test runs on the C rollout kernel and on the torch engine (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("physics_backend")
+
 torch.manual_seed(0)
 
 

@@ -1,4 +1,6 @@
 """The fused Euler rollout (monoforce.physics.fused) reproduces engine.simulate: trajectories and gradients."""
+import functools
+
 import pytest
 import torch
 from torch.autograd import gradcheck
@@ -72,8 +74,9 @@ def both(robot, maps, ctrl, st, fn_kwargs=None):
         J = robot.inertia.clone().requires_grad_(True)
         rb = robot.replace(mass=mass, cog=cog, inertia=J)
         terr = mf.Terrain(*leaves)
+        kw = dict(fn_kwargs or {}) if fused else dict(fn_kwargs or {}, backend="torch")  # the op-for-op reference
         sim = simulate_fused if fused else mf.simulate
-        tr = sim(rb, terr, c, state=State(sx, sR, sv, sw), **(fn_kwargs or {}))
+        tr = sim(rb, terr, c, state=State(sx, sR, sv, sw), **kw)
         # a loss touching every output at every step
         w = torch.linspace(0.5, 1.5, tr.x.shape[-2], dtype=tr.x.dtype)
         loss = ((tr.x * w[:, None]).sum() + (tr.R[..., 0, 2] * w).sum() + tr.v.square().sum()
@@ -136,7 +139,7 @@ def test_K_sequences_shared_terrain_and_default_state():
     hs = [h.clone().requires_grad_(True) for _ in range(2)]
     cs = [ctrl.clone().requires_grad_(True) for _ in range(2)]
     trs = []
-    for fn, hh, cc in zip((mf.simulate, simulate_fused), hs, cs):
+    for fn, hh, cc in zip((functools.partial(mf.simulate, backend="torch"), simulate_fused), hs, cs):
         tr = fn(robot, mf.Terrain(hh, k, d, mu), cc)
         (tr.x.sum() + tr.R[..., 0, 1].sum()).backward()
         trs.append(tr)
@@ -215,6 +218,6 @@ def test_simulate_method_fused_is_wired():
     robot = Robot.preset("husky")
     terrain = Terrain.flat(batch=1, size=32)
     c = torch.tensor([0.5, 0.2]).expand(1, 20, 2)
-    a = simulate(robot, terrain, c, method="euler")
+    a = simulate(robot, terrain, c, method="euler", backend="torch")
     b = simulate(robot, terrain, c, method="fused")
     assert torch.allclose(a.x, b.x, atol=1e-4)

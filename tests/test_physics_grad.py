@@ -7,6 +7,9 @@ import monoforce as mf
 from monoforce.geometry import GridSpec
 from monoforce.physics import State
 
+# every test runs on the C rollout kernel and on the torch engine (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("physics_backend")
+
 
 S = 12
 DT = torch.float64

@@ -100,8 +100,8 @@ def _load():
             _state["why"] = "disabled by MONOFORCE_KERNEL=0"
             return None
         cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-        if not cc:
-            _state["why"] = "no C compiler found (install gcc, or set CC)"
+        if not cc or not shutil.which(cc):
+            _state["why"] = (f"C compiler {cc!r} not found" if cc else "no C compiler found") + " (install gcc, or set CC)"
             return None
         src = _SOURCE.read_bytes()
         key = hashlib.sha256(src + repr((_FLAGS, cc, _cpu_key(), sys.platform)).encode()).hexdigest()[:16]
@@ -207,7 +207,7 @@ class _Rollout(torch.autograd.Function):
         N = pb.shape[0]
         z = lambda g, like: torch.zeros_like(like) if g is None else g.contiguous()  # noqa: E731
         gX, gV, gR, gW = z(gX, X), z(gV, V), z(gR, Rt), z(gW, W)
-        want_params = any(need[8:]) 
+        want_params = any(need[8:])
         g = {
             "g_table": torch.zeros_like(table),  # accumulated in place (never allocated per step)
             "g_ctrl": torch.zeros_like(ctrl),
