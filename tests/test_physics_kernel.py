@@ -12,7 +12,7 @@ from torch.autograd import gradcheck
 import monoforce as mf
 from monoforce.errors import ConfigError
 from monoforce.geometry import GridSpec, rpy_to_matrix
-from monoforce.physics import State, kernel, place_on_terrain
+from monoforce.physics import GRAVITY, State, kernel, place_on_terrain
 
 pytestmark = pytest.mark.skipif(not kernel.available(), reason=f"kernel unavailable: {kernel.unavailable_reason()}")
 
@@ -193,6 +193,32 @@ def test_gradcheck_through_the_kernel():
     assert gradcheck(f, ins, eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+def test_total_contact_force_and_its_gradient():
+    """``return_contacts="total"``: the summed terrain force per step, equal to the torch engine's per-point
+    forces summed, and differentiable (traversability costs use it)."""
+    dtype = torch.float64
+    robot = mf.Robot.preset("marv").to(dtype)
+    maps = bumpy(2, 24, dtype, seed=12)
+    st = moving_state(robot, mf.Terrain(maps[0]), (2,), dtype)
+    ctrl = controls((2,), 30, dtype, seed=13)
+    out = {}
+    for b in ("torch", "kernel"):
+        h = maps[0].clone().requires_grad_(True)
+        c = ctrl.clone().requires_grad_(True)
+        tr = mf.simulate(robot, mf.Terrain(h, *maps[1:]), c, state=st, return_contacts="total", backend=b)
+        assert tr.contact_forces is None and tr.contact_force_total.shape == (2, 30, 3)
+        tr.contact_force_total.norm(dim=-1).square().mean().backward()
+        out[b] = (tr.contact_force_total.detach(), h.grad, c.grad)
+    per_point = mf.simulate(robot, mf.Terrain(*maps), ctrl, state=st, return_contacts=True, backend="torch")
+    torch.testing.assert_close(per_point.contact_forces.sum(-2), out["kernel"][0], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(per_point.contact_force_total, out["kernel"][0], rtol=1e-9, atol=1e-9)
+    mean_weight = float(out["kernel"][0][..., 2].mean()) / (float(robot.mass) * GRAVITY)
+    assert 0.5 < mean_weight < 1.5  # it carries the robot
+    for a, b in zip(out["torch"], out["kernel"]):
+        assert float(a.abs().max()) > 0
+        assert float((a - b).abs().max()) <= 1e-9 * float(a.abs().max())
+
+
 def test_auto_uses_the_kernel_and_falls_back(monkeypatch):
     robot = mf.Robot.preset("marv")
     terr = mf.Terrain.flat(1, size=32)
@@ -201,13 +227,16 @@ def test_auto_uses_the_kernel_and_falls_back(monkeypatch):
     orig = kernel.rollout
     monkeypatch.setattr(kernel, "rollout", lambda *a, **k: calls.append(1) or orig(*a, **k))
     mf.simulate(robot, terr, ctrl)
-    assert calls == [1]
+    mf.simulate(robot, terr, ctrl, return_contacts="total")
+    assert calls == [1, 1]
     mf.simulate(robot, terr, ctrl, return_contacts=True)  # unsupported: the torch engine, no error
     mf.simulate(robot, terr, ctrl, flippers=torch.zeros(4))
     mf.simulate(robot, terr, ctrl, backend="torch")
-    assert calls == [1]
-    with pytest.raises(ConfigError, match="contact"):
+    assert calls == [1, 1]
+    with pytest.raises(ConfigError, match="per point"):
         mf.simulate(robot, terr, ctrl, backend="kernel", return_contacts=True)
+    with pytest.raises(ConfigError, match="return_contacts"):
+        mf.simulate(robot, terr, ctrl, return_contacts="all")
     with pytest.raises(ConfigError, match="backend"):
         mf.simulate(robot, terr, ctrl, backend="gpu")
     with pytest.raises(ConfigError, match="euler"):

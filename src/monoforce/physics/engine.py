@@ -78,7 +78,10 @@ class Trajectory:
         x: ``[..., T, 3]`` m base_link position; R ``[..., T, 3, 3]``; v ``[..., T, 3]`` m/s base_link
             velocity; omega ``[..., T, 3]`` rad/s (all map frame).
         left_map: ``[..., T]`` bool, the CoG was outside the map (properties are edge-replicated there).
-        contact_forces: ``[..., T, N, 3]`` N, terrain force (normal + tangential) on each point, or None.
+        contact_forces: ``[..., T, N, 3]`` N, terrain force (normal + tangential) on each point during step
+            k, or None.
+        contact_force_total: ``[..., T, 3]`` N, the same summed over the points (``return_contacts=True``
+            or ``"total"``), or None.
         initial: the :class:`State` at t = 0.
         dt: s.
     """
@@ -94,6 +97,7 @@ class Trajectory:
     contact_forces: Optional[torch.Tensor] = None
     points: Optional[torch.Tensor] = None  # [..., T, N, 3] m world points where contact_forces[k] act
     # (the points at the start of step k, i.e. of the state after step k - 1)
+    contact_force_total: Optional[torch.Tensor] = None  # [..., T, 3] N, contact_forces summed over the points
 
     @property
     def final(self) -> State:
@@ -495,7 +499,7 @@ def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle:
 # ----------------------------------------------------------------------------- simulate
 def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: State | None = None,
              flippers=None, method: str = "euler", control_mode: str = "twist",
-             external_force: Callable | None = None, return_contacts: bool = False, substeps=1,
+             external_force: Callable | None = None, return_contacts: bool | str = False, substeps=1,
              interpolation: str = "bilinear", normal_model: str = "normal", safety: float = DEFAULT_SAFETY,
              compile: bool = False, backend: str = "auto") -> Trajectory:
     """Simulate robots driving over terrain.
@@ -519,7 +523,9 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
             faster forward+backward; unsupported options fall back to ``"euler"``).
         external_force: ``f(points [R, N, 3] m, velocities [R, N, 3] m/s, t float s) -> [R, N, 3] N``
             added per point (R = all rollouts flattened).
-        return_contacts: also return ``contact_forces [..., T, N, 3]`` N and world ``points``.
+        return_contacts: ``True``: also return ``contact_forces [..., T, N, 3]`` N, world ``points`` and
+            ``contact_force_total [..., T, 3]`` N; ``"total"``: only ``contact_force_total`` (what
+            traversability costs need; the kernel computes it, differentiably).
         substeps: int, or ``"auto"`` = smallest count making ``dt / substeps`` stable.
         interpolation: ``"bilinear"`` (default) or ``"nearest"`` (piecewise constant, vertical normals).
         normal_model: ``"normal"`` (force along the surface normal, default) or ``"vertical"``.
@@ -546,6 +552,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
     if method not in ("euler", "adjoint", "fused"):
         raise ConfigError(f"method must be 'euler', 'adjoint' or 'fused', got {method!r}")
+    if return_contacts not in (False, True, "total"):
+        raise ConfigError(f"return_contacts must be False, True or 'total', got {return_contacts!r}")
     if backend not in ("auto", "torch", "kernel"):
         raise ConfigError(f"backend must be 'auto', 'kernel' or 'torch', got {backend!r}")
     if backend == "kernel" and method != "euler":
@@ -622,12 +630,17 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
             x0, R0 = st0.x.reshape(Rn, 3), st0.R.reshape(Rn, 3, 3)
             v0, w0 = st0.v.reshape(Rn, 3), st0.omega.reshape(Rn, 3)
             rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
-            xc, vc, Rm, w = kernel.rollout(robot, terrain, controls.reshape(Rn, T, C), dt, x0 + rc, v0 + _cross(w0, rc),
-                                           R0, w0, n_sub, control_mode, K)
-            return _trajectory(robot, cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
+            xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls.reshape(Rn, T, C), dt, x0 + rc,
+                                               v0 + _cross(w0, rc), R0, w0, n_sub, control_mode, K)
+            out = _trajectory(robot, cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
+            if return_contacts:
+                out.contact_force_total = Ft.reshape(*lead, T, 3)
+            return out
         if backend == "kernel":
             raise ConfigError(f"backend='kernel' cannot run this call: {why}")
     if method == "adjoint":
+        if return_contacts:
+            raise ConfigError("method='adjoint' does not return contact forces; use method='euler'")
         from .adjoint import simulate_adjoint
 
         return simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode, external_force,
@@ -657,14 +670,16 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         pb = (pts_const if fmode != "time" else flipper_points(robot, fl[:, k])) - cog
         u = u_all[:, k].contiguous()  # same strides for every horizon (no torch.compile recompiles)
         for j in range(n_sub):
-            want = return_contacts and j == n_sub - 1
+            want = bool(return_contacts) and j == n_sub - 1
             xc, vc, Rm, w, depth, f, q = step(xc, vc, Rm, w, depth, u, pb, world_off, hdt, (k * n_sub + j) * hdt,
                                               external_force, want, compile)
         xs.append(xc)
         Rs.append(Rm)
         vs.append(vc)
         ws.append(w)
-        if return_contacts:
+        if return_contacts == "total":
+            fs.append(f.sum(-2))
+        elif return_contacts:
             fs.append(f)
             qs.append(q)
     return _assemble(robot, model, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_contacts)
@@ -673,10 +688,13 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
 def _assemble(robot, model, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_contacts) -> Trajectory:
     out = _trajectory(robot, model.cog, model.half, torch.stack(xs, 1), torch.stack(Rs, 1), torch.stack(vs, 1),
                       torch.stack(ws, 1), st0, lead, T, dt)
-    if return_contacts:
+    if return_contacts == "total":
+        out.contact_force_total = torch.stack(fs, 1).reshape(*lead, T, 3)
+    elif return_contacts:
         N = robot.num_points
         out.contact_forces = torch.stack(fs, 1).reshape(*lead, T, N, 3)
         out.points = torch.stack(qs, 1).reshape(*lead, T, N, 3)
+        out.contact_force_total = out.contact_forces.sum(-2)
     return out
 
 

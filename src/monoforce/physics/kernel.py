@@ -18,7 +18,8 @@ once per machine. Without a compiler, or with ``MONOFORCE_KERNEL=0``, :func:`ava
 Supported (else ``backend="auto"`` uses the torch engine): CPU tensors in float32 or float64,
 ``interpolation="bilinear"``, ``normal_model="normal"``, ``twist`` or ``tracks`` controls,
 any ``substeps``, no flippers (robots with flippers at their zero angle are fine), no
-``external_force``, no ``return_contacts``. Gradients reach the terrain tensors, the controls, the
+``external_force``, ``return_contacts`` False or ``"total"`` (the summed contact force per step,
+differentiable; per-point forces need the torch engine). Gradients reach the terrain tensors, the controls, the
 initial state, the robot's ``points``, ``point_masses``, ``mass``, ``cog`` and ``inertia``. Not
 twice differentiable. Threads: ``torch.get_num_threads()`` (parallel over rollouts).
 """
@@ -54,7 +55,7 @@ class _Args(ctypes.Structure):
                 + [(n, ctypes.c_void_p) for n in ("table", "ctrl", "A", "xc0", "vc0", "R0", "w0", "pb", "m_pts", "J",
                                                    "Jinv", "X", "V", "Rt", "W", "gX", "gV", "gR", "gW", "g_table",
                                                    "g_ctrl", "g_xc0", "g_vc0", "g_R0", "g_w0", "g_pb", "g_m_pts",
-                                                   "g_mass", "g_J", "g_Jinv")])
+                                                   "g_mass", "g_J", "g_Jinv", "Ft", "gFt")])
 
 
 def _cpu_key() -> str:
@@ -157,8 +158,8 @@ def unsupported_reason(robot, terrain, *, flippers=None, external_force=None, re
         return "the kernel implements normal_model='normal' only"
     if external_force is not None:
         return "the kernel has no external_force hook"
-    if return_contacts:
-        return "the kernel does not return contact forces"
+    if return_contacts and return_contacts != "total":
+        return "the kernel returns the total contact force only (return_contacts='total'), not per point"
     if flippers is not None:
         return "the kernel does not move flippers"
     if control_mode not in ("twist", "tracks"):
@@ -174,7 +175,8 @@ def _ptr(t: torch.Tensor | None):
 
 class _Rollout(torch.autograd.Function):
     """``(table [Bw S S, 4], ctrl [R, T, C], A [C, N], xc0, vc0 [R, 3], R0 [R, 3, 3], w0 [R, 3], pb [N, 3],
-    m_pts [N], mass [], J, J_inv [3, 3])`` -> ``xc, vc [R, T, 3], R [R, T, 3, 3], w [R, T, 3]``."""
+    m_pts [N], mass [], J, J_inv [3, 3])`` -> ``xc, vc [R, T, 3], R [R, T, 3, 3], w [R, T, 3]`` and the total
+    terrain force ``[R, T, 3]`` N during each step."""
 
     @staticmethod
     def forward(ctx, cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, mass, J, J_inv):
@@ -185,19 +187,20 @@ class _Rollout(torch.autograd.Function):
         X = torch.empty(R_, T, 3, dtype=table.dtype)
         V, W = torch.empty_like(X), torch.empty_like(X)
         Rt = torch.empty(R_, T, 3, 3, dtype=table.dtype)
+        Ft = torch.empty_like(X)
         args = _args(cfg, ins, float(mass), R_, T, C, pb.shape[0])
-        args.X, args.V, args.Rt, args.W = _ptr(X), _ptr(V), _ptr(Rt), _ptr(W)
+        args.X, args.V, args.Rt, args.W, args.Ft = _ptr(X), _ptr(V), _ptr(Rt), _ptr(W), _ptr(Ft)
         fn = getattr(_load(), "mf_forward_" + _suffix(table.dtype))
         if fn(ctypes.byref(args)) != 0:
             raise MemoryError("the rollout kernel could not allocate its scratch memory")
         ctx.cfg = cfg
         ctx.mass = float(mass)
         ctx.save_for_backward(*ins, X, V, Rt, W)
-        return X, V, Rt, W
+        return X, V, Rt, W, Ft
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, gX, gV, gR, gW):
+    def backward(ctx, gX, gV, gR, gW, gFt):
         cfg = ctx.cfg
         saved = ctx.saved_tensors
         ins, (X, V, Rt, W) = list(saved[:11]), saved[11:]
@@ -220,6 +223,9 @@ class _Rollout(torch.autograd.Function):
         args.want_table, args.want_ctrl, args.want_params = int(need[1]), int(need[2]), int(want_params)
         args.X, args.V, args.Rt, args.W = _ptr(X), _ptr(V), _ptr(Rt), _ptr(W)
         args.gX, args.gV, args.gR, args.gW = _ptr(gX), _ptr(gV), _ptr(gR), _ptr(gW)
+        if gFt is not None:
+            gFt = gFt.contiguous()
+            args.gFt = _ptr(gFt)
         for name, t in g.items():
             setattr(args, name, _ptr(t))
         fn = getattr(_load(), "mf_backward_" + _suffix(table.dtype))
@@ -252,7 +258,8 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     ``w0 [R, 3]`` rad/s (R = B K rollouts, rollout ``r`` on world ``r // K``, or all on world 0 when the
     terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each.
 
-    Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``.
+    Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``, and
+    ``F [R, T, 3]`` N, the sum of the terrain forces on all points during each step (its last sub-step).
     """
     from .lookup import corner_table
 

@@ -232,11 +232,11 @@ class PhysicsModel:
         ctx = torch.enable_grad() if requires_grad else torch.no_grad()
         with ctx:
             traj = simulate(self.robot, self.terrain, controls[None], dt=self.sim_dt, state=st,
-                            external_force=self.external_force, return_contacts=contact_forces,
+                            external_force=self.external_force, return_contacts="total" if contact_forces else False,
                             **self.simulate_kwargs)
         ratio = None
-        if contact_forces and traj.contact_forces is not None:
-            total = traj.contact_forces[0].sum(-2)  # [K, T, 3]
+        if contact_forces and traj.contact_force_total is not None:
+            total = traj.contact_force_total[0]  # [K, T, 3] N
             ratio = torch.linalg.vector_norm(total, dim=-1) / (self.robot.mass.to(total) * 9.81)
         return Rollout(traj.t, traj.x[0], traj.R[0], traj.v[0], traj.omega[0], traj.left_map[0], ratio, self.sim_dt)
 

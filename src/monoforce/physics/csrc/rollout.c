@@ -62,6 +62,8 @@ typedef struct {
     void *g_ctrl;       /* [R, T, C] */
     void *g_xc0, *g_vc0, *g_R0, *g_w0; /* [R, 3|9] */
     void *g_pb, *g_m_pts, *g_mass, *g_J, *g_Jinv; /* [N, 3], [N], [1], [9], [9] */
+    void *Ft;           /* [R, T, 3] sum of the terrain forces on all points during (the last sub-step of) step k */
+    const void *gFt;    /* [R, T, 3] its cotangent, or NULL */
 } mf_args;
 
 typedef struct {
@@ -320,13 +322,14 @@ static void *forward_worker(void *arg) {
         load_state(p, r, &s);
         for (int64_t k = 0; k < T; k++) {
             track_speeds(p, r, k, u);
+            forces_t fo;
             for (int64_t j = 0; j < p->substeps; j++) {
-                forces_t fo;
                 body_t bt;
                 point_forces(wk, tab, &s, u, &fo);
                 body_step(p, &s, &fo, dt, &o, &bt);
                 s = o;
             }
+            if (p->Ft) memcpy((real *)p->Ft + 3 * (r * T + k), fo.F, 3 * sizeof(real));
             memcpy((real *)p->X + 3 * (r * T + k), s.xc, 3 * sizeof(real));
             memcpy((real *)p->V + 3 * (r * T + k), s.vc, 3 * sizeof(real));
             memcpy((real *)p->Rt + 9 * (r * T + k), s.R, 9 * sizeof(real));
@@ -342,7 +345,7 @@ static void *forward_worker(void *arg) {
  * replaced by the cotangent of s; gu [N] receives the track-speed cotangents; the map, point and
  * parameter gradients are accumulated into the worker's buffers. */
 static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s, const real *u, real dt,
-                     state_t *g, real *gu) {
+                     const real *gFt, state_t *g, real *gu) {
     const mf_args *p = wk->p;
     const int64_t S = p->S;
     const real M = p->mass;
@@ -444,7 +447,7 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         /* cotangent of f: from F and from tau = sum r x f */
         real gf[3], gr[3];
         cross(gtau, r, gf);
-        for (int l = 0; l < 3; l++) gf[l] += gF[l];
+        for (int l = 0; l < 3; l++) gf[l] += gF[l] + (gFt ? gFt[l] : 0);
         cross(f, gtau, gr);
         /* f = Nm n + ft slip */
         real gNm = gf[0] * n[0] + gf[1] * n[1] + gf[2] * n[2];
@@ -568,7 +571,9 @@ static void *backward_worker(void *arg) {
                 point_forces(wk, tab, &wk->sub[j - 1], u, &fo);
                 body_step(p, &wk->sub[j - 1], &fo, dt, &wk->sub[j], &bt);
             }
-            for (int64_t j = nsub - 1; j >= 0; j--) step_vjp(wk, tab, gtab, &wk->sub[j], u, dt, &g, gu);
+            const real *gFt = p->gFt ? (const real *)p->gFt + 3 * (r * T + k) : NULL;
+            for (int64_t j = nsub - 1; j >= 0; j--)
+                step_vjp(wk, tab, gtab, &wk->sub[j], u, dt, j == nsub - 1 ? gFt : NULL, &g, gu);
             if (p->want_ctrl) {
                 real *gc = (real *)p->g_ctrl + (r * T + k) * C;
                 for (int64_t cc = 0; cc < C; cc++) {
