@@ -1,12 +1,16 @@
 """Physics engine benchmark (not a test).
 
 Cases (each in its own subprocess, so peak RSS is per case):
-  base_fb    straightforward eager engine (benchmarks/baseline_engine.py), forward + backward
-  euler_fw   monoforce.simulate, no grad                        (eager | --compile)
-  euler_fb   monoforce.simulate, forward + backward              (eager | --compile)
-  adjoint_fb monoforce.simulate(method="adjoint"), forward + backward
-  plan_fw    1,024 rollouts x 3 s on one map, no grad            (eager | --compile)
-  accuracy   euler vs adjoint vs baseline: final-position and map-gradient agreement
+  base_fb      straightforward eager engine (benchmarks/baseline_engine.py), forward + backward
+  euler_fw     monoforce.simulate (default backend: the C rollout kernel), no grad
+  euler_fb     monoforce.simulate (kernel), forward + backward
+  plan_fw      1,024 rollouts x 3 s on one map, no grad (kernel)
+  engine_fw    simulate(backend="torch"), the torch engine, no grad   (eager | --compile)
+  engine_fb    simulate(backend="torch"), forward + backward          (eager | --compile)
+  engine_plan  1,024 x 3 s with backend="torch"                       (eager | --compile)
+  adjoint_fb   monoforce.simulate(method="adjoint"), forward + backward
+  kernel_build first-use build of the kernel into an empty cache folder (C compile + load)
+  accuracy     euler vs adjoint vs baseline: final-position and map-gradient agreement
 
 Setup (the issue's): B = 64 worlds, marv (192 points), T = 500 steps of 0.01 s, 128 x 128 map at
 0.1 m with bumps, smooth random (v, ω) controls; loss = final xy + mean z; gradient w.r.t. height,
@@ -64,7 +68,20 @@ def run_case(case, B, T, compile_, threads):
 
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     out = {"case": case, "B": B, "T": T, "compile": compile_, "threads": threads}
-    if case == "plan_fw":
+    backend = "torch" if case.startswith("engine_") else "auto"
+    case = {"engine_fw": "euler_fw", "engine_fb": "euler_fb", "engine_plan": "plan_fw"}.get(case, case)
+    out["backend"] = backend
+    if case == "kernel_build":
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            os.environ["MONOFORCE_CACHE"] = tmp
+            from monoforce.physics import kernel
+
+            t0 = time.perf_counter()
+            ok = kernel.available()
+            out.update(forward_s=time.perf_counter() - t0, available=ok, B=0, T=0)
+    elif case == "plan_fw":
         robot, height, friction, ctrl, state = setup(1, T)
         K = 1024
         g = torch.Generator().manual_seed(1)
@@ -73,10 +90,10 @@ def run_case(case, B, T, compile_, threads):
         with torch.no_grad():
             if compile_:
                 t0 = time.perf_counter()
-                mf.simulate(robot, terr, c[:, :, :2], state=state, compile=True)
+                mf.simulate(robot, terr, c[:, :, :2], state=state, compile=True, backend=backend)
                 out["compile_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            tr = mf.simulate(robot, terr, c, state=state, compile=compile_)
+            tr = mf.simulate(robot, terr, c, state=state, compile=compile_, backend=backend)
             out["forward_s"] = time.perf_counter() - t0
         out["rollouts"] = K
         out["finite"] = bool(torch.isfinite(tr.x).all())
@@ -109,7 +126,8 @@ def run_case(case, B, T, compile_, threads):
         if compile_:
             t0 = time.perf_counter()
             with torch.set_grad_enabled(grad):
-                tr = mf.simulate(robot, mf.Terrain(h, friction=fr), c[:, :3], state=state, compile=True)
+                tr = mf.simulate(robot, mf.Terrain(h, friction=fr), c[:, :3], state=state, compile=True,
+                                 backend=backend)
                 if grad:
                     loss_of(tr.x).backward()
             out["compile_s"] = time.perf_counter() - t0
@@ -117,7 +135,8 @@ def run_case(case, B, T, compile_, threads):
                 t.grad = None
         with torch.set_grad_enabled(grad):
             t0 = time.perf_counter()
-            tr = mf.simulate(robot, mf.Terrain(h, friction=fr), c, state=state, method=method, compile=compile_)
+            tr = mf.simulate(robot, mf.Terrain(h, friction=fr), c, state=state, method=method, compile=compile_,
+                             backend=backend if method == "euler" else "auto")
             t1 = time.perf_counter()
             if grad:
                 loss_of(tr.x).backward()
@@ -138,7 +157,7 @@ def main():
     ap.add_argument("--plan-T", type=int, default=300)
     ap.add_argument("--compile", action="store_true", help="also run the torch.compile variants")
     ap.add_argument("--quick", action="store_true", help="T = 50 smoke run")
-    ap.add_argument("--cases", default="base_fb,euler_fw,euler_fb,adjoint_fb,plan_fw")
+    ap.add_argument("--cases", default="base_fb,euler_fw,euler_fb,plan_fw,engine_fb,engine_plan,adjoint_fb,kernel_build")
     ap.add_argument("--json", default=None, help="write all results to this file")
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)  # internal: run one case in this process
     ap.add_argument("--case-compile", action="store_true", help=argparse.SUPPRESS)
@@ -146,12 +165,12 @@ def main():
     if a.quick:
         a.T, a.plan_T = 50, 30
     if a.case:
-        T = a.plan_T if a.case == "plan_fw" else a.T
+        T = a.plan_T if a.case in ("plan_fw", "engine_plan") else a.T
         print(json.dumps(run_case(a.case, a.B, T, a.case_compile, a.threads)))
         return
     runs = []
     for case in a.cases.split(","):
-        for comp in ([False, True] if (a.compile and case in ("euler_fw", "euler_fb", "plan_fw")) else [False]):
+        for comp in ([False, True] if (a.compile and case.startswith("engine_")) else [False]):
             cmd = [sys.executable, __file__, "--case", case, "--threads", str(a.threads), "--B", str(a.B),
                    "--T", str(a.T), "--plan-T", str(a.plan_T)] + (["--case-compile"] if comp else [])
             env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
@@ -162,10 +181,14 @@ def main():
                 continue
             r = json.loads(p.stdout.strip().splitlines()[-1])
             r["wall_s"] = time.perf_counter() - t0
+            r["case"] = case
             runs.append(r)
             tot = r["forward_s"] + r.get("backward_s", 0.0)
-            steps = r["B"] * r["T"] if case != "plan_fw" else r["rollouts"] * r["T"]
-            print(f"{case:10s} compile={str(comp):5s} fwd {r['forward_s']:7.3f} s  bwd {r.get('backward_s', 0):7.3f} s  "
+            if case == "kernel_build":
+                print(f"kernel_build  {tot:.2f} s (compile + load into an empty cache; available={r['available']})")
+                continue
+            steps = r["rollouts"] * r["T"] if "rollouts" in r else r["B"] * r["T"]
+            print(f"{case:11s} compile={str(comp):5s} fwd {r['forward_s']:7.3f} s  bwd {r.get('backward_s', 0):7.3f} s  "
                   f"total {tot:7.3f} s  {steps / tot:10.0f} rollout-steps/s  peak RSS {r['peak_rss_mb']:7.0f} MB"
                   + (f"  (cold compile {r['compile_s']:.1f} s)" if "compile_s" in r else ""), flush=True)
     by = {(r["case"], r["compile"]): r for r in runs}
@@ -175,9 +198,13 @@ def main():
         return r["forward_s"] + r.get("backward_s", 0.0)
 
     base = by.get(("base_fb", False))
-    for key in [("euler_fb", False), ("euler_fb", True), ("adjoint_fb", False)]:
+    for key in [("euler_fb", False), ("engine_fb", False), ("engine_fb", True), ("adjoint_fb", False)]:
         if base and key in by:
             print(f"speed-up fwd+bwd {key[0]} compile={key[1]} vs baseline: {tot(base) / tot(by[key]):.2f}x")
+    for key in [("engine_plan", False), ("engine_plan", True)]:
+        if ("plan_fw", False) in by and key in by:
+            print(f"1,024 x {by[key]['T']} steps forward: kernel {tot(by[('plan_fw', False)]):.3f} s, "
+                  f"torch engine compile={key[1]} {tot(by[key]):.3f} s")
     if ("euler_fb", False) in by and ("adjoint_fb", False) in by:
         e, ad = by[("euler_fb", False)], by[("adjoint_fb", False)]
         import numpy as np

@@ -41,7 +41,7 @@ import torch
 __all__ = ["available", "unavailable_reason", "unsupported_reason", "rollout"]
 
 _SOURCE = Path(__file__).resolve().parent / "csrc" / "rollout.c"
-_FLAGS = ["-O3", "-march=native", "-fPIC", "-pthread", "-std=gnu11"]
+_FLAGS = ["-O3", "-march=native", "-fno-trapping-math", "-fno-math-errno", "-fPIC", "-pthread", "-std=gnu11"]
 _lock = threading.Lock()
 _state: dict = {}
 

@@ -156,8 +156,8 @@ typedef struct {
     real g_mass, g_J[9], g_Jinv[9];
     /* scratch [N] */
     real *rx, *ry, *rz, *fa, *fb, *dh;
-    int64_t *base;
-    int *contact;
+    real *px, *py, *pz;    /* the body points, structure of arrays */
+    int *base, *flags, *contact;
     state_t *sub;          /* [substeps] sub-step start states (backward) */
 } worker_t;
 
@@ -166,44 +166,57 @@ typedef struct {
     int ncontact;
 } forces_t;
 
+/* Phase 1 of the forces, over all points: lever arms r = R pb, grid cell and offsets, penetration
+ * of the bilinear height. Separate function with restrict arguments, branch-free, structure of
+ * arrays: the compiler vectorizes it (with gathers for the four corner heights). */
+static void locate_points(int N, int S, real inv_res, real off, real top, const real *Rm, const real *xc,
+                          const real *restrict px, const real *restrict py, const real *restrict pz,
+                          const real *restrict tb, real *restrict rxa, real *restrict rya, real *restrict rza,
+                          real *restrict fa, real *restrict fb, real *restrict dha, int *restrict basea,
+                          int *restrict flags) {
+    const real R0 = Rm[0], R1 = Rm[1], R2 = Rm[2], R3 = Rm[3], R4 = Rm[4], R5 = Rm[5], R6 = Rm[6], R7 = Rm[7];
+    const real R8 = Rm[8], x0 = xc[0], x1 = xc[1], x2 = xc[2];
+    for (int i = 0; i < N; i++) {
+        real rx = R0 * px[i] + R1 * py[i] + R2 * pz[i];
+        real ry = R3 * px[i] + R4 * py[i] + R5 * pz[i];
+        real rz = R6 * px[i] + R7 * py[i] + R8 * pz[i];
+        real fi = (x0 + rx) * inv_res + off, fj = (x1 + ry) * inv_res + off;
+        real ci = fi < 0 ? 0 : (fi > top ? top : fi), cj = fj < 0 ? 0 : (fj > top ? top : fj);
+        int i0 = (int)ci, j0 = (int)cj;
+        /* integer clamp too: a NaN coordinate converts to INT_MIN; it must never index outside */
+        i0 = i0 < 0 ? 0 : (i0 > S - 2 ? S - 2 : i0);
+        j0 = j0 < 0 ? 0 : (j0 > S - 2 ? S - 2 : j0);
+        real a = ci - i0, b = cj - j0;
+        int n00 = 4 * (i0 * S + j0);
+        real h = (1 - a) * (1 - b) * tb[n00] + a * (1 - b) * tb[n00 + 4 * S] + (1 - a) * b * tb[n00 + 4] +
+                 a * b * tb[n00 + 4 * S + 4];
+        rxa[i] = rx; rya[i] = ry; rza[i] = rz;
+        fa[i] = a; fb[i] = b; basea[i] = n00;
+        dha[i] = h - (x2 + rz);
+        flags[i] = ((fi >= 0) & (fi <= top)) | (((fj >= 0) & (fj <= top)) << 1); /* inside the nodes: slopes */
+    }
+}
+
 /* Phase 1 over all points: lever arms, grid coordinates and the penetration of the bilinear
  * height; phase 2 over the points below the surface: full contact force, summed into F, tau. */
 static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *u, forces_t *out) {
     const mf_args *p = wk->p;
-    const int64_t N = p->N, S = p->S;
-    const real *pb = (const real *)p->pb, *m_pts = (const real *)p->m_pts;
+    const int N = (int)p->N, S = (int)p->S;
+    const real *m_pts = (const real *)p->m_pts;
     const real inv_res = 1.0 / p->res, off = 0.5 * S - 0.5, top = (real)(S - 1);
     const real *R = s->R;
+    locate_points(N, S, inv_res, off, top, s->R, s->xc, wk->px, wk->py, wk->pz, tab, wk->rx, wk->ry, wk->rz, wk->fa,
+                  wk->fb, wk->dh, wk->base, wk->flags);
     int nc = 0;
-    for (int64_t i = 0; i < N; i++) {
-        real px = pb[3 * i], py = pb[3 * i + 1], pz = pb[3 * i + 2];
-        real rx = R[0] * px + R[1] * py + R[2] * pz;
-        real ry = R[3] * px + R[4] * py + R[5] * pz;
-        real rz = R[6] * px + R[7] * py + R[8] * pz;
-        real fi = (s->xc[0] + rx) * inv_res + off, fj = (s->xc[1] + ry) * inv_res + off;
-        /* fmax/fmin map NaN to the bound: never an out-of-range index (NaN still propagates via q) */
-        real ci = fmin(fmax(fi, 0), top), cj = fmin(fmax(fj, 0), top);
-        int64_t i0 = (int64_t)ci, j0 = (int64_t)cj;
-        if (i0 > S - 2) i0 = S - 2;
-        if (j0 > S - 2) j0 = S - 2;
-        real a = ci - i0, b = cj - j0;
-        int64_t n00 = 4 * (i0 * S + j0);
-        real h = (1 - a) * (1 - b) * tab[n00] + a * (1 - b) * tab[n00 + 4 * S] + (1 - a) * b * tab[n00 + 4] +
-                 a * b * tab[n00 + 4 * S + 4];
-        real dh = h - (s->xc[2] + rz);
-        wk->rx[i] = rx; wk->ry[i] = ry; wk->rz[i] = rz;
-        wk->fa[i] = a; wk->fb[i] = b; wk->base[i] = n00; wk->dh[i] = dh;
-        /* the in-map masks are needed for the slopes: encode them in the sign-free flags below */
-        if (dh > 0) wk->contact[nc++] = (int)i | ((fi >= 0 && fi <= top) ? 1 << 29 : 0) | ((fj >= 0 && fj <= top) ? 1 << 30 : 0);
-    }
+    for (int i = 0; i < N; i++)
+        if (wk->dh[i] > 0) wk->contact[nc++] = i;
     real F[3] = {0, 0, 0}, tau[3] = {0, 0, 0};
     const real ex[3] = {R[0], R[3], R[6]};
     const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
     int kept = 0;
     for (int t = 0; t < nc; t++) {
-        int code = wk->contact[t];
-        int64_t i = code & ((1 << 29) - 1);
-        real sx = (code & (1 << 29)) ? inv_res : 0, sy = (code & (1 << 30)) ? inv_res : 0;
+        int i = wk->contact[t];
+        real sx = (wk->flags[i] & 1) ? inv_res : 0, sy = (wk->flags[i] & 2) ? inv_res : 0;
         real a = wk->fa[i], b = wk->fb[i], dh = wk->dh[i];
         const real *v00 = tab + wk->base[i], *v10 = v00 + 4 * S, *v01 = v00 + 4, *v11 = v00 + 4 * S + 4;
         real w00 = (1 - a) * (1 - b), w10 = a * (1 - b), w01 = (1 - a) * b, w11 = a * b;
@@ -222,7 +235,7 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
         real vn = qd[0] * n[0] + qd[1] * n[1] + qd[2] * n[2];
         real Nraw = kk * delta - dd * vn;
         if (!(Nraw > 0)) continue;
-        wk->contact[kept++] = code; /* the reverse pass visits only the points with a force */
+        wk->contact[kept++] = i; /* the reverse pass visits only the points with a force */
         real Nm = m_pts[i] * Nraw;
         real en = ex[0] * n[0] + ex[1] * n[1] + ex[2] * n[2];
         real slip[3], s2 = 0;
@@ -410,9 +423,8 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
     const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
     real gex[3] = {0, 0, 0};
     for (int t = 0; t < fo.ncontact; t++) {
-        int code = wk->contact[t];
-        int64_t i = code & ((1 << 29) - 1);
-        real sx = (code & (1 << 29)) ? inv_res : 0, sy = (code & (1 << 30)) ? inv_res : 0;
+        int i = wk->contact[t];
+        real sx = (wk->flags[i] & 1) ? inv_res : 0, sy = (wk->flags[i] & 2) ? inv_res : 0;
         real a = wk->fa[i], b = wk->fb[i], dh = wk->dh[i];
         int64_t n00 = wk->base[i];
         const real *v00 = tab + n00, *v10 = v00 + 4 * S, *v01 = v00 + 4, *v11 = v00 + 4 * S + 4;
@@ -600,25 +612,28 @@ static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, i
     wk->r0 = r0;
     wk->r1 = r1;
     int64_t N = p->N;
-    wk->rx = (real *)malloc(sizeof(real) * N * 6);
-    wk->base = (int64_t *)malloc(sizeof(int64_t) * N);
-    wk->contact = (int *)malloc(sizeof(int) * N);
+    wk->rx = (real *)malloc(sizeof(real) * N * 9);
+    wk->base = (int *)malloc(sizeof(int) * N * 3);
     wk->sub = (state_t *)malloc(sizeof(state_t) * (p->substeps > 0 ? p->substeps : 1));
     if (reverse) {
         wk->g_pb = (real *)calloc(N * 4, sizeof(real));
         if (!wk->g_pb) return -1;
         wk->g_m_pts = wk->g_pb + 3 * N;
     }
-    if (!wk->rx || !wk->base || !wk->contact || !wk->sub) return -1;
+    if (!wk->rx || !wk->base || !wk->sub) return -1;
     wk->ry = wk->rx + N; wk->rz = wk->rx + 2 * N; wk->fa = wk->rx + 3 * N; wk->fb = wk->rx + 4 * N;
-    wk->dh = wk->rx + 5 * N;
+    wk->dh = wk->rx + 5 * N; wk->px = wk->rx + 6 * N; wk->py = wk->rx + 7 * N; wk->pz = wk->rx + 8 * N;
+    wk->flags = wk->base + N; wk->contact = wk->base + 2 * N;
+    const real *pb = (const real *)p->pb;
+    for (int64_t i = 0; i < N; i++) {
+        wk->px[i] = pb[3 * i]; wk->py[i] = pb[3 * i + 1]; wk->pz[i] = pb[3 * i + 2];
+    }
     return 0;
 }
 
 static void free_worker(worker_t *wk) {
     free(wk->rx);
     free(wk->base);
-    free(wk->contact);
     free(wk->sub);
     free(wk->g_pb);
 }
@@ -626,7 +641,7 @@ static void free_worker(worker_t *wk) {
 static int run(const mf_args *p, int reverse) {
     int64_t nt = p->nthreads < 1 ? 1 : p->nthreads;
     if (nt > p->R) nt = p->R;
-    if (p->N >= (1 << 29)) return -2;
+    if (p->N >= (1 << 29) || 4 * p->S * p->S >= ((int64_t)1 << 31)) return -2; /* int indices */
     /* partition: whole worlds per thread when there are enough worlds (no shared map rows in the
      * reverse pass), else rollouts, each thread then accumulating the map gradient privately */
     int by_world = reverse && p->Bw > 1 && p->Bw >= nt;
