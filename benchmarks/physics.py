@@ -159,6 +159,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="T = 50 smoke run")
     ap.add_argument("--cases", default="base_fb,euler_fw,euler_fb,plan_fw,engine_fb,engine_plan,adjoint_fb,kernel_build")
     ap.add_argument("--json", default=None, help="write all results to this file")
+    ap.add_argument("--repeat", type=int, default=3, help="fresh-process runs per case; the best is reported")
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)  # internal: run one case in this process
     ap.add_argument("--case-compile", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -174,13 +175,21 @@ def main():
             cmd = [sys.executable, __file__, "--case", case, "--threads", str(a.threads), "--B", str(a.B),
                    "--T", str(a.T), "--plan-T", str(a.plan_T)] + (["--case-compile"] if comp else [])
             env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
-            t0 = time.perf_counter()
-            p = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if p.returncode != 0:
-                print(f"{case} compile={comp} FAILED:\n{p.stderr[-2000:]}", file=sys.stderr)
+            tries = []
+            for _ in range(1 if case in ("adjoint_fb", "kernel_build") else a.repeat):
+                t0 = time.perf_counter()
+                p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                if p.returncode != 0:
+                    print(f"{case} compile={comp} FAILED:\n{p.stderr[-2000:]}", file=sys.stderr)
+                    break
+                r = json.loads(p.stdout.strip().splitlines()[-1])
+                r["wall_s"] = time.perf_counter() - t0
+                tries.append(r)
+            if not tries:
                 continue
-            r = json.loads(p.stdout.strip().splitlines()[-1])
-            r["wall_s"] = time.perf_counter() - t0
+            # the best of the fresh-process runs (a shared machine only ever adds time)
+            r = min(tries, key=lambda x: x["forward_s"] + x.get("backward_s", 0.0))
+            r["all_totals_s"] = [x["forward_s"] + x.get("backward_s", 0.0) for x in tries]
             r["case"] = case
             runs.append(r)
             tot = r["forward_s"] + r.get("backward_s", 0.0)
@@ -190,6 +199,7 @@ def main():
             steps = r["rollouts"] * r["T"] if "rollouts" in r else r["B"] * r["T"]
             print(f"{case:11s} compile={str(comp):5s} fwd {r['forward_s']:7.3f} s  bwd {r.get('backward_s', 0):7.3f} s  "
                   f"total {tot:7.3f} s  {steps / tot:10.0f} rollout-steps/s  peak RSS {r['peak_rss_mb']:7.0f} MB"
+                  f"  (best of {len(tries)})"
                   + (f"  (cold compile {r['compile_s']:.1f} s)" if "compile_s" in r else ""), flush=True)
     by = {(r["case"], r["compile"]): r for r in runs}
     import math
