@@ -1,10 +1,9 @@
-"""The one-command demo, end to end on a tiny world (slow: minutes)."""
+"""The one-command demo, end to end on a tiny world (about a minute)."""
 import json
 
 import pytest
 
 
-@pytest.mark.slow
 def test_demo_runs_end_to_end_and_writes_metrics(tmp_path):
     from monoforce.evaluate.demo import DemoConfig, run_demo
 

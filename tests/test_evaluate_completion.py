@@ -39,7 +39,6 @@ def test_training_reduces_the_masked_reconstruction_loss():
     assert sum(losses[-10:]) < 0.6 * sum(losses[:10])
 
 
-@pytest.mark.slow
 def test_training_learns_to_fill_holes_better_than_zero():
     h, m = _maps(24, 32)
     net, losses = train_completion(h, m, CompletionTrainConfig(steps=250, batch_size=8, width=8, lr=3e-3))

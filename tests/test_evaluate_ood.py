@@ -31,7 +31,6 @@ def test_add_wall_is_rigid_and_visible():
     assert w.vegetation_drag[i, j] == 0
 
 
-@pytest.mark.slow
 def test_wall_blocks_the_truth_but_not_a_flat_prediction(tmp_path):
     res = wall_case({"flat": FlatModel()}, Robot.preset("marv"), tmp_path / "ood.png", (48, 80), seconds=6.0)
     assert res["truth"]["blocked"]

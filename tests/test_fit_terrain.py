@@ -174,7 +174,6 @@ def test_bad_samples_get_a_status_and_do_not_stop_the_batch(vegetation_case):
     assert torch.isfinite(res.height).all()
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("strategy,ratio", [("chunks", 0.3), ("multiple_shooting", 0.3), ("single", 0.3),
                                             # the weakest strategy here (docs/terrain_fitting.md): 3-4.6 cm
                                             # against 7-8 cm for the lidar map

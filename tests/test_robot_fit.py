@@ -43,7 +43,6 @@ def test_fit_recovers_mass_and_cog():
     assert abs(m_fit - m_true) < abs(m0 - m_true) / 2
 
 
-@pytest.mark.slow
 def test_fit_recovers_mass_cog_and_inertia():
     robot, truth, terrain, c, times, x, R = _problem(duration=2.0)
     res = fit_robot_parameters(robot, terrain, c, times, x, R, cfg=RobotFitConfig(iterations=40, lr=0.05))
