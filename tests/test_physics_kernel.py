@@ -193,6 +193,32 @@ def test_gradcheck_through_the_kernel():
     assert gradcheck(f, ins, eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("per_step", [False, True])
+def test_marv_flippers_constant_and_per_step(per_step):
+    """Flipper angles move the points kinematically; the kernel takes per-rollout (or per-step) points
+    and returns their gradient, so the flipper angles get theirs through torch."""
+    dtype = torch.float64
+    robot = mf.Robot.preset("marv").to(dtype)
+    B, T = 2, 30
+    maps = bumpy(B, 32, dtype, seed=14)
+    st = moving_state(robot, mf.Terrain(maps[0]), (B,), dtype)
+    ctrl = controls((B,), T, dtype, seed=15)
+    g = torch.Generator().manual_seed(16)
+    fl = 0.6 * torch.rand(B, T, 4, generator=g, dtype=dtype) - 0.5 if per_step else torch.tensor(
+        [[-0.5, -0.5, 0.3, 0.3], [0.2, -0.1, 0.0, -0.4]], dtype=dtype)
+    out = {}
+    for b in ("torch", "kernel"):
+        f = fl.clone().requires_grad_(True)
+        h = maps[0].clone().requires_grad_(True)
+        tr = mf.simulate(robot, mf.Terrain(h, *maps[1:]), ctrl, state=st, flippers=f, backend=b)
+        (tr.x[..., 2].sum() + tr.R[..., 0, 2].sum() + tr.x[..., -1, :2].sum()).backward()
+        out[b] = (tr.x.detach(), f.grad, h.grad)
+    for a, b in zip(out["torch"], out["kernel"]):
+        scale = float(a.abs().max())
+        assert scale > 0
+        assert float((a - b).abs().max()) <= 1e-9 * scale
+
+
 def test_total_contact_force_and_its_gradient():
     """``return_contacts="total"``: the summed terrain force per step, equal to the torch engine's per-point
     forces summed, and differentiable (traversability costs use it)."""
@@ -230,7 +256,6 @@ def test_auto_uses_the_kernel_and_falls_back(monkeypatch):
     mf.simulate(robot, terr, ctrl, return_contacts="total")
     assert calls == [1, 1]
     mf.simulate(robot, terr, ctrl, return_contacts=True)  # unsupported: the torch engine, no error
-    mf.simulate(robot, terr, ctrl, flippers=torch.zeros(4))
     mf.simulate(robot, terr, ctrl, backend="torch")
     assert calls == [1, 1]
     with pytest.raises(ConfigError, match="per point"):

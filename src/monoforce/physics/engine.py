@@ -621,17 +621,18 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     if method == "euler" and backend != "torch":
         from . import kernel
 
-        why = kernel.unsupported_reason(robot, terrain, flippers=None if fmode is None else flippers,
-                                        external_force=external_force, return_contacts=return_contacts,
+        why = kernel.unsupported_reason(robot, terrain, external_force=external_force, return_contacts=return_contacts,
                                         interpolation=interpolation, normal_model=normal_model,
-                                        control_mode=control_mode)
+                                        control_mode=control_mode,
+                                        point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0)
         if why is None:
+            pts = None if fmode is None else flipper_points(robot, fl)  # [R, N, 3] or [R, T, N, 3]
             cog = robot.cog.to(dtype)
             x0, R0 = st0.x.reshape(Rn, 3), st0.R.reshape(Rn, 3, 3)
             v0, w0 = st0.v.reshape(Rn, 3), st0.omega.reshape(Rn, 3)
             rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
             xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls.reshape(Rn, T, C), dt, x0 + rc,
-                                               v0 + _cross(w0, rc), R0, w0, n_sub, control_mode, K)
+                                               v0 + _cross(w0, rc), R0, w0, n_sub, control_mode, K, points=pts)
             out = _trajectory(robot, cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
             if return_contacts:
                 out.contact_force_total = Ft.reshape(*lead, T, 3)

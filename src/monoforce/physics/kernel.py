@@ -17,10 +17,11 @@ once per machine. Without a compiler, or with ``MONOFORCE_KERNEL=0``, :func:`ava
 
 Supported (else ``backend="auto"`` uses the torch engine): CPU tensors in float32 or float64,
 ``interpolation="bilinear"``, ``normal_model="normal"``, ``twist`` or ``tracks`` controls,
-any ``substeps``, no flippers (robots with flippers at their zero angle are fine), no
-``external_force``, ``return_contacts`` False or ``"total"`` (the summed contact force per step,
-differentiable; per-point forces need the torch engine). Gradients reach the terrain tensors, the controls, the
-initial state, the robot's ``points``, ``point_masses``, ``mass``, ``cog`` and ``inertia``. Not
+any ``substeps``, flippers (constant or per step: the engine rotates the points in torch and hands
+the kernel per-rollout or per-step points), no ``external_force``, ``return_contacts`` False or
+``"total"`` (the summed contact force per step, differentiable; per-point forces need the torch
+engine). Gradients reach the terrain tensors, the controls, the initial state, the flipper angles,
+the robot's ``points``, ``point_masses``, ``mass``, ``cog`` and ``inertia``. Not
 twice differentiable. Threads: ``torch.get_num_threads()`` (parallel over rollouts).
 """
 from __future__ import annotations
@@ -55,7 +56,8 @@ class _Args(ctypes.Structure):
                 + [(n, ctypes.c_void_p) for n in ("table", "ctrl", "A", "xc0", "vc0", "R0", "w0", "pb", "m_pts", "J",
                                                    "Jinv", "X", "V", "Rt", "W", "gX", "gV", "gR", "gW", "g_table",
                                                    "g_ctrl", "g_xc0", "g_vc0", "g_R0", "g_w0", "g_pb", "g_m_pts",
-                                                   "g_mass", "g_J", "g_Jinv", "Ft", "gFt")])
+                                                   "g_mass", "g_J", "g_Jinv", "Ft", "gFt")]
+                + [(n, ctypes.c_int64) for n in ("pb_rs", "pb_ts")])
 
 
 def _cpu_key() -> str:
@@ -145,9 +147,14 @@ def unavailable_reason() -> str | None:
     return _state.get("why")
 
 
-def unsupported_reason(robot, terrain, *, flippers=None, external_force=None, return_contacts=False,
-                       interpolation="bilinear", normal_model="normal", control_mode="twist") -> str | None:
-    """None when :func:`rollout` can run these settings, else why not (one line)."""
+#: most numbers of per-step body points (R T N 3) the kernel takes for time-varying flippers
+MAX_POINT_ELEMENTS = 1 << 26
+
+
+def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=False, interpolation="bilinear",
+                       normal_model="normal", control_mode="twist", point_elements: int = 0) -> str | None:
+    """None when :func:`rollout` can run these settings, else why not (one line). ``point_elements``:
+    size of the per-step body points that time-varying flippers need (``R T N 3``)."""
     if terrain.device.type != "cpu":
         return f"the kernel runs on the CPU (terrain is on {terrain.device})"
     if terrain.dtype not in (torch.float32, torch.float64):
@@ -160,10 +167,11 @@ def unsupported_reason(robot, terrain, *, flippers=None, external_force=None, re
         return "the kernel has no external_force hook"
     if return_contacts and return_contacts != "total":
         return "the kernel returns the total contact force only (return_contacts='total'), not per point"
-    if flippers is not None:
-        return "the kernel does not move flippers"
     if control_mode not in ("twist", "tracks"):
         return f"unknown control_mode {control_mode!r}"
+    if point_elements > MAX_POINT_ELEMENTS:
+        return (f"time-varying flippers for this many rollouts x steps need {point_elements} per-step point "
+                f"coordinates (limit {MAX_POINT_ELEMENTS}); the torch engine computes them step by step")
     if not available():
         return unavailable_reason()
     return None
@@ -188,7 +196,7 @@ class _Rollout(torch.autograd.Function):
         V, W = torch.empty_like(X), torch.empty_like(X)
         Rt = torch.empty(R_, T, 3, 3, dtype=table.dtype)
         Ft = torch.empty_like(X)
-        args = _args(cfg, ins, float(mass), R_, T, C, pb.shape[0])
+        args = _args(cfg, ins, float(mass), R_, T, C, pb.shape[-2])
         args.X, args.V, args.Rt, args.W, args.Ft = _ptr(X), _ptr(V), _ptr(Rt), _ptr(W), _ptr(Ft)
         fn = getattr(_load(), "mf_forward_" + _suffix(table.dtype))
         if fn(ctypes.byref(args)) != 0:
@@ -207,7 +215,7 @@ class _Rollout(torch.autograd.Function):
         table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, J, J_inv = ins
         need = ctx.needs_input_grad  # (cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, mass, J, J_inv)
         R_, T, C = ctrl.shape
-        N = pb.shape[0]
+        N = pb.shape[-2]
         z = lambda g, like: torch.zeros_like(like) if g is None else g.contiguous()  # noqa: E731
         gX, gV, gR, gW = z(gX, X), z(gV, V), z(gR, Rt), z(gW, W)
         want_params = any(need[8:])
@@ -248,15 +256,23 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
     a.R, a.T, a.N, a.C, a.S, a.K, a.Bw = R_, T, N, C, S, K, Bw
     a.nthreads, a.substeps = max(1, torch.get_num_threads()), n_sub
     a.res, a.dt, a.vs, a.mass = res, dt, vs, mass
+    if pb.dim() == 2:  # one [N, 3] for every rollout and step
+        a.pb_rs, a.pb_ts = 0, 0
+    elif pb.dim() == 3:  # [R, N, 3]: constant flippers
+        a.pb_rs, a.pb_ts = 1, 0
+    else:  # [R, T, N, 3]: flippers per step
+        a.pb_rs, a.pb_ts = T, 1
     for name, t in zip(("table", "ctrl", "A", "xc0", "vc0", "R0", "w0", "pb", "m_pts", "J", "Jinv"), ins):
         setattr(a, name, _ptr(t))
     return a
 
 
-def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, control_mode: str, K: int):
+def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, control_mode: str, K: int, points=None):
     """Run the kernel. ``ctrl [R, T, C]``, CoG state ``xc0, vc0 [R, 3]`` m, m/s, ``R0 [R, 3, 3]``,
     ``w0 [R, 3]`` rad/s (R = B K rollouts, rollout ``r`` on world ``r // K``, or all on world 0 when the
-    terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each.
+    terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each. ``points``: body points
+    (base_link frame, m) when flippers move them: ``[R, N, 3]`` constant or ``[R, T, N, 3]`` per step;
+    None = ``robot.points``.
 
     Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``, and
     ``F [R, T, 3]`` N, the sum of the terrain forces on all points during each step (its last sub-step).
@@ -268,7 +284,7 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     table = corner_table(terrain.stacked())  # [Bw S S, 4]; autograd to the four maps outside the kernel
     A = robot.drive_matrix(control_mode).to(dtype)
     cog = robot.cog.to(dtype)
-    pb = robot.points.to(dtype) - cog
+    pb = (robot.points if points is None else points).to(dtype) - cog
     J = robot.inertia.to(dtype)
     cfg = (S, int(K), terrain.batch_size, float(terrain.resolution), float(dt), float(robot.slip_scale), int(n_sub))
     return _Rollout.apply(cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, robot.point_masses.to(dtype),

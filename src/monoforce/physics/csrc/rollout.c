@@ -64,6 +64,9 @@ typedef struct {
     void *g_pb, *g_m_pts, *g_mass, *g_J, *g_Jinv; /* [N, 3], [N], [1], [9], [9] */
     void *Ft;           /* [R, T, 3] sum of the terrain forces on all points during (the last sub-step of) step k */
     const void *gFt;    /* [R, T, 3] its cotangent, or NULL */
+    /* pb block of rollout r at step k: pb + (r pb_rs + k pb_ts) N 3 (both 0: one shared [N, 3];
+     * flippers: [R, N, 3] constant or [R, T, N, 3] per step); g_pb has the same layout */
+    int64_t pb_rs, pb_ts;
 } mf_args;
 
 typedef struct {
@@ -292,6 +295,17 @@ static void body_step(const mf_args *p, const state_t *s, const forces_t *fo, re
             o->R[3 * i + j] = bt->E[3 * i] * s->R[j] + bt->E[3 * i + 1] * s->R[3 + j] + bt->E[3 * i + 2] * s->R[6 + j];
 }
 
+static inline int points_vary(const mf_args *p) { return p->pb_rs != 0 || p->pb_ts != 0; }
+
+/* The body points of rollout r at step k into the worker's structure-of-arrays copy. */
+static void load_points(worker_t *wk, int64_t r, int64_t k) {
+    const mf_args *p = wk->p;
+    const real *pb = (const real *)p->pb + (r * p->pb_rs + k * p->pb_ts) * p->N * 3;
+    for (int64_t i = 0; i < p->N; i++) {
+        wk->px[i] = pb[3 * i]; wk->py[i] = pb[3 * i + 1]; wk->pz[i] = pb[3 * i + 2];
+    }
+}
+
 static inline const real *world_table(const mf_args *p, const real *table, int64_t r) {
     int64_t w = p->Bw == 1 ? 0 : r / p->K;
     return table + w * p->S * p->S * 4;
@@ -335,6 +349,7 @@ static void *forward_worker(void *arg) {
         load_state(p, r, &s);
         for (int64_t k = 0; k < T; k++) {
             track_speeds(p, r, k, u);
+            if (points_vary(p)) load_points(wk, r, k);
             forces_t fo;
             for (int64_t j = 0; j < p->substeps; j++) {
                 body_t bt;
@@ -358,12 +373,12 @@ static void *forward_worker(void *arg) {
  * replaced by the cotangent of s; gu [N] receives the track-speed cotangents; the map, point and
  * parameter gradients are accumulated into the worker's buffers. */
 static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s, const real *u, real dt,
-                     const real *gFt, state_t *g, real *gu) {
+                     const real *gFt, real *g_pb, state_t *g, real *gu) {
     const mf_args *p = wk->p;
     const int64_t S = p->S;
     const real M = p->mass;
     const real *J = (const real *)p->J, *Ji = (const real *)p->Jinv;
-    const real *pb = (const real *)p->pb, *m_pts = (const real *)p->m_pts;
+    const real *m_pts = (const real *)p->m_pts;
     forces_t fo;
     body_t bt;
     state_t o;
@@ -541,8 +556,8 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             gi.w[l] += t1[l];
             gr[l] += gq[l] + t2[l];
         }
-        const real *pbi = pb + 3 * i;
-        real *gpbi = wk->g_pb + 3 * i;
+        const real pbi[3] = {wk->px[i], wk->py[i], wk->pz[i]};
+        real *gpbi = g_pb + 3 * i;
         for (int a2 = 0; a2 < 3; a2++)
             for (int b2 = 0; b2 < 3; b2++) {
                 gi.R[3 * a2 + b2] += gr[a2] * pbi[b2];
@@ -574,6 +589,8 @@ static void *backward_worker(void *arg) {
             if (k == 0) load_state(p, r, &s);
             else saved_state(p, r, k - 1, &s);
             track_speeds(p, r, k, u);
+            if (points_vary(p)) load_points(wk, r, k);
+            real *g_pb = points_vary(p) ? (real *)p->g_pb + (r * p->pb_rs + k * p->pb_ts) * N * 3 : wk->g_pb;
             memset(gu, 0, sizeof(real) * N);
             /* sub-step start states, recomputed from the step's start */
             wk->sub[0] = s;
@@ -585,7 +602,7 @@ static void *backward_worker(void *arg) {
             }
             const real *gFt = p->gFt ? (const real *)p->gFt + 3 * (r * T + k) : NULL;
             for (int64_t j = nsub - 1; j >= 0; j--)
-                step_vjp(wk, tab, gtab, &wk->sub[j], u, dt, j == nsub - 1 ? gFt : NULL, &g, gu);
+                step_vjp(wk, tab, gtab, &wk->sub[j], u, dt, j == nsub - 1 ? gFt : NULL, g_pb, &g, gu);
             if (p->want_ctrl) {
                 real *gc = (real *)p->g_ctrl + (r * T + k) * C;
                 for (int64_t cc = 0; cc < C; cc++) {
@@ -624,10 +641,7 @@ static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, i
     wk->ry = wk->rx + N; wk->rz = wk->rx + 2 * N; wk->fa = wk->rx + 3 * N; wk->fb = wk->rx + 4 * N;
     wk->dh = wk->rx + 5 * N; wk->px = wk->rx + 6 * N; wk->py = wk->rx + 7 * N; wk->pz = wk->rx + 8 * N;
     wk->flags = wk->base + N; wk->contact = wk->base + 2 * N;
-    const real *pb = (const real *)p->pb;
-    for (int64_t i = 0; i < N; i++) {
-        wk->px[i] = pb[3 * i]; wk->py[i] = pb[3 * i + 1]; wk->pz[i] = pb[3 * i + 2];
-    }
+    load_points(wk, 0, 0);
     return 0;
 }
 
@@ -689,7 +703,8 @@ static int run(const mf_args *p, int reverse) {
                 }
                 if (p->want_params) {
                     real *gpb = (real *)p->g_pb, *gm = (real *)p->g_m_pts;
-                    for (int64_t i = 0; i < 3 * p->N; i++) gpb[i] += wk[t].g_pb[i];
+                    if (!points_vary(p))
+                        for (int64_t i = 0; i < 3 * p->N; i++) gpb[i] += wk[t].g_pb[i];
                     for (int64_t i = 0; i < p->N; i++) gm[i] += wk[t].g_m_pts[i];
                     ((real *)p->g_mass)[0] += wk[t].g_mass;
                     for (int i = 0; i < 9; i++) {
