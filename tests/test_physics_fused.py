@@ -6,10 +6,11 @@ import torch
 from torch.autograd import gradcheck
 
 import monoforce as mf
-from monoforce.geometry import GridSpec, rpy_to_matrix
+from monoforce.geometry import rpy_to_matrix
 from monoforce.physics import State, place_on_terrain
 from monoforce.physics import fused as fused_mod
 from monoforce.physics.fused import simulate_fused
+from physics_cases import bumpy
 
 
 @pytest.fixture(autouse=True)
@@ -33,17 +34,6 @@ def small_robot(dtype):
     return mf.Robot.from_points(torch.tensor(pts, dtype=dtype), torch.tensor(10.0, dtype=dtype), part=part,
                                 part_names=["left_track", "right_track"], part_side=[1.0, -1.0], track_width=0.4,
                                 dtype=dtype)
-
-
-def bumpy(B, S, dtype, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    X, Y = GridSpec(0.1, S).meshgrid(dtype=dtype)
-    ph = torch.rand(B, 1, 1, generator=g, dtype=dtype) * 6.0
-    height = 0.05 * torch.sin(2.0 * X + ph) * torch.cos(1.7 * Y) + 0.02 * torch.rand(B, S, S, generator=g, dtype=dtype)
-    stiff = 2000.0 + 1000.0 * torch.rand(B, S, S, generator=g, dtype=dtype)
-    damp = 30.0 + 20.0 * torch.rand(B, S, S, generator=g, dtype=dtype)
-    fric = 0.5 + 0.4 * torch.rand(B, S, S, generator=g, dtype=dtype)
-    return height, stiff, damp, fric
 
 
 def moving_state(robot, terrain, B, dtype):

@@ -11,21 +11,15 @@ from torch.autograd import gradcheck
 
 import monoforce as mf
 from monoforce.errors import ConfigError
-from monoforce.geometry import GridSpec, rpy_to_matrix
+from monoforce.geometry import rpy_to_matrix
 from monoforce.physics import GRAVITY, State, kernel, place_on_terrain
+from physics_cases import bumpy as _bumpy
 
 pytestmark = pytest.mark.skipif(not kernel.available(), reason=f"kernel unavailable: {kernel.unavailable_reason()}")
 
 
 def bumpy(B, S, dtype, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    X, Y = GridSpec(0.1, S).meshgrid(dtype=dtype)
-    ph = torch.rand(B, 1, 1, generator=g, dtype=dtype) * 6.0
-    height = 0.06 * torch.sin(2.0 * X + ph) * torch.cos(1.7 * Y) + 0.02 * torch.rand(B, S, S, generator=g, dtype=dtype)
-    stiff = 2000.0 + 1000.0 * torch.rand(B, S, S, generator=g, dtype=dtype)
-    damp = 30.0 + 20.0 * torch.rand(B, S, S, generator=g, dtype=dtype)
-    fric = 0.5 + 0.4 * torch.rand(B, S, S, generator=g, dtype=dtype)
-    return [height, stiff, damp, fric]
+    return _bumpy(B, S, dtype, seed, amplitude=0.06)
 
 
 def moving_state(robot, terrain, lead, dtype, dz=0.01):

@@ -200,6 +200,66 @@ static void locate_points(int N, int S, real inv_res, real off, real top, const 
     }
 }
 
+/* One point below the surface: its lookup, normal and penetration, and its force. The forward and
+ * the reverse pass both compute a point through these two functions (one model, written once). */
+typedef struct {
+    int i;
+    int64_t n00;
+    const real *v00, *v10, *v01, *v11; /* corner rows: h, k, d, mu */
+    real a, b, sx, sy, dh, w00, w10, w01, w11, kk, dd, mu, hx, hy, nz, n[3], delta, r[3], qd[3], vn, Nraw;
+    real Nm, en, tv[3], slip[3], smag, th, G, ft, f[3];
+} contact_t;
+
+/* Lookup, normal, penetration and normal-force magnitude of point i; returns whether it pushes. */
+static inline int contact_normal(const mf_args *p, const real *tab, const state_t *s, const worker_t *wk, int i,
+                                 contact_t *q) {
+    const int64_t S = p->S;
+    const real inv_res = 1.0 / p->res;
+    q->i = i;
+    q->sx = (wk->flags[i] & 1) ? inv_res : 0;
+    q->sy = (wk->flags[i] & 2) ? inv_res : 0;
+    real a = q->a = wk->fa[i], b = q->b = wk->fb[i];
+    q->dh = wk->dh[i];
+    q->n00 = wk->base[i];
+    const real *v00 = q->v00 = tab + q->n00, *v10 = q->v10 = v00 + 4 * S, *v01 = q->v01 = v00 + 4;
+    const real *v11 = q->v11 = v00 + 4 * S + 4;
+    real w00 = q->w00 = (1 - a) * (1 - b), w10 = q->w10 = a * (1 - b), w01 = q->w01 = (1 - a) * b;
+    real w11 = q->w11 = a * b;
+    q->kk = w00 * v00[1] + w10 * v10[1] + w01 * v01[1] + w11 * v11[1];
+    q->dd = w00 * v00[2] + w10 * v10[2] + w01 * v01[2] + w11 * v11[2];
+    q->mu = w00 * v00[3] + w10 * v10[3] + w01 * v01[3] + w11 * v11[3];
+    real hx = q->hx = ((v10[0] - v00[0]) * (1 - b) + (v11[0] - v01[0]) * b) * q->sx;
+    real hy = q->hy = ((v01[0] - v00[0]) * (1 - a) + (v11[0] - v10[0]) * a) * q->sy;
+    real nz = q->nz = 1.0 / sqrt(1.0 + hx * hx + hy * hy);
+    q->n[0] = -hx * nz; q->n[1] = -hy * nz; q->n[2] = nz;
+    q->delta = q->dh * nz;
+    q->r[0] = wk->rx[i]; q->r[1] = wk->ry[i]; q->r[2] = wk->rz[i];
+    cross(s->w, q->r, q->qd);
+    for (int l = 0; l < 3; l++) q->qd[l] += s->vc[l];
+    q->vn = q->qd[0] * q->n[0] + q->qd[1] * q->n[1] + q->qd[2] * q->n[2];
+    q->Nraw = q->kk * q->delta - q->dd * q->vn;
+    return q->Nraw > 0;
+}
+
+/* Normal force plus friction-circle traction of a pushing point (forward axis ex, track speed u). */
+static inline void contact_force(const mf_args *p, const real *ex, real u, real m, contact_t *q) {
+    const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
+    const real *n = q->n;
+    q->Nm = m * q->Nraw;
+    q->en = ex[0] * n[0] + ex[1] * n[1] + ex[2] * n[2];
+    real s2 = 0;
+    for (int l = 0; l < 3; l++) {
+        q->tv[l] = ex[l] - q->en * n[l];
+        q->slip[l] = u * q->tv[l] - q->qd[l] + q->vn * n[l];
+        s2 += q->slip[l] * q->slip[l];
+    }
+    q->smag = sqrt(s2 + eps2);
+    q->th = tanh(q->smag * c);
+    q->G = q->th / q->smag;
+    q->ft = q->mu * q->Nm * q->G;
+    for (int l = 0; l < 3; l++) q->f[l] = q->Nm * n[l] + q->ft * q->slip[l];
+}
+
 /* Phase 1 over all points: lever arms, grid coordinates and the penetration of the bilinear
  * height; phase 2 over the points below the surface: full contact force, summed into F, tau. */
 static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *u, forces_t *out) {
@@ -215,44 +275,16 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
         if (wk->dh[i] > 0) wk->contact[nc++] = i;
     real F[3] = {0, 0, 0}, tau[3] = {0, 0, 0};
     const real ex[3] = {R[0], R[3], R[6]};
-    const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
     int kept = 0;
     for (int t = 0; t < nc; t++) {
-        int i = wk->contact[t];
-        real sx = (wk->flags[i] & 1) ? inv_res : 0, sy = (wk->flags[i] & 2) ? inv_res : 0;
-        real a = wk->fa[i], b = wk->fb[i], dh = wk->dh[i];
-        const real *v00 = tab + wk->base[i], *v10 = v00 + 4 * S, *v01 = v00 + 4, *v11 = v00 + 4 * S + 4;
-        real w00 = (1 - a) * (1 - b), w10 = a * (1 - b), w01 = (1 - a) * b, w11 = a * b;
-        real kk = w00 * v00[1] + w10 * v10[1] + w01 * v01[1] + w11 * v11[1];
-        real dd = w00 * v00[2] + w10 * v10[2] + w01 * v01[2] + w11 * v11[2];
-        real mu = w00 * v00[3] + w10 * v10[3] + w01 * v01[3] + w11 * v11[3];
-        real hx = ((v10[0] - v00[0]) * (1 - b) + (v11[0] - v01[0]) * b) * sx;
-        real hy = ((v01[0] - v00[0]) * (1 - a) + (v11[0] - v10[0]) * a) * sy;
-        real nz = 1.0 / sqrt(1.0 + hx * hx + hy * hy);
-        real n[3] = {-hx * nz, -hy * nz, nz};
-        real delta = dh * nz;
-        real r[3] = {wk->rx[i], wk->ry[i], wk->rz[i]};
-        real qd[3];
-        cross(s->w, r, qd);
-        qd[0] += s->vc[0]; qd[1] += s->vc[1]; qd[2] += s->vc[2];
-        real vn = qd[0] * n[0] + qd[1] * n[1] + qd[2] * n[2];
-        real Nraw = kk * delta - dd * vn;
-        if (!(Nraw > 0)) continue;
-        wk->contact[kept++] = i; /* the reverse pass visits only the points with a force */
-        real Nm = m_pts[i] * Nraw;
-        real en = ex[0] * n[0] + ex[1] * n[1] + ex[2] * n[2];
-        real slip[3], s2 = 0;
-        for (int l = 0; l < 3; l++) {
-            slip[l] = u[i] * (ex[l] - en * n[l]) - qd[l] + vn * n[l];
-            s2 += slip[l] * slip[l];
-        }
-        real smag = sqrt(s2 + eps2);
-        real ft = mu * Nm * tanh(smag * c) / smag;
-        real f[3] = {Nm * n[0] + ft * slip[0], Nm * n[1] + ft * slip[1], Nm * n[2] + ft * slip[2]};
+        contact_t q;
+        if (!contact_normal(p, tab, s, wk, wk->contact[t], &q)) continue;
+        wk->contact[kept++] = q.i; /* the reverse pass visits only the points with a force */
+        contact_force(p, ex, u[q.i], m_pts[q.i], &q);
         real rf[3];
-        cross(r, f, rf);
+        cross(q.r, q.f, rf);
         for (int l = 0; l < 3; l++) {
-            F[l] += f[l];
+            F[l] += q.f[l];
             tau[l] += rf[l];
         }
     }
@@ -433,44 +465,22 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
     for (int l = 0; l < 3; l++) gi.w[l] += tmp[l];
 
     /* per contact point: f = N n + ft slip; F += f; tau += r x f */
-    const real inv_res = 1.0 / p->res;
     const real ex[3] = {R[0], R[3], R[6]};
-    const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
+    const real c = 0.5 / p->vs;
     real gex[3] = {0, 0, 0};
     for (int t = 0; t < fo.ncontact; t++) {
-        int i = wk->contact[t];
-        real sx = (wk->flags[i] & 1) ? inv_res : 0, sy = (wk->flags[i] & 2) ? inv_res : 0;
-        real a = wk->fa[i], b = wk->fb[i], dh = wk->dh[i];
-        int64_t n00 = wk->base[i];
-        const real *v00 = tab + n00, *v10 = v00 + 4 * S, *v01 = v00 + 4, *v11 = v00 + 4 * S + 4;
-        real w00 = (1 - a) * (1 - b), w10 = a * (1 - b), w01 = (1 - a) * b, w11 = a * b;
-        real kk = w00 * v00[1] + w10 * v10[1] + w01 * v01[1] + w11 * v11[1];
-        real dd = w00 * v00[2] + w10 * v10[2] + w01 * v01[2] + w11 * v11[2];
-        real mu = w00 * v00[3] + w10 * v10[3] + w01 * v01[3] + w11 * v11[3];
-        real hx = ((v10[0] - v00[0]) * (1 - b) + (v11[0] - v01[0]) * b) * sx;
-        real hy = ((v01[0] - v00[0]) * (1 - a) + (v11[0] - v10[0]) * a) * sy;
-        real nz = 1.0 / sqrt(1.0 + hx * hx + hy * hy);
-        real n[3] = {-hx * nz, -hy * nz, nz};
-        real delta = dh * nz;
-        real r[3] = {wk->rx[i], wk->ry[i], wk->rz[i]};
-        real qd[3];
-        cross(s->w, r, qd);
-        for (int l = 0; l < 3; l++) qd[l] += s->vc[l];
-        real vn = qd[0] * n[0] + qd[1] * n[1] + qd[2] * n[2];
-        real Nraw = kk * delta - dd * vn;
-        real mi = m_pts[i];
-        real Nm = mi * Nraw;
-        real en = ex[0] * n[0] + ex[1] * n[1] + ex[2] * n[2];
-        real tv[3], slip[3], s2 = 0;
-        for (int l = 0; l < 3; l++) {
-            tv[l] = ex[l] - en * n[l];
-            slip[l] = u[i] * tv[l] - qd[l] + vn * n[l];
-            s2 += slip[l] * slip[l];
-        }
-        real smag = sqrt(s2 + eps2);
-        real th = tanh(smag * c), G = th / smag;
-        real ft = mu * Nm * G;
-        real f[3] = {Nm * n[0] + ft * slip[0], Nm * n[1] + ft * slip[1], Nm * n[2] + ft * slip[2]};
+        contact_t q;
+        contact_normal(p, tab, s, wk, wk->contact[t], &q);
+        contact_force(p, ex, u[q.i], m_pts[q.i], &q);
+        /* the forward's intermediates, by the names of the formulas */
+        const int i = q.i;
+        const real a = q.a, b = q.b, sx = q.sx, sy = q.sy, dh = q.dh, w00 = q.w00, w10 = q.w10, w01 = q.w01;
+        const real w11 = q.w11, kk = q.kk, dd = q.dd, mu = q.mu, hx = q.hx, hy = q.hy, nz = q.nz, delta = q.delta;
+        const real vn = q.vn, Nraw = q.Nraw, Nm = q.Nm, en = q.en, smag = q.smag, th = q.th, G = q.G, ft = q.ft;
+        const real mi = m_pts[i];
+        const real *n = q.n, *r = q.r, *qd = q.qd, *tv = q.tv, *slip = q.slip, *f = q.f;
+        const real *v00 = q.v00, *v10 = q.v10, *v01 = q.v01, *v11 = q.v11;
+        const int64_t n00 = q.n00;
         /* cotangent of f: from F and from tau = sum r x f */
         real gf[3], gr[3];
         cross(gtau, r, gf);
