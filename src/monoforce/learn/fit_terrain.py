@@ -429,14 +429,13 @@ def resample_controls(control_t, controls, control_valid, t_start, steps, dt):
         ``[B, K, steps, 2]``: the latest command at or before each step's start time
         (the first command before the first stamp; zeros where a sample has none).
     """
+    from .losses import hold_controls
+
     B, K = t_start.shape
     ts = t_start[..., None] + dt * torch.arange(steps, dtype=t_start.dtype, device=t_start.device)  # [B,K,S]
     big = torch.finfo(control_t.dtype).max
-    ct = torch.where(control_valid, control_t, torch.full_like(control_t, big))
-    # index of the last stamp <= ts (+ half a microsecond against rounding)
-    idx = torch.searchsorted(ct.contiguous(), (ts.reshape(B, -1) + 5e-7).contiguous(), right=True) - 1
-    idx = idx.clamp(0, controls.shape[1] - 1)
-    out = torch.gather(controls, 1, idx[..., None].expand(-1, -1, 2)).reshape(B, K, steps, 2)
+    ct = torch.where(control_valid, control_t, torch.full_like(control_t, big))  # padding never selected
+    out = hold_controls(ct, controls, ts.reshape(B, -1)).reshape(B, K, steps, controls.shape[-1])
     has = control_valid.any(-1)
     return torch.where(has[:, None, None, None], out, torch.zeros_like(out))
 

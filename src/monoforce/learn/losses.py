@@ -118,15 +118,24 @@ class TrajectoryChunks:
         return int(self.sample.shape[0])
 
 
-def hold_controls(control_t: torch.Tensor, controls: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
-    """Zero-order hold of recorded commands: the last command at or before each time.
+#: s, a step start time this close after a command stamp counts as at it (float rounding of k dt)
+HOLD_TOLERANCE = 5e-7
 
-    ``control_t [Tc] s`` (ascending), ``controls [Tc, C]``, ``times [S] s`` -> ``[S, C]``.
-    Times before the first command take the first; after the last, the last
-    (cmd_vel is a held set-point, so holding is what the robot did).
+
+def hold_controls(control_t: torch.Tensor, controls: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    """Zero-order hold of recorded commands: the last command at or before each time — the one
+    implementation that terrain fitting, the losses and the evaluation use.
+
+    ``control_t [..., Tc] s`` (ascending), ``controls [..., Tc, C]``, ``times [..., S] s`` -> ``[..., S, C]``
+    (the leading dims shared, or none). Times before the first command take the first; after the
+    last, the last (cmd_vel is a held set-point, so holding is what the robot did). A time within
+    :data:`HOLD_TOLERANCE` before a stamp takes that stamp's command.
     """
-    idx = torch.searchsorted(control_t.contiguous(), times.contiguous(), right=True) - 1
-    return controls[idx.clamp(0, controls.shape[0] - 1)]
+    idx = torch.searchsorted(control_t.contiguous(), (times + HOLD_TOLERANCE).contiguous(), right=True) - 1
+    idx = idx.clamp(0, controls.shape[-2] - 1)
+    if controls.dim() == 2:
+        return controls[idx]
+    return torch.gather(controls, -2, idx[..., None].expand(*idx.shape, controls.shape[-1]))
 
 
 def _get(batch, name):
