@@ -169,6 +169,8 @@ def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=F
         return "the kernel returns the total contact force only (return_contacts='total'), not per point"
     if control_mode not in ("twist", "tracks"):
         return f"unknown control_mode {control_mode!r}"
+    if 4 * terrain.size * terrain.size >= 2 ** 31 or robot.num_points >= 2 ** 29:
+        return f"the kernel indexes a map of up to 23,170 cells a side (this one has {terrain.size})"
     if point_elements > MAX_POINT_ELEMENTS:
         return (f"time-varying flippers for this many rollouts x steps need {point_elements} per-step point "
                 f"coordinates (limit {MAX_POINT_ELEMENTS}); the torch engine computes them step by step")
@@ -198,9 +200,7 @@ class _Rollout(torch.autograd.Function):
         Ft = torch.empty_like(X)
         args = _args(cfg, ins, float(mass), R_, T, C, pb.shape[-2])
         args.X, args.V, args.Rt, args.W, args.Ft = _ptr(X), _ptr(V), _ptr(Rt), _ptr(W), _ptr(Ft)
-        fn = getattr(_load(), "mf_forward_" + _suffix(table.dtype))
-        if fn(ctypes.byref(args)) != 0:
-            raise MemoryError("the rollout kernel could not allocate its scratch memory")
+        _check(getattr(_load(), "mf_forward_" + _suffix(table.dtype))(ctypes.byref(args)))
         ctx.cfg = cfg
         ctx.mass = float(mass)
         ctx.save_for_backward(*ins, X, V, Rt, W)
@@ -236,13 +236,18 @@ class _Rollout(torch.autograd.Function):
             args.gFt = _ptr(gFt)
         for name, t in g.items():
             setattr(args, name, _ptr(t))
-        fn = getattr(_load(), "mf_backward_" + _suffix(table.dtype))
-        if fn(ctypes.byref(args)) != 0:
-            raise MemoryError("the rollout kernel could not allocate its scratch memory")
+        _check(getattr(_load(), "mf_backward_" + _suffix(table.dtype))(ctypes.byref(args)))
         pick = lambda i, t: t if need[i] else None  # noqa: E731
         return (None, pick(1, g["g_table"]), pick(2, g["g_ctrl"]), None, pick(4, g["g_xc0"]), pick(5, g["g_vc0"]),
                 pick(6, g["g_R0"]), pick(7, g["g_w0"]), pick(8, g["g_pb"]), pick(9, g["g_m_pts"]),
                 pick(10, g["g_mass"]), pick(11, g["g_J"]), pick(12, g["g_Jinv"]))
+
+
+def _check(code: int) -> None:
+    if code == -1:
+        raise MemoryError("the rollout kernel could not allocate its scratch memory")
+    if code != 0:
+        raise ValueError(f"the rollout kernel refused its arguments (code {code}: map or point count too large)")
 
 
 def _suffix(dtype) -> str:

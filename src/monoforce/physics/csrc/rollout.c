@@ -663,6 +663,7 @@ static void free_worker(worker_t *wk) {
 }
 
 static int run(const mf_args *p, int reverse) {
+    if (p->R <= 0 || p->T <= 0) return 0; /* nothing to simulate (outputs are empty) */
     int64_t nt = p->nthreads < 1 ? 1 : p->nthreads;
     if (nt > p->R) nt = p->R;
     if (p->N >= (1 << 29) || 4 * p->S * p->S >= ((int64_t)1 << 31)) return -2; /* int indices */
