@@ -282,4 +282,8 @@ def test_disabled_by_environment_and_built_in_a_fresh_cache(tmp_path):
     assert on.stdout.split()[-1] == off.stdout.split()[-1]  # same trajectory either way
     bad = _python(code, {"MONOFORCE_CACHE": str(tmp_path / "c"), "CC": "/nonexistent/cc"})
     assert bad.returncode == 0, bad.stderr  # no compiler: the torch engine, not a crash
-    assert bad.stdout.startswith("False")
+    assert bad.stdout.startswith("False C compiler '/nonexistent/cc' not found")
+    assert bad.stdout.split()[-1] == off.stdout.split()[-1]
+    failing = _python(code, {"MONOFORCE_CACHE": str(tmp_path / "d"), "CC": "false"})  # a compiler that fails
+    assert failing.returncode == 0, failing.stderr
+    assert failing.stdout.startswith("False compiling rollout.c with false failed")

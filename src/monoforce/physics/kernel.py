@@ -77,14 +77,14 @@ def _cache_dir() -> Path:
     return Path(base) / "monoforce" / "kernels"
 
 
-def _compile(cc: str, out: Path) -> None:
+def _compile(cc: str, out: Path, flags: list) -> None:
     """Two objects (float, double) from the one source, linked into ``out`` atomically."""
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
         objs = []
         for real, suffix, extra in (("float", "f32", ["-fsingle-precision-constant"]), ("double", "f64", [])):
             obj = Path(tmp) / f"rollout_{suffix}.o"
-            subprocess.run([cc, *_FLAGS, *extra, f"-DREAL={real}", f"-DSUFFIX={suffix}", "-c", str(_SOURCE), "-o",
+            subprocess.run([cc, *flags, *extra, f"-DREAL={real}", f"-DSUFFIX={suffix}", "-c", str(_SOURCE), "-o",
                             str(obj)], check=True, capture_output=True, text=True)
             objs.append(str(obj))
         lib = Path(tmp) / out.name
@@ -113,7 +113,10 @@ def _load():
             path = d / key / "librollout.so"
             try:
                 if not path.exists():
-                    _compile(cc, path)
+                    try:
+                        _compile(cc, path, _FLAGS)
+                    except subprocess.CalledProcessError:  # e.g. a compiler without -march=native
+                        _compile(cc, path, [f for f in _FLAGS if not f.startswith("-march")])
                 lib = ctypes.CDLL(str(path))
                 break
             except subprocess.CalledProcessError as e:
