@@ -5,7 +5,8 @@ Setup as ``benchmarks/physics.py`` (the issue's): B = 64 worlds, marv (192 point
 mean z; gradients w.r.t. height, friction and controls. Rows:
 
   baseline   benchmarks/baseline_engine.py (one op at a time, grid_sample), forward + backward
-  engine     monoforce.simulate(method="euler"), eager, forward + backward
+  engine     monoforce.simulate(method="euler", backend="torch"): the torch engine, eager, fwd + bwd
+  kernel     monoforce.simulate(method="euler"): the default, the C rollout kernel, fwd + bwd
   fused      monoforce.physics.fused.simulate_fused(compile=True), forward + backward
              (cold compile measured first on a 3-step rollout of the same batch: not in the row)
   fused_eager simulate_fused(compile=False) (only with --fused-eager; slow: functorch eager overhead)
@@ -33,7 +34,7 @@ def main():
     ap.add_argument("--B", type=int, default=64)
     ap.add_argument("--T", type=int, default=500)
     ap.add_argument("--repeat", type=int, default=1)
-    ap.add_argument("--cases", default="baseline,engine,fused")
+    ap.add_argument("--cases", default="baseline,engine,fused,kernel")
     ap.add_argument("--fused-eager", action="store_true", help="also time simulate_fused(compile=False)")
     a = ap.parse_args()
 
@@ -60,8 +61,8 @@ def main():
             x = xb - (Rb @ robot.cog)
         else:
             terr = mf.Terrain(h, friction=fr)
-            if case == "engine":
-                x = mf.simulate(robot, terr, c, state=state).x
+            if case in ("engine", "kernel"):
+                x = mf.simulate(robot, terr, c, state=state, backend="torch" if case == "engine" else "kernel").x
             else:
                 x = simulate_fused(robot, terr, c, state=state, compile=(case == "fused")).x
         t1 = time.perf_counter()
@@ -98,7 +99,7 @@ def main():
         return best[c]["fwd"] + best[c]["bwd"]
 
     for ref in ("baseline", "engine"):
-        for c in ("engine", "fused", "fused_eager"):
+        for c in ("engine", "fused", "fused_eager", "kernel"):
             if ref in best and c in best and c != ref:
                 print(f"speed-up {c} vs {ref}: fwd {best[ref]['fwd'] / best[c]['fwd']:.2f}x  "
                       f"bwd {best[ref]['bwd'] / best[c]['bwd']:.2f}x  total {tot(ref) / tot(c):.2f}x")
@@ -110,7 +111,7 @@ def main():
         a_, b_ = a_.flatten().double(), b_.flatten().double()
         return float(a_ @ b_ / (a_.norm() * b_.norm() + 1e-30))
 
-    for c in ("fused", "fused_eager"):
+    for c in ("fused", "fused_eager", "kernel"):
         if c in best and "engine" in best:
             e, f = best["engine"], best[c]
             print(f"{c} vs engine: max |x| diff {float((f['x'] - e['x']).abs().max()):.3g} m; max rel. grad diff "
