@@ -160,6 +160,7 @@ typedef struct {
     /* scratch [N] */
     real *rx, *ry, *rz, *fa, *fb, *dh;
     real *px, *py, *pz;    /* the body points, structure of arrays */
+    real *u, *gu;          /* [N] track speeds of the step and their cotangents */
     int *base, *flags, *contact;
     state_t *sub;          /* [substeps] sub-step start states (backward) */
 } worker_t;
@@ -295,7 +296,7 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
 
 /* Rigid-body intermediates of one step, kept for its reverse pass. */
 typedef struct {
-    real F[3], tau[3], wb[3], Jw[3], y[3], wdb[3], wdot[3], vn[3], wn[3];
+    real F[3], tau[3], wb[3], Jw[3], y[3], wdb[3], wdot[3];
     expmap_t e;
     real E[9];
 } body_t;
@@ -374,7 +375,7 @@ static void *forward_worker(void *arg) {
     const mf_args *p = wk->p;
     const int64_t T = p->T;
     const real dt = p->dt / p->substeps;
-    real *u = (real *)malloc(sizeof(real) * p->N);
+    real *u = wk->u;
     for (int64_t r = wk->r0; r < wk->r1; r++) {
         const real *tab = world_table(p, (const real *)p->table, r);
         state_t s, o;
@@ -396,7 +397,6 @@ static void *forward_worker(void *arg) {
             memcpy((real *)p->W + 3 * (r * T + k), s.w, 3 * sizeof(real));
         }
     }
-    free(u);
     return NULL;
 }
 
@@ -584,7 +584,7 @@ static void *backward_worker(void *arg) {
     const int64_t T = p->T, N = p->N, C = p->C, nsub = p->substeps;
     const real dt = p->dt / nsub;
     const real *A = (const real *)p->A;
-    real *u = (real *)malloc(sizeof(real) * N), *gu = (real *)malloc(sizeof(real) * N);
+    real *u = wk->u, *gu = wk->gu;
     for (int64_t r = wk->r0; r < wk->r1; r++) {
         const real *tab = world_table(p, (const real *)p->table, r);
         real *gtab = wk->g_table ? (real *)world_table(p, wk->g_table, r) : NULL;
@@ -627,8 +627,6 @@ static void *backward_worker(void *arg) {
         memcpy((real *)p->g_R0 + 9 * r, g.R, 9 * sizeof(real));
         memcpy((real *)p->g_w0 + 3 * r, g.w, 3 * sizeof(real));
     }
-    free(u);
-    free(gu);
     return NULL;
 }
 
@@ -639,7 +637,7 @@ static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, i
     wk->r0 = r0;
     wk->r1 = r1;
     int64_t N = p->N;
-    wk->rx = (real *)malloc(sizeof(real) * N * 9);
+    wk->rx = (real *)malloc(sizeof(real) * N * 11);
     wk->base = (int *)malloc(sizeof(int) * N * 3);
     wk->sub = (state_t *)malloc(sizeof(state_t) * (p->substeps > 0 ? p->substeps : 1));
     if (reverse) {
@@ -650,6 +648,7 @@ static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, i
     if (!wk->rx || !wk->base || !wk->sub) return -1;
     wk->ry = wk->rx + N; wk->rz = wk->rx + 2 * N; wk->fa = wk->rx + 3 * N; wk->fb = wk->rx + 4 * N;
     wk->dh = wk->rx + 5 * N; wk->px = wk->rx + 6 * N; wk->py = wk->rx + 7 * N; wk->pz = wk->rx + 8 * N;
+    wk->u = wk->rx + 9 * N; wk->gu = wk->rx + 10 * N;
     wk->flags = wk->base + N; wk->contact = wk->base + 2 * N;
     load_points(wk, 0, 0);
     return 0;
