@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 from ..geometry import orthonormalize
-from .engine import GRAVITY, Trajectory, _Model, _assemble, _cross
+from .engine import GRAVITY, Trajectory, _Model, _assemble, _cross, cog_state
 from .robot import flipper_points
 
 
@@ -79,11 +79,8 @@ def simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode,
         pts_fn = lambda k: const  # noqa: E731
     else:
         pts_fn = lambda k: flipper_points(robot, fl[:, k]) - cog  # noqa: E731
-    x0 = st0.x.reshape(Rn, 3)
-    R0 = st0.R.reshape(Rn, 3, 3)
-    rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
-    y0 = (x0 + rc, st0.v.reshape(Rn, 3) + _cross(st0.omega.reshape(Rn, 3), rc), R0.reshape(Rn, 9),
-          st0.omega.reshape(Rn, 3))
+    xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
+    y0 = (xc0, vc0, R0.reshape(Rn, 9), w0)
     func = _Dynamics(model, u_all, pts_fn, world_off, dt, external_force, T)
     params = [p for p in (model.table.table, u_all, model.mass, model.J_inv, model.J, model.m_pts, cog, fl)
               if isinstance(p, torch.Tensor) and p.requires_grad]

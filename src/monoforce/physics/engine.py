@@ -628,11 +628,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         if why is None:
             pts = None if fmode is None else flipper_points(robot, fl)  # [R, N, 3] or [R, T, N, 3]
             cog = robot.cog.to(dtype)
-            x0, R0 = st0.x.reshape(Rn, 3), st0.R.reshape(Rn, 3, 3)
-            v0, w0 = st0.v.reshape(Rn, 3), st0.omega.reshape(Rn, 3)
-            rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
-            xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls.reshape(Rn, T, C), dt, x0 + rc,
-                                               v0 + _cross(w0, rc), R0, w0, n_sub, control_mode, K, points=pts)
+            xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls.reshape(Rn, T, C), dt,
+                                               *cog_state(st0, cog, Rn), n_sub, control_mode, K, points=pts)
             out = _trajectory(robot, cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
             if return_contacts:
                 out.contact_force_total = Ft.reshape(*lead, T, 3)
@@ -657,12 +654,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     if fmode == "const":
         pts_const = flipper_points(robot, fl)  # [R, N, 3]
     # CoG state from the base_link state
-    x0 = st0.x.reshape(Rn, 3)
-    R0 = st0.R.reshape(Rn, 3, 3)
-    v0 = st0.v.reshape(Rn, 3)
-    w0 = st0.omega.reshape(Rn, 3)
-    rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
-    xc, vc, Rm, w = x0 + rc, v0 + _cross(w0, rc), R0, w0
+    xc, vc, Rm, w = cog_state(st0, cog, Rn)
     step = model.step
     xs, Rs, vs, ws, fs, qs = [], [], [], [], [], []
     depth = None  # penetration of the previous step (None: no cap on the first step)
@@ -697,6 +689,15 @@ def _assemble(robot, model, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_con
         out.points = torch.stack(qs, 1).reshape(*lead, T, N, 3)
         out.contact_force_total = out.contact_forces.sum(-2)
     return out
+
+
+def cog_state(st0: State, cog: torch.Tensor, Rn: int):
+    """The CoG state of base_link states ``st0`` (batch of ``Rn`` rollouts) for a CoG at ``cog [3]`` m
+    (body axes) -> ``xc [Rn, 3]`` m, ``vc [Rn, 3]`` m/s, ``R [Rn, 3, 3]``, ``omega [Rn, 3]`` rad/s."""
+    x0, R0 = st0.x.reshape(Rn, 3), st0.R.reshape(Rn, 3, 3)
+    v0, w0 = st0.v.reshape(Rn, 3), st0.omega.reshape(Rn, 3)
+    rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
+    return x0 + rc, v0 + _cross(w0, rc), R0, w0
 
 
 def _trajectory(robot, cog, half, xc, Rm, vc, w, st0, lead, T, dt) -> Trajectory:

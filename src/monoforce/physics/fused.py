@@ -279,19 +279,11 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
     mass, cog, J = robot.mass.to(dtype), robot.cog.to(dtype), robot.inertia.to(dtype)
     J_inv = torch.linalg.inv(J)
     pb = robot.points.to(dtype) - cog
-    x0, R0 = st0.x.reshape(Rn, 3), st0.R.reshape(Rn, 3, 3)
-    v0, w0 = st0.v.reshape(Rn, 3), st0.omega.reshape(Rn, 3)
-    rc = (R0 @ cog.unsqueeze(-1)).squeeze(-1)
-    xc0, vc0 = x0 + rc, v0 + engine._cross(w0, rc)
+    xc0, vc0, R0, w0 = engine.cog_state(st0, cog, Rn)
     cfg = (S, res, dt, float(robot.slip_scale), bool(compile))
     m_pts = robot.point_masses.to(dtype).detach()
     X, V, Rt, W = _Rollout.apply(cfg, table, world_off, u, xc0.contiguous(), vc0.contiguous(), R0.contiguous(),
                                  w0.contiguous(), pb, mass, J, J_inv, m_pts)
-
-    class _M:  # what engine._assemble reads from the engine's model
-        pass
-
-    model = _M()
-    model.cog, model.half = cog, 0.5 * S * res
-    seq = lambda Y: list(Y.unbind(0))  # noqa: E731  [T, R, ...] -> T tensors [R, ...]
-    return engine._assemble(robot, model, seq(X), seq(Rt), seq(V), seq(W), [], [], st0, lead, T, dt, False)
+    per_rollout = lambda Y: Y.transpose(0, 1)  # noqa: E731  [T, R, ...] -> [R, T, ...]
+    return engine._trajectory(robot, cog, 0.5 * S * res, per_rollout(X), per_rollout(Rt), per_rollout(V),
+                              per_rollout(W), st0, lead, T, dt)
