@@ -15,3 +15,13 @@ def bumpy(B, S, dtype, seed=0, amplitude=0.05):
     damp = 30.0 + 20.0 * torch.rand(B, S, S, generator=g, dtype=dtype)
     fric = 0.5 + 0.4 * torch.rand(B, S, S, generator=g, dtype=dtype)
     return [height, stiff, damp, fric]
+
+
+def assert_gradients_close(names, ref, got, rtol):
+    """Each gradient pair nonzero (the loss really depends on it) and within ``rtol`` of the reference's max."""
+    for name, a, b in zip(names, ref, got):
+        assert a is not None and b is not None, name
+        scale = float(a.abs().max())
+        assert scale > 0, name
+        err = float((a - b).abs().max())
+        assert err <= rtol * scale, f"{name}: max |diff| {err:.3g} vs max |grad| {scale:.3g}"

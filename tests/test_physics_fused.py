@@ -10,7 +10,7 @@ from monoforce.geometry import rpy_to_matrix
 from monoforce.physics import State, place_on_terrain
 from monoforce.physics import fused as fused_mod
 from monoforce.physics.fused import simulate_fused
-from physics_cases import bumpy
+from physics_cases import assert_gradients_close, bumpy
 
 
 @pytest.fixture(autouse=True)
@@ -90,12 +90,7 @@ def assert_same(ref, got, rtol):
         else:
             torch.testing.assert_close(b, a, rtol=rtol, atol=rtol * 1e-2, msg=name)
     torch.testing.assert_close(tr_f.t, tr_e.t)
-    for name, a, b in zip(NAMES, g_e, g_f):
-        assert a is not None and b is not None, name
-        scale = float(a.abs().max())
-        assert scale > 0, name  # the loss really depends on it
-        err = float((a - b).abs().max())
-        assert err <= rtol * scale, f"{name}: max |diff| {err:.3g} vs max |grad| {scale:.3g}"
+    assert_gradients_close(NAMES, g_e, g_f, rtol)
 
 
 @pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-9), (torch.float32, 2e-4)])

@@ -13,7 +13,7 @@ import monoforce as mf
 from monoforce.errors import ConfigError
 from monoforce.geometry import rpy_to_matrix
 from monoforce.physics import GRAVITY, State, kernel, place_on_terrain
-from physics_cases import bumpy as _bumpy
+from physics_cases import assert_gradients_close, bumpy as _bumpy
 
 pytestmark = pytest.mark.skipif(not kernel.available(), reason=f"kernel unavailable: {kernel.unavailable_reason()}")
 
@@ -69,12 +69,7 @@ def assert_same(ref, got, rtol):
     for name in ("x", "R", "v", "omega"):
         torch.testing.assert_close(getattr(tr_b, name), getattr(tr_a, name), rtol=rtol, atol=rtol * 1e-2, msg=name)
     assert torch.equal(tr_a.left_map, tr_b.left_map)
-    for name, a, b in zip(GRAD_NAMES, g_a, g_b):
-        assert a is not None and b is not None, name
-        scale = float(a.abs().max())
-        assert scale > 0, name  # the loss really depends on it
-        err = float((a - b).abs().max())
-        assert err <= rtol * scale, f"{name}: max |diff| {err:.3g} vs max |grad| {scale:.3g}"
+    assert_gradients_close(GRAD_NAMES, g_a, g_b, rtol)
 
 
 def test_marv_float64_every_gradient():
