@@ -260,6 +260,6 @@ def test_adjoint_method_agrees_with_euler():
         tr = mf.simulate(r, terr, c, state=st, method=m)
         g, = torch.autograd.grad(tr.x[0, -1, 0] + tr.x[0, :, 2].sum(), [h])
         out[m] = (tr.x, g)
-    assert float((out["euler"][0] - out["adjoint"][0]).abs().max()) < 0.02
+    assert float((out["euler"][0] - out["adjoint"][0]).detach().abs().max()) < 0.02
     cos = torch.nn.functional.cosine_similarity(out["euler"][1].flatten(), out["adjoint"][1].flatten(), 0)
     assert float(cos) > 0.9
