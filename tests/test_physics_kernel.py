@@ -278,6 +278,8 @@ def test_disabled_by_environment_and_built_in_a_fresh_cache(tmp_path):
     bad = _python(code, {"MONOFORCE_CACHE": str(tmp_path / "c"), "CC": "/nonexistent/cc"})
     assert bad.returncode == 0, bad.stderr  # no compiler: the torch engine, not a crash
     assert bad.stdout.startswith("False C compiler '/nonexistent/cc' not found")
+    assert "RuntimeWarning" in bad.stderr and "torch engine" in bad.stderr  # said once, not silently slow
+    assert "RuntimeWarning" not in off.stderr  # turned off on purpose: no warning
     assert bad.stdout.split()[-1] == off.stdout.split()[-1]
     failing = _python(code, {"MONOFORCE_CACHE": str(tmp_path / "d"), "CC": "false"})  # a compiler that fails
     assert failing.returncode == 0, failing.stderr

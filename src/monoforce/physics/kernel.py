@@ -13,7 +13,8 @@ that were in contact (a point without contact force contributes nothing to any g
 Build: compiled on first use with the system C compiler (``cc``, or ``$CC``) into a cache folder
 (``$MONOFORCE_CACHE`` or ``~/.cache/monoforce``), keyed by the source, flags and CPU; about 2 s
 once per machine. Without a compiler, or with ``MONOFORCE_KERNEL=0``, :func:`available` is False and
-``simulate`` uses the torch engine (same results, slower).
+``simulate`` uses the torch engine (same results, slower; a RuntimeWarning says so once, unless the
+kernel was turned off on purpose).
 
 Supported (else ``backend="auto"`` uses the torch engine): CPU tensors in float32 or float64,
 ``interpolation="bilinear"``, ``normal_model="normal"``, ``twist`` or ``tracks`` controls,
@@ -178,8 +179,22 @@ def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=F
         return (f"time-varying flippers for this many rollouts x steps need {point_elements} per-step point "
                 f"coordinates (limit {MAX_POINT_ELEMENTS}); the torch engine computes them step by step")
     if not available():
+        _warn_unavailable()
         return unavailable_reason()
     return None
+
+
+def _warn_unavailable() -> None:
+    """Say once per process why ``simulate`` runs the slower torch engine (not when turned off on purpose)."""
+    why = _state.get("why") or ""
+    if _state.get("warned") or why.startswith("disabled"):
+        return
+    _state["warned"] = True
+    import warnings
+
+    warnings.warn(f"monoforce: the C rollout kernel is unavailable ({why}); simulate runs the torch engine "
+                  "(same results, about 20x slower on the CPU). Set MONOFORCE_KERNEL=0 to silence this.",
+                  RuntimeWarning, stacklevel=3)
 
 
 def _ptr(t: torch.Tensor | None):
