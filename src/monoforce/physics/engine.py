@@ -572,22 +572,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     dt = float(dt)
     if not (dt > 0) or not math.isfinite(dt):
         raise ConfigError(f"dt must be a positive number of seconds, got {dt}")
-    controls = _as_tensor(controls, dtype, device)
-    C = 2 if control_mode == "twist" else robot.num_parts
-    if control_mode not in ("twist", "tracks"):
-        raise ConfigError(f"control_mode must be 'twist' or 'tracks', got {control_mode!r}")
-    if controls.dim() not in (3, 4) or controls.shape[-1] != C or controls.shape[-2] < 1:
-        want = f"[B, T, {C}] or [B, K, T, {C}]"
-        raise ShapeError(f"controls must have shape {want} (control_mode={control_mode!r}), got {list(controls.shape)}")
-    check_finite("controls", controls)
-    lead = tuple(controls.shape[:-2])
-    T = int(controls.shape[-2])
-    B = lead[0]
-    K = lead[1] if len(lead) == 2 else 1
-    Rn = B * K
-    if terrain.batch_size not in (1, B):
-        raise ShapeError(f"terrain batch {terrain.batch_size} must be 1 or equal the controls batch B = {B} "
-                         f"(controls {list(controls.shape)})")
+    controls, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     # --- stability
     dt_max = max_stable_dt(robot, terrain, safety)
     if substeps == "auto":
@@ -604,20 +589,12 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                 f"substeps >= {int(math.ceil(dt / dt_max))} or substeps='auto'")
     # --- initial state
     fmode, fl = _flipper_schedule(robot, flippers, lead, T, dtype, device)
-    if state is None:
-        fl0 = None
-        if fmode is not None:  # place with the first step's flipper angles of each world's first sequence
-            F = robot.num_flippers
-            fl0 = (fl if fmode == "const" else fl[:, 0]).reshape(B, K, F)[:, 0]
-            fl0 = fl0[:1] if terrain.batch_size == 1 else fl0
-        st0 = place_on_terrain(robot, terrain, flippers=fl0)
-        if terrain.batch_size != B:
-            st0 = st0.expand(B)
-        st0 = _broadcast_state(st0, lead, dtype, device)
-    else:
-        if not isinstance(state, State):
-            raise ConfigError(f"state must be a monoforce.physics.State or None, got {type(state).__name__}")
-        st0 = _broadcast_state(state, lead, dtype, device)
+    fl0 = None
+    if state is None and fmode is not None:  # place with the first step's flipper angles of each world's first sequence
+        F = robot.num_flippers
+        fl0 = (fl if fmode == "const" else fl[:, 0]).reshape(B, K, F)[:, 0]
+        fl0 = fl0[:1] if terrain.batch_size == 1 else fl0
+    st0 = start_state(robot, terrain, state, lead, flippers=fl0)
     if method == "euler" and backend != "torch":
         from . import kernel
 
@@ -689,6 +666,43 @@ def _assemble(robot, model, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_con
         out.points = torch.stack(qs, 1).reshape(*lead, T, N, 3)
         out.contact_force_total = out.contact_forces.sum(-2)
     return out
+
+
+def rollout_shape(robot: Robot, terrain: Terrain, controls, control_mode: str):
+    """Checked controls and the rollout layout: ``controls`` as a terrain-typed tensor ``[B, T, C]`` or
+    ``[B, K, T, C]``, ``lead`` (``(B,)`` or ``(B, K)``), ``T``, ``B``, ``K``, ``Rn = B K``, ``C``.
+
+    Raises ConfigError (control mode), ShapeError (controls, terrain batch), NonFiniteError."""
+    if control_mode not in ("twist", "tracks"):
+        raise ConfigError(f"control_mode must be 'twist' or 'tracks', got {control_mode!r}")
+    controls = _as_tensor(controls, terrain.dtype, terrain.device)
+    C = 2 if control_mode == "twist" else robot.num_parts
+    if controls.dim() not in (3, 4) or controls.shape[-1] != C or controls.shape[-2] < 1:
+        want = f"[B, T, {C}] or [B, K, T, {C}]"
+        raise ShapeError(f"controls must have shape {want} (control_mode={control_mode!r}), got {list(controls.shape)}")
+    check_finite("controls", controls)
+    lead = tuple(controls.shape[:-2])
+    T = int(controls.shape[-2])
+    B = lead[0]
+    K = lead[1] if len(lead) == 2 else 1
+    if terrain.batch_size not in (1, B):
+        raise ShapeError(f"terrain batch {terrain.batch_size} must be 1 or equal the controls batch B = {B} "
+                         f"(controls {list(controls.shape)})")
+    return controls, lead, T, B, K, B * K, C
+
+
+def start_state(robot: Robot, terrain: Terrain, state, lead: tuple, flippers=None) -> State:
+    """The initial :class:`State` broadcast to the rollout shape ``lead``: ``state`` itself, or (None) the
+    robot placed at rest on the terrain at the origin (with ``flippers`` angles ``[B or 1, F]``)."""
+    dtype, device = terrain.dtype, terrain.device
+    if state is None:
+        st0 = place_on_terrain(robot, terrain, flippers=flippers)
+        if terrain.batch_size != lead[0]:
+            st0 = st0.expand(lead[0])
+        return _broadcast_state(st0, lead, dtype, device)
+    if not isinstance(state, State):
+        raise ConfigError(f"state must be a monoforce.physics.State or None, got {type(state).__name__}")
+    return _broadcast_state(state, lead, dtype, device)
 
 
 def cog_state(st0: State, cog: torch.Tensor, Rn: int):

@@ -40,7 +40,6 @@ import math
 import torch
 
 from ..errors import ConfigError
-from ..utils.checks import check_finite
 from . import engine
 from .engine import State, Trajectory, dynamics, kinematics
 from .lookup import corner_table
@@ -246,27 +245,8 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
         # sub-steps needed ("auto") or an UnstableTimeStepError to raise: the engine does both
         return fallback()
     control_mode = opts.get("control_mode", "twist")
-    ctrl_in = engine._as_tensor(controls, dtype, device)
-    C = 2 if control_mode == "twist" else robot.num_parts
-    if ctrl_in.dim() not in (3, 4) or ctrl_in.shape[-1] != C or ctrl_in.shape[-2] < 1:
-        return fallback()  # the engine raises the ShapeError with its message
-    check_finite("controls", ctrl_in)
-    lead = tuple(ctrl_in.shape[:-2])
-    T = int(ctrl_in.shape[-2])
-    B = lead[0]
-    K = lead[1] if len(lead) == 2 else 1
-    Rn = B * K
-    if terrain.batch_size not in (1, B):
-        return fallback()  # ShapeError from the engine
-    if state is None:
-        st0 = engine.place_on_terrain(robot, terrain)
-        if terrain.batch_size != B:
-            st0 = st0.expand(B)
-        st0 = engine._broadcast_state(st0, lead, dtype, device)
-    else:
-        if not isinstance(state, State):
-            raise ConfigError(f"state must be a monoforce.physics.State or None, got {type(state).__name__}")
-        st0 = engine._broadcast_state(state, lead, dtype, device)
+    ctrl_in, lead, T, B, K, Rn, C = engine.rollout_shape(robot, terrain, controls, control_mode)
+    st0 = engine.start_state(robot, terrain, state, lead)
 
     S = terrain.size
     res = float(terrain.resolution)
