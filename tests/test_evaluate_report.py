@@ -1,6 +1,6 @@
 import json
 
-from monoforce.evaluate.report import aggregate_seeds, metrics_json, write_report, write_tables
+from monoforce.evaluate.report import aggregate_seeds, flat_ground_verdict, metrics_json, write_report, write_tables
 
 
 def _summary(dx, dR, n=10):
@@ -30,3 +30,22 @@ def test_tables_and_metrics_json(tmp_path):
     rep = write_report(tmp_path, "Demo", [("Results", md)], [("a figure", "figures/x.png")])
     page = rep["report.html"].read_text()
     assert "<table>" in page and "figures/x.png" in page
+
+
+def test_verdict_compares_every_image_row_with_flat_ground():
+    agg = aggregate_seeds([{
+        "rigid": {"flat_ground": _summary(0.20, 8.0), "monoforce": _summary(0.08, 3.0), "lss_geom": _summary(0.15, 7.0),
+                  "lidar_interp": _summary(0.05, 1.0)},
+        "vegetation": {"flat_ground": _summary(0.10, 5.0), "monoforce": _summary(0.12, 5.0),
+                       "monoforce_no_geom": _summary(0.04, 2.0)},
+    }])
+    lines = flat_ground_verdict(agg)
+    assert len(lines) == 4  # three image rows over the two splits; lidar is not an image row
+    text = "\n".join(lines)
+    assert "Rigid, MonoForce H_t vs flat ground: Δx 0.080 vs 0.200 m (0.40x)" in text
+    assert "clearly better than flat ground" in lines[0]
+    assert "(0.75x)" in lines[1] and "— better than flat ground" in lines[1]
+    assert "Vegetation, MonoForce H_t" in lines[2] and "NOT better than flat ground" in lines[2]
+    assert "clearly better" in lines[3]
+    assert "flat_ground" in metrics_json(agg)["rigid"]
+    assert flat_ground_verdict({"rigid": {"monoforce": agg["rigid"]["monoforce"]}}) == []  # no baseline, no verdict

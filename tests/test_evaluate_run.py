@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from monoforce import Robot, Terrain, simulate
-from monoforce.data import MonoforceDataset
+from monoforce.data import MonoforceDataset, collate_samples
 from monoforce.data.format import SequenceWriter
 from monoforce.data.testing import T_BASE_LIDAR, ground_height, toy_cameras, toy_cloud, toy_truth
 from monoforce.evaluate.run import (
-    EvalConfig, evaluate_sources, geometric_terrain, lidar_interp_source, oracle_source, replay,
+    EvalConfig, evaluate_sources, flat_ground_height, flat_ground_source, geometric_terrain, lidar_interp_source,
+    oracle_source, replay,
 )
 from monoforce.geometry import GridSpec
 from monoforce.physics import initial_state
@@ -21,7 +22,7 @@ WORLD = GridSpec(0.1, 200)
 GRID = GridSpec(0.1, 64)
 
 
-def _record(path, seconds=4.0, slope=0.2):
+def _record(path, seconds=4.0, slope=0.2, x0=-2.0):
     robot = Robot.preset("marv")
     truth = toy_truth(size=WORLD.size, resolution=WORLD.resolution, slope=slope)
     height = torch.tensor(truth["support_height"], dtype=torch.float32)[None]
@@ -31,7 +32,7 @@ def _record(path, seconds=4.0, slope=0.2):
     truth["friction"] = np.full_like(truth["support_height"], float(world.friction.mean()))
     dt, steps = 0.01, int(seconds / 0.01)
     ctrl = torch.tensor([0.6, 0.15]).expand(1, steps, 2)
-    st = initial_state(robot, world, x=-2.0, y=0.3, yaw=0.0)
+    st = initial_state(robot, world, x=x0, y=0.3, yaw=0.0)
     traj = simulate(robot, world, ctrl, dt=dt, state=st)
     stamps = 50.0 + np.arange(0, int(seconds * 10) + 1) / 10.0
     x, R = traj.interpolate(torch.tensor(stamps - stamps[0], dtype=torch.float32))
@@ -94,9 +95,43 @@ def test_evaluate_splits_writes_records_and_figure(recorded, tmp_path):
     seq = ds.sequences[0].path
     res = evaluate_splits({"rigid": [seq]}, Models(robot=robot), tmp_path, grid=GRID,
                           config=EvalConfig(horizon=1.5))
-    assert set(res["rigid"]) == {"lidar_interp", "oracle"}
+    assert set(res["rigid"]) == {"lidar_interp", "flat_ground", "oracle"}
     assert (tmp_path / "per_sample.json").exists()
     assert (tmp_path / "figures" / "qualitative_rigid.png").stat().st_size > 10_000
+
+
+def test_flat_ground_height_is_the_lowest_robot_point_at_the_recorded_pose():
+    from monoforce.geometry import exp_so3
+
+    robot = Robot.preset("marv")
+    pts = robot.points.double()
+    R = exp_so3(torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.3, 0.0], [0.25, 0.0, 0.4]], dtype=torch.float64))
+    x = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.5], [1.0, -2.0, -0.2]], dtype=torch.float64)
+    batch = {"traj_x": x[:, None].expand(3, 4, 3), "traj_R": R[:, None].expand(3, 4, 3, 3)}
+    h = flat_ground_height(robot, batch)
+    expected = torch.tensor([min(float((R[b] @ p + x[b])[2]) for p in pts) for b in range(3)], dtype=torch.float64)
+    assert torch.allclose(h.double(), expected, atol=1e-5)
+    assert abs(float(h[0]) - float(pts[:, 2].min())) < 1e-6  # level pose: the lowest point in base_link
+    assert float(h[1]) < float(h[0]) + 0.5 - 1e-3  # pitched: one end of the tracks dips below
+
+
+def test_flat_ground_is_right_on_flat_ground_and_wrong_on_a_ramp(recorded, tmp_path):
+    robot, flat = recorded  # starts 2 m before the ramp: flat for the whole 1.5 s horizon
+    _record(tmp_path / "ramp", seconds=2.5, slope=0.3, x0=0.0)  # starts at the foot of a 0.3 m/m ramp
+    ramp = MonoforceDataset([tmp_path / "ramp"], horizon=1.5, grid=GRID, load_images=False)
+    sources = {"oracle": oracle_source(GRID), "flat_ground": flat_ground_source(robot, GRID)}
+    on_flat, _ = evaluate_sources(flat, robot, sources, EvalConfig(batch_size=3), grid=GRID)
+    on_ramp, _ = evaluate_sources(ramp, robot, sources, EvalConfig(batch_size=3), grid=GRID)
+    # a plane at the robot's level is the truth on a flat world, less the robot's static sinkage (~1.5 cm:
+    # the plane sits at the lowest point of the settled robot, which is pressed into the ground)
+    assert on_flat["flat_ground"]["dx_m"] < 0.03, on_flat
+    assert on_flat["flat_ground"]["dR_deg"] < 0.5, on_flat
+    # on the 0.2 m/m ramp it misses the climb
+    assert on_ramp["flat_ground"]["dx_m"] > 2 * on_ramp["oracle"]["dx_m"] + 0.03, on_ramp
+    terrain = flat_ground_source(robot, GRID)(collate_samples([flat[0]]))
+    assert terrain.height.shape == (1, GRID.size, GRID.size)
+    assert bool((terrain.height == terrain.height[0, 0, 0]).all())  # one plane
+    assert torch.allclose(terrain.stiffness, Terrain(terrain.height, resolution=0.1).stiffness)
 
 
 def test_evaluate_cli_with_the_shipped_model(recorded, tmp_path):
@@ -114,5 +149,7 @@ def test_evaluate_cli_with_the_shipped_model(recorded, tmp_path):
                                   "--no-figures", "--out", str(tmp_path)], catch_exceptions=False)
     assert r.exit_code == 0, r.output
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert {"lidar_interp", "monoforce", "oracle"} <= set(metrics["rigid"])
+    assert {"lidar_interp", "monoforce", "flat_ground", "oracle"} <= set(metrics["rigid"])
+    assert "MonoForce H_t vs flat ground" in r.output
+    assert "flat ground at the robot's level" in (tmp_path / "tables.md").read_text()
     assert "Table I" in (tmp_path / "tables.md").read_text()

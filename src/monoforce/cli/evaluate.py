@@ -62,3 +62,7 @@ def evaluate(rigid, vegetation, model_ckpt, lss_ckpt, nogeom_ckpt, completion_pa
     write_tables(agg, Path(out_dir))
     atomic_write_text(Path(out_dir) / "metrics.json", json.dumps(metrics_json(agg), indent=2, sort_keys=True))
     click.echo((Path(out_dir) / "tables.md").read_text())
+    from monoforce.evaluate.report import flat_ground_verdict
+
+    for line in flat_ground_verdict(agg):
+        click.echo(line)

@@ -242,13 +242,16 @@ def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
 
 
 def _claim(agg: dict, margin: float = 0.1) -> str:
-    """The paper's claim, checked: on vegetation MonoForce beats every other source by > ``margin``
-    (relative) in both Δx and ΔR; on rigid terrain all sources are comparable."""
+    """The verdict: every image row against flat ground (the baseline each must beat), then the
+    paper's claim — on vegetation MonoForce beats every other source by > ``margin`` (relative) in
+    both Δx and ΔR; on rigid terrain all sources are comparable."""
+    from .report import flat_ground_verdict
+
     veg, rig = agg.get("vegetation", {}), agg.get("rigid", {})
-    lines = []
+    lines = flat_ground_verdict(agg)
     if "monoforce" in veg:
         m = veg["monoforce"]
-        for other in ("lidar_interp", "lidar_completion", "lss_geom"):
+        for other in ("lidar_interp", "lidar_completion", "lss_geom", "flat_ground"):
             if other not in veg:
                 continue
             o = veg[other]

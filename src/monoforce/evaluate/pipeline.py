@@ -16,7 +16,8 @@ from ..geometry import GridSpec
 from ..utils.io import atomic_write_text
 from .report import aggregate_seeds, metrics_json, write_tables
 from .run import (
-    EvalConfig, encoder_source, evaluate_sources, lidar_completion_source, lidar_interp_source, oracle_source, replay,
+    EvalConfig, encoder_source, evaluate_sources, flat_ground_source, lidar_completion_source, lidar_interp_source,
+    oracle_source, replay,
 )
 
 
@@ -31,7 +32,9 @@ class Models:
     robot: object = None  # monoforce.Robot; default: the monoforce model's
 
 
-def build_sources(models: Models, grid: GridSpec, with_oracle: bool = True) -> dict:
+def build_sources(models: Models, grid: GridSpec, with_oracle: bool = True, robot=None) -> dict:
+    """``{method: source}``: lidar rows, the image models given in ``models``, ``flat_ground``
+    (needs a robot: ``robot`` or ``models.robot``) and, with truth maps, the oracle."""
     sources = {"lidar_interp": lidar_interp_source(grid)}
     if models.completion is not None:
         sources["lidar_completion"] = lidar_completion_source(models.completion, grid)
@@ -41,6 +44,9 @@ def build_sources(models: Models, grid: GridSpec, with_oracle: bool = True) -> d
         sources["monoforce"] = encoder_source(models.monoforce, "terrain")
     if models.monoforce_no_geom is not None:
         sources["monoforce_no_geom"] = encoder_source(models.monoforce_no_geom, "terrain")
+    robot = robot if robot is not None else models.robot
+    if robot is not None:
+        sources["flat_ground"] = flat_ground_source(robot, grid)
     if with_oracle:
         sources["oracle"] = oracle_source(grid)
     return sources
@@ -74,7 +80,7 @@ def evaluate_splits(splits: dict[str, list], models: Models, out_dir, grid: Grid
         ds = MonoforceDataset(paths, horizon=config.horizon or 10.0, grid=grid, image_size=image_size,
                               load_images=image_size is not None)
         has_truth = bool(getattr(ds[0], "has_truth", False)) if len(ds) else False
-        sources = build_sources(models, grid, with_oracle=has_truth)
+        sources = build_sources(models, grid, with_oracle=has_truth, robot=robot)
         summaries, records = evaluate_sources(ds, robot, sources, config, grid=grid, progress=progress)
         results[split] = summaries
         all_records[split] = records

@@ -14,13 +14,19 @@ METHODS = {
     "lidar_completion": ("point cloud", "H_g pred. (learned lidar completion)"),
     "lss_geom": ("RGB images", "H_g, LSS (geometrical loss only)"),
     "monoforce": ("RGB images", "H_t, MonoForce"),
+    "flat_ground": ("none", "flat ground at the robot's level (baseline)"),
     "oracle": ("world truth", "true support terrain (upper bound)"),
 }
 ABLATION = {
     "monoforce": "Geom. H est. + Terrain est. + ∇physics",
     "lss_geom": "Geom. H est. + ∇physics",
     "monoforce_no_geom": "Terrain est. + ∇physics (trained without L_g)",
+    "flat_ground": "no estimate: flat ground at the robot's level + ∇physics (baseline)",
 }
+IMAGE_METHODS = ("monoforce", "lss_geom", "monoforce_no_geom")
+"""The rows predicted from camera images (each is compared with ``flat_ground`` in the verdict)."""
+CLEAR_WIN = 0.5
+"""An image row *clearly* beats flat ground when its Δx is at most this fraction of flat ground's."""
 SPLIT_TITLES = {
     "rigid": "Table I: trajectory estimation accuracy on the rigid split (RELLIS-3D-like)",
     "vegetation": "Table II: trajectory estimation accuracy on the vegetation split (RobinGas-like)",
@@ -68,6 +74,33 @@ def metrics_json(agg: dict) -> dict:
                 for m, r in methods.items() if m in METHODS}
         for split, methods in agg.items()
     }
+
+
+def flat_ground_verdict(agg: dict) -> list[str]:
+    """One sentence per split and image row: its Δx and ΔR against the ``flat_ground`` baseline.
+
+    An image model that does not beat a plane at the robot's level has learned nothing useful about
+    the terrain from its images. "clearly better" = Δx ≤ ``CLEAR_WIN`` × flat ground's; "better" =
+    lower Δx; otherwise "NOT better". Splits without a ``flat_ground`` row are skipped.
+    """
+    names = {"monoforce": "MonoForce H_t", "lss_geom": "LSS H_g", "monoforce_no_geom": "H_t without L_g"}
+    lines = []
+    for split, rows in agg.items():
+        flat = rows.get("flat_ground")
+        if flat is None or not math.isfinite(flat.get("dx_m", float("nan"))):
+            continue
+        for key in IMAGE_METHODS:
+            if key not in rows:
+                continue
+            r = rows[key]
+            ratio = r["dx_m"] / flat["dx_m"] if flat["dx_m"] > 0 else float("inf")
+            word = ("clearly better than" if ratio <= CLEAR_WIN else "better than" if ratio < 1.0
+                    else "NOT better than")
+            flips = f", flip rate {r.get('flip_rate', float('nan')):.2f} vs {flat.get('flip_rate', float('nan')):.2f}"
+            lines.append(f"{split.capitalize()}, {names[key]} vs flat ground: Δx {r['dx_m']:.3f} vs "
+                         f"{flat['dx_m']:.3f} m ({ratio:.2f}x), ΔR {r['dR_deg']:.2f} vs {flat['dR_deg']:.2f}°"
+                         f"{flips} — {word} flat ground (clearly: Δx ≤ {CLEAR_WIN:g}x).")
+    return lines
 
 
 def table_markdown(agg: dict, split: str) -> str:

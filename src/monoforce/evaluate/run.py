@@ -12,6 +12,9 @@ Sources (the paper's Table I/II rows plus an oracle):
 * ``lidar_completion``: the learned lidar completion network (:mod:`.completion`), rigid properties;
 * ``lss_geom``: ``H_g`` of an image model trained with the geometrical loss only, rigid properties;
 * ``monoforce``: ``H_t`` and the predicted stiffness, damping and friction;
+* ``flat_ground``: a horizontal plane at the robot's ground level (the lowest robot point at the
+  sample's recorded pose), rigid properties — the simplest prediction, which every image model
+  must beat to have learned anything from the images;
 * ``oracle``: the world's true support height and properties (synthetic data only).
 
 **[choice]** Geometry-only sources get the default firm-ground properties of
@@ -91,6 +94,34 @@ def encoder_source(model, output: str = "terrain") -> TerrainSource:
         if output == "geom":
             return geometric_terrain(maps["height_geom"].float(), model.grid)
         return model.terrain({k: v.float() for k, v in maps.items()})
+
+    return source
+
+
+def flat_ground_height(robot, batch) -> torch.Tensor:
+    """Ground level ``[B]`` m (map frame) under each sample's robot: the lowest robot point.
+
+    The robot's contact points (``robot.points`` in base_link, flippers at 0) are placed at the
+    first recorded pose of the sample (``traj_x[:, 0]``, ``traj_R[:, 0]`` — the pose the replay
+    starts from) and the lowest map-frame z is taken. **[choice]** the pose, not base_link alone:
+    on a slope the robot is tilted and its lowest point, not the base_link origin's offset, is
+    what touches the ground; the robot starting at rest on the support therefore starts just on
+    the plane (less the ~1-1.5 cm static sinkage into firm ground).
+    """
+    x0 = batch["traj_x"][:, 0].float()  # [B, 3]
+    R0 = batch["traj_R"][:, 0].float()  # [B, 3, 3]
+    pts = robot.points.to(device=x0.device, dtype=x0.dtype)  # [N, 3]
+    z = torch.einsum("bj,nj->bn", R0[:, 2], pts) + x0[:, 2:3]  # [B, N] map-frame z of every point
+    return z.min(dim=1).values
+
+
+def flat_ground_source(robot, grid: GridSpec) -> TerrainSource:
+    """The baseline "the ground is flat": a horizontal plane at :func:`flat_ground_height`, with
+    ``Terrain``'s default firm-ground stiffness, damping and friction (no input is used)."""
+
+    def source(batch):
+        h = flat_ground_height(robot, batch)
+        return geometric_terrain(h[:, None, None].expand(-1, grid.size, grid.size).contiguous(), grid)
 
     return source
 
