@@ -69,7 +69,7 @@ def test_sequence_to_bag_and_back(tmp_path, version, compressed):
     args = ["ros", "export-sequence", str(tmp_path / "seq"), str(out), "--version", str(version), "--no-progress"]
     r = CliRunner().invoke(main, args + (["--compressed"] if compressed else []))
     assert r.exit_code == 0, r.output
-    rep = import_bag(out, tmp_path / "seq2", sequence_bag_config(seq))
+    rep = import_bag(out, tmp_path / "seq2")  # the bag carries sequence_bag_config(seq)
     assert rep.num_frames == 3 and rep.skipped_frames == 0
     s2 = load_sequence(tmp_path / "seq2", validate=True)
     assert s2.frame_names == seq.frame_names  # stamps exact (ns from the file names)
@@ -141,8 +141,12 @@ def test_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="PointCloud2"):
         import_bag(bag, tmp_path / "a", cfg)
     cfg = copy.deepcopy(SYNTHETIC_CONFIG)
-    cfg["cameras"], cfg["start"] = [], 100.0
+    cfg["start"] = 100.0
     with pytest.raises(ConfigError, match="time range"):
+        import_bag(bag, tmp_path / "a", cfg)
+    cfg = copy.deepcopy(SYNTHETIC_CONFIG)
+    cfg["cameras"] = []
+    with pytest.raises(ConfigError, match="names no camera"):  # a sequence without images is useless
         import_bag(bag, tmp_path / "a", cfg)
     with pytest.raises(ConfigError, match="unknown keys \\['topics'\\]"):
         ImportConfig.from_dict({"topics": {}})
@@ -182,10 +186,10 @@ def test_cli_import_export_info(tmp_path):
     assert "2 frames" in r.output and len(load_sequence(tmp_path / "seq")) == 2
     r = CliRunner().invoke(main, ["ros", "info", str(bag)])
     assert r.exit_code == 0 and "/points" in r.output and "sensor_msgs/msg/PointCloud2" in r.output
-    # default config: no cameras, so a lidar-only sequence (all 3 scans)
+    # no config and not a bag of export-sequence: no camera, refused
     r = CliRunner().invoke(main, ["ros", "import-bag", str(bag), str(tmp_path / "seq2"), "--no-progress"])
-    assert r.exit_code == 0 and "3 frames" in r.output, r.output
-    assert load_sequence(tmp_path / "seq2").camera_names == []
+    assert r.exit_code == 1 and "names no camera" in r.output, r.output
+    assert not (tmp_path / "seq2").exists()
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({**SYNTHETIC_CONFIG, "cloud": "/velodyne_points"}))
     r = CliRunner().invoke(main, ["ros", "import-bag", str(bag), str(tmp_path / "seq3"), "--config", str(bad)])

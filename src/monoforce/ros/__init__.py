@@ -15,8 +15,8 @@ from .messages import (
     pose_message, pose_to_matrix, transform_to_matrix, terrain_gridmap_message, trajectory_path_message,
     map_frame_tf_message, DEFAULT_MAP_FRAME,
 )
-from .bag import BagWriter, write_bag, read_bag
-from .export import sequence_to_bag, sequence_bag_config
+from .bag import BagWriter, write_bag, read_bag, METADATA_VERSIONS, DEFAULT_METADATA_VERSION
+from .export import sequence_to_bag, sequence_bag_config, SEQUENCE_TOPIC
 
 __all__ = [
     "typestore", "LAYERS", "LAYER_ALIASES", "gridmap_message", "gridmap_to_arrays", "gridmap_header",
@@ -25,12 +25,13 @@ __all__ = [
     "odometry_message", "tf_message", "twist_message", "pose_message", "pose_to_matrix",
     "transform_to_matrix", "terrain_gridmap_message", "trajectory_path_message", "map_frame_tf_message",
     "DEFAULT_MAP_FRAME", "BagWriter", "write_bag", "read_bag", "sequence_to_bag", "sequence_bag_config", "import_bag", "ImportConfig",
-    "load_import_config", "DEFAULT_IMPORT_CONFIG",
+    "load_import_config", "DEFAULT_IMPORT_CONFIG", "bag_import_config", "METADATA_VERSIONS",
+    "DEFAULT_METADATA_VERSION", "SEQUENCE_TOPIC",
 ]
 
 
 def __getattr__(name):  # the importer pulls in monoforce.data lazily
-    if name in ("import_bag", "ImportConfig", "load_import_config", "DEFAULT_IMPORT_CONFIG"):
+    if name in ("import_bag", "ImportConfig", "load_import_config", "DEFAULT_IMPORT_CONFIG", "bag_import_config"):
         from . import importer
 
         return getattr(importer, name)

@@ -5,6 +5,11 @@ renamed into place on :meth:`BagWriter.close`, so a crashed export never
 leaves a half-written bag under the final name. ROS 2 bags are folders
 (``metadata.yaml`` + one ``.db3`` (sqlite3) or ``.mcap`` file); ROS 1 bags are a
 single ``.bag`` file.
+
+ROS 2 metadata versions: :data:`METADATA_VERSIONS` are the ones rosbags can write. rosbag2
+reads its own version and older ones: version 8 is what ROS 2 Jazzy writes (Jazzy and newer
+read it), version 9 that of newer rosbag2 releases (Kilted, Rolling). The default is 8, the
+widest reach; see ``docs/ros.md`` for older releases such as Humble.
 """
 from __future__ import annotations
 
@@ -20,6 +25,25 @@ from .transforms import stamps_to_ns, time_to_ns
 from .types import typestore
 
 STORAGES = ("sqlite3", "mcap")
+#: rosbag2 metadata versions the writer can produce (rosbags offers 8 and 9)
+METADATA_VERSIONS = (8, 9)
+#: default ROS 2 metadata version: 8, readable by ROS 2 Jazzy and every newer release
+DEFAULT_METADATA_VERSION = 8
+
+
+def check_bag_path(path, version: int) -> Path:
+    """``path`` as a Path, or a ConfigError when its name does not fit the ROS version.
+
+    A ROS 1 bag is one file named ``*.bag``; a ROS 2 bag is a folder whose name does not end
+    in ``.bag`` (readers, ``monoforce ros info`` included, tell the two apart by that suffix).
+    """
+    path = Path(path)
+    if version == 1 and path.suffix != ".bag":
+        raise ConfigError(f"a ROS 1 bag must be named *.bag, got {str(path)!r}; use {str(path) + '.bag'!r}")
+    if version == 2 and path.suffix == ".bag":
+        raise ConfigError(f"{str(path)!r} ends in .bag, the name of a ROS 1 bag file; a ROS 2 bag is a folder: "
+                          f"drop the suffix or write version=1")
+    return path
 
 
 def _stamp_of(msg) -> int | None:
@@ -40,16 +64,22 @@ class BagWriter:
             :func:`monoforce.ros.typestore` of the same version.
         storage: ROS 2 storage plugin, ``"sqlite3"`` (default) or ``"mcap"``.
         overwrite: replace an existing bag at ``path`` (only after the new one is complete).
+        metadata_version: ROS 2 ``metadata.yaml`` version, 8 (default: ROS 2 Jazzy and newer)
+            or 9 (newer rosbag2 releases only); ignored for ROS 1.
     """
 
-    def __init__(self, path, version: int = 2, storage: str = "sqlite3", overwrite: bool = False):
+    def __init__(self, path, version: int = 2, storage: str = "sqlite3", overwrite: bool = False,
+                 metadata_version: int = DEFAULT_METADATA_VERSION):
         if version not in (1, 2):
             raise ConfigError(f"version must be 1 or 2, got {version!r}")
         if storage not in STORAGES:
             raise ConfigError(f"storage must be one of {STORAGES}, got {storage!r}")
-        self.path = Path(path)
+        if metadata_version not in METADATA_VERSIONS:
+            raise ConfigError(f"metadata_version must be one of {METADATA_VERSIONS}, got {metadata_version!r}")
+        self.path = check_bag_path(path, version)
         if self.path.exists() and not overwrite:
-            raise FileExistsError(f"bag {self.path} exists; pass overwrite=True to replace it")
+            raise FileExistsError(f"bag {self.path} already exists; pass overwrite=True (CLI: --overwrite) "
+                                  "to replace it")
         self.version, self.storage = version, storage
         self.store = typestore(version)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -60,7 +90,7 @@ class BagWriter:
 
             plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
             self._tmp = self._tmpdir / "bag"
-            self._writer = Writer(self._tmp, version=Writer.VERSION_LATEST, storage_plugin=plugin)
+            self._writer = Writer(self._tmp, version=metadata_version, storage_plugin=plugin)
         else:
             from rosbags.rosbag1 import Writer
 
@@ -132,7 +162,7 @@ class BagWriter:
 
 
 def write_bag(path, messages: Mapping[str, Iterable], version: int = 2, storage: str = "sqlite3",
-              overwrite: bool = False) -> Path:
+              overwrite: bool = False, metadata_version: int = DEFAULT_METADATA_VERSION) -> Path:
     """Write whole topics into a new bag (atomically).
 
     Args:
@@ -140,7 +170,7 @@ def write_bag(path, messages: Mapping[str, Iterable], version: int = 2, storage:
         messages: topic -> iterable of messages or ``(stamp, message)`` pairs
             (stamp int ns / float s; bare messages use their header stamp), e.g.
             ``{"/monoforce/terrain": [gridmap_message(...)], "/monoforce/path": [path_message(...)]}``.
-        version, storage, overwrite: see :class:`BagWriter`.
+        version, storage, overwrite, metadata_version: see :class:`BagWriter`.
     Returns:
         the bag path.
     """
@@ -154,7 +184,8 @@ def write_bag(path, messages: Mapping[str, Iterable], version: int = 2, storage:
                     raise ConfigError(f"{msg.__msgtype__} on {topic} has no header; give (stamp, msg) pairs")
             items.append((int(stamps_to_ns(stamp)), topic, msg))
     items.sort(key=lambda it: it[0])  # bags are read in time order; write them that way
-    with BagWriter(path, version=version, storage=storage, overwrite=overwrite) as bag:
+    with BagWriter(path, version=version, storage=storage, overwrite=overwrite,
+                   metadata_version=metadata_version) as bag:
         for ns, topic, msg in items:
             bag.write(topic, msg, stamp=ns)
     return Path(path)

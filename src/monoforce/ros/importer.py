@@ -37,7 +37,9 @@ from .types import typestore
 
 #: the example / default config, also printed by ``monoforce ros example-config``
 DEFAULT_IMPORT_CONFIG = """\
-# monoforce ros import-bag configuration (all keys optional except the topics you have)
+# monoforce ros import-bag configuration (all keys optional except the topics you have).
+# Bags written by `monoforce ros export-sequence` carry their own config and need none; this
+# file uses their topic names (/<camera>/image, /<camera>/camera_info, /points, /odom, ...).
 robot: marv                 # robot preset name stored in meta.yaml
 base_frame: base_link       # TF frame of the robot body (x forward, y left, z up)
 world_frame: null           # TF fixed frame for poses from /tf (null: root of base_frame's tree)
@@ -45,7 +47,7 @@ lidar_frame: null           # dataset name of the lidar frame (null: the cloud's
 cloud: /points              # sensor_msgs/PointCloud2; null: frames follow the first camera
 cameras:                    # dataset camera name -> topics
   - name: camera_front
-    image: /camera_front/image_color      # sensor_msgs/Image or sensor_msgs/CompressedImage
+    image: /camera_front/image            # sensor_msgs/Image or CompressedImage (drivers: image_color, ...)
     info: /camera_front/camera_info       # sensor_msgs/CameraInfo (or info_file: ROS camera YAML)
     frame: null                           # optical frame (null: CameraInfo header frame_id)
 odometry: /odom             # nav_msgs/Odometry for base poses; null: poses from /tf
@@ -132,7 +134,11 @@ class ImportConfig:
 
 
 def load_import_config(config=None) -> ImportConfig:
-    """``ImportConfig`` | dict | YAML path | None (defaults, no cameras) -> :class:`ImportConfig`."""
+    """``ImportConfig`` | dict | YAML path | None (defaults, no cameras) -> :class:`ImportConfig`.
+
+    :func:`import_bag` with ``config=None`` first looks for the config a bag of
+    :func:`monoforce.ros.sequence_to_bag` carries (:func:`bag_import_config`).
+    """
     if isinstance(config, ImportConfig):
         return config
     if config is None:
@@ -149,6 +155,26 @@ def load_import_config(config=None) -> ImportConfig:
     if d is not None and not isinstance(d, dict):
         raise ConfigError(f"import config {path}: expected a mapping, got {type(d).__name__}")
     return ImportConfig.from_dict(d)
+
+
+def bag_import_config(reader) -> ImportConfig | None:
+    """The import config stored in a bag written by :func:`monoforce.ros.sequence_to_bag` (topic
+    :data:`monoforce.ros.export.SEQUENCE_TOPIC`), or None for any other bag. ``reader``: an open
+    rosbags ``AnyReader``."""
+    from .export import SEQUENCE_MARKER, SEQUENCE_TOPIC
+
+    conns = [c for c in reader.connections if c.topic == SEQUENCE_TOPIC and c.msgtype == "std_msgs/msg/String"]
+    if not conns:  # (rosbags reads every topic for an empty list)
+        return None
+    for c, _, raw in reader.messages(connections=conns):
+        try:
+            doc = yaml.safe_load(reader.deserialize(raw, c.msgtype).data)
+        except yaml.YAMLError:
+            return None
+        if isinstance(doc, dict) and doc.get(SEQUENCE_MARKER) and isinstance(doc.get("import_config"), dict):
+            return ImportConfig.from_dict(doc["import_config"])
+        return None
+    return None
 
 
 def parse_extrinsic(name: str, e) -> np.ndarray:
@@ -315,32 +341,43 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
     Args:
         bag_path: ROS 1 ``.bag`` file or ROS 2 bag folder (sqlite3 or mcap).
         out_dir: sequence folder to write (ROUGH layout, ``docs/data.md``).
-        config: :class:`ImportConfig`, dict, YAML path or None (defaults).
+        config: :class:`ImportConfig`, dict, YAML path or None: the config stored in a bag of
+            :func:`monoforce.ros.sequence_to_bag`, else the defaults (which name no camera,
+            so such a bag is refused).
         overwrite: replace an existing complete sequence.
         progress: show a tqdm bar over the frames.
     Returns:
         :class:`ImportReport`.
     Raises:
-        ConfigError: a configured topic is missing or has the wrong type.
+        ConfigError: no camera is configured, or a configured topic is missing or has the wrong type.
         CalibrationError: camera info or an extrinsic cannot be found.
     """
     from rosbags.highlevel import AnyReader
 
     from ..data.format import CameraCalibration, SequenceWriter, read_camera_info
 
-    cfg = load_import_config(config)
+    cfg = None if config is None else load_import_config(config)
     bag_path = Path(bag_path)
     if not bag_path.exists():
         raise FileNotFoundError(f"bag {bag_path} does not exist")
     is_ros1 = bag_path.suffix == ".bag"
     warnings: list[str] = []
-    base = cfg.base_frame.lstrip("/")
-    use_hdr = cfg.sync.use_header_stamps
 
     with AnyReader([bag_path], default_typestore=typestore(1 if is_ros1 else 2)) as reader:
         by_topic: dict[str, list] = {}
         for c in reader.connections:
             by_topic.setdefault(c.topic, []).append(c)
+        if cfg is None:
+            cfg = bag_import_config(reader) or ImportConfig()
+        if not cfg.cameras:
+            images = sorted(t for t, cs in by_topic.items()
+                            if any(c.msgtype in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage") for c in cs))
+            raise ConfigError(
+                "import config names no camera, and a monoforce sequence needs images: list them under "
+                "'cameras:' in a config file (`monoforce ros example-config` prints one; image topics in "
+                f"{bag_path.name}: {images or 'none'})")
+        base = cfg.base_frame.lstrip("/")
+        use_hdr = cfg.sync.use_header_stamps
 
         def conns(topic, types, what, required=True, warn=True):
             if topic is None:

@@ -45,9 +45,9 @@ LAYERS = {
 #: accepted input keys -> canonical layer name (other keys are written unchanged)
 LAYER_ALIASES = {
     "hm_geom": "geometric_height", "geom": "geometric_height", "geometric": "geometric_height",
-    "elevation": "geometric_height",
+    "elevation": "geometric_height", "height_geom": "geometric_height",
     "hm_terrain": "support_height", "terrain": "support_height", "height": "support_height",
-    "support": "support_height",
+    "support": "support_height", "height_terrain": "support_height",
     "mu": "friction",
 }
 
