@@ -165,7 +165,7 @@ def test_fallback_settings_use_engine():
     with pytest.raises(mf.errors.ShapeError):  # flippers for a robot without flippers: the engine's error
         simulate_fused(robot, terr, ctrl, flippers=[0.1])
     with pytest.raises(mf.errors.UnstableTimeStepError):
-        simulate_fused(robot, terr, ctrl, dt=0.1)
+        simulate_fused(robot, terr, ctrl, dt=0.1, substeps=1)  # "auto" (the default) sub-steps instead
 
 
 def test_no_grad_and_partial_grad():

@@ -18,6 +18,7 @@ from ..utils.checks import check_finite
 from .lookup import CornerTable, corner_table
 from .robot import Robot, flipper_points, point_inertia
 from .terrain import Terrain
+from .validate import check_safety, simulate_args
 
 GRAVITY = 9.81  # m/s^2
 SLIP_EPS = 1e-6  # m/s, regularizes |s| at zero slip (keeps the friction direction differentiable)
@@ -155,18 +156,47 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
-def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY) -> float:
-    """Largest dt (s) with ``dt^2 k_eff + 2 dt d_eff <= 4 safety`` (semi-implicit Euler on the stiffest
-    contact mode). ``k_eff = c k_max``, ``d_eff = c d_max`` where ``c >= 1`` accounts for a replaced
-    mass or inertia smaller than the point distribution's (``c = max(1, Σm_i / M, λmax(J⁻¹ J_points))``).
+def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY, normal_model: str = "normal",
+                  interpolation: str = "bilinear") -> float:
+    """Largest dt (s) at which semi-implicit Euler is stable on the stiffest contact mode.
+
+    Two modes are checked (docs/physics.md, "Stability"):
+
+    * along the contact normal, ``dt² k_eff + 2 dt d_eff <= 4 safety`` with ``k_eff = c max_cells k (1 +
+      |∇h|²)`` (the potential's stiffness along its gradient: a steep face is stiff horizontally) and
+      ``d_eff = c d_max``;
+    * along the ground, the friction law's damping rate at the robot's weight, ``2 dt d_f <= 4 safety`` with
+      ``d_f = c μ_max g / (2 v_s)`` (beyond it the friction chatters around zero slip).
+
+    ``c = max(1, Σm_i / M, λmax(J⁻¹ J_points)) >= 1`` accounts for a replaced mass or inertia smaller than
+    the point distribution's.
     """
-    k = float(terrain.stiffness.detach().max())
-    d = float(terrain.damping.detach().max())
+    safety = check_safety(safety)
     c = contact_mode_factor(robot)
-    k, d = c * k, c * d
-    if k <= 0:
-        return float("inf") if d <= 0 else 2.0 * safety / d
-    return (-d + math.sqrt(d * d + 4.0 * safety * k)) / k
+    with torch.no_grad():
+        k = terrain.stiffness.detach()
+        if normal_model == "normal" and interpolation == "bilinear":
+            k = _steep_stiffness(terrain.height.detach(), k, terrain.resolution)
+        k = c * float(k.max())
+        d = c * float(terrain.damping.detach().max())
+        d_f = c * float(terrain.friction.detach().max()) * GRAVITY / (2.0 * float(robot.slip_scale))
+    dt_normal = float("inf") if d <= 0 else 2.0 * safety / d
+    if k > 0:
+        dt_normal = (-d + math.sqrt(d * d + 4.0 * safety * k)) / k
+    dt_friction = float("inf") if d_f <= 0 else 2.0 * safety / d_f
+    return min(dt_normal, dt_friction)
+
+
+def _steep_stiffness(height: torch.Tensor, stiffness: torch.Tensor, res: float) -> torch.Tensor:
+    """Per cell ``max k · (1 + max hx² + max hy²)`` over the cell's corners and edges ``[B, S-1, S-1]`` s^-2:
+    the stiffness of the contact potential along its gradient, bounded over the bilinear cell."""
+    hx2 = ((height[:, 1:, :] - height[:, :-1, :]) / res) ** 2  # [B, S-1, S] slope along x on each x-edge
+    hy2 = ((height[:, :, 1:] - height[:, :, :-1]) / res) ** 2  # [B, S, S-1]
+    hx2 = torch.maximum(hx2[:, :, 1:], hx2[:, :, :-1])
+    hy2 = torch.maximum(hy2[:, 1:, :], hy2[:, :-1, :])
+    k = torch.maximum(torch.maximum(stiffness[:, 1:, 1:], stiffness[:, :-1, :-1]),
+                      torch.maximum(stiffness[:, 1:, :-1], stiffness[:, :-1, 1:]))
+    return k * (1.0 + hx2 + hy2)
 
 
 def contact_mode_factor(robot: Robot) -> float:
@@ -205,8 +235,8 @@ class _Model:
 
     # --- lookup --------------------------------------------------------------
     def lookup(self, qx, qy, world_off):
-        """Properties at points ``qx, qy [R, N]`` m -> h, k, d, mu, hx, hy (each ``[R, N]``; hx, hy None for
-        the nearest/vertical options)."""
+        """Properties at points ``qx, qy [R, N]`` m -> h, k, d, mu, hx, hy, kx, ky (each ``[R, N]``; the
+        slopes are None for the nearest/vertical options)."""
         cell, a, b, inx, iny = grid_coords(qx, qy, self.S, self.res)
         vals = self.gather_corners(cell, world_off)
         return interpolate(vals, a, b, inx, iny, self.res, self.interpolation == "nearest",
@@ -223,8 +253,7 @@ class _Model:
     def point_forces(self, q, qd, u, ex, world_off, depth_prev=None, dt=0.0):
         """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
         ``u [R, N]`` m/s, robot forward axis ``ex [R, 1, 3]``; also returns the penetration ``[R, N]`` m."""
-        h, k, d, mu, hx, hy = self.lookup(q[..., 0], q[..., 1], world_off)
-        return terrain_forces(h, k, d, mu, hx, hy, q, qd, u, ex, self.m_pts, self.vs)
+        return terrain_forces(*self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs)
 
     # --- one step --------------------------------------------------------------
     def step(self, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, external_force=None, want_forces=False,
@@ -271,8 +300,11 @@ def grid_coords(qx, qy, S: int, res: float):
 
 
 def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool):
-    """Bilinear (or nearest-node) properties from gathered corners ``vals [R, N, 4 ch, 4 corners]``;
-    slopes hx, hy of the bilinear height (zero outside the nodes), or None."""
+    """Bilinear (or nearest-node) properties from gathered corners ``vals [R, N, 4 ch, 4 corners]``.
+
+    Returns ``h, k, d, mu, hx, hy, kx, ky`` (each ``[R, N]``): the properties, the slopes ``hx, hy`` of the
+    bilinear height and ``kx, ky`` of the bilinear stiffness (s^-2 / m; all four zero outside the nodes,
+    where the lookup is edge-replicated), or None for the slopes with the nearest/vertical options."""
     if nearest:
         a = (a.detach() >= 0.5).to(a.dtype)
         b = (b.detach() >= 0.5).to(b.dtype)
@@ -281,35 +313,52 @@ def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool)
     props = (vals * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
     h, k, d, mu = props.unbind(-1)
     if nearest or vertical:
-        return h, k, d, mu, None, None
-    h00, h10, h01, h11 = vals[..., 0, :].unbind(-1)
-    # analytic slope of the bilinear interpolant, zero where the lookup is clamped (edge replicate)
-    hx = ((h10 - h00) * b1 + (h11 - h01) * b) * (inx.to(a.dtype) / res)
-    hy = ((h01 - h00) * a1 + (h11 - h10) * a) * (iny.to(a.dtype) / res)
-    return h, k, d, mu, hx, hy
+        return h, k, d, mu, None, None, None, None
+    sx = inx.to(a.dtype) / res
+    sy = iny.to(a.dtype) / res
+    hx, hy = _bilinear_slopes(vals[..., 0, :], a, b, a1, b1, sx, sy)
+    kx, ky = _bilinear_slopes(vals[..., 1, :], a, b, a1, b1, sx, sy)
+    return h, k, d, mu, hx, hy, kx, ky
 
 
-def terrain_forces(h, k, d, mu, hx, hy, q, qd, u, ex, m_pts, vs: float):
-    """Normal spring-damper + friction-circle traction per point (docs/physics.md) -> ``f [R, N, 3]`` N,
-    penetration ``δ [R, N]`` m."""
-    dh = h - q[..., 2]
-    if hx is None:
+def _bilinear_slopes(corners, a, b, a1, b1, sx, sy):
+    """Analytic x and y derivatives of the bilinear interpolant of ``corners [..., 4]`` (order 00, 10, 01,
+    11), scaled by ``sx, sy`` (1/res inside the nodes, 0 where the lookup is clamped)."""
+    c00, c10, c01, c11 = corners.unbind(-1)
+    return ((c10 - c00) * b1 + (c11 - c01) * b) * sx, ((c01 - c00) * a1 + (c11 - c10) * a) * sy
+
+
+def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float):
+    """Passive spring-damper contact + friction-circle traction per point (docs/physics.md).
+
+    The spring force is minus the gradient of the contact potential ``U_i = ½ m_i k φ_i²`` with
+    ``φ = h(x, y) - q_z`` the vertical penetration of the bilinear surface (continuous, so the field is
+    conservative even where the surface is steep); damping acts along the unit normal, and the normal
+    load is clamped at zero (no adhesion), which only ever removes energy.
+
+    Returns ``f [R, N, 3]`` N and the penetration ``φ [R, N]`` m."""
+    phi = h - q[..., 2]
+    inside = (phi > 0).to(q.dtype)
+    if hx is None:  # vertical normal: the paper's simpler model (not passive on slopes, docs/physics.md)
         n = torch.zeros_like(q)
         n[..., 2] = 1.0
-        delta = dh
+        stretch = torch.ones_like(phi)
     else:
-        nz = torch.rsqrt(1.0 + hx * hx + hy * hy)
-        n = torch.stack([-hx * nz, -hy * nz, nz], -1)
-        delta = dh * nz
+        stretch = torch.sqrt(1.0 + hx * hx + hy * hy)  # |∇φ| = 1 / n_z
+        n = torch.stack([-hx, -hy, torch.ones_like(hx)], -1) / stretch.unsqueeze(-1)
     vn = (qd * n).sum(-1)
-    Nmag = m_pts * torch.relu(k * delta - d * vn) * (delta > 0).to(q.dtype)  # [R, N] N
+    Nmag = m_pts * torch.relu(k * phi * stretch - d * vn) * inside  # [R, N] N, load along n
     # track surface velocity: u times the forward axis projected on the tangent plane (not
     # re-normalised: a face perpendicular to the forward axis, e.g. a wall, gets no drive along it)
     tv = ex - (ex * n).sum(-1, keepdim=True) * n
     slip = u.unsqueeze(-1) * tv - (qd - vn.unsqueeze(-1) * n)
     smag = torch.sqrt((slip * slip).sum(-1) + SLIP_EPS * SLIP_EPS)
     ft_scale = mu * Nmag * torch.tanh(smag * (0.5 / vs)) / smag  # 2σ(x)-1 = tanh(x/2)
-    return Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip, delta
+    f = Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip
+    if kx is not None:  # -∂U/∂(x, y) from the stiffness varying along the ground: -½ m φ² ∇k
+        g = -0.5 * m_pts * phi * phi * inside
+        f = f + torch.stack([g * kx, g * ky, torch.zeros_like(g)], -1)
+    return f, phi
 
 
 def kinematics(xc, vc, Rm, w, pb, S: int, res: float):
@@ -324,8 +373,8 @@ def kinematics(xc, vc, Rm, w, pb, S: int, res: float):
 def dynamics(vals, a, b, inx, iny, r, q, qd, u, ext, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs: float, res: float,
              dt: float, nearest: bool, vertical: bool):
     """Forces from the gathered corners, then one semi-implicit Euler step -> xc, vc, Rm, w, f."""
-    h, k, d, mu, hx, hy = interpolate(vals, a, b, inx, iny, res, nearest, vertical)
-    f, _ = terrain_forces(h, k, d, mu, hx, hy, q, qd, u, Rm[..., :, 0].unsqueeze(-2), m_pts, vs)
+    f, _ = terrain_forces(*interpolate(vals, a, b, inx, iny, res, nearest, vertical), q, qd, u,
+                          Rm[..., :, 0].unsqueeze(-2), m_pts, vs)
     ftot = f if ext is None else f + ext
     F = ftot.sum(-2)
     tau = _cross(r, ftot).sum(-2)
@@ -439,7 +488,8 @@ def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flip
     """Geometric placement: heading ``yaw`` rad, roll/pitch of the least-squares plane of the terrain
     under the footprint, lowest point exactly on the support surface (zero penetration), at rest.
 
-    ``x, y, yaw``: scalars or ``[B]`` (m, m, rad). Returns a :class:`State` with batch ``[B]``.
+    ``x, y, yaw``: scalars or ``[B]`` (m, m, rad). Returns a :class:`State` with batch ``[B]``,
+    differentiable w.r.t. the terrain heights (through the plane fit and the lift).
     """
     dtype, device = terrain.dtype, terrain.device
     B = terrain.batch_size
@@ -457,7 +507,10 @@ def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flip
     qx, qy = pw[..., 0] + x[:, None], pw[..., 1] + y[:, None]
     h = model.lookup(qx, qy, world_off)[0]  # [B, N]
     Amat = torch.stack([pw[..., 0], pw[..., 1], torch.ones_like(qx)], -1)  # [B, N, 3]
-    sol = torch.linalg.lstsq(Amat.detach().double(), h.detach().double().unsqueeze(-1)).solution[..., 0].to(dtype)
+    # least squares through the normal equations: differentiable w.r.t. the heights h (Amat is geometry only)
+    A64 = Amat.detach().double()
+    sol = torch.linalg.solve(A64.transpose(-1, -2) @ A64,
+                             (A64.transpose(-1, -2) @ h.double().unsqueeze(-1)))[..., 0].to(dtype)
     gx, gy = sol[:, 0], sol[:, 1]  # slopes dh/dx, dh/dy of the fitted plane
     n = torch.stack([-gx, -gy, torch.ones_like(gx)], -1)
     n = n / n.norm(dim=-1, keepdim=True)
@@ -499,7 +552,7 @@ def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle:
 # ----------------------------------------------------------------------------- simulate
 def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: State | None = None,
              flippers=None, method: str = "euler", control_mode: str = "twist",
-             external_force: Callable | None = None, return_contacts: bool | str = False, substeps=1,
+             external_force: Callable | None = None, return_contacts: bool | str = False, substeps="auto",
              interpolation: str = "bilinear", normal_model: str = "normal", safety: float = DEFAULT_SAFETY,
              compile: bool = False, backend: str = "auto") -> Trajectory:
     """Simulate robots driving over terrain.
@@ -526,7 +579,9 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         return_contacts: ``True``: also return ``contact_forces [..., T, N, 3]`` N, world ``points`` and
             ``contact_force_total [..., T, 3]`` N; ``"total"``: only ``contact_force_total`` (what
             traversability costs need; the kernel computes it, differentiably).
-        substeps: int, or ``"auto"`` = smallest count making ``dt / substeps`` stable.
+        substeps: ``"auto"`` (default): the smallest count making ``dt / substeps`` stable on this terrain
+            (steep faces and high friction need more, see :func:`max_stable_dt`); or an int, and an
+            :class:`UnstableTimeStepError` if ``dt / substeps`` is not stable.
         interpolation: ``"bilinear"`` (default) or ``"nearest"`` (piecewise constant, vertical normals).
         normal_model: ``"normal"`` (force along the surface normal, default) or ``"vertical"``.
         safety: fraction of the explicit stability limit allowed (see :func:`max_stable_dt`).
@@ -544,6 +599,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     Raises:
         ShapeError, NonFiniteError, UnstableTimeStepError, ConfigError.
     """
+    dt, substeps, safety = simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers)  # validate.py
     if not isinstance(robot, Robot):
         raise ConfigError(f"robot must be a monoforce.Robot, got {type(robot).__name__}")
     if not isinstance(terrain, Terrain):
@@ -574,7 +630,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         raise ConfigError(f"dt must be a positive number of seconds, got {dt}")
     controls, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     # --- stability
-    dt_max = max_stable_dt(robot, terrain, safety)
+    dt_max = max_stable_dt(robot, terrain, safety, normal_model=normal_model, interpolation=interpolation)
     if substeps == "auto":
         n_sub = max(1, int(math.ceil(dt / dt_max - 1e-9)))
     else:
@@ -583,10 +639,11 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
             raise ConfigError(f"substeps must be a positive int or 'auto', got {substeps!r}")
         if dt / n_sub > dt_max:
             raise UnstableTimeStepError(
-                f"dt / substeps = {dt / n_sub:.4g} s is too large for the contact: max stiffness "
+                f"dt / substeps = {dt / n_sub:.4g} s is too large for the contact on this terrain (max stiffness "
                 f"{float(terrain.stiffness.detach().max()):.4g} s^-2, damping {float(terrain.damping.detach().max()):.4g} "
-                f"s^-1 need dt <= {dt_max:.4g} s (largest stable dt; safety {safety}); use dt <= {dt_max:.4g}, "
-                f"substeps >= {int(math.ceil(dt / dt_max))} or substeps='auto'")
+                f"s^-1, friction {float(terrain.friction.detach().max()):.3g}, steepest slope included; largest "
+                f"stable dt {dt_max:.4g} s at safety {safety}); use dt <= {dt_max:.4g}, substeps >= "
+                f"{int(math.ceil(dt / dt_max - 1e-9))} or substeps='auto' (the default)")
     # --- initial state
     fmode, fl = _flipper_schedule(robot, flippers, lead, T, dtype, device)
     fl0 = None

@@ -194,7 +194,7 @@ class _Rollout(torch.autograd.Function):
 
 # ----------------------------------------------------------------------------- public entry point
 def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None, control_mode: str = "twist",
-                    external_force=None, return_contacts: bool = False, substeps=1, interpolation: str = "bilinear",
+                    external_force=None, return_contacts: bool = False, substeps="auto", interpolation: str = "bilinear",
                     normal_model: str = "normal") -> bool:
     """Whether :func:`simulate_fused` runs these settings itself (else it calls ``engine.simulate``)."""
     return (interpolation == "bilinear" and normal_model == "normal" and external_force is None

@@ -10,16 +10,15 @@ from dataclasses import dataclass
 
 import torch
 
-from ..errors import ConfigError, ShapeError
 from ..geometry import GridSpec
-from ..utils.checks import check_finite
+from .validate import terrain_fields
 
 #: Physical ranges of the terrain properties (used by encoder heads, fitting and validation).
 #: ``stiffness`` s^-2 and ``damping`` s^-1 are per kg of point mass (docs/physics.md); every value in
 #: these ranges is stable with the default dt = 0.01 s.
 PROPERTY_RANGES = {
     "height": (-10.0, 10.0),      # m, relative to the map origin
-    "stiffness": (10.0, 5000.0),  # s^-2
+    "stiffness": (500.0, 5000.0),  # s^-2: below 500 a preset robot sinks > 12 cm into flat ground
     "damping": (0.0, 80.0),       # s^-1
     "friction": (0.0, 1.5),       # μ, dimensionless
 }
@@ -52,34 +51,10 @@ class Terrain:
     resolution: float = 0.1
 
     def __post_init__(self):
-        h = self.height
-        if not isinstance(h, torch.Tensor):
-            h = torch.as_tensor(h, dtype=torch.float32)
-        if h.dim() == 2:
-            h = h.unsqueeze(0)
-        if h.dim() != 3 or h.shape[1] != h.shape[2] or h.shape[1] < 2:
-            raise ShapeError(f"Terrain height must have shape [B, H, W] with H == W >= 2, got {list(h.shape)}")
-        if not h.is_floating_point():
-            raise ShapeError(f"Terrain height must be a floating-point tensor, got {h.dtype}")
-        check_finite("Terrain height", h)
-        object.__setattr__(self, "height", h)
-        for name in ("stiffness", "damping", "friction"):
-            v = getattr(self, name)
-            t = v if isinstance(v, torch.Tensor) else torch.tensor(float(v), dtype=h.dtype, device=h.device)
-            if t.dim() == 2:
-                t = t.unsqueeze(0)
-            try:
-                t = t.to(dtype=h.dtype, device=h.device).expand(h.shape)
-            except RuntimeError:
-                raise ShapeError(f"Terrain {name} must be a scalar or broadcast to the height shape {list(h.shape)}, "
-                                 f"got {list(t.shape)}") from None
-            check_finite(f"Terrain {name}", t)
-            if bool((t.detach() < 0).any()):
-                raise ConfigError(f"Terrain {name} must be >= 0 everywhere, got min {float(t.detach().min())}")
-            object.__setattr__(self, name, t)
-        if not (float(self.resolution) > 0):
-            raise ConfigError(f"Terrain resolution must be > 0 m, got {self.resolution}")
-        object.__setattr__(self, "resolution", float(self.resolution))
+        # one validation layer for the public physics inputs (dtype, device, shape, finiteness, PROPERTY_RANGES)
+        for name, value in terrain_fields(self.height, self.stiffness, self.damping, self.friction,
+                                          self.resolution).items():
+            object.__setattr__(self, name, value)
 
     @staticmethod
     def flat(batch: int = 1, size: int = 128, resolution: float = 0.1, height: float = 0.0,

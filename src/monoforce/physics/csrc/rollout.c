@@ -6,10 +6,11 @@
  *   per point i:  r = R pb_i, q = x_c + r, q' = v_c + w x r
  *                 bilinear h, k, d, mu of the 4 corners of q's cell (edge-replicated outside),
  *                 analytic slopes hx, hy (zero where the lookup is clamped),
- *                 n = (-hx, -hy, 1) / sqrt(1 + hx^2 + hy^2), delta = (h - q_z) n_z,
- *                 N = m_i relu(k delta - d (q'.n)) [delta > 0],
+ *                 analytic stiffness slopes kx, ky (likewise),
+ *                 phi = h - q_z (vertical penetration), L = sqrt(1 + hx^2 + hy^2), n = (-hx, -hy, 1) / L,
+ *                 N = m_i relu(k phi L - d (q'.n)) [phi > 0]   (spring = -grad of 1/2 m k phi^2 along n),
  *                 slip = u_i (e_x - (e_x.n) n) - (q' - (q'.n) n),
- *                 f = N n + mu N tanh(|slip|_eps / (2 v_s)) slip / |slip|_eps
+ *                 f = N n + mu N tanh(|slip|_eps / (2 v_s)) slip / |slip|_eps - 1/2 m phi^2 (kx, ky, 0) [phi > 0]
  *   per rollout:  F = sum f - M g e_z, tau = sum r x f,
  *                 J wdot_b = R^T tau - w_b x J w_b,
  *                 v_c += dt F / M, w += dt R wdot_b, x_c += dt v_c, R = exp(dt w) R.
@@ -207,11 +208,13 @@ typedef struct {
     int i;
     int64_t n00;
     const real *v00, *v10, *v01, *v11; /* corner rows: h, k, d, mu */
-    real a, b, sx, sy, dh, w00, w10, w01, w11, kk, dd, mu, hx, hy, nz, n[3], delta, r[3], qd[3], vn, Nraw;
-    real Nm, en, tv[3], slip[3], smag, th, G, ft, f[3];
+    real a, b, sx, sy, dh, w00, w10, w01, w11, kk, dd, mu, hx, hy, kx, ky, L, nz, n[3], r[3], qd[3], vn, Nraw;
+    real Nm, gk, en, tv[3], slip[3], smag, th, G, ft, f[3];
+    int push; /* Nraw > 0: the normal load (and the friction) act */
 } contact_t;
 
-/* Lookup, normal, penetration and normal-force magnitude of point i; returns whether it pushes. */
+/* Lookup, normal, penetration and normal-force magnitude of point i (dh = phi > 0); returns whether it
+ * feels any force (a load, or the stiffness-gradient term). */
 static inline int contact_normal(const mf_args *p, const real *tab, const state_t *s, const worker_t *wk, int i,
                                  contact_t *q) {
     const int64_t S = p->S;
@@ -231,22 +234,27 @@ static inline int contact_normal(const mf_args *p, const real *tab, const state_
     q->mu = w00 * v00[3] + w10 * v10[3] + w01 * v01[3] + w11 * v11[3];
     real hx = q->hx = ((v10[0] - v00[0]) * (1 - b) + (v11[0] - v01[0]) * b) * q->sx;
     real hy = q->hy = ((v01[0] - v00[0]) * (1 - a) + (v11[0] - v10[0]) * a) * q->sy;
-    real nz = q->nz = 1.0 / sqrt(1.0 + hx * hx + hy * hy);
+    q->kx = ((v10[1] - v00[1]) * (1 - b) + (v11[1] - v01[1]) * b) * q->sx;
+    q->ky = ((v01[1] - v00[1]) * (1 - a) + (v11[1] - v10[1]) * a) * q->sy;
+    real L = q->L = sqrt(1.0 + hx * hx + hy * hy);
+    real nz = q->nz = 1.0 / L;
     q->n[0] = -hx * nz; q->n[1] = -hy * nz; q->n[2] = nz;
-    q->delta = q->dh * nz;
     q->r[0] = wk->rx[i]; q->r[1] = wk->ry[i]; q->r[2] = wk->rz[i];
     cross(s->w, q->r, q->qd);
     for (int l = 0; l < 3; l++) q->qd[l] += s->vc[l];
     q->vn = q->qd[0] * q->n[0] + q->qd[1] * q->n[1] + q->qd[2] * q->n[2];
-    q->Nraw = q->kk * q->delta - q->dd * q->vn;
-    return q->Nraw > 0;
+    q->Nraw = q->kk * q->dh * L - q->dd * q->vn;
+    q->push = q->Nraw > 0;
+    return q->push || q->kx != 0 || q->ky != 0;
 }
 
-/* Normal force plus friction-circle traction of a pushing point (forward axis ex, track speed u). */
+/* Normal force, friction-circle traction and stiffness-gradient force of a point below the surface
+ * (forward axis ex, track speed u). */
 static inline void contact_force(const mf_args *p, const real *ex, real u, real m, contact_t *q) {
     const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
     const real *n = q->n;
-    q->Nm = m * q->Nraw;
+    q->Nm = q->push ? m * q->Nraw : 0;
+    q->gk = -0.5 * m * q->dh * q->dh;
     q->en = ex[0] * n[0] + ex[1] * n[1] + ex[2] * n[2];
     real s2 = 0;
     for (int l = 0; l < 3; l++) {
@@ -259,6 +267,8 @@ static inline void contact_force(const mf_args *p, const real *ex, real u, real 
     q->G = q->th / q->smag;
     q->ft = q->mu * q->Nm * q->G;
     for (int l = 0; l < 3; l++) q->f[l] = q->Nm * n[l] + q->ft * q->slip[l];
+    q->f[0] += q->gk * q->kx;
+    q->f[1] += q->gk * q->ky;
 }
 
 /* Phase 1 over all points: lever arms, grid coordinates and the penetration of the bilinear
@@ -475,7 +485,8 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         /* the forward's intermediates, by the names of the formulas */
         const int i = q.i;
         const real a = q.a, b = q.b, sx = q.sx, sy = q.sy, dh = q.dh, w00 = q.w00, w10 = q.w10, w01 = q.w01;
-        const real w11 = q.w11, kk = q.kk, dd = q.dd, mu = q.mu, hx = q.hx, hy = q.hy, nz = q.nz, delta = q.delta;
+        const real w11 = q.w11, kk = q.kk, dd = q.dd, mu = q.mu, hx = q.hx, hy = q.hy, nz = q.nz, L = q.L;
+        const real kx = q.kx, ky = q.ky, gk = q.gk;
         const real vn = q.vn, Nraw = q.Nraw, Nm = q.Nm, en = q.en, smag = q.smag, th = q.th, G = q.G, ft = q.ft;
         const real mi = m_pts[i];
         const real *n = q.n, *r = q.r, *qd = q.qd, *tv = q.tv, *slip = q.slip, *f = q.f;
@@ -486,6 +497,11 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         cross(gtau, r, gf);
         for (int l = 0; l < 3; l++) gf[l] += gF[l] + (gFt ? gFt[l] : 0);
         cross(f, gtau, gr);
+        /* f += gk (kx, ky, 0), gk = -1/2 m dh^2 */
+        real ggk = gf[0] * kx + gf[1] * ky;
+        real gkx = gk * gf[0], gky = gk * gf[1];
+        wk->g_m_pts[i] += ggk * (-0.5 * dh * dh);
+        real gdh = ggk * (-mi * dh);
         /* f = Nm n + ft slip */
         real gNm = gf[0] * n[0] + gf[1] * n[1] + gf[2] * n[2];
         real gft = gf[0] * slip[0] + gf[1] * slip[1] + gf[2] * slip[2];
@@ -512,19 +528,22 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             gex[l] += gtv[l] - gtn * n[l];
             gn[l] += -en * gtv[l] - gtn * ex[l];
         }
-        /* Nm = m (kk delta - dd vn) */
-        wk->g_m_pts[i] += gNm * Nraw;
-        real gNraw = mi * gNm;
-        real gkk = gNraw * delta, gdelta = gNraw * kk, gdd = -gNraw * vn;
+        /* Nm = m (kk dh L - dd vn) where it pushes, else 0 */
+        real gNraw = 0;
+        if (q.push) {
+            wk->g_m_pts[i] += gNm * Nraw;
+            gNraw = mi * gNm;
+        }
+        real gkk = gNraw * dh * L, gL = gNraw * kk * dh, gdd = -gNraw * vn;
+        gdh += gNraw * kk * L;
         gvn += -gNraw * dd;
         /* vn = qd . n */
         for (int l = 0; l < 3; l++) {
             gqd[l] += gvn * n[l];
             gn[l] += gvn * qd[l];
         }
-        /* delta = dh nz; n = (-hx, -hy, 1) nz; nz = (1 + hx^2 + hy^2)^(-1/2) */
-        real gdh = gdelta * nz;
-        real gnz = gdelta * dh - gn[0] * hx - gn[1] * hy + gn[2];
+        /* n = (-hx, -hy, 1) nz; L = 1 / nz; nz = (1 + hx^2 + hy^2)^(-1/2) */
+        real gnz = -gL * L * L - gn[0] * hx - gn[1] * hy + gn[2];
         real nz3 = nz * nz * nz;
         real ghx = -gn[0] * nz - gnz * hx * nz3;
         real ghy = -gn[1] * nz - gnz * hy * nz3;
@@ -532,9 +551,9 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         real gh = gdh;
         real gq[3] = {0, 0, -gdh};
         /* slopes */
-        real gHx = ghx * sx, gHy = ghy * sy;
-        real ga = gHy * ((v11[0] - v10[0]) - (v01[0] - v00[0]));
-        real gb = gHx * ((v11[0] - v01[0]) - (v10[0] - v00[0]));
+        real gHx = ghx * sx, gHy = ghy * sy, gKx = gkx * sx, gKy = gky * sy;
+        real ga = gHy * ((v11[0] - v10[0]) - (v01[0] - v00[0])) + gKy * ((v11[1] - v10[1]) - (v01[1] - v00[1]));
+        real gb = gHx * ((v11[0] - v01[0]) - (v10[0] - v00[0])) + gKx * ((v11[1] - v01[1]) - (v10[1] - v00[1]));
         /* bilinear properties */
         const real gp[4] = {gh, gkk, gdd, gmu};
         for (int ch = 0; ch < 4; ch++) {
@@ -553,6 +572,10 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             g10[0] += gHx * (1 - b) - gHy * a;
             g01[0] += -gHx * b + gHy * (1 - a);
             g11[0] += gHx * b + gHy * a;
+            g00[1] += -gKx * (1 - b) - gKy * (1 - a);
+            g10[1] += gKx * (1 - b) - gKy * a;
+            g01[1] += -gKx * b + gKy * (1 - a);
+            g11[1] += gKx * b + gKy * a;
         }
         gq[0] += ga * sx;
         gq[1] += gb * sy;
