@@ -128,6 +128,10 @@ def test_climbs_low_step_but_is_stopped_by_wall():
     assert float(front.max()) < 0.15  # no point went (much) into the wall
     assert float(tr.x[0, -1, 0]) < -0.4 and float(tr.x[0, -1, 2]) < 0.5  # stopped in front, not on top
     assert torch.isfinite(tr.x).all()
+    # stopped upright, at the wall: a robot flipped over (body-up z < cos 60 deg) or thrown back also
+    # ends "in front, not on top"
+    assert float(tr.R[0, :, 2, 2].min()) > math.cos(math.radians(60.0))
+    assert float(tr.x[0, -1, 0]) > float(tr.x[0, :, 0].max()) - 0.2
 
 
 def test_sinks_through_soft_layer_to_support_below():
