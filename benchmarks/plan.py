@@ -142,7 +142,7 @@ def latency(args):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", nargs="+", default=["rocks", "wall", "vegetation", "world-rigid", "world-vegetation"])
+    ap.add_argument("--scenes", nargs="+", default=["rocks", "wall_gap", "vegetation", "world-rigid", "world-vegetation"])
     ap.add_argument("--controllers", nargs="+", default=["straight", "mppi", "gradient", "mppi+grad"])
     ap.add_argument("--trials", type=int, default=2)
     ap.add_argument("--samples", type=int, default=128)

@@ -60,7 +60,7 @@ def test_cost_map_marks_wall_and_steep_slope_costly_and_flat_cheap(robot):
 
 
 def test_best_path_goes_through_the_gap_not_over_the_wall(robot):
-    scene = make_scene("wall", size=64)  # wall across x = 0 except the gap y in (0.4, 2.0)
+    scene = make_scene("wall_gap", size=64)  # wall across x = 0 except the gap y in (0.4, 2.0)
     model = PhysicsModel(robot, scene.terrain)
     start = model.states_at(torch.tensor([scene.start[:2]]), torch.tensor([scene.start[2]]))
     res = plan_path(model, scene.goal, start, SearchConfig(max_expansions=200))
@@ -81,7 +81,7 @@ def test_best_path_goes_through_the_gap_not_over_the_wall(robot):
 
 
 def test_distance_field_routes_around_a_wall():
-    scene = make_scene("wall", size=64)
+    scene = make_scene("wall_gap", size=64)
     cost, bad = geometric_cell_cost(scene.terrain.height[0], scene.grid)
     F = distance_field(scene.goal, scene.grid, cost, bad)
     p = torch.tensor([[-1.0, -1.0]])  # behind the wall, far from the gap

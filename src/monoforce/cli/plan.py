@@ -2,7 +2,7 @@
 
 Examples::
 
-    monoforce plan --scene wall --out plan_out
+    monoforce plan --scene wall_gap --out plan_out
     monoforce plan --heightmap hm.npy --resolution 0.1 --goal 4 1 --friction mu.npy --out plan_out
 
 Writes (each file atomically) into ``--out``: ``costmap.npz`` (expected, worst,
@@ -52,7 +52,10 @@ def _load_map(path, name):
 
 
 @click.command("plan")
-@click.option("--scene", default=None, help="Built-in scene: flat, wall, rocks, slope, step, vegetation, rocks_vegetation.")
+@click.option("--scene", default=None,
+              help="Built-in planning scene: flat, wall_gap (0.6 m wall with a gap), rocks, ridge (0.8 m, 30 deg "
+                   "flanks), high_step (0.35 m), vegetation (0.5 m tall soft patch), rocks_vegetation. "
+                   "(`monoforce simulate`'s scenes are other terrains with other names.)")
 @click.option("--heightmap", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Support heightmap [H, W] m (.npy, or .npz with key 'height' and optional stiffness/damping/friction/resolution).")
 @click.option("--resolution", type=float, default=None, help="m per cell of --heightmap (default 0.1 or the .npz value).")
@@ -61,23 +64,26 @@ def _load_map(path, name):
 @click.option("--friction", type=click.Path(exists=True, dir_okay=False), default=None, help="Friction map .npy (mu).")
 @click.option("--goal", nargs=2, type=float, default=None, help="Goal x y, m (map frame). Default: the scene's goal.")
 @click.option("--start", nargs=3, type=float, default=None, help="Start x y yaw (m, m, rad). Default: scene start / origin.")
-@click.option("--robot", "robot_name", default="tradr", show_default=True, help="Robot preset.")
+@click.option("--robot", "robot_name", default="marv", show_default=True, help="Robot preset (marv, tradr, husky).")
 @click.option("--points", type=click.IntRange(min=0), default=32, show_default=True, help="Contact points of the planning robot (0 = all).")
 @click.option("--scene-size", type=click.IntRange(min=8), default=96, show_default=True, help="Cells per side of a built-in scene.")
-@click.option("--stride", type=click.FloatRange(min=0.0), default=1.0, show_default=True, help="Spacing of cost-map start poses, m (0 = no dense map).")
+@click.option("--stride", type=click.FloatRange(min=0.0), default=0.5, show_default=True,
+              help="Spacing of cost-map start poses, m (0 = no dense map). 0.5 m knows ~90 % of a built-in "
+                   "scene's cells, 1 m about half, in half the time.")
 @click.option("--headings", type=click.IntRange(min=1), default=4, show_default=True, help="Start headings per cost-map position.")
 @click.option("--max-expansions", type=click.IntRange(min=1), default=400, show_default=True, help="Search budget (nodes).")
 @click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
               help="torch intra-op threads (0 = torch's default). On a busy shared machine 1 is often much faster.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="plan_out", show_default=True)
+@click.option("--progress/--no-progress", default=True, show_default=True, help="tqdm bars for the cost map and the search.")
 def plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
-         stride, headings, max_expansions, threads, out_dir):
+         stride, headings, max_expansions, threads, out_dir, progress):
     """Roll out motion primitives on a terrain, write a traversability cost map and the best path to a goal."""
     from monoforce.errors import MonoforceError
 
     try:
         _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
-              stride, headings, max_expansions, threads, out_dir)
+              stride, headings, max_expansions, threads, out_dir, progress)
     except MonoforceError as exc:  # bad scene/robot name, unreadable map, ...: one line, no traceback
         raise click.ClickException(f"{type(exc).__name__}: {exc}") from None
 
@@ -87,8 +93,24 @@ def _fmt(values):
     return "(" + ", ".join(f"{float(v):.4g}" for v in values) + ")"
 
 
+def _bar(enabled, desc, unit):
+    """A tqdm bar driven by ``progress(done, total)`` callbacks (None when disabled)."""
+    if not enabled:
+        return None, None
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, unit=unit, dynamic_ncols=True, leave=False)
+
+    def update(done, total):
+        bar.total = total
+        bar.n = min(done, total)
+        bar.refresh()
+
+    return bar, update
+
+
 def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
-          stride, headings, max_expansions, threads, out_dir):
+          stride, headings, max_expansions, threads, out_dir, progress=True):
     import numpy as np
     import torch
 
@@ -101,9 +123,11 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
         torch.set_num_threads(threads)
     if (scene is None) == (heightmap is None):
         raise click.UsageError("give exactly one of --scene NAME or --heightmap FILE")
+    vegetation = None
     if scene is not None:
         sc = make_scene(scene, size=scene_size)
         terrain = sc.terrain
+        vegetation = sc.vegetation if bool(sc.vegetation.any()) else None
         goal = tuple(goal) if goal else sc.goal
         start = tuple(start) if start else sc.start
         source = f"scene:{scene}"
@@ -136,9 +160,15 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
     acc = CostMapAccumulator(grid)
     if stride > 0:
         click.echo(f"cost map: rollouts from start poses every {stride} m x {headings} headings ...")
-        traversability_map(model, MapConfig(stride=stride, n_headings=headings), accumulator=acc)
+        bar, update = _bar(progress, "cost map", "start")
+        traversability_map(model, MapConfig(stride=stride, n_headings=headings), accumulator=acc, progress=update)
+        if bar is not None:
+            bar.close()
     click.echo(f"searching a path from {_fmt(start[:2])} to {_fmt(goal)} ...")
-    path = plan_path(model, goal, st, SearchConfig(max_expansions=max_expansions))
+    bar, update = _bar(progress, "search", "node")
+    path = plan_path(model, goal, st, SearchConfig(max_expansions=max_expansions), progress=update)
+    if bar is not None:
+        bar.close()
     # the cost map combines the dense lattice and every segment the search simulated
     for attr in ("sum", "bad", "count"):
         getattr(acc, attr).add_(getattr(_acc_of(path.cost_map), attr))
@@ -174,7 +204,9 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
         "known_cells_fraction": float((cm.count > 0).float().mean()),
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    _figure(out / "plan.png", terrain.height[0].detach(), cm, path, grid, goal, start)
+    _figure(out / "plan.png", terrain, cm, path, grid, goal, start, vegetation,
+            title=f"{robot_name} on {source}: {'reached' if path.reached else 'NOT reached'}, "
+                  f"known cells {summary['known_cells_fraction']:.0%}")
     click.echo(json.dumps(summary, indent=2))
     click.echo(f"wrote {out}/costmap.npz, path.csv, path.npz, plan.png, summary.json")
 
@@ -194,24 +226,48 @@ def _acc_of(cost_map):
     return acc
 
 
-def _figure(path, height, cm, plan_res, grid, goal, start):
+def _figure(path, terrain, cm, plan_res, grid, goal, start, vegetation=None, title=""):
+    """Terrain (support height, vegetation hatched, soft ground outlined) and cost map, both with the path."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.patches import Patch
 
+    from monoforce.physics.terrain import DEFAULT_STIFFNESS
     from monoforce.utils.io import atomic_write
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
+    height = terrain.height[0].detach().numpy()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.4), constrained_layout=True)
     ext = grid.extent
-    im = axes[0].imshow(height.numpy().T, origin="lower", extent=ext, cmap="terrain")
+    im = axes[0].imshow(height.T, origin="lower", extent=ext, cmap="viridis")
     fig.colorbar(im, ax=axes[0], label="support height [m]")
+    xs = grid.cell_centers().numpy()
+    handles = []
+    if vegetation is not None:
+        veg = vegetation.numpy().astype(float).T
+        axes[0].contourf(xs, xs, veg, levels=[0.5, 1.5], colors="none", hatches=["///"])
+        axes[0].contour(xs, xs, veg, levels=[0.5], colors="limegreen", linewidths=1.5)
+        handles.append(Patch(facecolor="none", edgecolor="limegreen", hatch="///", label="vegetation (visible tops "
+                                                                                       "above the support)"))
+    stiff = terrain.stiffness[0].detach().numpy() if terrain.stiffness.dim() == 3 else None
+    if stiff is not None and stiff.shape == height.shape:
+        soft = (stiff < 0.75 * DEFAULT_STIFFNESS).astype(float).T
+        if soft.any() and (vegetation is None or not np.array_equal(soft, vegetation.numpy().astype(float).T)):
+            axes[0].contour(xs, xs, soft, levels=[0.5], colors="tab:orange", linewidths=1.5, linestyles="--")
+            handles.append(Patch(facecolor="none", edgecolor="tab:orange", ls="--",
+                                 label=f"soft ground (stiffness < {0.75 * DEFAULT_STIFFNESS:.0f} s^-2)"))
+        elif soft.any():
+            handles[-1].set_label(handles[-1].get_label() + ", soft")
     axes[0].set_title("terrain")
     cost = cm.expected.numpy().T
     cmap = plt.get_cmap("magma_r").with_extremes(bad="lightgrey")
     im = axes[1].imshow(np.ma.masked_invalid(cost), origin="lower", extent=ext, cmap=cmap, vmin=0.0, vmax=2.0)
-    fig.colorbar(im, ax=axes[1], label="expected danger (1 = at a roll/pitch/force limit; grey = unknown)")
+    fig.colorbar(im, ax=axes[1], label="expected danger (1 = at a roll/pitch/force limit)")
+    axes[1].legend(handles=[Patch(facecolor="lightgrey", label="unknown: no rollout's base reached the cell "
+                                                               "(obstacles stop rollouts before them)")],
+                   loc="lower left", fontsize=7)
     axes[1].set_title("traversability cost and best path")
     for ax in axes:
         xy = plan_res.xy.numpy()
@@ -220,7 +276,10 @@ def _figure(path, height, cm, plan_res, grid, goal, start):
         ax.plot([goal[0]], [goal[1]], "r*", ms=12, label="goal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-    axes[0].legend(loc="upper left", fontsize=8)
+    h0, _ = axes[0].get_legend_handles_labels()
+    axes[0].legend(handles=h0 + handles, loc="upper left", fontsize=7)
+    if title:
+        fig.suptitle(title)
     with atomic_write(path) as f:
         fig.savefig(f, format="png", dpi=100)
     plt.close(fig)

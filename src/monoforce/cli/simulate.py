@@ -2,9 +2,13 @@
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
 
 import click
+
+#: tilt (body z vs vertical), degrees, beyond which a rollout counts as tipped over
+TIP_OVER_DEG = 70.0
 
 
 @click.command("simulate", context_settings={"help_option_names": ["-h", "--help"]})
@@ -12,7 +16,9 @@ import click
               help="Preset robot (marv, tradr, husky) or a robot YAML file.")
 @click.option("--scene", default="flat", show_default=True,
               type=click.Choice(["flat", "slope", "step", "wall", "bumps", "soft"]),
-              help="Built-in terrain scene (ignored with --heightmap).")
+              help="Built-in terrain scene (ignored with --heightmap): flat; slope = 15 deg ramp from x = 1 m; "
+                   "step = 0.1 m step at x = 1.5 m; wall = 0.6 m ledge (a step up, not a thin wall) at x = 2 m; "
+                   "bumps = +-0.1 m bumps; soft = mud patch from x = 1 m.")
 @click.option("--heightmap", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Support heights [H, W] m (.npy, or .npz with key 'height' and optional 'stiffness', "
                    "'damping', 'friction'); first index along +x, map centred on the start.")
@@ -27,15 +33,16 @@ import click
 @click.option("--flippers", default=None, help="marv flipper angles, rad, 'fl,fr,rl,rr' (+ raises the tip).")
 @click.option("--start", default="0,0,0", show_default=True, help="Start pose 'x,y,yaw' (m, m, rad).")
 @click.option("--out", "out_dir", default="simulate_out", show_default=True, type=click.Path(file_okay=False),
-              help="Output folder: trajectory.npz, trajectory.csv, figure.png.")
+              help="Output folder: trajectory.npz, trajectory.csv, figure.png, summary.json.")
 @click.option("--no-figure", is_flag=True, help="Skip the PNG figure.")
 def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, controls_file, duration, dt, flippers,
              start, out_dir, no_figure):
     """Simulate a robot driving over terrain with the differentiable physics engine.
 
     Writes OUT/trajectory.npz (t, x, R, v, omega, left_map, contact_forces, points, height),
-    OUT/trajectory.csv (t, x, y, z, roll, pitch, yaw, vx, vy, vz, wx, wy, wz; map frame, SI units)
-    and OUT/figure.png (terrain, path and contact forces as arrows).
+    OUT/trajectory.csv (t, x, y, z, roll, pitch, yaw, vx, vy, vz, wx, wy, wz; map frame, SI units,
+    angles in rad), OUT/figure.png (top view with contact forces, side view along the path with the
+    terrain profile, roll/pitch/tilt over time) and OUT/summary.json (angles in degrees).
 
     Example: monoforce simulate --robot tradr --scene step --v 1.0 --duration 4 --out step_run
     """
@@ -46,7 +53,7 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
     from monoforce.physics import Robot, Terrain, initial_state, simulate as run_sim
     from monoforce.physics.scenes import scene as make_scene
     from monoforce.geometry import matrix_to_rpy
-    from monoforce.utils.io import atomic_write
+    from monoforce.utils.io import atomic_write, atomic_write_text
 
     if not duration > 0:
         raise click.BadParameter(f"--duration must be > 0 s, got {duration}")
@@ -94,16 +101,35 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
     np.savetxt(buf, rows, delimiter=",", fmt="%.6f", header="t,x,y,z,roll,pitch,yaw,vx,vy,vz,wx,wy,wz", comments="")
     with atomic_write(out / "trajectory.csv", "w") as f:
         f.write(buf.getvalue())
+    from monoforce.viz.figures import tilt_deg, trajectory_figure
+
     if not no_figure:
-        png = _figure(terrain, tr, robot.name, scene_name)
-        with atomic_write(out / "figure.png") as f:
-            f.write(png)
+        trajectory_figure(out / "figure.png", terrain.height[0], terrain.grid, tr.t, tr.x[0], tr.R[0],
+                          points=tr.points[0], forces=tr.contact_forces[0], flip_deg=TIP_OVER_DEG,
+                          title=f"{robot.name} on {scene_name}: {duration:g} s at v={speed:g} m/s, w={yaw_rate:g} rad/s"
+                          if controls_file is None else f"{robot.name} on {scene_name}: controls {controls_file}")
     fin = tr.x[0, -1].numpy()
-    tilt = float(np.degrees(np.arccos(np.clip(tr.R[0, :, 2, 2].numpy(), -1, 1))).max())
+    tilt = tilt_deg(tr.R[0].numpy())
+    tipped = bool(tilt.max() > TIP_OVER_DEG)
+    summary = {
+        "robot": robot.name, "scene": scene_name, "steps": T, "dt_s": dt, "duration_s": float(tr.t[-1]),
+        "controls": str(controls_file) if controls_file else {"v_mps": speed, "w_radps": yaw_rate},
+        "start": {"x_m": sx, "y_m": sy, "yaw_deg": float(np.degrees(syaw))},
+        "final_position_m": [float(a) for a in fin],
+        "distance_m": float(np.linalg.norm(np.diff(tr.x[0, :, :2].numpy(), axis=0), axis=1).sum()),
+        "max_abs_roll_deg": float(np.degrees(np.abs(rpy[:, 0]).max())),
+        "max_abs_pitch_deg": float(np.degrees(np.abs(rpy[:, 1]).max())),
+        "max_tilt_deg": float(tilt.max()), "tipped_over": tipped,
+        "tipped_over_at_s": float(tr.t[int(np.argmax(tilt > TIP_OVER_DEG))]) if tipped else None,
+        "left_map": bool(tr.left_map[0].any()),
+        "files": ["trajectory.npz", "trajectory.csv"] + ([] if no_figure else ["figure.png"]) + ["summary.json"],
+    }
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     click.echo(f"{robot.name} on {scene_name}: {T} steps of {dt} s; final position "
-               f"({fin[0]:.2f}, {fin[1]:.2f}, {fin[2]:.2f}) m; max |roll| {np.abs(rpy[:, 0]).max():.2f} rad, "
-               f"max |pitch| {np.abs(rpy[:, 1]).max():.2f} rad; {'TIPPED OVER; ' if tilt > 70 else ''}"
-               f"left map: {bool(tr.left_map[0].any())}; wrote {out}/")
+               f"({fin[0]:.2f}, {fin[1]:.2f}, {fin[2]:.2f}) m; max |roll| {summary['max_abs_roll_deg']:.1f}°, "
+               f"max |pitch| {summary['max_abs_pitch_deg']:.1f}°; "
+               f"{'TIPPED OVER at t=%.2f s; ' % summary['tipped_over_at_s'] if tipped else ''}"
+               f"left map: {summary['left_map']}; wrote {out}/")
 
 
 def _load_heightmap(path, resolution):
@@ -150,39 +176,3 @@ def _load_controls(path, T, dt):
     steps = np.arange(T) * dt
     idx = np.clip(np.searchsorted(t, steps, side="right") - 1, 0, len(t) - 1)  # hold the last command
     return torch.tensor(np.stack([v[idx], w[idx]], -1), dtype=torch.float32)[None]
-
-
-def _figure(terrain, tr, robot_name, scene_name) -> bytes:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    grid = terrain.grid
-    fig, ax = plt.subplots(figsize=(7, 6))
-    im = ax.imshow(terrain.height[0].T.numpy(), origin="lower", extent=grid.extent, cmap="terrain")
-    fig.colorbar(im, ax=ax, label="support height [m]")
-    x = tr.x[0].numpy()
-    ax.plot(x[:, 0], x[:, 1], "k-", lw=1.5, label="base_link path")
-    ax.plot(x[0, 0], x[0, 1], "go", label="start")
-    ax.plot(x[-1, 0], x[-1, 1], "rs", label="end")
-    T = x.shape[0]
-    f = tr.contact_forces[0].numpy()
-    p = tr.points[0].numpy()
-    scale = 1.0 / max(1e-6, float(abs(f[..., :2]).max()))
-    for k in range(0, T, max(1, T // 8)):
-        on = (abs(f[k]).sum(-1) > 0)
-        if on.any():
-            ax.quiver(p[k, on, 0], p[k, on, 1], f[k, on, 0] * scale, f[k, on, 1] * scale, color="tab:red",
-                      angles="xy", scale_units="xy", scale=3.0, width=0.003)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    lim = max(2.0, float(abs(x[:, :2]).max()) + 1.0)
-    ax.set_xlim(max(grid.extent[0], -lim), min(grid.extent[1], lim))
-    ax.set_ylim(max(grid.extent[2], -lim), min(grid.extent[3], lim))
-    ax.set_title(f"{robot_name} on {scene_name}: path and horizontal contact forces (red)")
-    ax.legend(loc="upper left", fontsize=8)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return buf.getvalue()

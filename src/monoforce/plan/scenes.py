@@ -6,13 +6,18 @@ what a geometric heightmap would report) and a drag force that the true
 simulation applies inside the vegetation (the planner's model does not have
 it). Heights in m, map frame, ``GridSpec`` convention (first index along +x).
 
-Scenes: ``flat``, ``wall`` (a 0.6 m wall across the route with a 1.6 m gap
-off the straight line), ``rocks`` (boulders on and around the straight line),
-``slope`` (a 30 deg side slope on the straight line, flat detour),
-``step`` (a 0.35 m step), ``vegetation`` (a 0.5 m tall soft patch across the
-route: support at ground level, visible height 0.5 m, viscous drag),
-``rocks_vegetation`` (both). :func:`scene_from_world` cuts a problem out of
-the synthetic world (``monoforce.world.make_world``).
+Scenes: ``flat``, ``wall_gap`` (a 0.6 m high, 0.4 m thick wall across the
+route with a 1.6 m gap off the straight line), ``rocks`` (boulders on and
+around the straight line), ``ridge`` (a 0.8 m ridge with 30 deg flanks on the
+straight line, flat detour), ``high_step`` (a 0.35 m step up across the whole
+map), ``vegetation`` (a 0.5 m tall soft patch across the route: support at
+ground level, visible height 0.5 m, viscous drag), ``rocks_vegetation``
+(both). :func:`scene_from_world` cuts a problem out of the synthetic world
+(``monoforce.world.make_world``).
+
+The names differ from those of ``monoforce simulate``'s scenes
+(:mod:`monoforce.physics.scenes`: ``slope`` a 15 deg ramp, ``step`` a 0.1 m
+step, ``wall`` a 0.6 m ledge): one name, one terrain. ``flat`` is flat in both.
 """
 from __future__ import annotations
 
@@ -24,7 +29,9 @@ import torch
 from ..errors import ConfigError
 from ..geometry.grid import GridSpec
 
-SCENES = ("flat", "wall", "rocks", "slope", "step", "vegetation", "rocks_vegetation")
+SCENES = ("flat", "wall_gap", "rocks", "ridge", "high_step", "vegetation", "rocks_vegetation")
+#: former names of planning scenes, which ``monoforce simulate`` uses for other terrains
+RENAMED = {"wall": "wall_gap", "slope": "ridge", "step": "high_step"}
 
 
 @dataclass
@@ -124,10 +131,13 @@ def scene_from_world(scene: str = "rigid", seed: int = 0, size: int = 96, diffic
     return PlanScene(f"world-{scene}-{seed}", terrain, w.visible_height.clone(), veg, start, goal, 0.0, world=w)
 
 
-def make_scene(name: str = "wall", size: int = 96, resolution: float = 0.1, dtype=torch.float32, seed: int = 0) -> PlanScene:
+def make_scene(name: str = "wall_gap", size: int = 96, resolution: float = 0.1, dtype=torch.float32, seed: int = 0) -> PlanScene:
     """Build a built-in scene on a ``size x size`` grid (default 9.6 m), start at the origin's left."""
     from ..physics import Terrain
 
+    if name in RENAMED:
+        raise ConfigError(f"planning scene {name!r} is now {RENAMED[name]!r} ({name!r} names another terrain in "
+                          f"`monoforce simulate`); expected one of {list(SCENES)}")
     if name not in SCENES:
         raise ConfigError(f"unknown scene {name!r}; expected one of {list(SCENES)}")
     grid = GridSpec(resolution, size)
@@ -142,15 +152,15 @@ def make_scene(name: str = "wall", size: int = 96, resolution: float = 0.1, dtyp
     goal = (L - 1.2, 0.0)
     drag = 0.0
     gen = torch.Generator().manual_seed(seed)
-    if name == "wall":
+    if name == "wall_gap":
         # wall across x = 0 from y = -L to y = +0.4 and from y = 2.0 to L: the gap is at y in (0.4, 2.0)
         wall = (X.abs() < 0.2) & ((Y < 0.4) | (Y > 2.0))
         h = torch.where(wall, torch.full_like(h, 0.6), h)
-    elif name == "slope":
+    elif name == "ridge":
         # a ridge on the straight line: 30 deg flanks, 0.8 m high; flat detour beyond |y| > 2
         ridge = torch.relu(0.8 - (X.abs() * math.tan(math.radians(30.0))))
         h = torch.where(Y.abs() < 1.6, ridge, h)
-    elif name == "step":
+    elif name == "high_step":
         h = torch.where(X > 0.0, torch.full_like(h, 0.35), h)
     if name in ("rocks", "rocks_vegetation"):
         centres = [(-0.8, 0.0, 0.45), (0.6, -0.5, 0.4), (0.4, 0.7, 0.35), (1.6, 0.1, 0.4)]

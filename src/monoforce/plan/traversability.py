@@ -203,8 +203,11 @@ def _until_first_bad(untraversable: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def traversability_map(model: PhysicsModel, cfg: MapConfig | None = None, accumulator: CostMapAccumulator | None = None) -> CostMap:
-    """Dense per-cell traversability cost map ``[H, W]`` of ``model.terrain`` (see module docstring)."""
+def traversability_map(model: PhysicsModel, cfg: MapConfig | None = None, accumulator: CostMapAccumulator | None = None,
+                       progress=None) -> CostMap:
+    """Dense per-cell traversability cost map ``[H, W]`` of ``model.terrain`` (see module docstring).
+
+    ``progress(done, total)``, if given, is called after each batch of start poses."""
     cfg = cfg or MapConfig()
     prims = cfg.primitives if cfg.primitives is not None else control_fan(duration=1.5, control_dt=cfg.control_dt)
     prims = prims.to(model.device, model.dtype)
@@ -223,6 +226,8 @@ def traversability_map(model: PhysicsModel, cfg: MapConfig | None = None, accumu
         settled = (ro.t > cfg.settle)[None, :].expand_as(sc.danger)
         mask = settled & _until_first_bad(sc.untraversable & settled)
         acc.add(ro.x[..., :2], sc.danger, sc.untraversable, mask & ~sc.left_map)
+        if progress is not None:
+            progress(sl.stop, S)
     return acc.result()
 
 
@@ -310,8 +315,10 @@ class _Node:
 
 
 @torch.no_grad()
-def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | None = None) -> PathResult:
-    """Best path from ``start_state`` (default: at rest at the map origin heading +x) to ``goal (x, y)`` m."""
+def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | None = None, progress=None) -> PathResult:
+    """Best path from ``start_state`` (default: at rest at the map origin heading +x) to ``goal (x, y)`` m.
+
+    ``progress(expanded, max_expansions)``, if given, is called after each batch of expansions."""
     t0 = time.perf_counter()
     cfg = cfg or SearchConfig()
     goal_t = torch.as_tensor(goal, dtype=model.dtype).reshape(-1)
@@ -359,6 +366,8 @@ def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | N
         if not batch:
             break
         n_expanded += len(batch)
+        if progress is not None:
+            progress(n_expanded, cfg.max_expansions)
         states = model.cat_states([nodes[i].state for i in batch], repeat=M)
         knots = prims.repeat(len(batch), 1, 1)
         ro = model.rollout(states, knots, cfg.control_dt, contact_forces=cfg.use_contact_forces)

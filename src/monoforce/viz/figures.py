@@ -117,3 +117,179 @@ def plot_terrain_3d(ax, height, grid: GridSpec, paths: dict | None = None, force
     ax.set_xlabel("x [m]", fontsize=7)
     ax.set_ylabel("y [m]", fontsize=7)
     ax.tick_params(labelsize=6)
+
+
+def height_under(height, grid: GridSpec, xy) -> np.ndarray:
+    """``height [H, W]`` at the points ``xy [..., 2]`` (bilinear; NaN outside the map)."""
+    h = _np(height).astype(np.float64)
+    xy = _np(xy).astype(np.float64)
+    res, n = grid.resolution, grid.size
+    # cell centres at (i + 0.5) res - L/2: fractional index of a point
+    fi = (xy[..., 0] + grid.half_length) / res - 0.5
+    fj = (xy[..., 1] + grid.half_length) / res - 0.5
+    out = np.full(fi.shape, np.nan)
+    ok = (fi >= -0.5) & (fi <= n - 0.5) & (fj >= -0.5) & (fj <= n - 0.5)
+    fi, fj = np.clip(fi, 0, n - 1), np.clip(fj, 0, n - 1)
+    i0, j0 = np.minimum(np.floor(fi).astype(int), n - 2), np.minimum(np.floor(fj).astype(int), n - 2)
+    a, b = fi - i0, fj - j0
+    v = (h[i0, j0] * (1 - a) * (1 - b) + h[i0 + 1, j0] * a * (1 - b) + h[i0, j0 + 1] * (1 - a) * b
+         + h[i0 + 1, j0 + 1] * a * b)
+    out[ok] = v[ok]
+    return out
+
+
+def tilt_deg(R) -> np.ndarray:
+    """Angle between the body z axis and the world z axis, degrees (0 upright, 180 upside down)."""
+    R = _np(R)
+    return np.degrees(np.arccos(np.clip(R[..., 2, 2], -1.0, 1.0)))
+
+
+def _cross2(a, b) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _hull(pts: np.ndarray) -> np.ndarray:
+    """Convex hull of 2-D points ``[N, 2]`` (monotone chain), closed polygon ``[M + 1, 2]``."""
+    p = np.unique(pts, axis=0)
+    if len(p) < 3:
+        return np.concatenate([p, p[:1]])
+    p = p[np.lexsort((p[:, 1], p[:, 0]))]
+
+    def half(points):
+        out = []
+        for q in points:
+            while len(out) >= 2 and _cross2(out[-1] - out[-2], q - out[-2]) <= 0:
+                out.pop()
+            out.append(q)
+        return out
+
+    lower, upper = half(p), half(p[::-1])
+    h = np.array(lower[:-1] + upper[:-1])
+    return np.concatenate([h, h[:1]])
+
+
+def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces=None, title: str = "",
+                      other_paths: dict | None = None, snapshots: int = 6, flip_deg: float = 70.0) -> Path:
+    """Top view, side view and attitude over time of one rollout, so that a climb, a flip or a
+    sinkage is visible.
+
+    * top: the map with the path, start/end and horizontal contact forces (arrows scaled so the
+      largest is 0.4 m);
+    * side: along the distance driven, the terrain profile under the path, the base height and
+      the robot's points at ``snapshots`` instants (an upside-down robot shows as such), normal
+      contact forces as arrows;
+    * attitude: roll, pitch and tilt (body z vs world z) in degrees over time, the base height
+      above the terrain under it on a second axis; the first step beyond ``flip_deg`` of tilt is
+      marked.
+
+    Args:
+        height: ``[H, W]`` m; t ``[T]`` s; x ``[T, 3]``; R ``[T, 3, 3]``; points, forces ``[T, N, 3]``
+            (map frame); other_paths: ``{name: x [T', 3]}`` drawn in the top and side views.
+    """
+    from ..geometry import matrix_to_rpy
+
+    t, x, R = _np(t), _np(x), _np(R)
+    rpy = np.degrees(_np(matrix_to_rpy(torch.as_tensor(R))))
+    tilt = tilt_deg(R)
+    seg = np.linalg.norm(np.diff(x[:, :2], axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    ground = height_under(height, grid, x[:, :2])
+    fig = plt.figure(figsize=(13, 8.5), constrained_layout=True)
+    gs = fig.add_gridspec(2, 2, width_ratios=[1.0, 1.25])
+    ax_top, ax_side, ax_att = fig.add_subplot(gs[:, 0]), fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[1, 1])
+
+    # --- top view
+    plot_map(ax_top, height, grid, title="top view: support height, path, horizontal contact forces (red)",
+             label="support height [m]", cmap="viridis")
+    ax_top.plot(x[:, 0], x[:, 1], "k-", lw=1.5, label="base_link path")
+    for name, p in (other_paths or {}).items():
+        p = _np(p)
+        ax_top.plot(p[:, 0], p[:, 1], "--", color=PATH_COLORS.get(name, "tab:blue"), lw=1.5, label=name)
+    ax_top.plot(x[0, 0], x[0, 1], "go", label="start")
+    ax_top.plot(x[-1, 0], x[-1, 1], "rs", label="end")
+    T = len(x)
+    snap = np.unique(np.linspace(0, T - 1, max(2, snapshots)).round().astype(int))
+    if points is not None and forces is not None:
+        p, f = _np(points), _np(forces)
+        fmax = float(np.abs(f[..., :2]).max()) if f.size else 0.0
+        if fmax > 0:
+            sc = 0.4 / fmax
+            for k in snap:
+                on = np.abs(f[k]).sum(-1) > 0
+                if on.any():
+                    ax_top.quiver(p[k, on, 0], p[k, on, 1], f[k, on, 0] * sc, f[k, on, 1] * sc, color="tab:red",
+                                  angles="xy", scale_units="xy", scale=1.0, width=0.004)
+            ax_top.plot([], [], color="tab:red", label=f"contact force xy (longest {fmax:.0f} N = 0.4 m)")
+    span = np.ptp(x[:, :2], axis=0).max() if T > 1 else 0.0
+    cx, cy = (x[:, 0].max() + x[:, 0].min()) / 2, (x[:, 1].max() + x[:, 1].min()) / 2
+    half = max(1.5, span / 2 + 1.0)
+    e = grid.extent
+    ax_top.set_xlim(max(e[0], cx - half), min(e[1], cx + half))
+    ax_top.set_ylim(max(e[2], cy - half), min(e[3], cy + half))
+    ax_top.set_aspect("equal")
+    ax_top.legend(loc="upper left", fontsize=7)
+
+    # --- side view along the distance driven
+    heading = np.stack([np.cos(np.radians(rpy[:, 2])), np.sin(np.radians(rpy[:, 2]))], -1)
+    ds = np.linspace(-1.0, s[-1] + 1.0, 300)
+    # terrain profile: the path extended by 1 m before the start and after the end along the heading
+    along = np.interp(np.clip(ds, 0, s[-1]), s, np.arange(T)) if T > 1 else np.zeros_like(ds)
+    k_near = np.round(along).astype(int)
+    prof_xy = x[k_near, :2] + heading[k_near] * (ds - s[k_near])[:, None]
+    ax_side.fill_between(ds, height_under(height, grid, prof_xy), np.nanmin(ground) - 0.3 if np.isfinite(ground).any()
+                         else -0.3, color="tan", alpha=0.6, label="terrain under the path")
+    ax_side.plot(s, x[:, 2], "k-", lw=1.5, label="base_link z")
+    if points is not None:
+        p = _np(points)
+        cmap = plt.get_cmap("plasma")
+        for n_, k in enumerate(snap):
+            rel = p[k, :, :2] - x[k, :2]
+            sp = s[k] + rel @ heading[k]
+            c = cmap(0.85 * n_ / max(1, len(snap) - 1))
+            hull = _hull(np.stack([sp, p[k, :, 2]], -1))
+            ax_side.plot(hull[:, 0], hull[:, 1], "-", color=c, lw=1.2, label=f"robot outline t={t[k]:.1f} s")
+            # the body's up direction: a short stick from the base, so upside down reads at a glance
+            up = R[k, :, 2]
+            ax_side.plot([s[k], s[k] + 0.25 * float(up[:2] @ heading[k])], [x[k, 2], x[k, 2] + 0.25 * up[2]],
+                         "-", color=c, lw=2.5)
+            if forces is not None:
+                f = _np(forces)[k]
+                fz = f[:, 2]
+                on = np.abs(fz) > 0
+                if on.any():
+                    sc = 0.3 / max(float(np.abs(_np(forces)[..., 2]).max()), 1e-9)
+                    ax_side.quiver(sp[on], p[k, on, 2], np.zeros(on.sum()), fz[on] * sc, color="tab:red",
+                                   angles="xy", scale_units="xy", scale=1.0, width=0.003)
+    for name, q in (other_paths or {}).items():
+        q = _np(q)
+        sq = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q[:, :2], axis=0), axis=1))])
+        ax_side.plot(sq, q[:, 2], "--", color=PATH_COLORS.get(name, "tab:blue"), lw=1.2, label=f"{name} z")
+    ax_side.set_xlabel("distance driven [m]")
+    ax_side.set_ylabel("z [m]")
+    ax_side.set_title("side view along the path: robot outline and its up axis (thick), normal contact "
+                      "forces (red)", fontsize=9)
+    ax_side.set_aspect("equal", adjustable="datalim")
+    ax_side.legend(loc="upper left", fontsize=6, ncol=2)
+
+    # --- attitude over time
+    ax_att.plot(t, rpy[:, 0], color="tab:blue", label="roll")
+    ax_att.plot(t, rpy[:, 1], color="tab:orange", label="pitch")
+    ax_att.plot(t, tilt, color="tab:red", lw=1.8, label="tilt (body z vs vertical)")
+    ax_att.axhline(flip_deg, color="tab:red", ls=":", lw=0.8, label=f"tip-over threshold {flip_deg:g}°")
+    ax_att.set_xlabel("t [s]")
+    ax_att.set_ylabel("angle [deg]")
+    flips = np.nonzero(tilt > flip_deg)[0]
+    if len(flips):
+        ax_att.axvline(t[flips[0]], color="tab:red", ls="--")
+        ax_att.annotate(f"tipped over at t={t[flips[0]]:.2f} s", (t[flips[0]], flip_deg), fontsize=8,
+                        color="tab:red", xytext=(5, 5), textcoords="offset points")
+    ax2 = ax_att.twinx()
+    ax2.plot(t, x[:, 2] - ground, color="k", ls="--", lw=1.0, label="base height above terrain")
+    ax2.set_ylabel("base above terrain [m]")
+    h1, l1 = ax_att.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax_att.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=7)
+    ax_att.set_title("attitude (degrees) and height above the terrain over time", fontsize=9)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
