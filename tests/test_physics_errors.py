@@ -6,7 +6,7 @@ import torch
 
 import monoforce as mf
 from monoforce.errors import ConfigError, NonFiniteError, ShapeError, UnstableTimeStepError
-from monoforce.physics import State, max_stable_dt
+from monoforce.physics import PROPERTY_RANGES, State, max_stable_dt
 
 
 R = mf.Robot.preset("husky")
@@ -51,16 +51,17 @@ def test_nan_inputs_are_rejected():
 
 
 def test_unstable_dt_names_the_largest_stable_dt_and_auto_substeps():
-    stiff = mf.Terrain.flat(size=16, stiffness=20000.0, damping=100.0)
+    k, d = PROPERTY_RANGES["stiffness"][1], PROPERTY_RANGES["damping"][1]  # the stiffest terrain allowed
+    stiff = mf.Terrain.flat(size=16, stiffness=k, damping=d)
     dt_max = max_stable_dt(R, stiff)
-    k, d = 20000.0, 100.0
     assert dt_max ** 2 * k + 2 * dt_max * d == pytest.approx(4 * 0.6, rel=1e-6)
+    DT = 4 * dt_max  # every allowed terrain is stable at the default dt: a longer step is not
     with pytest.raises(UnstableTimeStepError, match=f"{dt_max:.4g}"):
-        mf.simulate(R, stiff, torch.zeros(1, 10, 2), dt=0.01)
-    tr = mf.simulate(R, stiff, torch.zeros(1, 30, 2), dt=0.01, substeps="auto")
+        mf.simulate(R, stiff, torch.zeros(1, 10, 2), dt=DT, substeps=1)
+    tr = mf.simulate(R, stiff, torch.zeros(1, 30, 2), dt=DT, substeps="auto")
     assert torch.isfinite(tr.x).all() and tr.x.shape == (1, 30, 3)
-    n = math.ceil(0.01 / dt_max)
-    fine = mf.simulate(R, stiff, torch.zeros(1, 30 * n, 2), dt=0.01 / n)
+    n = math.ceil(DT / dt_max)
+    fine = mf.simulate(R, stiff, torch.zeros(1, 30 * n, 2), dt=DT / n)
     assert torch.allclose(tr.x[0, -1], fine.x[0, -1], atol=1e-5)
     # a robot with a replaced, much smaller inertia has stiffer rotational contact modes
     light = R.replace(inertia=R.inertia * 0.01)

@@ -12,7 +12,7 @@ from torch.autograd import gradcheck
 import monoforce as mf
 from monoforce.errors import ConfigError
 from monoforce.geometry import rpy_to_matrix
-from monoforce.physics import GRAVITY, State, kernel, place_on_terrain
+from monoforce.physics import GRAVITY, PROPERTY_RANGES, State, kernel, place_on_terrain
 from physics_cases import assert_gradients_close, bumpy as _bumpy
 
 pytestmark = pytest.mark.skipif(not kernel.available(), reason=f"kernel unavailable: {kernel.unavailable_reason()}")
@@ -119,12 +119,13 @@ def test_substeps_and_track_speed_controls():
     dtype = torch.float64
     robot = mf.Robot.preset("husky").to(dtype)
     maps = bumpy(2, 24, dtype, seed=5)
-    maps[1] = maps[1] * 6.0  # about 15,000 s^-2: dt = 0.01 s is unstable, 'auto' sub-steps
+    maps[1] = maps[1] * (PROPERTY_RANGES["stiffness"][1] / 3000.0)  # up to the stiffest allowed
     st = moving_state(robot, mf.Terrain(maps[0]), (2,), dtype)
     ctrl = controls((2,), 15, dtype, C=robot.num_parts, seed=6)
-    with pytest.raises(mf.errors.UnstableTimeStepError):
-        mf.simulate(robot, mf.Terrain(*maps), ctrl, state=st, backend="kernel", control_mode="tracks")
-    kw = dict(control_mode="tracks", substeps="auto")
+    with pytest.raises(mf.errors.UnstableTimeStepError):  # dt = 0.03 s is unstable there: 'auto' sub-steps
+        mf.simulate(robot, mf.Terrain(*maps), ctrl, state=st, backend="kernel", control_mode="tracks", dt=0.03,
+                    substeps=1)
+    kw = dict(control_mode="tracks", substeps="auto", dt=0.03)
     ref, got = run("torch", robot, maps, ctrl, st, **kw), run("kernel", robot, maps, ctrl, st, **kw)
     assert_same(ref, got, 1e-9)
 

@@ -5,7 +5,7 @@ import torch
 
 from ..errors import ConfigError
 from ..geometry import GridSpec
-from .terrain import DEFAULT_DAMPING, DEFAULT_FRICTION, DEFAULT_STIFFNESS, Terrain
+from .terrain import DEFAULT_DAMPING, DEFAULT_FRICTION, DEFAULT_STIFFNESS, PROPERTY_RANGES, Terrain
 
 SCENES = ("flat", "slope", "step", "wall", "bumps", "soft")
 
@@ -38,7 +38,7 @@ def scene(name: str, size: int = 128, resolution: float = 0.1, dtype=torch.float
     elif name == "soft":
         patch = (X > 1.0) & (X < 3.0) & (Y.abs() < 1.5)
         h = torch.where(patch, -0.12, 0.0).to(dtype)
-        k = torch.where(patch, 300.0, DEFAULT_STIFFNESS).to(dtype)
+        k = torch.where(patch, max(300.0, PROPERTY_RANGES["stiffness"][0]), DEFAULT_STIFFNESS).to(dtype)  # soft, in range
         mu = torch.where(patch, 0.5, DEFAULT_FRICTION).to(dtype)
     else:
         raise ConfigError(f"unknown scene {name!r}; expected one of {list(SCENES)}")

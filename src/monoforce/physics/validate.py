@@ -19,8 +19,10 @@ Conventions (documented in docs/physics.md):
   dtype and device;
 * controls, state fields and flipper angles may be tensors, arrays or (nested) lists of real numbers; they
   take the terrain's dtype and device;
-* stiffness, damping and friction must lie in ``PROPERTY_RANGES`` (read at call time, so the ranges have
-  one definition); the height is not bounded (any finite offset is valid physics);
+* a :class:`Terrain` is a container of maps: its construction checks shape, dtype, device, finiteness and
+  non-negative properties (a lookup of arbitrary channels is legitimate); :func:`simulate` -- where the
+  physics runs -- also requires stiffness, damping and friction within ``PROPERTY_RANGES`` (read at call
+  time, so the ranges have one definition); the height is not bounded (any finite offset is valid physics);
 * a state rotation ``R`` must satisfy ``|RᵀR - I| <= ROTATION_TOL`` entry-wise and ``|det R - 1| <=
   ROTATION_TOL`` (loose enough for float32 states taken from a long rollout).
 """
@@ -147,6 +149,14 @@ def check_property_range(name: str, t: torch.Tensor, label: str | None = None) -
                           f"(first at index {first}; clamp the map into the range)")
 
 
+def check_terrain_ranges(terrain) -> None:
+    """Stiffness, damping and friction of a :class:`~monoforce.physics.Terrain` within ``PROPERTY_RANGES``
+    (what :func:`~monoforce.physics.simulate` requires); ConfigError naming the property, the range and the
+    offending value otherwise."""
+    for name in RANGED_PROPERTIES:
+        check_property_range(name, getattr(terrain, name), f"terrain {name}")
+
+
 def terrain_fields(height, stiffness, damping, friction, resolution) -> dict:
     """Checked and normalised fields of a :class:`~monoforce.physics.Terrain` (see the module docstring):
     ``height [B, H, W]`` float32/float64, properties expanded to its shape, dtype and device, ``resolution``
@@ -180,7 +190,6 @@ def terrain_fields(height, stiffness, damping, friction, resolution) -> dict:
         _finite(label, t)
         if bool((t.detach() < 0).any()):
             raise ConfigError(f"{label} must be >= 0 everywhere, got min {float(t.detach().min()):g}")
-        check_property_range(name, t, label)
         out[name] = t
     out["resolution"] = check_resolution(resolution)
     return out
@@ -233,6 +242,7 @@ def simulate_args(robot, terrain, controls, dt, state, substeps, safety, flipper
     dt = check_dt(dt)
     substeps = check_substeps(substeps)
     safety = check_safety(safety)
+    check_terrain_ranges(terrain)
     c = as_real_tensor("controls", controls)
     _finite("controls", c)
     if flippers is not None:
