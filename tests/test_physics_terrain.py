@@ -10,10 +10,26 @@ from monoforce.physics import place_on_terrain
 from monoforce.physics.engine import _Model
 
 
-def _lookup(terr, x, y, interpolation="bilinear", normal_model="normal"):
+def _lookup(terr, x, y, interpolation="bilinear", normal_model="normal", stiffness_slopes=False):
+    """h, k, d, mu, hx, hy (and kx, ky with ``stiffness_slopes``) at points ``x, y [N]``."""
     m = _Model(mf.Robot.preset("husky").to(terr.dtype), terr, "twist", interpolation, normal_model, accumulate=False)
     off = torch.zeros(1, 1, dtype=torch.long)
-    return m.lookup(x[None], y[None], off)
+    out = m.lookup(x[None], y[None], off)
+    return out if stiffness_slopes else out[:6]
+
+
+def test_stiffness_slopes_are_the_gradient_of_the_interpolated_stiffness():
+    """The contact potential's -½ m φ² ∇k force needs ∇k of the same bilinear interpolant."""
+    g = torch.Generator().manual_seed(3)
+    terr = mf.Terrain(torch.zeros(1, 12, 12, dtype=torch.float64),
+                      stiffness=500 + 4000 * torch.rand(1, 12, 12, generator=g, dtype=torch.float64))
+    x = (torch.rand(40, generator=g, dtype=torch.float64) - 0.5) * 1.0
+    y = (torch.rand(40, generator=g, dtype=torch.float64) - 0.5) * 1.0
+    kx, ky = _lookup(terr, x, y, stiffness_slopes=True)[6:]
+    eps = 1e-6
+    fdx = (_lookup(terr, x + eps, y)[1] - _lookup(terr, x - eps, y)[1]) / (2 * eps)
+    fdy = (_lookup(terr, x, y + eps)[1] - _lookup(terr, x, y - eps)[1]) / (2 * eps)
+    assert torch.allclose(kx, fdx, rtol=1e-6, atol=1e-3) and torch.allclose(ky, fdy, rtol=1e-6, atol=1e-3)
 
 
 def test_bilinear_is_exact_for_a_tilted_plane_between_nodes_and_normals_match():

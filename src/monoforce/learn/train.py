@@ -566,7 +566,9 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
 
     step, start_epoch, batch_in_epoch, best_val, history = 0, 0, 0, None, []
     if resuming:
-        ckpt = torch.load(resume_path, map_location="cpu", weights_only=False)
+        from ..utils.torchfile import load_torch_file  # weights_only: plain data, never code
+
+        ckpt = load_torch_file(resume_path, "training checkpoint")
         if ckpt.get("config", {}).get("model") != cfg.to_dict()["model"] or ckpt.get("grid") != {
                 "resolution": cfg.grid.resolution, "size": cfg.grid.size}:
             raise ConfigError(f"{resume_path} was written with a different model/grid config; "

@@ -14,7 +14,7 @@ import torch
 
 from ..geometry import orthonormalize
 from .engine import GRAVITY, Trajectory, _Model, _assemble, _cross, cog_state
-from .robot import flipper_points
+from .robot import flipper_pose
 
 
 class _Dynamics(torch.nn.Module):
@@ -35,11 +35,11 @@ class _Dynamics(torch.nn.Module):
         Rm = orthonormalize(Rf.view(Rn, 3, 3))
         k = min(self.T - 1, max(0, int(float(t.detach()) / self.dt + 1e-6)))
         u = self.u_all[:, k]
-        pb = self.pts_fn(k)
+        pb, db = self.pts_fn(k)
         r = torch.matmul(pb, Rm.transpose(-1, -2))
         q = xc.unsqueeze(-2) + r
         qd = vc.unsqueeze(-2) + _cross(w.unsqueeze(-2), r)
-        f, _ = m.point_forces(q, qd, u, Rm[..., :, 0].unsqueeze(-2), self.world_off)
+        f, _ = m.point_forces(q, qd, u, torch.matmul(db, Rm.transpose(-1, -2)), self.world_off)
         if self.ext is not None:
             f = f + self.ext(q, qd, float(t))
         F = f.sum(-2)
@@ -71,14 +71,17 @@ def simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode,
     ctrl = controls.reshape(Rn, T, C)
     u_all = ctrl @ model.A
     cog = model.cog
+    def body_frame(pts, dirs):  # points relative to the CoG and drive directions (body axes)
+        return pts - cog, dirs
+
     if fmode is None:
-        const = robot.points - cog
+        const = body_frame(robot.points, robot.drive_dir.to(dtype))
         pts_fn = lambda k: const  # noqa: E731
     elif fmode == "const":
-        const = flipper_points(robot, fl) - cog
+        const = body_frame(*flipper_pose(robot, fl))
         pts_fn = lambda k: const  # noqa: E731
     else:
-        pts_fn = lambda k: flipper_points(robot, fl[:, k]) - cog  # noqa: E731
+        pts_fn = lambda k: body_frame(*flipper_pose(robot, fl[:, k]))  # noqa: E731
     xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     y0 = (xc0, vc0, R0.reshape(Rn, 9), w0)
     func = _Dynamics(model, u_all, pts_fn, world_off, dt, external_force, T)

@@ -16,7 +16,7 @@ from ..errors import ConfigError, NonFiniteError, ShapeError, UnstableTimeStepEr
 from ..geometry import exp_so3, log_so3, yaw_matrix
 from ..utils.checks import check_finite
 from .lookup import CornerTable, corner_table
-from .robot import Robot, flipper_points, point_inertia
+from .robot import Robot, flipper_pose, point_inertia
 from .terrain import Terrain
 from .validate import check_safety, simulate_args
 
@@ -250,34 +250,36 @@ class _Model:
         return self.table.gather(idx.reshape(-1)).view(*cell.shape, 4, 4).transpose(-1, -2)
 
     # --- forces ----------------------------------------------------------------
-    def point_forces(self, q, qd, u, ex, world_off, depth_prev=None, dt=0.0):
+    def point_forces(self, q, qd, u, ex, world_off):
         """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
-        ``u [R, N]`` m/s, robot forward axis ``ex [R, 1, 3]``; also returns the penetration ``[R, N]`` m."""
+        ``u [R, N]`` m/s, drive directions ``ex [R, N, 3]`` (map frame); also returns the penetration
+        ``[R, N]`` m."""
         return terrain_forces(*self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs)
 
     # --- one step --------------------------------------------------------------
-    def step(self, xc, vc, Rm, w, depth, u, pb, world_off, dt, t, external_force=None, want_forces=False,
+    def step(self, xc, vc, Rm, w, u, pb, db, world_off, dt, t, external_force=None, want_forces=False,
              compiled=False):
         """Semi-implicit Euler step. xc, vc, w ``[R, 3]``; Rm ``[R, 3, 3]``; u ``[R, N]`` m/s;
-        pb ``[N, 3]`` or ``[R, N, 3]`` m points relative to the CoG in body axes.
+        pb ``[N, 3]`` or ``[R, N, 3]`` m points relative to the CoG in body axes, db their drive directions
+        (same shape, body axes).
 
         Three stages: kinematics (points, grid cells), the gather of the corner table (custom autograd,
         accumulated map gradient), dynamics (forces, integration). With ``compiled`` the first and last
         run as ``torch.compile``d graphs."""
         if compiled and not self.table.accumulate and external_force is None:
             # no map gradient needed: one graph with the gather inside (Inductor fuses the loads)
-            xc, vc, Rm, w, f, q = _compiled_full()(self.table.table, world_off, xc, vc, Rm, w, u, pb, self.m_pts,
+            xc, vc, Rm, w, f, q = _compiled_full()(self.table.table, world_off, xc, vc, Rm, w, u, pb, db, self.m_pts,
                                                    self.mass, self.J, self.J_inv, self.vs, self.S, self.res, dt,
                                                    self.interpolation == "nearest", self.normal_model == "vertical")
-            return xc, vc, Rm, w, None, (f if want_forces else None), (q if want_forces else None)
+            return xc, vc, Rm, w, (f if want_forces else None), (q if want_forces else None)
         kin, dyn = (_compiled_kin(), _compiled_dyn()) if compiled else (kinematics, dynamics)
         r, q, qd, cell, a, b, inx, iny = kin(xc, vc, Rm, w, pb, self.S, self.res)
         vals = self.gather_corners(cell, world_off)
         ext = None if external_force is None else external_force(q, qd, t)
-        xc, vc, Rm, w, f = dyn(vals, a, b, inx, iny, r, q, qd, u, ext, xc, vc, Rm, w, self.m_pts, self.mass,
+        xc, vc, Rm, w, f = dyn(vals, a, b, inx, iny, r, q, qd, u, db, ext, xc, vc, Rm, w, self.m_pts, self.mass,
                                self.J, self.J_inv, self.vs, self.res, dt, self.interpolation == "nearest",
                                self.normal_model == "vertical")
-        return xc, vc, Rm, w, None, (f if want_forces else None), (q if want_forces else None)
+        return xc, vc, Rm, w, (f if want_forces else None), (q if want_forces else None)
 
 
 # ----------------------------------------------------------------------------- stage functions
@@ -370,11 +372,12 @@ def kinematics(xc, vc, Rm, w, pb, S: int, res: float):
     return r, q, qd, cell, a, b, inx, iny
 
 
-def dynamics(vals, a, b, inx, iny, r, q, qd, u, ext, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs: float, res: float,
+def dynamics(vals, a, b, inx, iny, r, q, qd, u, db, ext, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs: float, res: float,
              dt: float, nearest: bool, vertical: bool):
-    """Forces from the gathered corners, then one semi-implicit Euler step -> xc, vc, Rm, w, f."""
+    """Forces from the gathered corners, then one semi-implicit Euler step -> xc, vc, Rm, w, f. ``db``:
+    drive directions ``[N, 3]`` or ``[R, N, 3]`` (body axes)."""
     f, _ = terrain_forces(*interpolate(vals, a, b, inx, iny, res, nearest, vertical), q, qd, u,
-                          Rm[..., :, 0].unsqueeze(-2), m_pts, vs)
+                          torch.matmul(db, Rm.transpose(-1, -2)), m_pts, vs)
     ftot = f if ext is None else f + ext
     F = ftot.sum(-2)
     tau = _cross(r, ftot).sum(-2)
@@ -394,14 +397,14 @@ def dynamics(vals, a, b, inx, iny, r, q, qd, u, ext, xc, vc, Rm, w, m_pts, mass,
     return xc, vc, Rm, w, f
 
 
-def full_step(table, world_off, xc, vc, Rm, w, u, pb, m_pts, mass, J, J_inv, vs: float, S: int, res: float, dt: float,
+def full_step(table, world_off, xc, vc, Rm, w, u, pb, db, m_pts, mass, J, J_inv, vs: float, S: int, res: float, dt: float,
               nearest: bool, vertical: bool):
     """Kinematics, plain gather and dynamics in one function (the no-map-gradient compiled path)."""
     r, q, qd, cell, a, b, inx, iny = kinematics(xc, vc, Rm, w, pb, S, res)
     n00 = world_off + cell
     idx = torch.stack([n00, n00 + S, n00 + 1, n00 + S + 1], -1)
     vals = table[idx].transpose(-1, -2)  # [R, N, 4 channels, 4 corners]
-    xc, vc, Rm, w, f = dynamics(vals, a, b, inx, iny, r, q, qd, u, None, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs,
+    xc, vc, Rm, w, f = dynamics(vals, a, b, inx, iny, r, q, qd, u, db, None, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs,
                                 res, dt, nearest, vertical)
     return xc, vc, Rm, w, f, q
 
@@ -660,10 +663,11 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                                         control_mode=control_mode,
                                         point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0)
         if why is None:
-            pts = None if fmode is None else flipper_points(robot, fl)  # [R, N, 3] or [R, T, N, 3]
+            pts, dirs = (None, None) if fmode is None else flipper_pose(robot, fl)  # [R, N, 3] or [R, T, N, 3]
             cog = robot.cog.to(dtype)
             xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls.reshape(Rn, T, C), dt,
-                                               *cog_state(st0, cog, Rn), n_sub, control_mode, K, points=pts)
+                                               *cog_state(st0, cog, Rn), n_sub, control_mode, K, points=pts,
+                                               drive_dirs=dirs)
             out = _trajectory(robot, cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
             if return_contacts:
                 out.contact_force_total = Ft.reshape(*lead, T, 3)
@@ -684,22 +688,22 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     ctrl = controls.reshape(Rn, T, C)
     u_all = ctrl @ model.A  # [R, T, N] per-point track speeds (cheap: one matmul for the whole horizon)
     cog = model.cog
-    pts_const = robot.points if fmode is None else None
+    pts_const, dirs_const = robot.points, robot.drive_dir.to(dtype)
     if fmode == "const":
-        pts_const = flipper_points(robot, fl)  # [R, N, 3]
+        pts_const, dirs_const = flipper_pose(robot, fl)  # [R, N, 3] each
     # CoG state from the base_link state
     xc, vc, Rm, w = cog_state(st0, cog, Rn)
     step = model.step
     xs, Rs, vs, ws, fs, qs = [], [], [], [], [], []
-    depth = None  # penetration of the previous step (None: no cap on the first step)
     hdt = dt / n_sub
     for k in range(T):
-        pb = (pts_const if fmode != "time" else flipper_points(robot, fl[:, k])) - cog
+        pts, db = (pts_const, dirs_const) if fmode != "time" else flipper_pose(robot, fl[:, k])
+        pb = pts - cog
         u = u_all[:, k].contiguous()  # same strides for every horizon (no torch.compile recompiles)
         for j in range(n_sub):
             want = bool(return_contacts) and j == n_sub - 1
-            xc, vc, Rm, w, depth, f, q = step(xc, vc, Rm, w, depth, u, pb, world_off, hdt, (k * n_sub + j) * hdt,
-                                              external_force, want, compile)
+            xc, vc, Rm, w, f, q = step(xc, vc, Rm, w, u, pb, db, world_off, hdt, (k * n_sub + j) * hdt,
+                                       external_force, want, compile)
         xs.append(xc)
         Rs.append(Rm)
         vs.append(vc)

@@ -56,25 +56,25 @@ def _corner_rows(cell, world_off, S: int):
     return torch.stack([n00, n00 + S, n00 + 1, n00 + S + 1], -1)
 
 
-def _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, S: int, res: float, dt: float, vs: float):
+def _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, db, S: int, res: float, dt: float, vs: float):
     """One semi-implicit Euler step with the corner values ``vals [R, N, 4, 4]`` given (the cells are a
     piecewise-constant function of the state, so treating the gathered values as an input is exact)."""
     r, q, qd, cell, a, b, inx, iny = kinematics(xc, vc, Rm, w, pb, S, res)
-    xc, vc, Rm, w, _ = dynamics(vals, a, b, inx, iny, r, q, qd, u, None, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs,
+    xc, vc, Rm, w, _ = dynamics(vals, a, b, inx, iny, r, q, qd, u, db, None, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs,
                                 res, dt, False, False)
     return xc, vc, Rm, w
 
 
-def _forward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, S: int, res: float, dt: float,
+def _forward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, db, S: int, res: float, dt: float,
                   vs: float):
     """Kinematics, plain gather, dynamics (no autograd) -> next ``xc, vc, Rm, w``."""
     cell = kinematics(xc, vc, Rm, w, pb, S, res)[3]
     vals = table[_corner_rows(cell, world_off, S)].transpose(-1, -2)  # [R, N, 4 ch, 4 corners]
     # the cells are kept (int32) so the backward gathers the same corners without re-running kinematics
-    return _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, S, res, dt, vs) + (cell.to(torch.int32),)
+    return _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, db, S, res, dt, vs) + (cell.to(torch.int32),)
 
 
-def _backward_step(vals, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, gxc, gvc, gR, gw, ox, ov, oR, ow, S: int,
+def _backward_step(vals, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, db, gxc, gvc, gR, gw, ox, ov, oR, ow, S: int,
                    res: float, dt: float, vs: float, want_params: bool):
     """VJP of one step at the state ``(xc, vc, Rm, w)`` with its gathered corners ``vals [R, N, 4, 4]``,
     for the cotangents ``g* + o*`` of its outputs (``g*`` from the next step, ``o*`` from the loss). The
@@ -84,7 +84,7 @@ def _backward_step(vals, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, gxc, gvc, 
     Returns the state cotangents, the corner-value cotangents as table rows ``[R N 4, C]`` (corner order
     of :func:`_corner_rows`), ``g_u [R, N]`` and, with ``want_params``, the cotangents of ``pb [N, 3]``,
     ``mass``, ``J``, ``J_inv`` (else None)."""
-    f = functools.partial(_step, m_pts=m_pts, S=S, res=res, dt=dt, vs=vs)
+    f = functools.partial(_step, m_pts=m_pts, db=db, S=S, res=res, dt=dt, vs=vs)
     gxc, gvc, gR, gw = gxc + ox, gvc + ov, gR + oR, gw + ow
     if want_params:
         _, vjp = torch.func.vjp(f, xc, vc, Rm, w, vals, u, pb, mass, J, J_inv)
@@ -127,7 +127,7 @@ class _Rollout(torch.autograd.Function):
     w [T, R, 3]`` (the states after each step)."""
 
     @staticmethod
-    def forward(ctx, cfg, table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts):
+    def forward(ctx, cfg, table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, db):
         S, res, dt, vs, compile_ = cfg
         step = _get("fwd", compile_)
         table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv = (
@@ -137,7 +137,7 @@ class _Rollout(torch.autograd.Function):
         xc, vc, Rm, w = xc0, vc0, R0, w0
         for k in range(T):
             with _fast_guards(compile_, k):
-                xc, vc, Rm, w, cell = step(table, world_off, xc, vc, Rm, w, u[k], pb, mass, J, J_inv, m_pts, S, res,
+                xc, vc, Rm, w, cell = step(table, world_off, xc, vc, Rm, w, u[k], pb, mass, J, J_inv, m_pts, db, S, res,
                                            dt, vs)
             cells.append(cell)
             xs.append(xc)
@@ -146,7 +146,8 @@ class _Rollout(torch.autograd.Function):
             ws.append(w)
         out = (torch.stack(xs), torch.stack(vcs), torch.stack(Rs), torch.stack(ws))
         ctx.cfg = cfg
-        ctx.save_for_backward(table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, torch.stack(cells), *out)
+        ctx.save_for_backward(table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, db, torch.stack(cells),
+                              *out)
         return out
 
     @staticmethod
@@ -154,7 +155,7 @@ class _Rollout(torch.autograd.Function):
     def backward(ctx, g_x, g_v, g_R, g_w):
         S, res, dt, vs, compile_ = ctx.cfg
         # detached: the compiled step then sees the same requires_grad flags at every step (no recompiles)
-        (table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, cells, X, V, Rt, W) = (
+        (table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts, db, cells, X, V, Rt, W) = (
             t.detach() for t in ctx.saved_tensors)
         need = ctx.needs_input_grad  # (cfg, table, world_off, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, m_pts)
         want_params = any(need[8:12])
@@ -179,7 +180,7 @@ class _Rollout(torch.autograd.Function):
             rows = ((cells[k].to(torch.long) + world_off).unsqueeze(-1) + corner_off).reshape(-1)  # [R N 4]
             vals = table.index_select(0, rows).view(*cells.shape[1:], 4, C).transpose(-1, -2)
             with _fast_guards(compile_, T - 1 - k):
-                cx, cv, cR, cw, g_rows, gu_k, g_par = step(vals, *s, u[k], pb, mass, J, J_inv, m_pts, cx, cv, cR, cw,
+                cx, cv, cR, cw, g_rows, gu_k, g_par = step(vals, *s, u[k], pb, mass, J, J_inv, m_pts, db, cx, cv, cR, cw,
                                                            g_x[k], g_v[k], g_R[k], g_w[k], S, res, dt, vs, want_params)
             if buf is not None:
                 buf.index_put_((rows,), g_rows, accumulate=True)
@@ -189,7 +190,7 @@ class _Rollout(torch.autograd.Function):
                 for acc, g in zip(par, g_par):
                     acc.add_(g)
         gp = par if want_params else [None] * 4
-        return (None, buf, None, g_u, cx, cv, cR, cw, gp[0], gp[1], gp[2], gp[3], None)
+        return (None, buf, None, g_u, cx, cv, cR, cw, gp[0], gp[1], gp[2], gp[3], None, None)
 
 
 # ----------------------------------------------------------------------------- public entry point
@@ -263,7 +264,7 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
     cfg = (S, res, dt, float(robot.slip_scale), bool(compile))
     m_pts = robot.point_masses.to(dtype).detach()
     X, V, Rt, W = _Rollout.apply(cfg, table, world_off, u, xc0.contiguous(), vc0.contiguous(), R0.contiguous(),
-                                 w0.contiguous(), pb, mass, J, J_inv, m_pts)
+                                 w0.contiguous(), pb, mass, J, J_inv, m_pts, robot.drive_dir.to(dtype).detach())
     per_rollout = lambda Y: Y.transpose(0, 1)  # noqa: E731  [T, R, ...] -> [R, T, ...]
     return engine._trajectory(robot, cog, 0.5 * S * res, per_rollout(X), per_rollout(Rt), per_rollout(V),
                               per_rollout(W), st0, lead, T, dt)

@@ -32,6 +32,7 @@ import hashlib
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
@@ -58,7 +59,8 @@ class _Args(ctypes.Structure):
                                                    "Jinv", "X", "V", "Rt", "W", "gX", "gV", "gR", "gW", "g_table",
                                                    "g_ctrl", "g_xc0", "g_vc0", "g_R0", "g_w0", "g_pb", "g_m_pts",
                                                    "g_mass", "g_J", "g_Jinv", "Ft", "gFt")]
-                + [(n, ctypes.c_int64) for n in ("pb_rs", "pb_ts")])
+                + [(n, ctypes.c_int64) for n in ("pb_rs", "pb_ts")]
+                + [(n, ctypes.c_void_p) for n in ("db", "g_db")])
 
 
 def _cpu_key() -> str:
@@ -78,9 +80,73 @@ def _cache_dir() -> Path:
     return Path(base) / "monoforce" / "kernels"
 
 
+def _build_key(cc: str) -> str:
+    """Cache key of a build: the source, flags, compiler and CPU (public inputs: it names, never authorises)."""
+    src = _SOURCE.read_bytes()
+    return hashlib.sha256(src + repr((_FLAGS, cc, _cpu_key(), sys.platform)).encode()).hexdigest()[:16]
+
+
+def _fallback_cache_dir() -> Path:
+    """Where the kernel is cached when the per-user cache is unusable (checked like it: see _private_dir)."""
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    return Path(tempfile.gettempdir()) / f"monoforce-{uid}" / "kernels"
+
+
+# ----------------------------------------------------------------------------- cache security
+# The library is loaded into the process, so whoever can write it can run code as the user. A cache
+# folder is used only when it and its parent are owned by the user and not writable by group or others
+# (folders it creates are 0700); the library and its SHA-256 record (written at build time, beside it)
+# must be too, and the library must match the record, else it is rebuilt. When no cache folder can be
+# trusted, the library is built in a fresh private temporary folder for this process.
+_LIB_NAME = "librollout.so"
+_HASH_SUFFIX = ".sha256"
+
+
+class UnsafeCacheError(OSError):
+    """A kernel cache folder or file that another user could have written."""
+
+
+def _check_private(p: Path, what: str) -> None:
+    """``p`` is owned by this user, not a symbolic link and not group/world-writable; UnsafeCacheError else."""
+    st = os.lstat(p)
+    if stat.S_ISLNK(st.st_mode):
+        raise UnsafeCacheError(f"{what} {p} is a symbolic link")
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        raise UnsafeCacheError(f"{what} {p} is owned by uid {st.st_uid}, not by this user (uid {os.getuid()})")
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise UnsafeCacheError(f"{what} {p} is writable by group or others (mode {stat.S_IMODE(st.st_mode):o})")
+
+
+def _private_dir(d: Path) -> Path:
+    """Create ``d`` and its missing parents with mode 0700; refuse ``d`` and its parent unless private."""
+    missing = [p for p in [d, *d.parents] if not os.path.lexists(p)]
+    for p in reversed(missing):
+        try:
+            p.mkdir(mode=0o700)
+        except FileExistsError:  # a concurrent process: checked below like any existing folder
+            pass
+    _check_private(d.parent, "kernel cache folder")
+    _check_private(d, "kernel cache folder")
+    return d
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _verified(path: Path) -> bool:
+    """Whether ``path`` is a private library that matches the SHA-256 recorded when it was built here."""
+    record = path.with_name(path.name + _HASH_SUFFIX)
+    if not os.path.lexists(path) or not os.path.lexists(record):
+        return False
+    _check_private(path, "kernel library")
+    _check_private(record, "kernel library record")
+    return record.read_text().strip() == _sha256(path)
+
+
 def _compile(cc: str, out: Path, flags: list) -> None:
-    """Two objects (float, double) from the one source, linked into ``out`` atomically."""
-    out.parent.mkdir(parents=True, exist_ok=True)
+    """Two objects (float, double) from the one source, linked into ``out`` atomically, with the library's
+    SHA-256 recorded in ``out.sha256``. ``out.parent`` must exist (and be private)."""
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
         objs = []
         for real, suffix, extra in (("float", "f32", ["-fsingle-precision-constant"]), ("double", "f64", [])):
@@ -91,7 +157,33 @@ def _compile(cc: str, out: Path, flags: list) -> None:
         lib = Path(tmp) / out.name
         subprocess.run([cc, "-shared", "-pthread", "-o", str(lib), *objs, "-lm"], check=True, capture_output=True,
                        text=True)
+        os.chmod(lib, 0o700)
+        record = Path(tmp) / (out.name + _HASH_SUFFIX)
+        record.write_text(_sha256(lib) + "\n")
+        os.chmod(record, 0o600)
         os.replace(lib, out)  # atomic: a concurrent process sees the old file or the whole new one
+        os.replace(record, out.with_name(out.name + _HASH_SUFFIX))
+
+
+def _build_and_load(cc: str, path: Path):
+    """The verified library at ``path`` (built there when missing, unverified or stale), loaded."""
+    _private_dir(path.parent)
+    if not _verified(path):
+        try:
+            _compile(cc, path, _FLAGS)
+        except subprocess.CalledProcessError:  # e.g. a compiler without -march=native
+            _compile(cc, path, [f for f in _FLAGS if not f.startswith("-march")])
+        if not _verified(path):
+            raise UnsafeCacheError(f"kernel library {path} changed while it was built")
+    return ctypes.CDLL(str(path))
+
+
+def _warn_refused(reasons: list) -> None:
+    import warnings
+
+    warnings.warn("monoforce: kernel cache folder(s) refused (" + "; ".join(reasons) + "); the kernel is built in a "
+                  "private temporary folder for this process. Set MONOFORCE_CACHE to a folder only you can write.",
+                  RuntimeWarning, stacklevel=4)
 
 
 def _load():
@@ -107,26 +199,34 @@ def _load():
         if not cc or not shutil.which(cc):
             _state["why"] = (f"C compiler {cc!r} not found" if cc else "no C compiler found") + " (install gcc, or set CC)"
             return None
-        src = _SOURCE.read_bytes()
-        key = hashlib.sha256(src + repr((_FLAGS, cc, _cpu_key(), sys.platform)).encode()).hexdigest()[:16]
-        candidates = [_cache_dir(), Path(tempfile.gettempdir()) / f"monoforce-{os.getuid()}" / "kernels"]
+        key = _build_key(cc)
+        candidates = [_cache_dir(), _fallback_cache_dir()]
+        refused = []
+        lib = None
         for d in candidates:
-            path = d / key / "librollout.so"
             try:
-                if not path.exists():
-                    try:
-                        _compile(cc, path, _FLAGS)
-                    except subprocess.CalledProcessError:  # e.g. a compiler without -march=native
-                        _compile(cc, path, [f for f in _FLAGS if not f.startswith("-march")])
-                lib = ctypes.CDLL(str(path))
+                lib = _build_and_load(cc, _private_dir(d) / key / _LIB_NAME)
                 break
             except subprocess.CalledProcessError as e:
                 _state["why"] = f"compiling {_SOURCE.name} with {cc} failed: {(e.stderr or '').strip()[:500]}"
                 return None
+            except UnsafeCacheError as e:  # another user could have written it: never load from there
+                refused.append(str(e))
+                _state["why"] = f"refused the kernel cache in {d}: {e}"
             except OSError as e:  # unwritable cache folder or unloadable file: try the next folder
                 _state["why"] = f"cannot build or load the kernel in {d}: {e}"
-        else:
-            return None
+        if lib is None:  # no cache folder usable: a fresh private folder, for this process only
+            try:
+                with tempfile.TemporaryDirectory(prefix="monoforce-kernel-") as tmp:  # 0700, unpredictable
+                    lib = _build_and_load(cc, Path(tmp) / key / _LIB_NAME)  # stays mapped once loaded
+            except subprocess.CalledProcessError as e:
+                _state["why"] = f"compiling {_SOURCE.name} with {cc} failed: {(e.stderr or '').strip()[:500]}"
+                return None
+            except OSError as e:
+                _state["why"] = f"cannot build or load the kernel in a private temporary folder: {e}"
+                return None
+            if refused:
+                _warn_refused(refused)
         for suffix in ("f32", "f64"):
             for name in ("mf_forward", "mf_backward"):
                 fn = getattr(lib, f"{name}_{suffix}")
@@ -203,14 +303,15 @@ def _ptr(t: torch.Tensor | None):
 
 class _Rollout(torch.autograd.Function):
     """``(table [Bw S S, 4], ctrl [R, T, C], A [C, N], xc0, vc0 [R, 3], R0 [R, 3, 3], w0 [R, 3], pb [N, 3],
-    m_pts [N], mass [], J, J_inv [3, 3])`` -> ``xc, vc [R, T, 3], R [R, T, 3, 3], w [R, T, 3]`` and the total
-    terrain force ``[R, T, 3]`` N during each step."""
+    db [N, 3], m_pts [N], mass [], J, J_inv [3, 3])`` -> ``xc, vc [R, T, 3], R [R, T, 3, 3], w [R, T, 3]`` and
+    the total terrain force ``[R, T, 3]`` N during each step. ``pb`` are the points relative to the CoG and
+    ``db`` their drive directions (body axes; both ``[R, N, 3]`` or ``[R, T, N, 3]`` with flippers)."""
 
     @staticmethod
-    def forward(ctx, cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, mass, J, J_inv):
+    def forward(ctx, cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, mass, J, J_inv):
         S, K, Bw, res, dt, vs, n_sub = cfg
-        ins = [t.detach().contiguous() for t in (table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, J, J_inv)]
-        table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, J, J_inv = ins
+        ins = [t.detach().contiguous() for t in (table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv)]
+        table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
         R_, T, C = ctrl.shape
         X = torch.empty(R_, T, 3, dtype=table.dtype)
         V, W = torch.empty_like(X), torch.empty_like(X)
@@ -229,9 +330,9 @@ class _Rollout(torch.autograd.Function):
     def backward(ctx, gX, gV, gR, gW, gFt):
         cfg = ctx.cfg
         saved = ctx.saved_tensors
-        ins, (X, V, Rt, W) = list(saved[:11]), saved[11:]
-        table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, J, J_inv = ins
-        need = ctx.needs_input_grad  # (cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, mass, J, J_inv)
+        ins, (X, V, Rt, W) = list(saved[:12]), saved[12:]
+        table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
+        need = ctx.needs_input_grad  # (cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, mass, J, J_inv)
         R_, T, C = ctrl.shape
         N = pb.shape[-2]
         z = lambda g, like: torch.zeros_like(like) if g is None else g.contiguous()  # noqa: E731
@@ -242,7 +343,7 @@ class _Rollout(torch.autograd.Function):
             "g_ctrl": torch.zeros_like(ctrl),
             "g_xc0": torch.empty_like(xc0), "g_vc0": torch.empty_like(vc0), "g_R0": torch.empty_like(R0),
             "g_w0": torch.empty_like(w0),
-            "g_pb": torch.zeros_like(pb), "g_m_pts": torch.zeros_like(m_pts),
+            "g_pb": torch.zeros_like(pb), "g_db": torch.zeros_like(db), "g_m_pts": torch.zeros_like(m_pts),
             "g_mass": torch.zeros((), dtype=table.dtype), "g_J": torch.zeros_like(J), "g_Jinv": torch.zeros_like(J_inv),
         }
         args = _args(cfg, ins, ctx.mass, R_, T, C, N)
@@ -257,8 +358,8 @@ class _Rollout(torch.autograd.Function):
         _check(getattr(_load(), "mf_backward_" + _suffix(table.dtype))(ctypes.byref(args)))
         pick = lambda i, t: t if need[i] else None  # noqa: E731
         return (None, pick(1, g["g_table"]), pick(2, g["g_ctrl"]), None, pick(4, g["g_xc0"]), pick(5, g["g_vc0"]),
-                pick(6, g["g_R0"]), pick(7, g["g_w0"]), pick(8, g["g_pb"]), pick(9, g["g_m_pts"]),
-                pick(10, g["g_mass"]), pick(11, g["g_J"]), pick(12, g["g_Jinv"]))
+                pick(6, g["g_R0"]), pick(7, g["g_w0"]), pick(8, g["g_pb"]), pick(9, g["g_db"]),
+                pick(10, g["g_m_pts"]), pick(11, g["g_mass"]), pick(12, g["g_J"]), pick(13, g["g_Jinv"]))
 
 
 def _check(code: int) -> None:
@@ -274,7 +375,7 @@ def _suffix(dtype) -> str:
 
 def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
     S, K, Bw, res, dt, vs, n_sub = cfg
-    table, ctrl, A, xc0, vc0, R0, w0, pb, m_pts, J, J_inv = ins
+    table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
     a = _Args()
     a.R, a.T, a.N, a.C, a.S, a.K, a.Bw = R_, T, N, C, S, K, Bw
     a.nthreads, a.substeps = max(1, torch.get_num_threads()), n_sub
@@ -285,17 +386,19 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
         a.pb_rs, a.pb_ts = 1, 0
     else:  # [R, T, N, 3]: flippers per step
         a.pb_rs, a.pb_ts = T, 1
-    for name, t in zip(("table", "ctrl", "A", "xc0", "vc0", "R0", "w0", "pb", "m_pts", "J", "Jinv"), ins):
+    for name, t in zip(("table", "ctrl", "A", "xc0", "vc0", "R0", "w0", "pb", "db", "m_pts", "J", "Jinv"), ins):
         setattr(a, name, _ptr(t))
     return a
 
 
-def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, control_mode: str, K: int, points=None):
+def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, control_mode: str, K: int, points=None,
+            drive_dirs=None):
     """Run the kernel. ``ctrl [R, T, C]``, CoG state ``xc0, vc0 [R, 3]`` m, m/s, ``R0 [R, 3, 3]``,
     ``w0 [R, 3]`` rad/s (R = B K rollouts, rollout ``r`` on world ``r // K``, or all on world 0 when the
     terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each. ``points``: body points
     (base_link frame, m) when flippers move them: ``[R, N, 3]`` constant or ``[R, T, N, 3]`` per step;
-    None = ``robot.points``.
+    None = ``robot.points``; ``drive_dirs`` their drive directions in the same layout (None =
+    ``robot.drive_dir``).
 
     Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``, and
     ``F [R, T, 3]`` N, the sum of the terrain forces on all points during each step (its last sub-step).
@@ -308,7 +411,8 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     A = robot.drive_matrix(control_mode).to(dtype)
     cog = robot.cog.to(dtype)
     pb = (robot.points if points is None else points).to(dtype) - cog
+    db = (robot.drive_dir if drive_dirs is None else drive_dirs).to(dtype)
     J = robot.inertia.to(dtype)
     cfg = (S, int(K), terrain.batch_size, float(terrain.resolution), float(dt), float(robot.slip_scale), int(n_sub))
-    return _Rollout.apply(cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, robot.point_masses.to(dtype),
+    return _Rollout.apply(cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, robot.point_masses.to(dtype),
                           robot.mass.to(dtype), J, torch.linalg.inv(J))

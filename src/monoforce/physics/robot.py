@@ -51,6 +51,10 @@ class Robot:
             it, chosen so that a positive angle raises the flipper tip.
         point_flipper: ``[N]`` long, flipper index of each point, -1 = not on a flipper.
         flipper_names: names of the flippers (order of the ``flippers`` input of simulate).
+        drive_dir: ``[N, 3]`` unit vectors in base_link (flippers at angle 0): the direction in which each
+            point's belt or rim pushes the robot when its part drives forward, i.e. minus the surface's
+            velocity relative to the body per unit track speed (``+x`` on a track's bottom run, ``+z`` at
+            the front of its front arc, ``-x`` on its top run); zero on body points.
     """
 
     name: str
@@ -68,18 +72,21 @@ class Robot:
     flipper_axis: torch.Tensor = None
     point_flipper: torch.Tensor = None
     flipper_names: tuple = ()
+    drive_dir: torch.Tensor = None
 
     # ------------------------------------------------------------------ build
     @staticmethod
     def from_points(points, point_masses, part=None, part_names=(), part_side=None, track_width=0.5,
                     name="robot", slip_scale=0.05, flipper_joints=None, flipper_axis=None, point_flipper=None,
-                    flipper_names=(), mass=None, dtype=torch.float32, device=None) -> "Robot":
+                    flipper_names=(), mass=None, drive_dir=None, dtype=torch.float32, device=None) -> "Robot":
         """Build a robot from explicit points; mass, CoG and inertia are computed from them.
 
         Args:
             points: ``[N, 3]`` m (base_link). point_masses: ``[N]`` kg or a scalar total mass (split evenly).
             part: ``[N]`` part index (-1 body); part_names / part_side ``[P]`` as in the class docs.
             mass: optional total kg; if given, ``point_masses`` are rescaled to sum to it.
+            drive_dir: ``[N, 3]`` drive directions (see the class docs); default ``+x`` on every driven
+                point (a flat bottom run) and zero on body points.
         """
         pts = torch.as_tensor(points, dtype=dtype, device=device)
         if pts.dim() != 2 or pts.shape[1] != 3 or pts.shape[0] < 1:
@@ -113,13 +120,22 @@ class Robot:
             flipper_axis, dtype=dtype, device=device).reshape(F, 3)
         pf = torch.full((n,), -1, dtype=torch.long, device=device) if point_flipper is None else torch.as_tensor(
             point_flipper, dtype=torch.long, device=device)
+        if drive_dir is None:
+            dd = torch.zeros(n, 3, dtype=dtype, device=device)
+            dd[:, 0] = (part_t >= 0).to(dtype)
+        else:
+            dd = torch.as_tensor(drive_dir, dtype=dtype, device=device)
+            if dd.shape != (n, 3):
+                raise ShapeError(f"drive_dir must have shape [{n}, 3], got {list(dd.shape)}")
+            check_finite("drive_dir", dd)
         p64, m64 = pts.double(), pm.double()
         M64 = m64.sum()
         cog64 = (m64[:, None] * p64).sum(0) / M64
         M, cog, inertia = M64.to(dtype), cog64.to(dtype), point_inertia(p64, m64, cog64).to(dtype)
         return Robot(name=name, points=pts, point_masses=pm, part=part_t, part_names=part_names, part_side=side,
                      track_width=float(track_width), mass=M, cog=cog, inertia=inertia, slip_scale=float(slip_scale),
-                     flipper_joints=fj, flipper_axis=fa, point_flipper=pf, flipper_names=tuple(flipper_names))
+                     flipper_joints=fj, flipper_axis=fa, point_flipper=pf, flipper_names=tuple(flipper_names),
+                     drive_dir=dd.contiguous())
 
     @staticmethod
     def preset(name: str, dtype=torch.float32, device=None) -> "Robot":
@@ -142,6 +158,8 @@ class Robot:
                 desc = yaml.safe_load(f)
         except yaml.YAMLError as exc:
             raise ConfigError(f"robot YAML {str(path)!r} is not valid YAML: {exc}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"robot YAML {str(path)!r} is not UTF-8 text (byte {exc.start}): binary or corrupt") from None
         if not isinstance(desc, dict):
             raise ConfigError(f"robot YAML {str(path)!r} must contain a mapping, got {type(desc).__name__}")
         return Robot.from_dict(desc, dtype=dtype, device=device, source=str(path))
@@ -327,6 +345,12 @@ def point_inertia(points: torch.Tensor, masses: torch.Tensor, cog: torch.Tensor)
 
 def flipper_points(robot: Robot, angles: torch.Tensor) -> torch.Tensor:
     """Rotate each flipper's points about its joint: ``angles [..., F]`` rad -> points ``[..., N, 3]``."""
+    return flipper_pose(robot, angles)[0]
+
+
+def flipper_pose(robot: Robot, angles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points ``[..., N, 3]`` m and drive directions ``[..., N, 3]`` with each flipper rotated about its
+    joint by ``angles [..., F]`` rad (positive raises the tip)."""
     from ..geometry import exp_so3
 
     F = robot.num_flippers
@@ -339,7 +363,8 @@ def flipper_points(robot: Robot, angles: torch.Tensor) -> torch.Tensor:
     joints = robot.flipper_joints[idx]  # [N, 3]
     Rp = Rf[..., idx, :, :]  # [..., N, 3, 3]
     rotated = (Rp @ (robot.points - joints)[..., None])[..., 0] + joints
-    return torch.where(on[:, None], rotated, robot.points)
+    dirs = (Rp @ robot.drive_dir[..., None])[..., 0]
+    return torch.where(on[:, None], rotated, robot.points), torch.where(on[:, None], dirs, robot.drive_dir)
 
 
 # ------------------------------------------------------------------ YAML parts
@@ -357,7 +382,24 @@ def _box_surface(size, center, spacing):
     pts = torch.stack([X, Y, Z], -1).reshape(-1, 3)
     eps = 1e-9
     on_surface = ((pts[:, 0].abs() > L / 2 - eps) | (pts[:, 1].abs() > W / 2 - eps) | (pts[:, 2].abs() > H / 2 - eps))
-    return pts[on_surface] + torch.tensor([cx, cy, cz], dtype=torch.float64)
+    pts = pts[on_surface] + torch.tensor([cx, cy, cz], dtype=torch.float64)
+    return pts, torch.zeros_like(pts)  # body points do not drive
+
+
+def _arc_push(rel_x, rel_z):
+    """Drive direction of a point at ``(rel_x, rel_z)`` from the centre of a belt arc or rim that turns so
+    that its bottom moves backwards (forward drive): minus the surface velocity, ``(-z, x) / r``."""
+    r = math.hypot(rel_x, rel_z)
+    return (-rel_z / r, rel_x / r)
+
+
+def _rows(xz, dxz, width, n_across, offset):
+    """Side-view points ``xz [n, 2]`` and their drive directions ``dxz [n, 2]`` repeated over ``n_across``
+    rows across ``width`` -> points and directions ``[n n_across, 3]``."""
+    ys = torch.linspace(-width / 2, width / 2, n_across, dtype=torch.float64) if n_across > 1 else torch.zeros(1, dtype=torch.float64)
+    pts = torch.cat([torch.stack([xz[:, 0], torch.full_like(xz[:, 0], float(y)), xz[:, 1]], -1) for y in ys.tolist()])
+    dirs = torch.stack([dxz[:, 0], torch.zeros_like(dxz[:, 0]), dxz[:, 1]], -1).repeat(len(ys), 1)
+    return pts + torch.tensor(offset, dtype=torch.float64), dirs
 
 
 def _stadium(center, length, radius, n, width=0.0, n_across=1, lower_only=False):
@@ -367,34 +409,33 @@ def _stadium(center, length, radius, n, width=0.0, n_across=1, lower_only=False)
     straight = length
     per = 2 * straight + 2 * math.pi * radius
     s = (torch.arange(n, dtype=torch.float64) + 0.5) / n * per
-    pts = []
+    pts, dirs = [], []
     for si in s.tolist():
         if si < straight:  # bottom run, back to front
-            x, z = -straight / 2 + si, -radius
+            x, z, d = -straight / 2 + si, -radius, (1.0, 0.0)
         elif si < straight + math.pi * radius:  # front arc, bottom to top
             a = (si - straight) / radius
             x, z = straight / 2 + radius * math.sin(a), -radius * math.cos(a)
+            d = _arc_push(x - straight / 2, z)
         elif si < 2 * straight + math.pi * radius:  # top run, front to back
-            x, z = straight / 2 - (si - straight - math.pi * radius), radius
+            x, z, d = straight / 2 - (si - straight - math.pi * radius), radius, (-1.0, 0.0)
         else:  # back arc, top to bottom
             a = (si - 2 * straight - math.pi * radius) / radius
             x, z = -straight / 2 - radius * math.sin(a), radius * math.cos(a)
+            d = _arc_push(x + straight / 2, z)
         if lower_only and z > 0:
             continue
         pts.append((x, z))
-    xz = torch.tensor(pts, dtype=torch.float64)
-    ys = torch.linspace(-width / 2, width / 2, n_across, dtype=torch.float64) if n_across > 1 else torch.zeros(1, dtype=torch.float64)
-    out = torch.cat([torch.stack([xz[:, 0], torch.full_like(xz[:, 0], float(y)), xz[:, 1]], -1) for y in ys.tolist()])
-    return out + torch.tensor([cx, cy, cz], dtype=torch.float64)
+        dirs.append(d)
+    return _rows(torch.tensor(pts, dtype=torch.float64), torch.tensor(dirs, dtype=torch.float64), width, n_across,
+                 [cx, cy, cz])
 
 
 def _wheel(center, radius, width, n_around, n_across):
     """Points on a wheel's rim (circle in the x-z plane), ``n_around`` x ``n_across``."""
-    cx, cy, cz = center
     a = (torch.arange(n_around, dtype=torch.float64) + 0.5) / n_around * 2 * math.pi
-    ys = torch.linspace(-width / 2, width / 2, n_across, dtype=torch.float64) if n_across > 1 else torch.zeros(1, dtype=torch.float64)
-    pts = [torch.stack([radius * torch.cos(a), torch.full_like(a, float(y)), radius * torch.sin(a)], -1) for y in ys.tolist()]
-    return torch.cat(pts) + torch.tensor([cx, cy, cz], dtype=torch.float64)
+    xz = torch.stack([radius * torch.cos(a), radius * torch.sin(a)], -1)
+    return _rows(xz, torch.stack([-torch.sin(a), torch.cos(a)], -1), width, n_across, list(center))
 
 
 def _flipper(joint, direction, length, r_joint, r_tip, n, width, n_across):
@@ -404,19 +445,27 @@ def _flipper(joint, direction, length, r_joint, r_tip, n, width, n_across):
     x = direction * t * length
     r = r_joint + (r_tip - r_joint) * t
     xz = torch.cat([torch.stack([x, -r], -1), torch.stack([x, r], -1)[1:-1]])
+    # the bottom run pushes forward along itself, the top run backward (tangents of the tapered loop)
+    run = torch.tensor([length, direction * (r_joint - r_tip)], dtype=torch.float64)
+    run = run / run.norm()
+    top = torch.stack([-run[0], run[1]])
+    dxz = torch.cat([run.expand(per_side, 2), top.expand(per_side - 2, 2)])
     # a few points around the tip so a wall in front of a raised flipper is felt
     k = max(0, n - xz.shape[0])
     if k:
         a = (torch.arange(k, dtype=torch.float64) + 1) / (k + 1) * math.pi
         tip = torch.stack([direction * (length + r_tip * torch.sin(a)), -r_tip * torch.cos(a)], -1)
         xz = torch.cat([xz, tip])
-    ys = torch.linspace(-width / 2, width / 2, n_across, dtype=torch.float64) if n_across > 1 else torch.zeros(1, dtype=torch.float64)
-    pts = torch.cat([torch.stack([xz[:, 0], torch.full_like(xz[:, 0], float(y)), xz[:, 1]], -1) for y in ys.tolist()])
-    return pts + torch.tensor(joint, dtype=torch.float64)
+        dxz = torch.cat([dxz, torch.stack([torch.cos(a), direction * torch.sin(a)], -1)])
+    return _rows(xz, dxz, width, n_across, list(joint))
 
 
 ROBOT_KEYS = ("name", "mass", "body", "tracks", "wheels", "flippers", "points", "points_mass_fraction",
-              "track_width", "slip_scale")
+              "track_width", "slip_scale", "drive_directions")
+#: ``drive_directions`` of a robot description: ``forward`` (default) drives every track/wheel point along
+#: the body's +x axis (projected on the ground's tangent plane), ``belt`` along its belt or rim (tangent of
+#: the loop: up at the front of a front arc, backwards on a top run). docs/physics.md compares them.
+DRIVE_DIRECTIONS = ("forward", "belt")
 
 
 def _build_from_description(desc, dtype, device, source):
@@ -427,20 +476,24 @@ def _build_from_description(desc, dtype, device, source):
         raise ConfigError(f"robot description {source}: missing required key 'mass' (total kg)")
     try:
         name = str(desc.get("name", Path(source).stem))
+        drive_directions = str(desc.get("drive_directions", "forward"))
+        if drive_directions not in DRIVE_DIRECTIONS:
+            raise ConfigError(f"robot description {source}: drive_directions must be one of {list(DRIVE_DIRECTIONS)}, "
+                              f"got {drive_directions!r}")
         mass = float(desc["mass"])
         groups = []  # (points [n,3], part name or None, flipper name or None, mass_fraction)
         body = desc.get("body")
         if body is not None:
             pts = _box_surface(body["size"], body.get("center", [0, 0, 0]), float(body.get("spacing", 0.1)))
-            groups.append((pts, None, None, body.get("mass_fraction"), None, None))
+            groups.append((pts[0], None, None, body.get("mass_fraction"), None, None, pts[1]))
         for tr in desc.get("tracks", []) or []:
             pts = _stadium(tr["center"], float(tr["length"]), float(tr["radius"]), int(tr.get("n_along", 30)),
                            float(tr.get("width", 0.0)), int(tr.get("n_across", 1)))
-            groups.append((pts, tr["name"], None, tr.get("mass_fraction"), float(tr["side"]), None))
+            groups.append((pts[0], tr["name"], None, tr.get("mass_fraction"), float(tr["side"]), None, pts[1]))
         for wh in desc.get("wheels", []) or []:
             pts = _wheel(wh["center"], float(wh["radius"]), float(wh.get("width", 0.0)), int(wh.get("n_around", 16)),
                          int(wh.get("n_across", 1)))
-            groups.append((pts, wh["name"], None, wh.get("mass_fraction"), float(wh["side"]), None))
+            groups.append((pts[0], wh["name"], None, wh.get("mass_fraction"), float(wh["side"]), None, pts[1]))
         for fl in desc.get("flippers", []) or []:
             d = float(fl["direction"])
             pts = _flipper(fl["joint"], d, float(fl["length"]), float(fl.get("radius_joint", 0.08)),
@@ -448,22 +501,23 @@ def _build_from_description(desc, dtype, device, source):
                            float(fl.get("width", 0.0)), int(fl.get("n_across", 1)))
             # positive angle raises the tip: a front flipper (+x) rotates about -y, a rear one about +y
             axis = [0.0, -d, 0.0]
-            groups.append((pts, fl.get("track", fl["name"]), fl["name"], fl.get("mass_fraction"),
-                           float(fl["side"]), (fl["joint"], axis)))
+            groups.append((pts[0], fl.get("track", fl["name"]), fl["name"], fl.get("mass_fraction"),
+                           float(fl["side"]), (fl["joint"], axis), pts[1]))
         if "points" in desc:  # explicit points: [[x, y, z], ...] with optional point_parts
             pts = torch.tensor(desc["points"], dtype=torch.float64).reshape(-1, 3)
-            groups.append((pts, None, None, desc.get("points_mass_fraction"), None, None))
+            groups.append((pts, None, None, desc.get("points_mass_fraction"), None, None, torch.zeros_like(pts)))
         if not groups:
             raise ConfigError(f"robot description {source} has no body, tracks, wheels, flippers or points")
         part_names, part_side, flipper_names, joints, axes = [], [], [], [], []
-        all_pts, all_m, all_part, all_flip = [], [], [], []
+        all_pts, all_m, all_part, all_flip, all_dir = [], [], [], [], []
         # mass_fraction per part; when any part leaves it out, every point gets the same mass
         if any(g[3] is None for g in groups):
             groups = [(g[0], g[1], g[2], float(g[0].shape[0])) + g[4:] for g in groups]
         frac_total = sum(float(g[3]) for g in groups)
-        for pts, part_name, flip_name, frac, side, joint in groups:
+        for pts, part_name, flip_name, frac, side, joint, dirs in groups:
             n = pts.shape[0]
             all_pts.append(pts)
+            all_dir.append(dirs)
             all_m.append(torch.full((n,), mass * float(frac) / frac_total / n, dtype=torch.float64))
             if part_name is None:
                 all_part.append(torch.full((n,), -1, dtype=torch.long))
@@ -485,6 +539,7 @@ def _build_from_description(desc, dtype, device, source):
                                  slip_scale=float(desc.get("slip_scale", 0.05)),
                                  flipper_joints=joints or None, flipper_axis=axes or None,
                                  point_flipper=torch.cat(all_flip), flipper_names=flipper_names,
+                                 drive_dir=torch.cat(all_dir) if drive_directions == "belt" else None,
                                  dtype=dtype, device=device)
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, (ConfigError, ShapeError)):

@@ -9,7 +9,8 @@
  *                 analytic stiffness slopes kx, ky (likewise),
  *                 phi = h - q_z (vertical penetration), L = sqrt(1 + hx^2 + hy^2), n = (-hx, -hy, 1) / L,
  *                 N = m_i relu(k phi L - d (q'.n)) [phi > 0]   (spring = -grad of 1/2 m k phi^2 along n),
- *                 slip = u_i (e_x - (e_x.n) n) - (q' - (q'.n) n),
+ *                 e_i = R d_i (the point's drive direction: its belt's pushing direction),
+ *                 slip = u_i (e_i - (e_i.n) n) - (q' - (q'.n) n),
  *                 f = N n + mu N tanh(|slip|_eps / (2 v_s)) slip / |slip|_eps - 1/2 m phi^2 (kx, ky, 0) [phi > 0]
  *   per rollout:  F = sum f - M g e_z, tau = sum r x f,
  *                 J wdot_b = R^T tau - w_b x J w_b,
@@ -68,6 +69,8 @@ typedef struct {
     /* pb block of rollout r at step k: pb + (r pb_rs + k pb_ts) N 3 (both 0: one shared [N, 3];
      * flippers: [R, N, 3] constant or [R, T, N, 3] per step); g_pb has the same layout */
     int64_t pb_rs, pb_ts;
+    const void *db;     /* drive directions (body axes), same layout as pb */
+    void *g_db;         /* their cotangents, same layout as g_pb */
 } mf_args;
 
 typedef struct {
@@ -161,6 +164,8 @@ typedef struct {
     /* scratch [N] */
     real *rx, *ry, *rz, *fa, *fb, *dh;
     real *px, *py, *pz;    /* the body points, structure of arrays */
+    real *dx, *dy, *dz;    /* their drive directions */
+    real *g_db;            /* [N, 3] private */
     real *u, *gu;          /* [N] track speeds of the step and their cotangents */
     int *base, *flags, *contact;
     state_t *sub;          /* [substeps] sub-step start states (backward) */
@@ -271,6 +276,12 @@ static inline void contact_force(const mf_args *p, const real *ex, real u, real 
     q->f[1] += q->gk * q->ky;
 }
 
+/* World drive direction e = R d_i of point i. */
+static inline void drive_axis(const worker_t *wk, const real *R, int i, real *e) {
+    const real d[3] = {wk->dx[i], wk->dy[i], wk->dz[i]};
+    matvec(R, d, e);
+}
+
 /* Phase 1 over all points: lever arms, grid coordinates and the penetration of the bilinear
  * height; phase 2 over the points below the surface: full contact force, summed into F, tau. */
 static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *u, forces_t *out) {
@@ -285,12 +296,13 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
     for (int i = 0; i < N; i++)
         if (wk->dh[i] > 0) wk->contact[nc++] = i;
     real F[3] = {0, 0, 0}, tau[3] = {0, 0, 0};
-    const real ex[3] = {R[0], R[3], R[6]};
     int kept = 0;
     for (int t = 0; t < nc; t++) {
         contact_t q;
         if (!contact_normal(p, tab, s, wk, wk->contact[t], &q)) continue;
         wk->contact[kept++] = q.i; /* the reverse pass visits only the points with a force */
+        real ex[3];
+        drive_axis(wk, R, q.i, ex);
         contact_force(p, ex, u[q.i], m_pts[q.i], &q);
         real rf[3];
         cross(q.r, q.f, rf);
@@ -343,9 +355,11 @@ static inline int points_vary(const mf_args *p) { return p->pb_rs != 0 || p->pb_
 /* The body points of rollout r at step k into the worker's structure-of-arrays copy. */
 static void load_points(worker_t *wk, int64_t r, int64_t k) {
     const mf_args *p = wk->p;
-    const real *pb = (const real *)p->pb + (r * p->pb_rs + k * p->pb_ts) * p->N * 3;
+    const int64_t off = (r * p->pb_rs + k * p->pb_ts) * p->N * 3;
+    const real *pb = (const real *)p->pb + off, *db = (const real *)p->db + off;
     for (int64_t i = 0; i < p->N; i++) {
         wk->px[i] = pb[3 * i]; wk->py[i] = pb[3 * i + 1]; wk->pz[i] = pb[3 * i + 2];
+        wk->dx[i] = db[3 * i]; wk->dy[i] = db[3 * i + 1]; wk->dz[i] = db[3 * i + 2];
     }
 }
 
@@ -415,7 +429,7 @@ static void *forward_worker(void *arg) {
  * replaced by the cotangent of s; gu [N] receives the track-speed cotangents; the map, point and
  * parameter gradients are accumulated into the worker's buffers. */
 static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s, const real *u, real dt,
-                     const real *gFt, real *g_pb, state_t *g, real *gu) {
+                     const real *gFt, real *g_pb, real *g_db, state_t *g, real *gu) {
     const mf_args *p = wk->p;
     const int64_t S = p->S;
     const real M = p->mass;
@@ -475,12 +489,12 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
     for (int l = 0; l < 3; l++) gi.w[l] += tmp[l];
 
     /* per contact point: f = N n + ft slip; F += f; tau += r x f */
-    const real ex[3] = {R[0], R[3], R[6]};
     const real c = 0.5 / p->vs;
-    real gex[3] = {0, 0, 0};
     for (int t = 0; t < fo.ncontact; t++) {
         contact_t q;
+        real ex[3], gex[3] = {0, 0, 0};
         contact_normal(p, tab, s, wk, wk->contact[t], &q);
+        drive_axis(wk, R, q.i, ex);
         contact_force(p, ex, u[q.i], m_pts[q.i], &q);
         /* the forward's intermediates, by the names of the formulas */
         const int i = q.i;
@@ -589,15 +603,15 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             gi.w[l] += t1[l];
             gr[l] += gq[l] + t2[l];
         }
-        const real pbi[3] = {wk->px[i], wk->py[i], wk->pz[i]};
-        real *gpbi = g_pb + 3 * i;
+        const real pbi[3] = {wk->px[i], wk->py[i], wk->pz[i]}, dbi[3] = {wk->dx[i], wk->dy[i], wk->dz[i]};
+        real *gpbi = g_pb + 3 * i, *gdbi = g_db + 3 * i;
         for (int a2 = 0; a2 < 3; a2++)
             for (int b2 = 0; b2 < 3; b2++) {
-                gi.R[3 * a2 + b2] += gr[a2] * pbi[b2];
+                gi.R[3 * a2 + b2] += gr[a2] * pbi[b2] + gex[a2] * dbi[b2]; /* r = R pb, e = R d */
                 gpbi[b2] += R[3 * a2 + b2] * gr[a2];
+                gdbi[b2] += R[3 * a2 + b2] * gex[a2];
             }
     }
-    for (int l = 0; l < 3; l++) gi.R[3 * l] += gex[l]; /* ex = R[:, 0] */
     *g = gi;
 }
 
@@ -623,7 +637,9 @@ static void *backward_worker(void *arg) {
             else saved_state(p, r, k - 1, &s);
             track_speeds(p, r, k, u);
             if (points_vary(p)) load_points(wk, r, k);
-            real *g_pb = points_vary(p) ? (real *)p->g_pb + (r * p->pb_rs + k * p->pb_ts) * N * 3 : wk->g_pb;
+            const int64_t pofs = (r * p->pb_rs + k * p->pb_ts) * N * 3;
+            real *g_pb = points_vary(p) ? (real *)p->g_pb + pofs : wk->g_pb;
+            real *g_db = points_vary(p) ? (real *)p->g_db + pofs : wk->g_db;
             memset(gu, 0, sizeof(real) * N);
             /* sub-step start states, recomputed from the step's start */
             wk->sub[0] = s;
@@ -635,7 +651,7 @@ static void *backward_worker(void *arg) {
             }
             const real *gFt = p->gFt ? (const real *)p->gFt + 3 * (r * T + k) : NULL;
             for (int64_t j = nsub - 1; j >= 0; j--)
-                step_vjp(wk, tab, gtab, &wk->sub[j], u, dt, j == nsub - 1 ? gFt : NULL, g_pb, &g, gu);
+                step_vjp(wk, tab, gtab, &wk->sub[j], u, dt, j == nsub - 1 ? gFt : NULL, g_pb, g_db, &g, gu);
             if (p->want_ctrl) {
                 real *gc = (real *)p->g_ctrl + (r * T + k) * C;
                 for (int64_t cc = 0; cc < C; cc++) {
@@ -660,18 +676,20 @@ static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, i
     wk->r0 = r0;
     wk->r1 = r1;
     int64_t N = p->N;
-    wk->rx = (real *)malloc(sizeof(real) * N * 11);
+    wk->rx = (real *)malloc(sizeof(real) * N * 14);
     wk->base = (int *)malloc(sizeof(int) * N * 3);
     wk->sub = (state_t *)malloc(sizeof(state_t) * (p->substeps > 0 ? p->substeps : 1));
     if (reverse) {
-        wk->g_pb = (real *)calloc(N * 4, sizeof(real));
+        wk->g_pb = (real *)calloc(N * 7, sizeof(real));
         if (!wk->g_pb) return -1;
         wk->g_m_pts = wk->g_pb + 3 * N;
+        wk->g_db = wk->g_pb + 4 * N;
     }
     if (!wk->rx || !wk->base || !wk->sub) return -1;
     wk->ry = wk->rx + N; wk->rz = wk->rx + 2 * N; wk->fa = wk->rx + 3 * N; wk->fb = wk->rx + 4 * N;
     wk->dh = wk->rx + 5 * N; wk->px = wk->rx + 6 * N; wk->py = wk->rx + 7 * N; wk->pz = wk->rx + 8 * N;
     wk->u = wk->rx + 9 * N; wk->gu = wk->rx + 10 * N;
+    wk->dx = wk->rx + 11 * N; wk->dy = wk->rx + 12 * N; wk->dz = wk->rx + 13 * N;
     wk->flags = wk->base + N; wk->contact = wk->base + 2 * N;
     load_points(wk, 0, 0);
     return 0;
@@ -735,9 +753,12 @@ static int run(const mf_args *p, int reverse) {
                     for (int64_t i = 0; i < table_len; i++) g_table[i] += wk[t].g_table[i];
                 }
                 if (p->want_params) {
-                    real *gpb = (real *)p->g_pb, *gm = (real *)p->g_m_pts;
+                    real *gpb = (real *)p->g_pb, *gdb = (real *)p->g_db, *gm = (real *)p->g_m_pts;
                     if (!points_vary(p))
-                        for (int64_t i = 0; i < 3 * p->N; i++) gpb[i] += wk[t].g_pb[i];
+                        for (int64_t i = 0; i < 3 * p->N; i++) {
+                            gpb[i] += wk[t].g_pb[i];
+                            gdb[i] += wk[t].g_db[i];
+                        }
                     for (int64_t i = 0; i < p->N; i++) gm[i] += wk[t].g_m_pts[i];
                     ((real *)p->g_mass)[0] += wk[t].g_mass;
                     for (int i = 0; i < 9; i++) {
