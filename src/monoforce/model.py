@@ -282,10 +282,11 @@ def load_checkpoint(path, map_location="cpu") -> dict:
         if path == shipped_checkpoint_path("synthetic"):
             hint = " (the shipped checkpoint is missing; produce it with `python benchmarks/train.py --produce-checkpoint`)"
         raise DataFormatError(f"checkpoint file {str(path)!r} does not exist{hint}")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as exc:  # truncated / not a torch file
-        raise DataFormatError(f"checkpoint {str(path)!r} could not be read: {exc}") from None
+    from .utils.torchfile import load_torch_file
+
+    # weights_only: a checkpoint is plain data (tensors, numbers, strings, lists, dicts); one carrying
+    # pickled objects is refused (it could run code), a damaged one is a DataFormatError naming it
+    ckpt = load_torch_file(path, "checkpoint", map_location=map_location)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise DataFormatError(f"{str(path)!r} is not a monoforce checkpoint (format {CHECKPOINT_FORMAT!r} expected)")
     for key in ("model", "encoder_config", "robot", "grid"):

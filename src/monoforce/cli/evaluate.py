@@ -27,8 +27,6 @@ def evaluate(rigid, vegetation, model_ckpt, lss_ckpt, nogeom_ckpt, completion_pa
     Writes OUT/tables.md and tables.json (Tables I-III), OUT/metrics.json, OUT/per_sample.json,
     OUT/figures/qualitative_<split>.png (Fig. 5) and OUT/figures/ood_wall.png + ood_wall.json (Fig. 6).
     """
-    import torch
-
     from monoforce.evaluate.completion import LidarCompletionNet
     from monoforce.evaluate.pipeline import Models, evaluate_splits
     from monoforce.evaluate.report import metrics_json, write_tables, aggregate_seeds
@@ -42,7 +40,9 @@ def evaluate(rigid, vegetation, model_ckpt, lss_ckpt, nogeom_ckpt, completion_pa
     load = lambda p: MonoForce.from_checkpoint(p) if p else None  # noqa: E731
     models = Models(monoforce=load(model_ckpt), lss_geom=load(lss_ckpt), monoforce_no_geom=load(nogeom_ckpt))
     if completion_path:
-        st = torch.load(completion_path, map_location="cpu")
+        from ..utils.torchfile import load_torch_file  # weights_only: plain data, never code
+
+        st = load_torch_file(completion_path, "completion-network checkpoint")
         net = LidarCompletionNet(st["width"], st["height_scale"])
         net.load_state_dict(st["model"])
         models.completion = net.eval()

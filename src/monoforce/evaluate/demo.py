@@ -115,7 +115,9 @@ def train_completion_net(cfg: DemoConfig, seqs: list, path: Path, log):
     from .completion import CompletionTrainConfig, LidarCompletionNet, train_completion
 
     if path.exists():
-        state = torch.load(path, map_location="cpu")
+        from ..utils.torchfile import load_torch_file  # weights_only: plain data, never code
+
+        state = load_torch_file(path, "completion-network checkpoint")
         net = LidarCompletionNet(state["width"], state["height_scale"])
         net.load_state_dict(state["model"])
         return net.eval()
