@@ -8,6 +8,7 @@ rotation plus the base position.
 from __future__ import annotations
 
 import hashlib
+import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -168,6 +169,23 @@ class MonoforceDataset(torch.utils.data.Dataset):
         return self.cache_dir / key / f"{seq.frame_names[k]}.pt"
 
 
+def _read_hm_cache(path: Path, grid: GridSpec) -> dict | None:
+    """A cached lidar heightmap ``{"height", "mask"}``, or None (with a warning naming the file) when the
+    file is damaged or does not match the grid: the caller then rebuilds it."""
+    from ..utils.torchfile import load_torch_file
+
+    try:
+        d = load_torch_file(path, "heightmap cache file")
+        shape = (grid.size, grid.size)
+        if not (isinstance(d, dict) and isinstance(d.get("height"), torch.Tensor) and isinstance(d.get("mask"), torch.Tensor)
+                and tuple(d["height"].shape) == shape and tuple(d["mask"].shape) == shape):
+            raise DataFormatError(f"heightmap cache file {str(path)!r} does not hold height and mask {list(shape)}")
+    except DataFormatError as exc:
+        warnings.warn(f"{exc}; rebuilding it from the point cloud", RuntimeWarning, stacklevel=3)
+        return None
+    return d
+
+
 def make_sample(seq: Sequence, k: int, ds: MonoforceDataset) -> Sample:
     """Build the :class:`Sample` of frame ``k`` of ``seq`` with the settings of ``ds``."""
     dt = ds.dtype
@@ -211,8 +229,8 @@ def make_sample(seq: Sequence, k: int, ds: MonoforceDataset) -> Sample:
         sample.cloud = cloud
         if ds.heightmap is not None:
             cache = ds._hm_cache_path(seq, k)
-            if cache is not None and cache.exists():
-                d = torch.load(cache, weights_only=True)
+            d = _read_hm_cache(cache, grid) if cache is not None and cache.exists() else None
+            if d is not None:
                 sample.hm_geom, sample.hm_geom_mask = d["height"].to(dt), d["mask"]
             else:
                 b2m = sample.base_to_map.to(torch.float32)

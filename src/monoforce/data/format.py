@@ -156,14 +156,25 @@ def _check_rigid(name, T, tol=2e-2):
         raise CalibrationError(f"{name}: rotation part is not a rotation (|R^T R - I| = {err:.3g}, det = {np.linalg.det(R):.3g})")
 
 
-def _read_yaml(path: Path):
+def read_text_file(path: Path, what: str = "file") -> str:
+    """The UTF-8 text of ``path``; DataFormatError naming the file when it is missing, unreadable or binary."""
     try:
-        with open(path) as f:
-            return yaml.safe_load(f)
+        return Path(path).read_bytes().decode("utf-8")
     except FileNotFoundError:
         raise DataFormatError(f"missing file {path}") from None
+    except UnicodeDecodeError as exc:
+        raise DataFormatError(f"{path}: not a text {what} (byte {exc.start} is not UTF-8: {exc.reason}); the file "
+                              f"is binary or corrupt") from None
+    except OSError as exc:
+        raise DataFormatError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+
+
+def _read_yaml(path: Path):
+    text = read_text_file(path, "YAML file")
+    try:
+        return yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise DataFormatError(f"{path}: not valid YAML ({exc})") from None
+        raise DataFormatError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
 
 
 def _yaml_matrix(path, key, entry, shape) -> np.ndarray:
@@ -235,13 +246,16 @@ def _transform_entry(T: np.ndarray) -> dict:
 # --------------------------------------------------------------------------- csv files
 def _read_csv(path: Path, ncols: int, what: str):
     """Read a comma-separated file with a header; returns (stamps [N] float64, values [N, ncols-1] float64)."""
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DataFormatError(f"missing file {path}") from None
+    text = read_text_file(path, f"{what} CSV file")
     lines = [ln for ln in text.splitlines() if ln.strip()]
     if not lines:
         raise DataFormatError(f"{path}: empty {what} file (expected a header line)")
+    if not text.endswith(("\n", "\r")) and len(lines) > 1:
+        # every writer ends a row with a line break: without one the file was cut inside its last row (a
+        # number cut short still parses, so the count of values alone cannot tell)
+        raise DataFormatError(f"{path}: line {text.count(chr(10)) + 1} (the last) has no line end: the file is "
+                              f"truncated inside its last row {lines[-1][:80]!r} (if the row is complete, end "
+                              f"the file with a newline)")
     header = [h.strip() for h in lines[0].split(",")]
     if header[0] != "stamp" or len(header) != ncols:
         raise DataFormatError(f"{path}: header must be 'stamp' + {ncols - 1} columns, got {header}")

@@ -334,6 +334,8 @@ def load_config(name_or_path="default", overrides=None) -> TrainConfig:
     if base == CONFIG_DIR:
         base = None
     return config_from_dict(data, source=str(path), base_dir=base)
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}): the config file is binary or corrupt") from None
 
 
 def dump_config(cfg: TrainConfig) -> str:
