@@ -7,13 +7,17 @@ robot with the given controls on the predicted terrain and writes, atomically:
 
 * ``terrain.npz`` — ``height_geom``, ``height_diff``, ``height_terrain`` (m), ``stiffness`` (s^-2),
   ``damping`` (s^-1), ``friction`` as ``[H, W]`` maps in the map frame (first index +x, second +y),
-  plus ``resolution``, ``size``, ``extent``;
+  ``visible`` ``[H, W]`` bool (a camera sees the cell), plus ``resolution``, ``size``, ``extent``;
 * ``trajectory.npz`` (``t [T]``, ``x [T,3]``, ``R [T,3,3]``, ``v``, ``omega``, ``left_map``) and
   ``trajectory.csv`` (t, x, y, z, roll, pitch, yaw, vx, vy, vz, wx, wy, wz);
 * ``contact_forces.npz`` — ``forces [T,N,3]`` N and ``points [T,N,3]`` m (map frame) per robot point;
 * ``controls.csv`` — the commands simulated (t, v, w);
 * ``front.png`` — the front image with the predicted terrain and the trajectory projected onto it
-  (plumb_bob distortion), ``view3d.png`` — a 3D view; ``summary.json``.
+  (plumb_bob distortion), ``view3d.png`` — a 3D view of the cells a camera sees; ``summary.json``.
+
+With ``--controls recorded`` the recorded path is drawn in both figures and scored (``dx``, ``dR``
+at the recorded stamps, as in ``monoforce evaluate``). A warning goes to stderr when the input is
+far from what the checkpoint was trained on (image size, synthetic checkpoint on real images).
 """
 from __future__ import annotations
 
@@ -87,7 +91,66 @@ def _savez(path, **arrays):
         np.savez_compressed(f, **arrays)
 
 
-def front_figure(path, sample, maps, traj_x, grid, camera=None):
+#: input images whose height or width differ from the checkpoint's by more than this factor get a warning
+IMAGE_SIZE_TOLERANCE = 1.25
+#: cells nearer than this to a camera (m) do not count as seen (behind or at the lens)
+MIN_VISIBLE_DEPTH = 0.3
+
+
+def visible_cells(sample, height, grid):
+    """``[H, W]`` bool: the cell centre at ``height`` projects into at least one camera's image."""
+    import torch
+
+    from ..geometry import invert_transform, project_points, transform_points
+
+    gx, gy = grid.meshgrid(dtype=torch.float64)
+    pts = torch.stack([gx, gy, torch.as_tensor(height, dtype=torch.float64)], -1).reshape(-1, 3)
+    seen = torch.zeros(pts.shape[0], dtype=torch.bool)
+    H, W = sample.images.shape[-2:] if sample.images is not None else sample.image_hw
+    for c in range(len(sample.camera_names)):
+        T_cam_map = invert_transform(sample.base_to_map.double() @ sample.cam_to_base[c].double())
+        uv, depth, ok = project_points(transform_points(T_cam_map, pts), sample.intrinsics[c].double(),
+                                       sample.distortion[c].double())
+        seen |= ok & (depth > MIN_VISIBLE_DEPTH) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    return seen.reshape(grid.size, grid.size).numpy()
+
+
+def distribution_warnings(model, checkpoint, sample, source) -> list[str]:
+    """Why the input may be far from the checkpoint's training data (image size, real vs synthetic)."""
+    out = []
+    h, w = (int(a) for a in sample.images.shape[-2:])
+    if model.image_size:
+        th, tw = model.image_size
+        r = max(h / th, th / h, w / tw, tw / w)
+        if r > IMAGE_SIZE_TOLERANCE:
+            out.append(f"the images are {h}x{w} px, the checkpoint was trained on {th}x{tw}: they are resized, "
+                       "and predictions from images this far from the training size are unreliable")
+    if str(checkpoint) == "synthetic" and source == "real":
+        out.append("the shipped 'synthetic' checkpoint was trained on the synthetic world only; on real images "
+                   "expect large errors (train or fine-tune on real data, docs/training.md)")
+    return out
+
+
+def score_recorded(traj, sample, grid):
+    """dx, dR of the rollout against the recorded poses at their stamps (None without a recording)."""
+    import torch
+
+    from ..evaluate.metrics import trajectory_errors
+
+    if not sample.has_trajectory or sample.traj_x is None:
+        return None
+    t = sample.traj_t.to(traj.x)
+    keep = t <= float(traj.t[-1]) + 1e-6
+    if int(keep.sum()) < 2:
+        return None
+    xp, Rp = traj.interpolate(t[keep])
+    err = trajectory_errors(xp[:1], Rp[:1], sample.traj_x[keep].to(xp)[None], sample.traj_R[keep].to(Rp)[None],
+                            grid=grid)
+    return {"dx_m": float(err.dx_per_sample[0]), "dR_deg": math.degrees(float(err.dR_per_sample[0])),
+            "final_dx_m": float(err.final_dx[0]), "recorded_poses": int(err.n_poses[0])}
+
+
+def front_figure(path, sample, maps, traj_x, grid, camera=None, recorded_x=None):
     """Front image with the predicted support height (colour) and the trajectory projected onto it."""
     import matplotlib
 
@@ -122,6 +185,11 @@ def front_figure(path, sample, maps, traj_x, grid, camera=None):
     uv_t, d_t, ok_t = project_points(transform_points(T_cam_map, tx), K, dist)
     in_t = ok_t & (uv_t[:, 0] >= -W) & (uv_t[:, 0] < 2 * W) & (uv_t[:, 1] >= -H) & (uv_t[:, 1] < 2 * H)
     ax.plot(uv_t[in_t, 0], uv_t[in_t, 1], "r-", lw=2.5, label="predicted trajectory")
+    if recorded_x is not None:
+        rx = torch.as_tensor(recorded_x, dtype=torch.float64)
+        uv_r, _, ok_r = project_points(transform_points(T_cam_map, rx), K, dist)
+        in_r = ok_r & (uv_r[:, 0] >= -W) & (uv_r[:, 0] < 2 * W) & (uv_r[:, 1] >= -H) & (uv_r[:, 1] < 2 * H)
+        ax.plot(uv_r[in_r, 0], uv_r[in_r, 1], "w--", lw=2.0, label="recorded trajectory")
     ax.set_xlim(0, W)
     ax.set_ylim(H, 0)
     ax.set_title(f"{names[c]}: terrain and trajectory (plumb_bob projection)")
@@ -132,8 +200,9 @@ def front_figure(path, sample, maps, traj_x, grid, camera=None):
     plt.close(fig)
 
 
-def view3d_figure(path, maps, traj_x, grid, forces=None, points=None):
-    """3D surface of H_t coloured by friction, with the trajectory and the final contact forces."""
+def view3d_figure(path, maps, traj_x, grid, forces=None, points=None, visible=None, recorded_x=None):
+    """3D surface of H_t coloured by friction, with the trajectory and the final contact forces;
+    cells no camera sees (``visible`` False) are left out."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -143,15 +212,20 @@ def view3d_figure(path, maps, traj_x, grid, forces=None, points=None):
     from ..utils.io import atomic_write
 
     gx, gy = (a.numpy() for a in grid.meshgrid())
-    ht = np.asarray(maps["height_terrain"])
+    ht = np.asarray(maps["height_terrain"], dtype=float)
     mu = np.asarray(maps["friction"])
+    if visible is not None and visible.any():
+        ht = np.where(visible, ht, np.nan)  # plot_surface leaves NaN cells out
     step = max(1, grid.size // 64)
     fig = plt.figure(figsize=(9, 7))
     ax = fig.add_subplot(111, projection="3d")
-    norm = plt.Normalize(float(mu.min()), float(mu.max()) + 1e-9)
+    seen_mu = mu[visible] if visible is not None and visible.any() else mu
+    norm = plt.Normalize(float(seen_mu.min()), float(seen_mu.max()) + 1e-9)
     ax.plot_surface(gx[::step, ::step], gy[::step, ::step], ht[::step, ::step], facecolors=cm.YlGn(norm(mu[::step, ::step])),
                     rstride=1, cstride=1, linewidth=0, antialiased=False, shade=False, alpha=0.85)
     ax.plot(traj_x[:, 0], traj_x[:, 1], traj_x[:, 2], "r-", lw=2.5, label="trajectory (base_link)", zorder=10)
+    if recorded_x is not None:
+        ax.plot(recorded_x[:, 0], recorded_x[:, 1], recorded_x[:, 2], "k--", lw=2.0, label="recorded", zorder=10)
     if forces is not None and points is not None:
         f, p = forces[-1], points[-1]
         s = 0.3 / max(float(np.linalg.norm(f, axis=-1).max()), 1e-6)  # longest arrow 0.3 m
@@ -163,7 +237,8 @@ def view3d_figure(path, maps, traj_x, grid, forces=None, points=None):
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("H_t [m]")
-    ax.set_title("predicted terrain (support height H_t) and trajectory, map frame")
+    ax.set_title("predicted terrain (support height H_t) where a camera sees it, and trajectory, map frame"
+                 if visible is not None else "predicted terrain (support height H_t) and trajectory, map frame")
     ax.legend(loc="upper left")
     with atomic_write(path) as f:
         fig.savefig(f, format="png", dpi=90, bbox_inches="tight")
@@ -179,7 +254,8 @@ def view3d_figure(path, maps, traj_x, grid, forces=None, points=None):
 @click.option("--v", "v", default=0.5, show_default=True, help="Constant forward speed command, m/s.")
 @click.option("--w", "w", default=0.0, show_default=True, help="Constant yaw-rate command, rad/s.")
 @click.option("--controls", default=None, help="CSV with header t,v,w (held between rows), or 'recorded'.")
-@click.option("--duration", default=5.0, show_default=True, help="Seconds to simulate.")
+@click.option("--duration", default=5.0, show_default=True, type=click.FloatRange(0.0, min_open=True),
+              help="Seconds to simulate (> 0).")
 @click.option("--robot", default=None, help="Robot of sequences without meta.yaml (default: the checkpoint's).")
 @click.option("--cameras", default=None, help="Comma-separated camera names (default: all of the sequence).")
 @click.option("--device", default="cpu", show_default=True, help="cpu | cuda | auto")
@@ -207,6 +283,8 @@ def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot,
                               heightmap=None)
         k = _pick_frame(ds, stamp, index)
         sample = ds[k]
+        for msg in distribution_warnings(model, checkpoint, sample, ds.sequences[0].source):
+            click.echo(f"warning: {msg}", err=True)
         if sample.robot != model.robot_name:
             click.echo(f"warning: the sequence is for robot {sample.robot!r}, the checkpoint for "
                        f"{model.robot_name!r}; simulating {model.robot_name!r}", err=True)
@@ -227,7 +305,9 @@ def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot,
     rpy = matrix_to_rpy(traj.R[0].double()).cpu().numpy()
     out.mkdir(parents=True, exist_ok=True)
     g = model.grid
-    _savez(out / "terrain.npz", **maps, resolution=g.resolution, size=g.size, extent=np.array(g.extent))
+    visible = visible_cells(sample, maps["height_terrain"], g)
+    _savez(out / "terrain.npz", **maps, visible=visible, resolution=g.resolution, size=g.size,
+           extent=np.array(g.extent))
     _savez(out / "trajectory.npz", t=t, x=x, R=R, v=vel, omega=om, left_map=traj.left_map[0].cpu().numpy(),
            x0=traj.initial.x[0].cpu().numpy(), R0=traj.initial.R[0].cpu().numpy())
     _write_csv(out / "trajectory.csv", ["t", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "wx", "wy", "wz"],
@@ -241,10 +321,15 @@ def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot,
             arrays["points"] = points
         _savez(out / "contact_forces.npz", **arrays)
     _write_csv(out / "controls.csv", ["t", "v", "w"], np.concatenate([model.dt * np.arange(len(ctrl))[:, None], ctrl], 1))
+    recorded = score = None
+    if controls == "recorded":
+        score = score_recorded(traj, sample, g)
+        if score is not None:
+            recorded = sample.traj_x[sample.traj_t <= float(t[-1]) + 1e-6].double().numpy()
     if not no_figures:
         traj_full = np.concatenate([traj.initial.x[0].cpu().numpy()[None], x], 0)
-        front_figure(out / "front.png", sample, maps, traj_full, g)
-        view3d_figure(out / "view3d.png", maps, traj_full, g, forces, points)
+        front_figure(out / "front.png", sample, maps, traj_full, g, recorded_x=recorded)
+        view3d_figure(out / "view3d.png", maps, traj_full, g, forces, points, visible=visible, recorded_x=recorded)
     summary = {
         "sequence": str(sequence), "frame": sample.stamp_name, "frame_index": k, "cameras": list(sample.camera_names),
         "checkpoint": str(checkpoint), "robot": model.robot_name,
@@ -253,8 +338,13 @@ def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot,
         "max_abs_roll_deg": float(np.degrees(np.abs(rpy[:, 0]).max())),
         "max_abs_pitch_deg": float(np.degrees(np.abs(rpy[:, 1]).max())),
         "left_map": bool(traj.left_map[0].any()),
+        "visible_cells_fraction": float(visible.mean()),
+        "recorded_path_errors": score,
         "files": sorted(p.name for p in out.iterdir() if not p.name.startswith(".")),
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     click.echo(f"frame {sample.stamp_name} of {sequence}: final position "
-               f"({x[-1, 0]:.2f}, {x[-1, 1]:.2f}, {x[-1, 2]:.2f}) m after {t[-1]:.1f} s; outputs in {out}")
+               f"({x[-1, 0]:.2f}, {x[-1, 1]:.2f}, {x[-1, 2]:.2f}) m after {t[-1]:.1f} s; "
+               f"max |roll| {summary['max_abs_roll_deg']:.1f}°, max |pitch| {summary['max_abs_pitch_deg']:.1f}°"
+               + (f"; vs recorded: dx {score['dx_m']:.3f} m, dR {score['dR_deg']:.1f}°" if score else "")
+               + f"; outputs in {out}")
