@@ -101,9 +101,11 @@ def test_labels_round_trip(toy, tmp_path):
 
 
 def test_camera_info_and_transformations_readers_accept_ros_files():
-    root = "/work/shared/data/rough-sample/marv/calibration"
-    if not __import__("os").path.isdir(root):
-        pytest.skip("real sample not available")
+    from monoforce.data.testing import real_marv_sample
+
+    root = real_marv_sample() / "calibration"
+    if not root.is_dir():
+        pytest.skip(f"real sample not available at {root} (set MONOFORCE_REAL_DATA)")
     cal = read_camera_info(f"{root}/cameras/camera_front.yaml")
     assert (cal.width, cal.height) == (1920, 1200) and abs(cal.dist[0] + 0.226817) < 1e-9
     tr = read_transformations(f"{root}/transformations.yaml")  # values are strings there

@@ -13,9 +13,12 @@ import torch
 from monoforce.data import MonoforceDataset, collate_samples, interpolate_holes, load_sequence
 from monoforce.geometry import GridSpec, invert_transform, project_points
 
-REAL = Path("/work/shared/data/rough-sample/marv")
+from monoforce.data.testing import real_marv_sample
+
+REAL = real_marv_sample()
 FIGURE = Path(__file__).resolve().parents[1] / "docs" / "figures" / "real_lidar_heightmap.png"
-pytestmark = pytest.mark.skipif(not (REAL / "calibration").is_dir(), reason="real sample /work/shared/data absent")
+pytestmark = pytest.mark.skipif(not (REAL / "calibration").is_dir(),
+                                reason=f"real sample absent at {REAL} (set MONOFORCE_REAL_DATA)")
 
 
 @pytest.fixture(scope="module")

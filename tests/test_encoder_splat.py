@@ -184,11 +184,8 @@ def test_model_splat_index_cache_and_methods_agree():
         torch.testing.assert_close(a[key], explicit[key])
 
 
-# the real sample lives next to the repository (../shared) or, on the development machine, at /work/shared;
-# a clone elsewhere (CI, /tmp) must still find it rather than silently skip
-MARV = next((p for p in (__import__("pathlib").Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-                         / "rough-sample" / "marv", __import__("pathlib").Path("/work/shared/data/rough-sample/marv"))
-             if (p / "calibration").exists()), __import__("pathlib").Path("/work/shared/data/rough-sample/marv"))
+# the real sample lives next to the repository (../shared) or where MONOFORCE_REAL_DATA says
+MARV = __import__("monoforce.data.testing", fromlist=["real_marv_sample"]).real_marv_sample()
 
 
 @pytest.mark.skipif(not (MARV / "calibration").exists(), reason="real MARV sample not available")

@@ -5,9 +5,10 @@ import pytest
 import torch
 
 import monoforce as mf
+from monoforce.data.testing import shared_path
 from monoforce.errors import ConfigError
 
-MESH = Path(__file__).resolve().parents[2] / "shared" / "robots" / "tradr.obj"
+MESH = shared_path("robots", "tradr.obj")
 
 
 def test_from_yaml_roundtrip(tmp_path):

@@ -10,13 +10,13 @@ import torch
 from click.testing import CliRunner
 
 from monoforce.cli import main
-from monoforce.data.testing import write_toy_sequence
+from monoforce.data.testing import real_marv_sample, write_toy_sequence
 from monoforce.learn.config import config_from_dict
 from monoforce.learn.train import build_model
 from monoforce.utils.io import atomic_save_torch
 
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "rough-sample" / "marv"
+REAL = real_marv_sample()
 TINY_ENCODER = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,
                 "depth_step": 1.0, "drop_connect_rate": 0.0}
 

@@ -35,7 +35,7 @@ def world():
 @click.option("--image-every", default=1, show_default=True, type=click.IntRange(1), help="Render images every k-th frame.")
 @click.option("--world-size", default=512, show_default=True, type=click.IntRange(32), help="World cells per side (0.1 m).")
 @click.option("--support-mesh", default=None, type=click.Path(dir_okay=False, exists=True),
-              help="OBJ mesh used as the rigid ground shape (e.g. /work/shared/data/terrain-mesh/terrain.obj).")
+              help="OBJ mesh used as the rigid ground shape (e.g. terrain-mesh/terrain.obj of the data sample).")
 @click.option("--lidar-beams", default=32, show_default=True, type=click.IntRange(1))
 @click.option("--lidar-azimuths", default=1024, show_default=True, type=click.IntRange(8))
 def generate(out, sequences, scene, seed, frames, robot, image_size, difficulty, duration, image_every, world_size,

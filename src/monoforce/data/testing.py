@@ -7,6 +7,7 @@ small cameras with plumb_bob distortion, base poses at 10 Hz, controls at 20 Hz 
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,31 @@ from .format import CameraCalibration, SequenceWriter
 #: lidar mounted like MARV's os_sensor: yawed by 135 deg, 0.4 m up
 T_BASE_LIDAR = np.array([[-0.70710678, -0.70710678, 0, 0.065], [0.70710678, -0.70710678, 0, 0.0],
                          [0, 0, 1, 0.408], [0, 0, 0, 1.0]])
+
+
+#: environment variables naming the project's shared folder (``paper/``, ``data/``, ``robots/``) and the real
+#: data folder (``rough-sample/``, ``terrain-mesh/``), for tests and benchmarks run away from a checkout
+SHARED_ENV = "MONOFORCE_SHARED"
+REAL_DATA_ENV = "MONOFORCE_REAL_DATA"
+
+
+def shared_path(*parts: str) -> Path:
+    """A path in the shared folder: ``$MONOFORCE_SHARED``, else ``../shared`` beside the source checkout."""
+    root = os.environ.get(SHARED_ENV)
+    base = Path(root) if root else Path(__file__).resolve().parents[3].parent / "shared"
+    return base.joinpath(*parts)
+
+
+def real_data_path(*parts: str) -> Path:
+    """A path in the real data sample: ``$MONOFORCE_REAL_DATA``, else ``shared_path("data")``. The one lookup the
+    tests use, so that wherever the sample is present they run instead of being skipped."""
+    root = os.environ.get(REAL_DATA_ENV)
+    return (Path(root) if root else shared_path("data")).joinpath(*parts)
+
+
+def real_marv_sample() -> Path:
+    """The real ROUGH MARV sequence folder (may not exist: check ``(path / "calibration").is_dir()``)."""
+    return real_data_path("rough-sample", "marv")
 
 
 def toy_cameras(width: int = 64, height: int = 40) -> list[CameraCalibration]:

@@ -283,7 +283,7 @@ def make_world(scene: str = "mixed", seed: int = 0, difficulty: float = 0.5, siz
         seed: random seed (a ``torch.Generator`` is seeded with it; nothing global is touched).
         difficulty: 0..1; scales hill amplitude, ditch depth, obstacle density and height, grass height.
         size: cells per side; resolution: m per cell (default 512 x 0.1 m = 51.2 m).
-        support_mesh: optional path to an OBJ mesh (e.g. ``/work/shared/data/terrain-mesh/terrain.obj``)
+        support_mesh: optional path to an OBJ mesh (e.g. ``terrain-mesh/terrain.obj`` of the data sample)
             rasterised as the rigid ground shape instead of the procedural hills.
         config: override the scene's :class:`SceneConfig`.
         clear_radius: m; no rigid obstacle within this distance of the origin.
