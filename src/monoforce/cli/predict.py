@@ -91,7 +91,8 @@ def _savez(path, **arrays):
         np.savez_compressed(f, **arrays)
 
 
-#: input images whose height or width differ from the checkpoint's by more than this factor get a warning
+#: input images smaller than the checkpoint's training size (or of another aspect ratio) by more than
+#: this factor get a warning; larger ones are simply downsampled
 IMAGE_SIZE_TOLERANCE = 1.25
 #: cells nearer than this to a camera (m) do not count as seen (behind or at the lens)
 MIN_VISIBLE_DEPTH = 0.3
@@ -121,10 +122,13 @@ def distribution_warnings(model, checkpoint, sample, source) -> list[str]:
     h, w = (int(a) for a in sample.images.shape[-2:])
     if model.image_size:
         th, tw = model.image_size
-        r = max(h / th, th / h, w / tw, tw / w)
-        if r > IMAGE_SIZE_TOLERANCE:
-            out.append(f"the images are {h}x{w} px, the checkpoint was trained on {th}x{tw}: they are resized, "
-                       "and predictions from images this far from the training size are unreliable")
+        aspect = (w / h) / (tw / th)
+        if max(th / h, tw / w) > IMAGE_SIZE_TOLERANCE:
+            out.append(f"the images are {h}x{w} px, smaller than the checkpoint's training size {th}x{tw}: they "
+                       "are upsampled, and predictions from images this far from the training data are unreliable")
+        elif max(aspect, 1 / aspect) > IMAGE_SIZE_TOLERANCE:
+            out.append(f"the images are {h}x{w} px, the checkpoint was trained on {th}x{tw}: the aspect ratio differs "
+                       f"by {max(aspect, 1 / aspect):.2f}x, so the resized images are cropped or stretched")
     if str(checkpoint) == "synthetic" and source == "real":
         out.append("the shipped 'synthetic' checkpoint was trained on the synthetic world only; on real images "
                    "expect large errors (train or fine-tune on real data, docs/training.md)")
