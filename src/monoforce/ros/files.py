@@ -3,7 +3,8 @@
 Every file below is understood without options:
 
 * ``monoforce predict``: ``terrain.npz`` (``height_geom``, ``height_terrain``, ``height_diff``,
-  ``stiffness``, ``damping``, ``friction``, ``resolution``, ``size``, ``extent``) and
+  ``stiffness``, ``damping``, ``friction``, ``visible`` (blanks the cells no camera sees),
+  ``resolution``, ``size``, ``extent``) and
   ``trajectory.npz`` (``t``, ``x``, ``R``, ...);
 * ``monoforce fit-terrain`` labels ``SEQ/labels/<stamp>.npz`` (``height``, ``mask``, properties,
   ``grid_resolution``, report scalars): ``mask`` blanks cells (NaN) instead of becoming a layer;
@@ -25,8 +26,8 @@ from .messages import LAYER_ALIASES, LAYERS
 
 #: keys holding the cell size, m, in the order they are looked up
 RESOLUTION_KEYS = ("resolution", "grid_resolution")
-#: keys holding the validity mask of every layer (True = valid)
-MASK_KEYS = ("mask",)
+#: keys holding the validity mask of every layer (True = valid): a label's W_t, predict's camera visibility
+MASK_KEYS = ("mask", "visible")
 #: keys that hold per-map stamps, s
 STAMP_KEYS = ("stamps",)
 
@@ -63,7 +64,9 @@ def read_map_arrays(arrays: dict, what: str = "maps") -> MapFile:
     for k in RESOLUTION_KEYS:
         arrays.pop(k, None)
     stamps = next((np.asarray(arrays.pop(k), dtype=np.float64).reshape(-1) for k in STAMP_KEYS if k in arrays), None)
-    mask = next((np.asarray(arrays.pop(k)).astype(bool) for k in MASK_KEYS if k in arrays), None)
+    mask = next((np.asarray(arrays[k]).astype(bool) for k in MASK_KEYS if k in arrays), None)
+    for k in MASK_KEYS:
+        arrays.pop(k, None)
     cands = {k: a for k, a in arrays.items() if a.ndim in (2, 3) and a.dtype.kind in "fiub"}
     if not cands:
         raise DataFormatError(f"{what} holds no [H, W] or [N, H, W] layer; arrays: "
