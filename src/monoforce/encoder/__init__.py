@@ -23,7 +23,7 @@ from .config import DEFAULT_PROPERTY_RANGES, AugmentationConfig, EncoderConfig
 from .frustum import depth_bins, frustum, frustum_to_map
 from .model import OUTPUT_KEYS, TerrainEncoder
 from .splat import (
-    QuickCumsum, SplatIndex, build_splat_index, splat, splat_cumsum, splat_geometry, splat_geometry_cumsum,
+    QuickCumsum, SplatIndex, build_splat_index, concat_splat_indices, splat, splat_cumsum, splat_geometry, splat_geometry_cumsum,
     voxel_coordinates, voxel_pool_cumsum,
 )
 
@@ -31,7 +31,7 @@ __all__ = [
     "TerrainEncoder", "EncoderConfig", "AugmentationConfig", "OUTPUT_KEYS", "DEFAULT_PROPERTY_RANGES",
     "CamEncoder", "EfficientNetLite0Trunk", "efficientnet_lite0_weights_path", "BEVNet", "TerrainHeads",
     "depth_bins", "frustum", "frustum_to_map",
-    "SplatIndex", "build_splat_index", "splat", "splat_cumsum", "splat_geometry", "splat_geometry_cumsum",
+    "SplatIndex", "build_splat_index", "concat_splat_indices", "splat", "splat_cumsum", "splat_geometry", "splat_geometry_cumsum",
     "voxel_coordinates", "voxel_pool_cumsum", "QuickCumsum",
     "ImageAugmentation", "sample_augmentation", "augmentation_matrix", "post_transform", "apply_augmentation",
     "augment_images",

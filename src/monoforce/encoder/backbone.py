@@ -94,7 +94,12 @@ class CamEncoder(nn.Module):
         self.depthnet = nn.Conv2d(fuse_channels, depth_bins + feature_channels, 1)
 
     def forward(self, x: torch.Tensor):
-        f16, f32 = self.trunk(x)
+        return self.head(*self.trunk(x))
+
+    def head(self, f16: torch.Tensor, f32: torch.Tensor):
+        """Everything after the trunk: ``f16 [M, 112, h/16, w/16]``, ``f32 [M, 320, h/32, w/32]`` ->
+        ``depth_logits [M, D, h/16, w/16]``, ``features [M, C, h/16, w/16]`` (cached trunk features
+        with a frozen trunk enter here)."""
         up = F.interpolate(f32, size=f16.shape[-2:], mode="bilinear", align_corners=False)
         y = self.depthnet(self.fuse(torch.cat([f16, up], 1)))
         return y[:, : self.D], y[:, self.D:]

@@ -104,14 +104,42 @@ class TerrainEncoder(nn.Module):
         self._splat_cache.clear()
 
     # ------------------------------------------------------------------ network
-    def encode_images(self, images: torch.Tensor):
-        """``images [B, N, 3, h, w]`` 0..1 -> depth probabilities ``[B, N, D, fh, fw]``, features ``[B, N, C, fh, fw]``."""
+    def train(self, mode: bool = True) -> "TerrainEncoder":
+        """As ``nn.Module.train``, but a frozen trunk (``config.freeze_backbone``) always stays in eval
+        mode: its BatchNorm uses the ImageNet running statistics and stochastic depth is off, so its
+        features are a fixed function of the image (what lets the trainer cache them)."""
+        super().train(mode)
+        if self.config.freeze_backbone:
+            self.cam_encoder.trunk.eval()
+        return self
+
+    def trunk_features(self, images: torch.Tensor):
+        """``images [B, N, 3, h, w]`` 0..1 -> the trunk's ``f16 [B, N, 112, h/16, w/16]`` and
+        ``f32 [B, N, 320, h/32, w/32]`` (contiguous). With a frozen trunk these depend on the image
+        only: compute them once and pass them to :meth:`forward` as ``trunk_features``."""
         B, N = images.shape[:2]
         x = images.reshape(B * N, *images.shape[2:])
         x = (x - self.image_mean.to(x.dtype)) / self.image_std.to(x.dtype)
         if self.config.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        logits, feats = self.cam_encoder(x)
+        f16, f32 = self.cam_encoder.trunk(x)
+        return (f16.contiguous().view(B, N, *f16.shape[1:]), f32.contiguous().view(B, N, *f32.shape[1:]))
+
+    def encode_images(self, images: torch.Tensor | None = None, trunk_features=None):
+        """``images [B, N, 3, h, w]`` 0..1 (or precomputed ``trunk_features``, see :meth:`trunk_features`)
+        -> depth probabilities ``[B, N, D, fh, fw]``, features ``[B, N, C, fh, fw]``."""
+        if trunk_features is None:
+            if images is None:
+                raise ShapeError("encode_images needs images [B, N, 3, h, w] or trunk_features")
+            trunk_features = self.trunk_features(images)
+        f16, f32 = trunk_features
+        B, N = f16.shape[:2]
+        f16 = f16.reshape(B * N, *f16.shape[2:])
+        f32 = f32.reshape(B * N, *f32.shape[2:])
+        if self.config.channels_last:
+            f16 = f16.contiguous(memory_format=torch.channels_last)
+            f32 = f32.contiguous(memory_format=torch.channels_last)
+        logits, feats = self.cam_encoder.head(f16, f32)
         depth = logits.softmax(1)
         fh, fw = depth.shape[-2:]
         return depth.view(B, N, -1, fh, fw), feats.view(B, N, -1, fh, fw)
@@ -119,7 +147,8 @@ class TerrainEncoder(nn.Module):
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, distortion: torch.Tensor | None = None,
                 cam_to_map: torch.Tensor | None = None, post_rot: torch.Tensor | None = None,
                 post_tran: torch.Tensor | None = None, splat_index: SplatIndex | None = None,
-                splat_method: str = "index", return_aux: bool = False) -> dict[str, torch.Tensor]:
+                splat_method: str = "index", return_aux: bool = False,
+                trunk_features=None) -> dict[str, torch.Tensor]:
         """Predict terrain maps in the map frame.
 
         Args:
@@ -135,6 +164,10 @@ class TerrainEncoder(nn.Module):
             splat_method: ``"index"`` (fast, default) or ``"cumsum"`` (LSS reference, for checks).
             return_aux: also return ``depth [B, N, D, fh, fw]`` (probabilities), ``bev_mass
                 [B, Z, S, S]`` (depth mass per voxel) and ``bev_height [B, Z, S, S]`` m (expected height).
+            trunk_features: ``(f16 [B, N, 112, h/16, w/16], f32 [B, N, 320, h/32, w/32])`` from
+                :meth:`trunk_features` of these (augmented) images: the trunk is skipped and
+                ``images`` may be None (its shape is still checked when given). Only valid for a
+                frozen trunk (``config.freeze_backbone``), whose features do not change in training.
 
         Returns:
             dict of ``[B, S, S]`` maps (first index along +x, second along +y, ``config.grid``):
@@ -142,17 +175,31 @@ class TerrainEncoder(nn.Module):
             ``stiffness`` s^-2, ``damping`` s^-1 (per unit point mass), ``friction`` (mu),
             each inside ``self.property_ranges``.
         """
-        if images.dim() != 5:
-            raise ShapeError(f"images must have shape [B, Ncam, 3, h, w], got {list(images.shape)}")
-        B, N = images.shape[:2]
         h, w = self.config.image_size
-        check_shape("images", images, (B, N, 3, h, w))
+        if trunk_features is not None:
+            if not self.config.freeze_backbone:
+                raise ShapeError("trunk_features are only valid with a frozen trunk (config.freeze_backbone): "
+                                 "a trained trunk's features change every step")
+            if len(trunk_features) != 2 or trunk_features[0].dim() != 5:
+                raise ShapeError("trunk_features must be (f16 [B, N, 112, h/16, w/16], f32 [B, N, 320, h/32, w/32])")
+            B, N = trunk_features[0].shape[:2]
+            s16, s32 = self.config.feature_stride, 2 * self.config.feature_stride
+            check_shape("trunk_features[0]", trunk_features[0], (B, N, None, h // s16, w // s16))
+            check_shape("trunk_features[1]", trunk_features[1], (B, N, None, h // s32, w // s32))
+            if images is not None:
+                check_shape("images", images, (B, N, 3, h, w))
+        else:
+            if images is None or images.dim() != 5:
+                raise ShapeError(f"images must have shape [B, Ncam, 3, h, w], got "
+                                 f"{None if images is None else list(images.shape)}")
+            B, N = images.shape[:2]
+            check_shape("images", images, (B, N, 3, h, w))
         if cam_to_map is None:
             raise ShapeError("cam_to_map [B, Ncam, 4, 4] (camera optical frame -> map frame) is required")
         intrinsics, distortion, cam_to_map, post_rot, post_tran = check_camera_inputs(
             intrinsics, distortion, cam_to_map, post_rot, post_tran)
         check_shape("intrinsics", intrinsics, (B, N, 3, 3))
-        depth, feats = self.encode_images(images)
+        depth, feats = self.encode_images(images, trunk_features)
         c = self.config
         if splat_method == "cumsum":
             pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
@@ -161,8 +208,8 @@ class TerrainEncoder(nn.Module):
         elif splat_method == "index":
             index = splat_index if splat_index is not None else self._cached_splat_index(
                 intrinsics, distortion, cam_to_map, post_rot, post_tran)
-            if index.point_index.device != images.device:
-                index = index.to(images.device)
+            if index.point_index.device != depth.device:
+                index = index.to(depth.device)
             vox = splat(depth, feats, index)  # [B, Z, C, S, S]
             geo = splat_geometry(depth, index)  # [B, Z, 2, S, S]
         else:

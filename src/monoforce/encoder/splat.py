@@ -68,6 +68,28 @@ class SplatIndex:
                           self.depth_bins, self.feature_size, self.z_bins, self.grid_size)
 
 
+def concat_splat_indices(indices: list) -> SplatIndex:
+    """One :class:`SplatIndex` for a batch from per-sample ones (each built for ``batch == 1``, same
+    cameras, depth bins, feature size, z bins and grid) — e.g. indices cached per sample and
+    augmentation. Equal to building the index for the stacked geometry at once."""
+    if not indices:
+        raise ShapeError("concat_splat_indices needs at least one SplatIndex")
+    first = indices[0]
+    shape = (first.num_cams, first.depth_bins, tuple(first.feature_size), first.z_bins, first.grid_size)
+    for k, ix in enumerate(indices):
+        if ix.batch != 1 or (ix.num_cams, ix.depth_bins, tuple(ix.feature_size), ix.z_bins, ix.grid_size) != shape:
+            raise ShapeError(f"concat_splat_indices: index {k} was built for batch {ix.batch}, (cams, depth bins, "
+                             f"feature size, z bins, grid) {(ix.num_cams, ix.depth_bins, tuple(ix.feature_size), ix.z_bins, ix.grid_size)}; "
+                             f"expected batch 1 and {shape}")
+    N, D, (fh, fw), Z, S = shape
+    P = fh * fw
+    cat = lambda name, stride: torch.cat([getattr(ix, name) + b * stride for b, ix in enumerate(indices)])  # noqa: E731
+    return SplatIndex(point_index=cat("point_index", N * D * P), pixel_index=cat("pixel_index", N * P),
+                      voxel_index=cat("voxel_index", Z * S * S),
+                      point_z=torch.cat([ix.point_z for ix in indices]), batch=len(indices), num_cams=N,
+                      depth_bins=D, feature_size=(fh, fw), z_bins=Z, grid_size=S)
+
+
 def voxel_coordinates(points_map: torch.Tensor, grid: GridSpec, z_min: float, z_max: float, z_bins: int):
     """Integer voxel coordinates of map-frame points.
 

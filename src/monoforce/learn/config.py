@@ -60,6 +60,9 @@ class DataConfig:
     num_workers: int = 0
     max_samples: Optional[int] = None  # cap per split (first N after a fixed-seed shuffle); None = all
     augment: bool = True  # image augmentation (resize/crop/rotate with post-transforms) in training
+    # cache the frozen trunk's features per image and augmentation variant (needs model.encoder.freeze_backbone)
+    feature_cache: bool = False
+    augment_variants: int = 4  # fixed augmentations per image when feature_cache is on
     dataset_kwargs: dict = field(default_factory=dict)  # extra keyword arguments for MonoforceDataset
 
 
@@ -273,6 +276,11 @@ def _check_values(cfg: TrainConfig, source: str = "config") -> None:
         bad("optim.grad_clip", "null or > 0", cfg.optim.grad_clip)
     if cfg.log.every_steps < 1:
         bad("log.every_steps", "an integer >= 1", cfg.log.every_steps)
+    if cfg.data.augment_variants < 1:
+        bad("data.augment_variants", "an integer >= 1", cfg.data.augment_variants)
+    if cfg.data.feature_cache and not cfg.model.encoder.get("freeze_backbone", False):
+        raise ConfigError(f"{source}: 'data.feature_cache' needs a frozen trunk (model.encoder.freeze_backbone: "
+                          f"true): a trained trunk's features change every step")
 
 
 def resolve_config_path(name_or_path) -> Path:
@@ -326,6 +334,8 @@ def load_config(name_or_path="default", overrides=None) -> TrainConfig:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}): the config file is binary or corrupt") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping of config keys, got {type(data).__name__}")
     data = _apply_overrides(data, overrides)
@@ -334,8 +344,6 @@ def load_config(name_or_path="default", overrides=None) -> TrainConfig:
     if base == CONFIG_DIR:
         base = None
     return config_from_dict(data, source=str(path), base_dir=base)
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}): the config file is binary or corrupt") from None
 
 
 def dump_config(cfg: TrainConfig) -> str:

@@ -397,9 +397,20 @@ def trajectory_loss(model, maps: dict, batch, loss_cfg) -> tuple[torch.Tensor, i
     return trans + loss_cfg.traj_rot_weight * rot + zero, len(chunks)
 
 
-def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool | None = None) -> dict:
-    """All losses of one batch: ``loss`` (optimised), ``L``, ``L_t``, ``L_g``, and ``L_tau`` when used."""
-    maps = model.predict_terrain(batch, encoder=encoder)
+def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool | None = None,
+                   encoder_kwargs: dict | None = None) -> dict:
+    """All losses of one batch: ``loss`` (optimised), ``L``, ``L_t``, ``L_g``, and ``L_tau`` when used.
+
+    ``encoder_kwargs``: extra encoder arguments, e.g. ``trunk_features`` / ``splat_index`` from
+    :class:`monoforce.learn.feature_cache.TrunkFeatureCache` (the trunk is then skipped).
+    """
+    call = encoder
+    if encoder_kwargs:
+        base = encoder if encoder is not None else model.encoder
+
+        def call(**inputs):
+            return base(**inputs, **encoder_kwargs)
+    maps = model.predict_terrain(batch, encoder=call)
     dev = maps["height_geom"].device
 
     def field_on(name):
@@ -581,6 +592,12 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
         step, start_epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
         best_val, history = ckpt.get("best_val"), list(ckpt.get("history", []))
 
+    cache = None
+    if cfg.data.feature_cache:
+        from .feature_cache import TrunkFeatureCache
+
+        cache = TrunkFeatureCache(cfg.data.augment_variants, cfg.seed, cfg.data.augment)
+
     train_cols = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "lr", "samples_per_s", "time_s"]
     val_cols = ["epoch", "step", "L", "L_t", "L_g", "L_tau", "best"]
     if is_main:
@@ -639,9 +656,13 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
             if step >= total_steps:
                 break
             batch = to_device(batch, device)
-            gen = torch.Generator(device="cpu").manual_seed(derived_seed(cfg.seed, step, rank, 3))
-            batch = prepare_images(model, batch, train=cfg.data.augment, generator=gen)
-            losses = compute_losses(model, batch, cfg.loss, encoder=encoder)
+            extra = None
+            if cache is not None:
+                batch, extra = cache.prepare(model, batch, step=step, rank=rank, train=cfg.data.augment)
+            else:
+                gen = torch.Generator(device="cpu").manual_seed(derived_seed(cfg.seed, step, rank, 3))
+                batch = prepare_images(model, batch, train=cfg.data.augment, generator=gen)
+            losses = compute_losses(model, batch, cfg.loss, encoder=encoder, encoder_kwargs=extra)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if cfg.optim.grad_clip:
@@ -677,7 +698,8 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
             save(out_dir / "last.pt", epoch, b_in_epoch)
             break
         # ---- validation (the paper's model-selection criterion L) -------------------
-        last_val = validate(model, val_ds, cfg, device, distributed, rank, world_size) if val_ds is not None else None
+        last_val = validate(model, val_ds, cfg, device, distributed, rank, world_size, cache=cache) \
+            if val_ds is not None else None
         improved = False
         if last_val is not None:
             improved = best_val is None or last_val["L"] < best_val
@@ -706,8 +728,10 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
 
 
 @torch.no_grad()
-def validate(model, val_ds, cfg, device, distributed=False, rank=0, world_size=1) -> dict:
-    """Mean ``L``, ``L_t``, ``L_g`` (and ``L_tau`` when enabled) over the validation set (sample-weighted)."""
+def validate(model, val_ds, cfg, device, distributed=False, rank=0, world_size=1, cache=None) -> dict:
+    """Mean ``L``, ``L_t``, ``L_g`` (and ``L_tau`` when enabled) over the validation set (sample-weighted).
+
+    ``cache``: a :class:`~monoforce.learn.feature_cache.TrunkFeatureCache` (eval-transform entries)."""
     sampler = DistributedSampler(val_ds, num_replicas=world_size, rank=rank, shuffle=False, drop_last=False)
     loader = DataLoader(val_ds, batch_size=cfg.data.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
                         collate_fn=_collate_for(val_ds))
@@ -716,9 +740,13 @@ def validate(model, val_ds, cfg, device, distributed=False, rank=0, world_size=1
     keys = ["L", "L_t", "L_g"] + (["L_tau"] if cfg.loss.traj_weight > 0 else [])
     sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
     for batch in loader:
-        batch = prepare_images(model, to_device(batch, device), train=False, generator=None)
+        extra = None
+        if cache is not None:
+            batch, extra = cache.prepare(model, to_device(batch, device), train=False)
+        else:
+            batch = prepare_images(model, to_device(batch, device), train=False, generator=None)
         n = batch_size_of(batch)
-        losses = compute_losses(model, batch, cfg.loss)
+        losses = compute_losses(model, batch, cfg.loss, encoder_kwargs=extra)
         sums[:-1] += torch.tensor([float(losses[k]) * n for k in keys], dtype=torch.float64)
         sums[-1] += n
     if distributed:
