@@ -47,8 +47,18 @@ def evaluate(rigid, vegetation, model_ckpt, lss_ckpt, nogeom_ckpt, completion_pa
         net.load_state_dict(st["model"])
         models.completion = net.eval()
     grid = models.monoforce.grid
-    res = evaluate_splits(splits, models, Path(out_dir), grid=grid, config=EvalConfig(horizon=horizon),
-                          figures=not no_figures)
+    from tqdm import tqdm
+
+    from monoforce.data.sequence import find_sequences, load_sequence
+
+    # a bar over the frames of all splits (frames without a trajectory or controls are skipped: the bar
+    # then ends at the number evaluated)
+    frames = sum(len(load_sequence(s)) for paths in splits.values() for p in paths for s in find_sequences(p))
+    with tqdm(total=frames, desc="evaluate", unit="sample") as bar:
+        res = evaluate_splits(splits, models, Path(out_dir), grid=grid, config=EvalConfig(horizon=horizon),
+                              figures=not no_figures, progress=bar.update)
+        bar.total = bar.n
+        bar.refresh()
     if not no_figures:
         from monoforce.evaluate.ood import wall_case
 

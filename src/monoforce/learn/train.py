@@ -648,8 +648,11 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
         if is_main and cfg.log.progress:
             from tqdm import tqdm
 
-            pbar = tqdm(total=steps_per_epoch, initial=skip, desc=f"epoch {epoch + 1}/{cfg.optim.epochs}",
-                        leave=False, dynamic_ncols=True)
+            # the epochs and steps this run will really do (a step budget can end it before cfg.optim.epochs)
+            n_epochs = min(cfg.optim.epochs, math.ceil(total_steps / max(1, steps_per_epoch)))
+            budget = f", step budget {total_steps}" if total_steps < cfg.optim.epochs * steps_per_epoch else ""
+            pbar = tqdm(total=min(steps_per_epoch, skip + total_steps - step), initial=skip,
+                        desc=f"epoch {epoch + 1}/{n_epochs}{budget}", leave=False, dynamic_ncols=True)
         b_in_epoch = skip
         t_last, n_last = time.perf_counter(), 0
         for batch in loader:
