@@ -1,6 +1,7 @@
 """``monoforce world``: generate and inspect the synthetic off-road world."""
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -52,17 +53,25 @@ def generate(out, sequences, scene, seed, frames, robot, image_size, difficulty,
     dt = time.perf_counter() - t0
     for p in paths:
         click.echo(str(p))
-    click.echo(f"{len(paths)} sequence(s) x {frames} frames in {dt:.1f} s ({dt / (len(paths) * frames):.2f} s/frame)")
+    from ..utils.io import atomic_write_text
+
+    atomic_write_text(Path(out) / "summary.json", json.dumps({
+        "sequences": [Path(p).name for p in paths], "scene": scene, "seed": seed, "frames": frames, "robot": robot,
+        "image_size": list(hw), "difficulty": difficulty, "world_size": world_size, "seconds": dt}, indent=2))
+    click.echo(f"{len(paths)} sequence(s) x {frames} frames in {dt:.1f} s ({dt / (len(paths) * frames):.2f} s/frame); "
+               f"summary in {Path(out) / 'summary.json'}")
 
 
 @world.command("show")
 @click.argument("dataset", type=click.Path(exists=True, file_okay=False))
-@click.option("--out", "out", default=None, type=click.Path(file_okay=False), help="Figure folder (default DATASET/figures).")
+@click.option("--out", "out", default=None, type=click.Path(file_okay=False),
+              help="Figure folder. [default: DATASET_figures beside DATASET, so the dataset stays untouched]")
 @click.option("--frames", "frame_list", default=None, help="Comma-separated frame indices (default first and middle).")
 @click.option("--horizon", default=5.0, show_default=True, type=float, help="Seconds of future trajectory drawn.")
 def show(dataset, out, frame_list, horizon):
     """Figures of a generated dataset (a sequence folder or a folder of sequences):
-    camera images with lidar points and the future trajectory projected, and the true maps."""
+    camera images with lidar points (colour bar: depth) and the future trajectory projected, and the
+    true maps; a summary.json lists the figures."""
     from ..data import load_sequence
     from ..data.sequence import find_sequences
 
@@ -70,8 +79,9 @@ def show(dataset, out, frame_list, horizon):
     seqs = find_sequences(root)
     if not seqs:
         raise click.ClickException(f"no sequence (meta.yaml) found under {root}")
-    out = Path(out) if out else (root / "figures")
+    out = Path(out) if out else root.resolve().parent / f"{root.resolve().name}_figures"
     out.mkdir(parents=True, exist_ok=True)
+    written, notes = [], []
     for sp in seqs:
         seq = load_sequence(sp)
         ks = [int(k) for k in frame_list.split(",")] if frame_list else sorted({0, len(seq) // 2})
@@ -79,17 +89,29 @@ def show(dataset, out, frame_list, horizon):
             if not 0 <= k < len(seq):
                 raise click.ClickException(f"{sp.name}: frame {k} out of range 0..{len(seq) - 1}")
             f = out / f"{sp.name}_frame{k:04d}_cameras.png"
-            plot_cameras(seq, k, f, horizon)
-            click.echo(str(f))
+            note = plot_cameras(seq, k, f, horizon)
+            click.echo(str(f) + (f"  ({note})" if note else ""))
+            written.append(f.name)
+            if note:
+                notes.append(f"{f.name}: {note}")
         if seq.truth is not None:
             f = out / f"{sp.name}_maps.png"
             plot_maps(seq, f)
             click.echo(str(f))
+            written.append(f.name)
+    from ..utils.io import atomic_write_text
+
+    atomic_write_text(out / "summary.json", json.dumps({"dataset": str(root), "sequences": [p.name for p in seqs],
+                                                        "horizon_s": horizon, "figures": written, "notes": notes},
+                                                       indent=2))
+    click.echo(f"wrote {len(written)} figure(s) and summary.json into {out}")
 
 
-def plot_cameras(seq, k: int, path, horizon: float = 5.0):
-    """Camera images of frame ``k`` with the lidar points (coloured by range) and the future base_link
-    trajectory (recorded poses, next ``horizon`` s, drawn at ground level under the robot) projected."""
+def plot_cameras(seq, k: int, path, horizon: float = 5.0) -> str | None:
+    """Camera images of frame ``k`` with the lidar points (coloured by depth, with a colour bar) and
+    the future base_link trajectory (recorded poses, next ``horizon`` s, drawn at ground level under
+    the robot) projected. Returns why the path is missing (no pose at the frame, no future poses,
+    outside every image), or None when it is drawn; the title says the same."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -119,8 +141,10 @@ def plot_cameras(seq, k: int, path, horizon: float = 5.0):
         p_w = T_f[okf, :3, 3] - T_f[okf, :3, 2] * drop
         Tinv = np.linalg.inv(T_wb[0])
         fut = p_w @ Tinv[:3, :3].T + Tinv[:3, 3]
-    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.2))
-    axes = np.atleast_1d(axes)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names) + 0.8, 3.4), squeeze=False)
+    axes = axes[0]
+    sc = None
+    drawn = False
     for ax, name, img in zip(axes, names, imgs):
         cal = seq.cameras[name]
         if img is None:
@@ -136,7 +160,7 @@ def plot_cameras(seq, k: int, path, horizon: float = 5.0):
             uv, z, val = project_points(pc, K, dist)
             uv, z, val = uv.numpy(), z.numpy(), val.numpy()
             val &= (uv[:, 0] >= 0) & (uv[:, 0] < cal.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cal.height) & (z < 30)
-            ax.scatter(uv[val, 0], uv[val, 1], c=z[val], s=0.4, cmap="turbo", vmin=0, vmax=15, alpha=0.7)
+            sc = ax.scatter(uv[val, 0], uv[val, 1], c=z[val], s=0.4, cmap="turbo", vmin=0, vmax=15, alpha=0.7)
         if fut is not None:
             pc = torch.as_tensor(fut @ Tcb[:3, :3].T + Tcb[:3, 3])
             uv, z, val = project_points(pc, K, dist)
@@ -144,15 +168,27 @@ def plot_cameras(seq, k: int, path, horizon: float = 5.0):
             val &= (uv[:, 0] > -cal.width) & (uv[:, 0] < 2 * cal.width) & (uv[:, 1] > -cal.height) & (uv[:, 1] < 2 * cal.height)
             if val.any():
                 ax.plot(uv[val, 0], uv[val, 1], "-", color="magenta", lw=2)
+                drawn = True
         ax.set_xlim(0, cal.width)
         ax.set_ylim(cal.height, 0)
         ax.set_title(name, fontsize=9)
         ax.axis("off")
-    fig.suptitle(f"{Path(seq.path).name} frame {k}: lidar (colour = depth m), future {horizon:.0f} s path (magenta)",
-                 fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    if not ok[0]:
+        note = "no recorded pose at this frame: no future path"
+    elif fut is None:
+        note = f"no recorded pose in the next {horizon:g} s: no future path"
+    elif not drawn:
+        note = f"the future {horizon:g} s path is outside every image"
+    else:
+        note = None
+    path_text = f"future {horizon:g} s path (magenta)" if note is None else note
+    fig.suptitle(f"{Path(seq.path).name} frame {k}: lidar points coloured by depth; {path_text}", fontsize=9)
+    if sc is not None:
+        fig.colorbar(sc, ax=list(axes), fraction=0.02, pad=0.01, label="lidar depth along the optical axis [m]")
+    from ..viz.figures import save_figure
+
+    save_figure(fig, path)
+    return note
 
 
 def plot_maps(seq, path):
@@ -200,5 +236,6 @@ def plot_maps(seq, path):
         ax.set_ylabel("y (m)")
     fig.suptitle(f"{Path(seq.path).name}: true maps (world frame), recorded drive (magenta)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    from ..viz.figures import save_figure
+
+    save_figure(fig, path)
