@@ -4,6 +4,12 @@ from __future__ import annotations
 import click
 
 
+def _shipped() -> str:
+    from ..learn.config import CONFIG_DIR
+
+    return ", ".join(sorted(q.stem for q in CONFIG_DIR.glob("*.yaml")))
+
+
 @click.command("train")
 @click.argument("config", default="default")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -13,8 +19,8 @@ import click
 @click.option("--no-resume", is_flag=True, help="Start fresh even if OUT_DIR/last.pt exists.")
 @click.option("--print-config", is_flag=True, help="Print the resolved config and exit.")
 def train(config, overrides, out_dir, device, no_resume, print_config):
-    """Train a MonoForce terrain encoder from CONFIG (a YAML file or a shipped config name:
-    default, pretrain_rigid, finetune_vegetation).
+    """Train a MonoForce terrain encoder from CONFIG (a YAML file or the name of a shipped config:
+    SHIPPED_CONFIGS).
 
     Writes OUT_DIR/last.pt (exact resume), best.pt (lowest validation L = L_t + lambda_g L_g),
     train.csv, val.csv and config.yaml. Run under `torchrun --nproc_per_node N` for DDP.
@@ -43,3 +49,6 @@ def train(config, overrides, out_dir, device, no_resume, print_config):
     if int(os.environ.get("RANK", "0")) == 0:
         best = "n/a" if result.best_val is None else f"{result.best_val:.5g}"
         click.echo(f"trained {result.step} steps; best validation L = {best}; checkpoints in {result.out_dir}")
+
+
+train.help = train.help.replace("SHIPPED_CONFIGS", _shipped())

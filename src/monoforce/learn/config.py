@@ -315,9 +315,33 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.strip().split("."), yaml.safe_load(value)
 
 
+def _check_override(keys: list[str], value, source: str) -> None:
+    """Check one override's key path and value against the TrainConfig schema, naming the override
+    (``source``, e.g. ``--set optim.epoch=2``) rather than the config file it is applied to."""
+    cls, prefix = TrainConfig, ""
+    for n, k in enumerate(keys):
+        fields = {f.name: f for f in _public_fields(cls)}
+        if k not in fields:
+            close = difflib.get_close_matches(str(k), list(fields), n=1)
+            hint = f"; did you mean '{prefix}{close[0]}'?" if close else ""
+            raise ConfigError(f"{source}: unknown key '{prefix}{k}'{hint} (valid keys under "
+                              f"'{prefix.rstrip('.') or '<top level>'}': {', '.join(fields)})")
+        tp = typing.get_type_hints(cls)[k]
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        if typing.get_origin(tp) in (typing.Union, types.UnionType) and inner:
+            tp = inner[0]
+        if n == len(keys) - 1:
+            _coerce(value, tp, prefix + k, source)
+            return
+        if not dataclasses.is_dataclass(tp):  # a free-form mapping (or not a section): checked when applied
+            return
+        cls, prefix = tp, prefix + k + "."
+
+
 def _apply_overrides(data: dict, overrides) -> dict:
     for ov in overrides or ():
         keys, value = parse_override(ov) if isinstance(ov, str) else ov
+        _check_override(keys, value, f"--set {ov}" if isinstance(ov, str) else f"override {'.'.join(keys)}")
         node = data
         for k in keys[:-1]:
             node = node.setdefault(k, {})
