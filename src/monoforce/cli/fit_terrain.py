@@ -4,8 +4,12 @@ DATASET is one sequence folder or a folder of sequence folders. For each
 sample a label file ``SEQ/labels/<stamp>.npz`` is written atomically (keys
 ``height``, ``mask``, ``stiffness``, ``damping``, ``friction``,
 ``grid_resolution``, ``grid_size`` and the fit report). Samples that already
-have a label file are skipped, so an interrupted run resumes where it
-stopped and loses nothing but the batch in flight.
+have a successful label (status ``ok`` or ``not_converged``) are skipped, so an
+interrupted run resumes where it stopped and loses nothing but the batch in
+flight; labels of failed samples (``no_trajectory``, ``flipped``, ...) are
+fitted again, so fixed data gets its label. The run ends with a summary that
+counts every sample that failed to load or fit, says what to change, and the
+exit code is 1 when any did.
 """
 from __future__ import annotations
 
@@ -15,6 +19,33 @@ import time
 from pathlib import Path
 
 import click
+
+#: label statuses that count as a successful fit (skipped on the next run)
+SUCCESS = ("ok", "not_converged")
+
+#: what a user can do about each failure status of FitResult.report
+HINTS = {
+    "not_converged": "hit the iteration limit while still improving: raise --iterations, or tol/patience "
+                     "in --config (the label is the best map found and is used for training)",
+    "no_trajectory": "fewer than 2 recorded poses in the horizon: check the sequence's poses/ or lower --horizon",
+    "bad_input": "NaN/inf in the recorded poses or controls: repair poses/ or controls/",
+    "flipped": "the recorded robot tilts beyond max_tilt_deg (a flip): nothing to fit; raise max_tilt_deg in "
+               "--config only if the tilt is real driving",
+    "sim_failed": "the rollout on the start map is never finite: check the robot preset and the heightmap",
+    "fit_worse": "the fitted map reproduced the drive worse than the lidar map (the label is the lidar map): "
+                 "try --strategy single or more --iterations",
+}
+
+
+def label_status(path: Path) -> str | None:
+    """The ``status`` stored in a label file, or None when it cannot be read (then it is refitted)."""
+    import numpy as np
+
+    try:
+        with np.load(path) as z:
+            return str(z["status"]) if "status" in z.files else None
+    except Exception:  # noqa: BLE001 - a damaged label is simply fitted again
+        return None
 
 
 def _is_sequence(p: Path) -> bool:
@@ -91,14 +122,18 @@ def _robot_name(sample, seq: Path) -> str:
     return name
 
 
-def summary_table(reports: list[dict], failures: list[str]) -> str:
-    """Text summary of a run: n, medians of dx/dR before and after, time per sample, failures."""
+def summary_table(reports: list[dict], failures: list[str], load_failures: int = 0,
+                  iterations: int | None = None) -> str:
+    """Text summary of a run: n, medians of dx/dR before and after, time per sample, failures
+    (``load_failures``: samples or sequences that could not be loaded, counted as failures) and,
+    per failing status, what to change."""
     def med(key):
         v = [r[key] for r in reports if isinstance(r.get(key), float) and math.isfinite(r[key])]
         return statistics.median(v) if v else float("nan")
 
     n = len(reports)
-    ok = [r for r in reports if r.get("status") in ("ok", "not_converged")]
+    ok = [r for r in reports if r.get("status") in SUCCESS]
+    n_failed = n - len(ok) + load_failures
     rows = [
         ("samples fitted", f"{n}"),
         ("ok / not converged / other", f"{sum(r['status'] == 'ok' for r in reports)} / "
@@ -112,13 +147,51 @@ def summary_table(reports: list[dict], failures: list[str]) -> str:
                      f"{med('truth_err_lidar_cm'):.1f} -> {med('truth_err_fit_cm'):.1f}"))
     rows += [
         ("median time per sample (s)", f"{med('seconds'):.2f}"),
-        ("failures (status != ok/not_converged)", f"{n - len(ok)}"),
+        ("failed to load or fit (no label written)", f"{load_failures}"),
+        ("failures (load failures + status not ok/not_converged)", f"{n_failed}"),
     ]
     w = max(len(a) for a, _ in rows)
     lines = [f"{a:<{w}}  {b}" for a, b in rows]
     for f in failures[:20]:
         lines.append(f"  failed: {f}")
+    if len(failures) > 20:
+        lines.append(f"  ... and {len(failures) - 20} more")
+    counts = {}
+    for r in reports:
+        counts[r.get("status")] = counts.get(r.get("status"), 0) + 1
+    for status, hint in HINTS.items():
+        if counts.get(status):
+            extra = f" (now {iterations})" if status == "not_converged" and iterations is not None else ""
+            lines.append(f"hint: {counts[status]} {status}: {hint}{extra}")
+    if load_failures:
+        lines.append(f"hint: {load_failures} failed to load: see the messages above; fix the data and rerun "
+                     "(labelled samples are skipped, failed ones retried)")
     return "\n".join(lines)
+
+
+def _write_summary(dataset: Path, reports, failures, load_failures, n_failed, skipped, retried, cfg, seconds):
+    """``DATASET/fit_terrain_summary.json``: what this run did (statuses, medians, failures)."""
+    import json
+
+    from monoforce.utils.io import atomic_write_text
+
+    def med(key):
+        v = [r[key] for r in reports if isinstance(r.get(key), float) and math.isfinite(r[key])]
+        return statistics.median(v) if v else None
+
+    statuses = {}
+    for r in reports:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    summary = {
+        "dataset": str(dataset), "fitted": len(reports), "skipped": skipped, "retried": retried,
+        "statuses": statuses, "failed_to_load_or_fit": load_failures, "failures": n_failed,
+        "failure_messages": failures, "hints": {k: HINTS[k] for k in statuses if k in HINTS},
+        "median_dx_before_m": med("dx_before"), "median_dx_after_m": med("dx_after"),
+        "median_dR_before_deg": med("dR_before_deg"), "median_dR_after_deg": med("dR_after_deg"),
+        "median_truth_err_lidar_cm": med("truth_err_lidar_cm"), "median_truth_err_fit_cm": med("truth_err_fit_cm"),
+        "seconds": seconds, "config": cfg.to_dict(),
+    }
+    atomic_write_text(dataset / "fit_terrain_summary.json", json.dumps(summary, indent=2))
 
 
 def plot_fit(res, b: int, out: Path, title: str = "") -> None:
@@ -180,45 +253,76 @@ def plot_fit(res, b: int, out: Path, title: str = "") -> None:
     plt.close(fig)
 
 
+def _fit_defaults():
+    from monoforce.learn import FitConfig
+
+    return FitConfig()
+
+
+_D = _fit_defaults()
+
+
 @click.command("fit-terrain")
 @click.argument("dataset", type=click.Path(exists=True, file_okay=False))
-@click.option("--config", type=click.Path(exists=True, dir_okay=False), help="YAML with FitConfig fields (or a 'fit_terrain:' section).")
+@click.option("--config", type=click.Path(exists=True, dir_okay=False),
+              help="YAML with FitConfig fields (or a 'fit_terrain:' section); options given here override it. "
+                   "[default: none, FitConfig's defaults]")
 @click.option("--strategy", type=click.Choice(["single", "chunks", "multiple_shooting", "curriculum"]), default=None,
-              help="Horizon strategy (default: chunks, the measured best).")
-@click.option("--iterations", type=int, default=None, help="Maximal optimiser steps per batch.")
-@click.option("--horizon", type=float, default=None, help="Trajectory horizon in s (default: the dataset's).")
-@click.option("--grid-size", type=int, default=128, show_default=True, help="Map cells per side.")
+              help="Horizon strategy. chunks: 1 s rollouts from the recorded states, in parallel, the cheapest; "
+                   "single shooting is slightly more accurate at several times the cost "
+                   f"(docs/terrain_fitting.md). [default: {_D.strategy}]")
+@click.option("--iterations", type=click.IntRange(min=0), default=None,
+              help=f"Maximal optimiser steps per batch. [default: {_D.iterations}]")
+@click.option("--horizon", type=float, default=None,
+              help="Trajectory horizon in s. [default: the dataset's, 10 s as in the paper]")
+@click.option("--grid-size", type=click.IntRange(min=8), default=128, show_default=True, help="Map cells per side.")
 @click.option("--resolution", type=float, default=0.1, show_default=True, help="Map cell size, m.")
-@click.option("--batch-size", type=int, default=4, show_default=True, help="Samples fitted together.")
-@click.option("--limit", type=int, default=None, help="Fit at most N samples (not counting skipped ones).")
+@click.option("--batch-size", type=click.IntRange(min=1), default=4, show_default=True, help="Samples fitted together.")
+@click.option("--limit", type=click.IntRange(min=0), default=None,
+              help="Fit at most N samples (not counting skipped ones). [default: all]")
 @click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
               help="Fit only every k-th frame of each sequence (the others stay unlabelled; L_t skips them).")
-@click.option("--overwrite", is_flag=True, help="Refit samples that already have a label file.")
+@click.option("--overwrite", is_flag=True, help="Refit every sample, also those with a successful label.")
+@click.option("--retry-failed/--keep-failed", default=True, show_default=True,
+              help="Refit samples whose label records a failure (no_trajectory, flipped, ...), e.g. after the data "
+                   "was fixed; --keep-failed skips them like successful ones.")
 @click.option("--figures", is_flag=True, help="Also write SEQ/labels/figures/<stamp>.png per sample.")
 def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resolution, batch_size, limit, every,
-                overwrite, figures):
-    """Fit terrain labels H_t* and W_t through the physics for every sample of DATASET."""
+                overwrite, retry_failed, figures):
+    """Fit terrain labels H_t* and W_t through the physics for every sample of DATASET
+    (one sequence folder or a folder of sequences).
+
+    Exit code 1 when any sample or sequence failed to load or to fit (the summary lists them
+    and what to change); labels of the others are written.
+    """
     import torch
     from tqdm import tqdm
 
     from monoforce import Robot
+    from monoforce.errors import MonoforceError
     from monoforce.learn import fit_terrain as fit
 
     from monoforce.geometry import GridSpec
 
-    cfg = _load_config(config, {"strategy": strategy, "iterations": iterations})
+    try:
+        cfg = _load_config(config, {"strategy": strategy, "iterations": iterations})
+    except MonoforceError as exc:
+        raise click.ClickException(f"--config {config}: {exc}" if config else str(exc)) from None
     grid = GridSpec(resolution, grid_size)
     seqs = find_sequences(dataset)
     if not seqs:
         raise click.ClickException(f"no sequence folder (with meta.yaml or calibration/) found in {dataset}")
-    # collect the work: (seq, dataset, index, stamp name) of samples without a label
-    todo, skipped = [], 0
+    # collect the work: (seq, dataset, index, stamp name) of samples without a successful label
+    todo, skipped, retried = [], 0, 0
+    failures, load_failures = [], 0
     datasets = {}
     for seq in seqs:
         try:
             ds = _samples(seq, horizon, grid)
         except Exception as exc:  # noqa: BLE001 - one unreadable sequence must not stop the others
             click.echo(f"skipping sequence {seq}: {type(exc).__name__}: {exc}", err=True)
+            failures.append(f"{seq.name}: sequence failed to load: {type(exc).__name__}: {exc}")
+            load_failures += 1
             continue
         datasets[seq] = ds
         for i in range(len(ds)):
@@ -229,15 +333,20 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resol
                 name = ds.sequences[s_].frame_names[k_]
             except (AttributeError, IndexError, TypeError):
                 name = _stamp_name(ds[i])
-            if not overwrite and _label_path(seq, name).exists():
-                skipped += 1
-                continue
+            lp = _label_path(seq, name)
+            if not overwrite and lp.exists():
+                status = label_status(lp)
+                if status in SUCCESS or (status is not None and not retry_failed):
+                    skipped += 1
+                    continue
+                retried += 1
             todo.append((seq, i, name))
     if limit is not None:
         todo = todo[:limit]
-    click.echo(f"{len(seqs)} sequence(s), {len(todo)} sample(s) to fit, {skipped} already labelled (skipped); "
-               f"strategy {cfg.strategy}")
-    reports, failures, robots = [], [], {}
+    click.echo(f"{len(seqs)} sequence(s), {len(todo)} sample(s) to fit, {skipped} already labelled (skipped)"
+               + (f", {retried} failed or unreadable label(s) retried" if retried else "")
+               + f"; strategy {cfg.strategy}, {cfg.iterations} iterations")
+    reports, robots = [], {}
     t0 = time.perf_counter()
     bar = tqdm(total=len(todo), unit="sample", dynamic_ncols=True)
     k = 0
@@ -253,25 +362,27 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resol
                 samples.append(datasets[seq][i])
                 names.append(name)
             except Exception as exc:  # noqa: BLE001 - a broken sample must not stop the run
-                failures.append(f"{seq.name}/{name}: load failed: {exc}")
+                failures.append(f"{seq.name}/{name}: load failed: {type(exc).__name__}: {exc}")
+                load_failures += 1
                 bar.update(1)
         if not samples:
             continue
-        rname = _robot_name(samples[0], seq)
-        if rname not in robots:
-            robots[rname] = Robot.preset(rname)
         try:
+            rname = _robot_name(samples[0], seq)
+            if rname not in robots:
+                robots[rname] = Robot.preset(rname)
             res = fit(samples, robots[rname], cfg, grid=grid)
         except Exception as exc:  # noqa: BLE001
             for name in names:
                 failures.append(f"{seq.name}/{name}: fit failed: {type(exc).__name__}: {exc}")
+            load_failures += len(names)  # no report: counted with the samples that could not be processed
             bar.update(len(samples))
             continue
         for b, name in enumerate(names):
             rep = res.report[b]
             write_label(_label_path(seq, name), res.label(b))
             reports.append(rep)
-            if rep["status"] not in ("ok", "not_converged"):
+            if rep["status"] not in SUCCESS:
                 failures.append(f"{seq.name}/{name}: {rep['status']}")
             if figures:
                 try:
@@ -284,5 +395,11 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resol
         del res
         torch.cuda.empty_cache() if torch.cuda.is_available() else None
     bar.close()
-    click.echo(summary_table(reports, failures))
-    click.echo(f"total {time.perf_counter() - t0:.1f} s")
+    click.echo(summary_table(reports, failures, load_failures, cfg.iterations))
+    total = time.perf_counter() - t0
+    click.echo(f"total {total:.1f} s")
+    n_failed = load_failures + sum(r["status"] not in SUCCESS for r in reports)
+    _write_summary(Path(dataset), reports, failures, load_failures, n_failed, skipped, retried, cfg, total)
+    if n_failed:
+        click.echo(f"{n_failed} sample(s) or sequence(s) failed; exit code 1", err=True)
+        raise SystemExit(1)
