@@ -8,8 +8,13 @@ import click
 
 def _bag_error(bag, exc):
     """A one-line error for a BAG that rosbags cannot open (not a bag, a ROS 2 folder without metadata.yaml ...)."""
+    from pathlib import Path
+
+    hint = ""
+    if Path(bag).is_file() and Path(bag).suffix != ".bag":
+        hint = "; a ROS 1 bag file must be named *.bag (rename it), a ROS 2 bag is a folder"
     return click.ClickException(f"cannot read {bag} as a ROS 1 .bag file or a ROS 2 bag folder "
-                                f"({type(exc).__name__}: {exc})")
+                                f"({type(exc).__name__}: {exc}){hint}")
 
 
 def _load_npz(path, option):
