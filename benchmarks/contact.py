@@ -24,6 +24,7 @@ height +- 0.1 m), next to the height expected from the robot's geometry.
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/contact.py              # grid + climbing table
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/contact.py --compare 29e3b0b   # also an older revision
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/contact.py --rev 9ba6622 --compare 29e3b0b  # two commits
 
 ``--compare REV`` checks REV out into a temporary ``git worktree``, runs this same script there (with
 ``PYTHONPATH=<worktree>/src``, so that revision's monoforce and kernel) and prints both side by side; the
@@ -266,6 +267,8 @@ def run_revision(rev, args):
         env = dict(os.environ, PYTHONPATH=str(wt / "src"), MONOFORCE_CACHE=str(tmp / "cache"))
         out_json = tmp / "result.json"
         cmd = [sys.executable, str(HERE), "--json", str(out_json), "--_child"]
+        if args.threads:
+            cmd += ["--threads", str(args.threads)]
         if args.quick:
             cmd.append("--quick")
         if args.no_grid:
@@ -282,7 +285,9 @@ def run_revision(rev, args):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--compare", metavar="REV", help="also run an older git revision and print it beside this tree")
+    p.add_argument("--compare", metavar="REV", action="append", default=[],
+                   help="also run this git revision (repeatable) and print it beside the first column")
+    p.add_argument("--rev", metavar="REV", help="first column from this git revision instead of the working tree")
     p.add_argument("--climb", action="store_true", help="the climbing table (default: with the grid)")
     p.add_argument("--no-grid", action="store_true", help="skip the 648-case grid")
     p.add_argument("--climb-res", type=lambda t: [float(v) for v in t.split(",")], default=[RES],
@@ -298,17 +303,17 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     import monoforce
 
-    here = run_here(args)
+    here = run_revision(args.rev, args) if args.rev and not args._child else run_here(args)
     if args.json:
         Path(args.json).write_text(json.dumps(here))
     if args._child:
         return
-    results, labels = [here], ["this tree"]
-    if args.compare:
-        results.append(run_revision(args.compare, args))
-        labels.append(args.compare)
-    print(f"monoforce from {Path(monoforce.__file__).parent}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads")
+    results, labels = [here], [args.rev or "this tree"]
+    for rev in args.compare:
+        results.append(run_revision(rev, args))
+        labels.append(rev)
+    where = "git revisions in temporary worktrees" if args.rev else f"{Path(monoforce.__file__).parent}"
+    print(f"monoforce from {where}, torch {torch.__version__}, {torch.get_num_threads()} threads")
     if "grid" in here:
         print(f"\nWall/step grid ({len(here['grid']['cases'])} cases; "
               + ", ".join(f"{lab} {r['grid']['seconds']:.1f} s" for lab, r in zip(labels, results)) + ")\n")
