@@ -87,7 +87,10 @@ class FitConfig:
             first curriculum stage.
         horizon: s, use only the first ``horizon`` seconds of the recording (None = all).
         dt: s, physics time step.
-        iterations: maximal optimiser steps.
+        iterations: maximal optimiser steps. 40 is cheap and close to the label quality of longer
+            fits, but usually ends ``not_converged``: on generated worlds (MARV, 10 s, chunks) 120
+            steps let 6 of 8 samples meet the stall criterion and moved the median truth error
+            only from 9.7 to 9.5 cm, at several times the cost (docs/terrain_fitting.md).
         lr_height: m, Adam step size of the height offsets.
         lr_properties: Adam step size of the property logits.
         fit_stiffness, fit_damping, fit_friction: also fit these per cell.
