@@ -175,7 +175,8 @@ def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces
 
     * top: the map with the path, start/end and horizontal contact forces (arrows scaled so the
       largest is 0.4 m);
-    * side: along the distance driven, the terrain profile under the path, the base height and
+    * side: along the progress in the heading direction (signed: sliding back goes back), the
+      terrain profile under the path, the base height and
       the robot's points at ``snapshots`` instants (an upside-down robot shows as such), normal
       contact forces as arrows;
     * attitude: roll, pitch and tilt (body z vs world z) in degrees over time, the base height
@@ -191,7 +192,9 @@ def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces
     t, x, R = _np(t), _np(x), _np(R)
     rpy = np.degrees(_np(matrix_to_rpy(torch.as_tensor(R))))
     tilt = tilt_deg(R)
-    seg = np.linalg.norm(np.diff(x[:, :2], axis=0), axis=1)
+    heading = np.stack([np.cos(np.radians(rpy[:, 2])), np.sin(np.radians(rpy[:, 2]))], -1)
+    # signed progress along the heading: a robot pushed back by an obstacle goes back in the side view
+    seg = (np.diff(x[:, :2], axis=0) * heading[:-1]).sum(-1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     ground = height_under(height, grid, x[:, :2])
     fig = plt.figure(figsize=(13, 8.5), constrained_layout=True)
@@ -230,14 +233,15 @@ def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces
     ax_top.legend(loc="upper left", fontsize=7)
 
     # --- side view along the distance driven
-    heading = np.stack([np.cos(np.radians(rpy[:, 2])), np.sin(np.radians(rpy[:, 2]))], -1)
-    ds = np.linspace(-1.0, s[-1] + 1.0, 300)
-    # terrain profile: the path extended by 1 m before the start and after the end along the heading
-    along = np.interp(np.clip(ds, 0, s[-1]), s, np.arange(T)) if T > 1 else np.zeros_like(ds)
-    k_near = np.round(along).astype(int)
-    prof_xy = x[k_near, :2] + heading[k_near] * (ds - s[k_near])[:, None]
-    ax_side.fill_between(ds, height_under(height, grid, prof_xy), np.nanmin(ground) - 0.3 if np.isfinite(ground).any()
-                         else -0.3, color="tan", alpha=0.6, label="terrain under the path")
+    # terrain profile: under the path, and 1 m beyond its rear-most and front-most points along the heading
+    lo, hi = int(np.argmin(s)), int(np.argmax(s))
+    ext = np.linspace(0.0, 1.0, 40)
+    prof_s = np.concatenate([s[lo] - ext[::-1], s, s[hi] + ext])
+    prof_xy = np.concatenate([x[lo, :2] - heading[lo] * ext[::-1, None], x[:, :2], x[hi, :2] + heading[hi] * ext[:, None]])
+    order = np.argsort(prof_s, kind="stable")
+    prof_h = height_under(height, grid, prof_xy)
+    ax_side.fill_between(prof_s[order], prof_h[order], np.nanmin(prof_h) - 0.3 if np.isfinite(prof_h).any() else -0.3,
+                         color="tan", alpha=0.6, label="terrain under the path")
     ax_side.plot(s, x[:, 2], "k-", lw=1.5, label="base_link z")
     if points is not None:
         p = _np(points)
@@ -264,7 +268,7 @@ def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces
         q = _np(q)
         sq = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q[:, :2], axis=0), axis=1))])
         ax_side.plot(sq, q[:, 2], "--", color=PATH_COLORS.get(name, "tab:blue"), lw=1.2, label=f"{name} z")
-    ax_side.set_xlabel("distance driven [m]")
+    ax_side.set_xlabel("progress along the heading [m]")
     ax_side.set_ylabel("z [m]")
     ax_side.set_title("side view along the path: robot outline and its up axis (thick), normal contact "
                       "forces (red)", fontsize=9)
