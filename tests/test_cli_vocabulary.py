@@ -61,3 +61,12 @@ def test_a_typo_in_set_is_reported_as_the_flag_not_the_shipped_file():
     r = CliRunner().invoke(main, ["train", "--set", "optim.epoch=2", "--print-config"])
     assert r.exit_code == 1 and "--set optim.epoch=2" in r.output and "default.yaml" not in r.output
     assert load_config("default", ["optim.epochs=2"]).optim.epochs == 2
+
+
+def test_small_planning_scenes_are_refused_or_built():
+    from monoforce.plan.scenes import make_scene
+
+    with pytest.raises(ConfigError, match="at least 4 m per side"):
+        make_scene("rocks", size=32)
+    sc = make_scene("rocks", size=48)  # no room for the extra random rocks: the fixed ones only
+    assert float(sc.terrain.height.max()) > 0.3

@@ -30,6 +30,8 @@ from ..errors import ConfigError
 from ..geometry.grid import GridSpec
 
 SCENES = ("flat", "wall_gap", "rocks", "ridge", "high_step", "vegetation", "rocks_vegetation")
+#: shortest side of a built-in scene, m
+MIN_SCENE_LENGTH = 4.0
 #: former names of planning scenes, which ``monoforce simulate`` uses for other terrains
 RENAMED = {"wall": "wall_gap", "slope": "ridge", "step": "high_step"}
 
@@ -143,6 +145,10 @@ def make_scene(name: str = "wall_gap", size: int = 96, resolution: float = 0.1, 
     grid = GridSpec(resolution, size)
     X, Y = grid.meshgrid(dtype=dtype)
     L = grid.half_length
+    if 2 * L < MIN_SCENE_LENGTH:
+        raise ConfigError(f"a built-in planning scene needs at least {MIN_SCENE_LENGTH:g} m per side (start and goal "
+                          f"1.2 m inside the edges, obstacles between them), got {size} cells x {resolution} m = "
+                          f"{2 * L:g} m")
     h = torch.zeros(size, size, dtype=dtype)
     stiff = torch.full_like(h, 3000.0)
     damp = torch.full_like(h, 50.0)
@@ -164,7 +170,7 @@ def make_scene(name: str = "wall_gap", size: int = 96, resolution: float = 0.1, 
         h = torch.where(X > 0.0, torch.full_like(h, 0.35), h)
     if name in ("rocks", "rocks_vegetation"):
         centres = [(-0.8, 0.0, 0.45), (0.6, -0.5, 0.4), (0.4, 0.7, 0.35), (1.6, 0.1, 0.4)]
-        for _ in range(4):
+        for _ in range(4 if L > 2.5 else 0):  # extra random rocks where the map leaves room
             cx = float(torch.empty(()).uniform_(-L + 2.5, L - 2.5, generator=gen))
             cy = float(torch.empty(()).uniform_(-L + 1.0, L - 1.0, generator=gen))
             if abs(cx - start[0]) + abs(cy) > 1.5:
