@@ -33,7 +33,7 @@ def test_a_scene_name_means_one_terrain_in_simulate_and_plan():
 
     shared = set(SIM) & set(PLAN)
     assert shared == {"flat"}
-    assert torch.all(scene("flat", size=32).height == 0) and torch.all(make_scene("flat", size=32).terrain.height == 0)
+    assert torch.all(scene("flat", size=48).height == 0) and torch.all(make_scene("flat", size=48).terrain.height == 0)
     for old, new in [("wall", "wall_gap"), ("slope", "ridge"), ("step", "high_step")]:
         with pytest.raises(ConfigError, match=f"now '{new}'"):
             make_scene(old)
