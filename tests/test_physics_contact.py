@@ -283,11 +283,13 @@ def test_one_cell_wall_taller_than_the_running_gear_stops_every_preset(robot_nam
 CLIMB_SPEED = 1.0
 
 
-def _climb(robot_name, heights, flippers=None, T=500):
-    """Drive at 1 m/s from rest 1.5 m before full steps of ``heights`` m -> final base x, z [B] (m)."""
+def _climb(robot_name, heights, flippers=None, T=500, res=RES):
+    """Drive at 1 m/s from rest, front point 1 m before full steps of ``heights`` m (a 6.4 m map of ``res`` m
+    cells) -> final base x m, rise of the base m [B], trajectory."""
     robot = mf.Robot.preset(robot_name)
-    h = torch.stack([obstacle(H, None) for H in heights])
-    terrain = mf.Terrain(h)
+    size = int(round(SIZE * RES / res))
+    h = torch.stack([obstacle(H, None, size=size, res=res) for H in heights])
+    terrain = mf.Terrain(h, resolution=res)
     pts = robot.points_at(None if flippers is None else torch.tensor(flippers))
     st = initial_state(robot, terrain, x=-1.0 - float(pts[:, 0].max()), flippers=flippers)
     controls = torch.zeros(len(heights), T, 2)
@@ -309,6 +311,23 @@ def test_climbs_a_low_step_but_not_one_beyond_its_geometry(robot_name, low, high
     assert not _climbed(x[1], dz[1], high) and float(dz[1]) < 0.5 * high, \
         f"{robot_name} climbed a {high} m step (beyond its geometry): x {float(x[1]):.2f} m, dz {float(dz[1]):.2f} m"
     assert float(x[1]) < 0.3, f"{robot_name} ended {float(x[1]):.2f} m past a {high} m step's edge"
+
+
+# On a map the step is a ramp one cell wide, at beta = atan(H / res) to the horizontal. A front contact
+# pushed into it by the rear axle's traction (P <= mu W_r) lifts at most
+#     mu W_r (cos beta + mu sin beta) / (sin beta - mu cos beta)
+# (rigid-body statics with Coulomb friction on the face), which at mu = 0.8 exceeds the front load
+# W_f = W_r only for beta < 77 deg: at 0.1 m cells every step below 0.43 m is a ramp that friction may
+# legitimately carry a robot up, whatever its wheels. At 0.025 m cells a 0.25 m step is an 84 deg face
+# (lift <= 0.79 W_r < W_f), so there the running gear must decide.
+@pytest.mark.parametrize("robot_name, low, high", [("husky", 0.1, 0.25), ("tradr", 0.1, 0.3)])
+def test_on_a_fine_map_a_step_above_the_running_gear_is_not_climbed(robot_name, low, high):
+    """0.025 m cells: husky (wheel radius 0.165 m) does not climb 0.25 m = 1.5 r, tradr (front arc top
+    0.24 m) does not climb 0.3 m; both climb 0.1 m."""
+    x, dz, _ = _climb(robot_name, [low, high], res=0.025)
+    assert _climbed(x[0], dz[0], low), f"{robot_name} did not climb a {low} m step: x {float(x[0]):.2f}, dz {float(dz[0]):.2f}"
+    assert not _climbed(x[1], dz[1], high) and float(x[1]) < 0.3, \
+        f"{robot_name} climbed an 84 deg {high} m step: x {float(x[1]):.2f} m, dz {float(dz[1]):.2f} m"
 
 
 @pytest.mark.xfail(strict=True, reason=(
@@ -420,7 +439,7 @@ def test_gradient_at_a_wall_impact_is_finite_bounded_and_matches_finite_differen
     (g,) = torch.autograd.grad(loss(h), h)
     assert torch.isfinite(g).all()
     gmax = float(g.abs().max())
-    assert 0 < gmax < 50.0, f"max |dL/dh| = {gmax:.3g} (m per m of height)"
+    assert 0 < gmax < 10.0, f"max |dL/dh| = {gmax:.3g} (m per m of height)"
     eps = 1e-6
     flat_idx = torch.topk(g.abs().flatten(), 4).indices
     for idx in flat_idx.tolist():
