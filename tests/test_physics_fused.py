@@ -8,7 +8,7 @@ from torch.autograd import gradcheck
 import monoforce as mf
 from monoforce.geometry import rpy_to_matrix
 from monoforce.physics import State, place_on_terrain
-from monoforce.physics import fused as fused_mod
+from monoforce.physics import engine as engine_mod
 from monoforce.physics.fused import simulate_fused
 from physics_cases import assert_gradients_close, bumpy
 
@@ -20,7 +20,7 @@ def _no_silent_fallback(request, monkeypatch):
         def refuse(*a, **k):
             raise AssertionError("simulate_fused fell back to engine.simulate")
 
-        monkeypatch.setattr(fused_mod.engine, "simulate", refuse)
+        monkeypatch.setattr(engine_mod, "simulate", refuse)
     yield
 
 

@@ -1,6 +1,7 @@
 """The C rollout kernel (monoforce.physics.kernel) reproduces the torch engine: trajectories and every
 gradient, in float64 to rounding, for batches, K sequences per map, shared maps, sub-steps, threads
 and robots leaving the map; gradcheck through it; fallbacks and errors."""
+import ctypes
 import os
 import subprocess
 import sys
@@ -285,3 +286,28 @@ def test_disabled_by_environment_and_built_in_a_fresh_cache(tmp_path):
     failing = _python(code, {"MONOFORCE_CACHE": str(tmp_path / "d"), "CC": "false"})  # a compiler that fails
     assert failing.returncode == 0, failing.stderr
     assert failing.stdout.startswith("False compiling rollout.c with false failed")
+
+
+def test_argument_struct_matches_the_c_definition():
+    """kernel.py's ctypes mirror of ``mf_args`` has the C struct's fields, in order and with their C types,
+    and the model's constants reach C only through it (no literal copies in rollout.c)."""
+    import re
+    from pathlib import Path
+
+    from monoforce.physics import kernel
+
+    src = (Path(kernel.__file__).parent / "csrc" / "rollout.c").read_text()
+    body = re.search(r"typedef struct \{(.*?)\} mf_args;", src, re.S).group(1)
+    body = re.sub(r"/\*.*?\*/", "", body, flags=re.S)
+    fields = []
+    for decl in body.split(";"):
+        decl = decl.strip()
+        if not decl:
+            continue
+        kind = "double" if decl.startswith("double") else ("int64" if decl.startswith("int64_t") else "pointer")
+        names = re.sub(r"^(const\s+)?(void|double|int64_t)\s*", "", decl)
+        fields += [(n.strip().lstrip("*").strip(), kind) for n in names.split(",")]
+    ctypes_kind = {ctypes.c_double: "double", ctypes.c_int64: "int64", ctypes.c_void_p: "pointer"}
+    mirror = [(n, ctypes_kind[t]) for n, t in kernel._Args._fields_]
+    assert mirror == fields
+    assert not re.search(r"#define\s+(GRAVITY|SLIP_EPS)|9\.81", src)

@@ -4,6 +4,7 @@ This package depends on nothing else in monoforce.
 """
 from .grid import GridSpec
 from .rotation import (
+    cross,
     skew,
     exp_so3,
     log_so3,
@@ -23,7 +24,7 @@ from .camera import (
 )
 
 __all__ = [
-    "GridSpec", "skew", "exp_so3", "log_so3", "rotation_angle", "rpy_to_matrix",
+    "GridSpec", "cross", "skew", "exp_so3", "log_so3", "rotation_angle", "rpy_to_matrix",
     "matrix_to_rpy", "yaw_matrix", "orthonormalize", "transform_points", "invert_transform",
     "project_points", "distort_normalized", "undistort_normalized", "pixel_rays",
 ]

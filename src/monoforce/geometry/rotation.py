@@ -4,6 +4,14 @@ from __future__ import annotations
 import torch
 
 
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product ``a × b`` on the last dim (size 3) with broadcasting (cheaper than linalg.cross for the
+    small, broadcast operands of the physics step)."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
 def skew(w: torch.Tensor) -> torch.Tensor:
     """Cross-product matrix: ``skew(w) @ v == cross(w, v)``. ``w [..., 3] -> [..., 3, 3]``."""
     z = torch.zeros_like(w[..., 0])

@@ -12,15 +12,18 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import orthonormalize
-from .engine import GRAVITY, Trajectory, _Model, _assemble, _cross, cog_state
+from ..geometry import cross, orthonormalize
+from .contact import ContactModel
+from .integrator import Body, rigid_body_rates
 from .robot import flipper_pose
+from .state import Trajectory, assemble_trajectory, cog_state
 
 
 class _Dynamics(torch.nn.Module):
-    def __init__(self, model: _Model, u_all, pts_fn, world_off, dt, external_force, T):
+    def __init__(self, contact: ContactModel, body: Body, u_all, pts_fn, world_off, dt, external_force, T):
         super().__init__()
-        self.model = model
+        self.contact = contact
+        self.body = body
         self.u_all = u_all
         self.pts_fn = pts_fn
         self.world_off = world_off
@@ -30,7 +33,6 @@ class _Dynamics(torch.nn.Module):
 
     def forward(self, t, y):
         xc, vc, Rf, w = y
-        m = self.model
         Rn = xc.shape[0]
         Rm = orthonormalize(Rf.view(Rn, 3, 3))
         k = min(self.T - 1, max(0, int(float(t.detach()) / self.dt + 1e-6)))
@@ -38,39 +40,35 @@ class _Dynamics(torch.nn.Module):
         pb, db = self.pts_fn(k)
         r = torch.matmul(pb, Rm.transpose(-1, -2))
         q = xc.unsqueeze(-2) + r
-        qd = vc.unsqueeze(-2) + _cross(w.unsqueeze(-2), r)
-        f, _ = m.point_forces(q, qd, u, torch.matmul(db, Rm.transpose(-1, -2)), self.world_off)
+        qd = vc.unsqueeze(-2) + cross(w.unsqueeze(-2), r)
+        f, _ = self.contact.point_forces(q, qd, u, torch.matmul(db, Rm.transpose(-1, -2)), self.world_off)
         if self.ext is not None:
             f = f + self.ext(q, qd, float(t))
-        F = f.sum(-2)
-        tau = _cross(r, f).sum(-2)
-        F = F - torch.stack([torch.zeros_like(m.mass), torch.zeros_like(m.mass), m.mass * GRAVITY])
-        RT = Rm.transpose(-1, -2)
-        wb = (RT @ w.unsqueeze(-1)).squeeze(-1)
-        taub = (RT @ tau.unsqueeze(-1)).squeeze(-1)
-        wdot_b = (taub - _cross(wb, wb @ m.J.T)) @ m.J_inv.T
-        wdot = (Rm @ wdot_b.unsqueeze(-1)).squeeze(-1)
-        Rdot = torch.stack([_cross(w, Rm[..., :, j]) for j in range(3)], -1)  # [ω]× R column by column
-        return vc, F / m.mass, Rdot.reshape(Rn, 9), wdot
+        vdot, wdot = rigid_body_rates(f.sum(-2), cross(r, f).sum(-2), Rm, w, self.body)
+        Rdot = torch.stack([cross(w, Rm[..., :, j]) for j in range(3)], -1)  # [ω]× R column by column
+        return vc, vdot, Rdot.reshape(Rn, 9), wdot
 
 
 def simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode, external_force, n_sub,
                      interpolation, normal_model, lead) -> Trajectory:
     from torchdiffeq import odeint_adjoint
 
-    model = _Model(robot, terrain, control_mode, interpolation, normal_model, accumulate=False)
+    contact = ContactModel(robot, terrain, interpolation, normal_model, accumulate=False)
     dtype, device = terrain.dtype, terrain.device
+    J = robot.inertia.to(dtype)
+    body = Body(robot.mass.to(dtype), J, torch.linalg.inv(J), contact.m_pts)
     T = int(controls.shape[-2])
     C = controls.shape[-1]
     Rn = int(torch.Size(lead).numel())
     B = lead[0]
     K = lead[1] if len(lead) == 2 else 1
-    S = model.S
+    S = contact.S
     world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
     world_off = (world * S * S)[:, None]
     ctrl = controls.reshape(Rn, T, C)
-    u_all = ctrl @ model.A
-    cog = model.cog
+    u_all = ctrl @ robot.drive_matrix(control_mode).to(dtype)
+    cog = robot.cog.to(dtype)
+
     def body_frame(pts, dirs):  # points relative to the CoG and drive directions (body axes)
         return pts - cog, dirs
 
@@ -84,12 +82,13 @@ def simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode,
         pts_fn = lambda k: body_frame(*flipper_pose(robot, fl[:, k]))  # noqa: E731
     xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     y0 = (xc0, vc0, R0.reshape(Rn, 9), w0)
-    func = _Dynamics(model, u_all, pts_fn, world_off, dt, external_force, T)
-    params = [p for p in (model.table.table, u_all, model.mass, model.J_inv, model.J, model.m_pts, cog, fl)
+    func = _Dynamics(contact, body, u_all, pts_fn, world_off, dt, external_force, T)
+    params = [p for p in (contact.table.table, u_all, body.mass, body.J_inv, body.J, body.m_pts, cog, fl)
               if isinstance(p, torch.Tensor) and p.requires_grad]
     times = torch.arange(0, T + 1, dtype=dtype, device=device) * dt
     ys = odeint_adjoint(func, y0, times, method="euler", options={"step_size": dt / n_sub},
                         adjoint_params=tuple(params) if params else ())
     xc, vc, Rf, w = (y[1:] for y in ys)  # [T, R, ...]
     Rm = orthonormalize(Rf.view(T, Rn, 3, 3))
-    return _assemble(robot, model, list(xc), list(Rm), list(vc), list(w), [], [], st0, lead, T, dt, False)
+    return assemble_trajectory(cog, contact.half, list(xc), list(Rm), list(vc), list(w), [], [], st0, lead, T, dt,
+                               False)

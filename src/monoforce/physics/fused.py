@@ -1,8 +1,8 @@
 """Fused Euler rollout: the whole rollout is ONE ``torch.autograd.Function``.
 
 Same model as :func:`monoforce.physics.engine.simulate` with ``method="euler"`` (it calls the
-engine's stage functions :func:`~monoforce.physics.engine.kinematics`,
-:func:`~monoforce.physics.engine.dynamics` -- which call ``grid_coords``, ``interpolate`` and
+stage functions :func:`~monoforce.physics.integrator.kinematics` and
+:func:`~monoforce.physics.integrator.dynamics` -- which call ``grid_coords``, ``interpolate`` and
 ``terrain_forces`` -- never copies of them), but without per-step autograd graphs:
 
 * forward: a plain loop over the steps (autograd off inside the Function); it keeps only the
@@ -40,9 +40,14 @@ import math
 import torch
 
 from ..errors import ConfigError
-from . import engine
-from .engine import State, Trajectory, dynamics, kinematics
+from .constants import DEFAULT_SAFETY
+from .contact import corner_rows
+from .inputs import rollout_shape
+from .integrator import Body, StepConfig, dynamics, kinematics
 from .lookup import corner_table
+from .placement import start_state
+from .stability import max_stable_dt
+from .state import State, Trajectory, cog_state, trajectory_from_cog
 from .robot import Robot
 from .terrain import Terrain
 
@@ -50,28 +55,22 @@ __all__ = ["simulate_fused", "fused_supported"]
 
 
 # ----------------------------------------------------------------------------- per-step pure functions
-def _corner_rows(cell, world_off, S: int):
-    """``[R, N, 4]`` node-table rows of the corners 00, 10, 01, 11 of each point's cell (as the engine)."""
-    n00 = world_off + cell
-    return torch.stack([n00, n00 + S, n00 + 1, n00 + S + 1], -1)
-
-
 def _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, db, S: int, res: float, dt: float, vs: float):
     """One semi-implicit Euler step with the corner values ``vals [R, N, 4, 4]`` given (the cells are a
     piecewise-constant function of the state, so treating the gathered values as an input is exact)."""
-    r, q, qd, cell, a, b, inx, iny = kinematics(xc, vc, Rm, w, pb, S, res)
-    xc, vc, Rm, w, _ = dynamics(vals, a, b, inx, iny, r, q, qd, u, db, None, xc, vc, Rm, w, m_pts, mass, J, J_inv, vs,
-                                res, dt, False, False)
-    return xc, vc, Rm, w
+    state = (xc, vc, Rm, w)
+    pts = kinematics(state, pb, S, res)
+    state, _ = dynamics(vals, pts, u, db, None, state, Body(mass, J, J_inv, m_pts), StepConfig(vs, S, res, dt))
+    return state
 
 
 def _forward_step(table, world_off, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, db, S: int, res: float, dt: float,
                   vs: float):
     """Kinematics, plain gather, dynamics (no autograd) -> next ``xc, vc, Rm, w``."""
-    cell = kinematics(xc, vc, Rm, w, pb, S, res)[3]
-    vals = table[_corner_rows(cell, world_off, S)].transpose(-1, -2)  # [R, N, 4 ch, 4 corners]
+    cell = kinematics((xc, vc, Rm, w), pb, S, res).cell
+    vals = table[corner_rows(cell, world_off, S)].transpose(-1, -2)  # [R, N, 4 ch, 4 corners]
     # the cells are kept (int32) so the backward gathers the same corners without re-running kinematics
-    return _step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, db, S, res, dt, vs) + (cell.to(torch.int32),)
+    return tuple(_step(xc, vc, Rm, w, vals, u, pb, mass, J, J_inv, m_pts, db, S, res, dt, vs)) + (cell.to(torch.int32),)
 
 
 def _backward_step(vals, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, db, gxc, gvc, gR, gw, ox, ov, oR, ow, S: int,
@@ -82,7 +81,7 @@ def _backward_step(vals, xc, vc, Rm, w, u, pb, mass, J, J_inv, m_pts, db, gxc, g
     around it (measured: 7 ms per step with it inside, 4.5 ms without).
 
     Returns the state cotangents, the corner-value cotangents as table rows ``[R N 4, C]`` (corner order
-    of :func:`_corner_rows`), ``g_u [R, N]`` and, with ``want_params``, the cotangents of ``pb [N, 3]``,
+    of :func:`.contact.corner_rows`), ``g_u [R, N]`` and, with ``want_params``, the cotangents of ``pb [N, 3]``,
     ``mass``, ``J``, ``J_inv`` (else None)."""
     f = functools.partial(_step, m_pts=m_pts, db=db, S=S, res=res, dt=dt, vs=vs)
     gxc, gvc, gR, gw = gxc + ox, gvc + ov, gR + oR, gw + ow
@@ -170,7 +169,7 @@ class _Rollout(torch.autograd.Function):
         g_u = torch.empty_like(u) if need[3] else None
         par = [torch.zeros_like(t) for t in (pb, mass, J, J_inv)] if want_params else None
         C = table.shape[-1]
-        corner_off = torch.tensor([0, S, 1, S + 1], dtype=torch.long, device=table.device)  # as _corner_rows
+        corner_off = torch.tensor([0, S, 1, S + 1], dtype=torch.long, device=table.device)  # as contact.corner_rows
         cx, cv, cR, cw = (torch.zeros_like(t) for t in (xc0, vc0, R0, w0))  # cotangent of the state after step k
         for k in range(T - 1, -1, -1):
             if k == 0:
@@ -231,6 +230,8 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
         raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
 
     def fallback():
+        from . import engine  # the general path (imported here: engine dispatches to this module)
+
         return engine.simulate(robot, terrain, controls, dt=dt, state=state, method="euler", compile=compile,
                                **kwargs)
 
@@ -241,13 +242,13 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
     dt = float(dt)
     if not (dt > 0) or not math.isfinite(dt):
         raise ConfigError(f"dt must be a positive number of seconds, got {dt}")
-    safety = kwargs.get("safety", engine.DEFAULT_SAFETY)
-    if dt > engine.max_stable_dt(robot, terrain, safety):
+    safety = kwargs.get("safety", DEFAULT_SAFETY)
+    if dt > max_stable_dt(robot, terrain, safety):
         # sub-steps needed ("auto") or an UnstableTimeStepError to raise: the engine does both
         return fallback()
     control_mode = opts.get("control_mode", "twist")
-    ctrl_in, lead, T, B, K, Rn, C = engine.rollout_shape(robot, terrain, controls, control_mode)
-    st0 = engine.start_state(robot, terrain, state, lead)
+    ctrl_in, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
+    st0 = start_state(robot, terrain, state, lead)
 
     S = terrain.size
     res = float(terrain.resolution)
@@ -260,11 +261,11 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
     mass, cog, J = robot.mass.to(dtype), robot.cog.to(dtype), robot.inertia.to(dtype)
     J_inv = torch.linalg.inv(J)
     pb = robot.points.to(dtype) - cog
-    xc0, vc0, R0, w0 = engine.cog_state(st0, cog, Rn)
+    xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     cfg = (S, res, dt, float(robot.slip_scale), bool(compile))
     m_pts = robot.point_masses.to(dtype).detach()
     X, V, Rt, W = _Rollout.apply(cfg, table, world_off, u, xc0.contiguous(), vc0.contiguous(), R0.contiguous(),
                                  w0.contiguous(), pb, mass, J, J_inv, m_pts, robot.drive_dir.to(dtype).detach())
     per_rollout = lambda Y: Y.transpose(0, 1)  # noqa: E731  [T, R, ...] -> [R, T, ...]
-    return engine._trajectory(robot, cog, 0.5 * S * res, per_rollout(X), per_rollout(Rt), per_rollout(V),
+    return trajectory_from_cog(cog, 0.5 * S * res, per_rollout(X), per_rollout(Rt), per_rollout(V),
                               per_rollout(W), st0, lead, T, dt)

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import torch
 
+from .constants import GRAVITY, SLIP_EPS
+
 __all__ = ["available", "unavailable_reason", "unsupported_reason", "rollout"]
 
 _SOURCE = Path(__file__).resolve().parent / "csrc" / "rollout.c"
@@ -54,7 +56,7 @@ class _Args(ctypes.Structure):
 
     _fields_ = ([(n, ctypes.c_int64) for n in ("R", "T", "N", "C", "S", "K", "Bw", "nthreads", "substeps",
                                                 "want_table", "want_ctrl", "want_params")]
-                + [(n, ctypes.c_double) for n in ("res", "dt", "vs", "mass")]
+                + [(n, ctypes.c_double) for n in ("res", "dt", "vs", "mass", "gravity", "slip_eps")]
                 + [(n, ctypes.c_void_p) for n in ("table", "ctrl", "A", "xc0", "vc0", "R0", "w0", "pb", "m_pts", "J",
                                                    "Jinv", "X", "V", "Rt", "W", "gX", "gV", "gR", "gW", "g_table",
                                                    "g_ctrl", "g_xc0", "g_vc0", "g_R0", "g_w0", "g_pb", "g_m_pts",
@@ -380,6 +382,7 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
     a.R, a.T, a.N, a.C, a.S, a.K, a.Bw = R_, T, N, C, S, K, Bw
     a.nthreads, a.substeps = max(1, torch.get_num_threads()), n_sub
     a.res, a.dt, a.vs, a.mass = res, dt, vs, mass
+    a.gravity, a.slip_eps = GRAVITY, SLIP_EPS
     if pb.dim() == 2:  # one [N, 3] for every rollout and step
         a.pb_rs, a.pb_ts = 0, 0
     elif pb.dim() == 3:  # [R, N, 3]: constant flippers

@@ -28,8 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from ..geometry.rotation import matrix_to_rpy
-
-GRAVITY = 9.81
+from ..physics.constants import GRAVITY
 
 
 @dataclass

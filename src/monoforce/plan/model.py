@@ -21,6 +21,7 @@ import torch
 from ..errors import ConfigError, ShapeError
 from ..geometry.grid import GridSpec
 from ..geometry.rotation import matrix_to_rpy, yaw_matrix
+from ..physics.constants import GRAVITY
 
 
 @dataclass
@@ -237,7 +238,7 @@ class PhysicsModel:
         ratio = None
         if contact_forces and traj.contact_force_total is not None:
             total = traj.contact_force_total[0]  # [K, T, 3] N
-            ratio = torch.linalg.vector_norm(total, dim=-1) / (self.robot.mass.to(total) * 9.81)
+            ratio = torch.linalg.vector_norm(total, dim=-1) / (self.robot.mass.to(total) * GRAVITY)
         return Rollout(traj.t, traj.x[0], traj.R[0], traj.v[0], traj.omega[0], traj.left_map[0], ratio, self.sim_dt)
 
     def rpy(self, rollout: Rollout) -> torch.Tensor:

@@ -43,14 +43,13 @@
 
 typedef REAL real;
 
-#define GRAVITY 9.81
-#define SLIP_EPS 1e-6
-
-/* Arguments, mirrored by kernel.py's ctypes Structure (keep the field order in sync). */
+/* Arguments, mirrored by kernel.py's ctypes Structure (same field order: tests/test_physics_kernel.py
+ * compares the two). The model's constants (gravity, the slip regularization) arrive here from
+ * monoforce/physics/constants.py, their one definition. */
 typedef struct {
     int64_t R, T, N, C, S, K, Bw, nthreads, substeps;
     int64_t want_table, want_ctrl, want_params;
-    double res, dt, vs, mass;
+    double res, dt, vs, mass, gravity, slip_eps;
     const void *table;  /* [Bw S S, 4]: h, k, d, mu per node (row b S^2 + i S + j) */
     const void *ctrl;   /* [R, T, C] controls */
     const void *A;      /* [C, N] drive matrix: u_i = sum_c ctrl_c A[c, i] */
@@ -256,7 +255,7 @@ static inline int contact_normal(const mf_args *p, const real *tab, const state_
 /* Normal force, friction-circle traction and stiffness-gradient force of a point below the surface
  * (forward axis ex, track speed u). */
 static inline void contact_force(const mf_args *p, const real *ex, real u, real m, contact_t *q) {
-    const real c = 0.5 / p->vs, eps2 = SLIP_EPS * SLIP_EPS;
+    const real c = 0.5 / p->vs, eps2 = p->slip_eps * p->slip_eps;
     const real *n = q->n;
     q->Nm = q->push ? m * q->Nraw : 0;
     q->gk = -0.5 * m * q->dh * q->dh;
@@ -327,7 +326,7 @@ static void body_step(const mf_args *p, const state_t *s, const forces_t *fo, re
     const real *J = (const real *)p->J, *Ji = (const real *)p->Jinv;
     const real M = p->mass;
     memcpy(bt->F, fo->F, sizeof(bt->F));
-    bt->F[2] -= M * GRAVITY;
+    bt->F[2] -= M * p->gravity;
     memcpy(bt->tau, fo->tau, sizeof(bt->tau));
     real taub[3], c[3];
     matTvec(s->R, s->w, bt->wb);
@@ -464,7 +463,7 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         gF[l] = dt / M * gvp[l];
         FgV += bt.F[l] * gvp[l];
     }
-    wk->g_mass += -dt / (M * M) * FgV - GRAVITY * gF[2];
+    wk->g_mass += -dt / (M * M) * FgV - p->gravity * gF[2];
     /* wdot = R wdb */
     real gwdb[3], gy[3], gwb[3], gJw[3], gtau[3], tmp[3];
     for (int a = 0; a < 3; a++)

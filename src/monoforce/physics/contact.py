@@ -1,0 +1,147 @@
+"""Terrain contact: grid lookup of the four maps, bilinear interpolation and slopes, and the contact
+forces per point (the passive spring-damper normal force and the friction-circle traction;
+docs/physics.md)."""
+from __future__ import annotations
+
+import torch
+
+from .constants import SLIP_EPS
+from .lookup import CornerTable, corner_table
+from .robot import Robot
+from .terrain import Terrain
+
+
+def corner_rows(cell: torch.Tensor, world_off: torch.Tensor, S: int) -> torch.Tensor:
+    """Node rows ``[..., 4]`` of the four corners of each cell, in the order of ``constants.CORNERS``
+    (00, 10, 01, 11): ``cell [R, N]`` node index ``i S + j`` of the (i, j) corner, ``world_off [R, 1]`` the
+    first row of each rollout's map in the stacked ``[B S S, 4]`` table."""
+    n00 = world_off + cell
+    return torch.stack([n00, n00 + S, n00 + 1, n00 + S + 1], -1)
+
+
+class ContactModel:
+    """A robot's contact with a batch of terrains: the corner table of the maps and the per-point forces.
+
+    ``accumulate``: gather through the accumulating autograd function (one map-gradient buffer for the
+    whole rollout, :mod:`monoforce.physics.lookup`) rather than plain indexing.
+    """
+
+    def __init__(self, robot: Robot, terrain: Terrain, interpolation: str = "bilinear", normal_model: str = "normal",
+                 accumulate: bool = True):
+        dtype = terrain.dtype
+        self.dtype = dtype
+        self.robot = robot
+        self.S = terrain.size
+        self.res = terrain.resolution
+        self.half = 0.5 * self.S * self.res
+        self.m_pts = robot.point_masses.to(dtype)
+        self.vs = float(robot.slip_scale)
+        self.interpolation = interpolation
+        self.normal_model = normal_model
+        self.table = CornerTable(corner_table(terrain.stacked()), accumulate=accumulate)
+
+    @property
+    def nearest(self) -> bool:
+        return self.interpolation == "nearest"
+
+    @property
+    def vertical(self) -> bool:
+        return self.normal_model == "vertical"
+
+    def lookup(self, qx, qy, world_off):
+        """Properties at points ``qx, qy [R, N]`` m -> h, k, d, mu, hx, hy, kx, ky (each ``[R, N]``; the
+        slopes are None for the nearest/vertical options)."""
+        cell, a, b, inx, iny = grid_coords(qx, qy, self.S, self.res)
+        vals = self.gather_corners(cell, world_off)
+        return interpolate(vals, a, b, inx, iny, self.res, self.nearest, self.vertical)
+
+    def gather_corners(self, cell, world_off):
+        """Node rows of the 4 corners of each point's cell -> ``[R, N, 4 channels, 4 corners]``."""
+        idx = corner_rows(cell, world_off, self.S)
+        return self.table.gather(idx.reshape(-1)).view(*cell.shape, 4, 4).transpose(-1, -2)
+
+    def point_forces(self, q, qd, u, ex, world_off):
+        """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
+        ``u [R, N]`` m/s, drive directions ``ex [R, N, 3]`` (map frame); also returns the penetration
+        ``[R, N]`` m."""
+        return terrain_forces(*self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs)
+
+
+def grid_coords(qx, qy, S: int, res: float):
+    """Node index ``[R, N]`` long of each cell's (i, j) corner (``i S + j``), fractional offsets a, b and
+    inside-the-nodes masks for points ``qx, qy [R, N]`` m (edge-replicated outside)."""
+    s = 0.5 * S - 0.5
+    fi_raw = qx / res + s
+    fj_raw = qy / res + s
+    fi = fi_raw.clamp(0.0, S - 1.0)
+    fj = fj_raw.clamp(0.0, S - 1.0)
+    i0 = torch.floor(fi.detach()).clamp(max=S - 2)
+    j0 = torch.floor(fj.detach()).clamp(max=S - 2)
+    a = fi - i0
+    b = fj - j0
+    cell = (i0 * S + j0).long()
+    inx = (fi_raw >= 0) & (fi_raw <= S - 1)
+    iny = (fj_raw >= 0) & (fj_raw <= S - 1)
+    return cell, a, b, inx, iny
+
+
+def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool):
+    """Bilinear (or nearest-node) properties from gathered corners ``vals [R, N, 4 ch, 4 corners]``.
+
+    Returns ``h, k, d, mu, hx, hy, kx, ky`` (each ``[R, N]``): the properties, the slopes ``hx, hy`` of the
+    bilinear height and ``kx, ky`` of the bilinear stiffness (s^-2 / m; all four zero outside the nodes,
+    where the lookup is edge-replicated), or None for the slopes with the nearest/vertical options."""
+    if nearest:
+        a = (a.detach() >= 0.5).to(a.dtype)
+        b = (b.detach() >= 0.5).to(b.dtype)
+    a1, b1 = 1 - a, 1 - b
+    w = torch.stack([a1 * b1, a * b1, a1 * b, a * b], -1)  # [R, N, 4]
+    props = (vals * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
+    h, k, d, mu = props.unbind(-1)
+    if nearest or vertical:
+        return h, k, d, mu, None, None, None, None
+    sx = inx.to(a.dtype) / res
+    sy = iny.to(a.dtype) / res
+    hx, hy = bilinear_slopes(vals[..., 0, :], a, b, a1, b1, sx, sy)
+    kx, ky = bilinear_slopes(vals[..., 1, :], a, b, a1, b1, sx, sy)
+    return h, k, d, mu, hx, hy, kx, ky
+
+
+def bilinear_slopes(corners, a, b, a1, b1, sx, sy):
+    """Analytic x and y derivatives of the bilinear interpolant of ``corners [..., 4]`` (order 00, 10, 01,
+    11), scaled by ``sx, sy`` (1/res inside the nodes, 0 where the lookup is clamped)."""
+    c00, c10, c01, c11 = corners.unbind(-1)
+    return ((c10 - c00) * b1 + (c11 - c01) * b) * sx, ((c01 - c00) * a1 + (c11 - c10) * a) * sy
+
+
+def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float):
+    """Passive spring-damper contact + friction-circle traction per point (docs/physics.md).
+
+    The spring force is minus the gradient of the contact potential ``U_i = ½ m_i k φ_i²`` with
+    ``φ = h(x, y) - q_z`` the vertical penetration of the bilinear surface (continuous, so the field is
+    conservative even where the surface is steep); damping acts along the unit normal, and the normal
+    load is clamped at zero (no adhesion), which only ever removes energy.
+
+    Returns ``f [R, N, 3]`` N and the penetration ``φ [R, N]`` m."""
+    phi = h - q[..., 2]
+    inside = (phi > 0).to(q.dtype)
+    if hx is None:  # vertical normal: the paper's simpler model (not passive on slopes, docs/physics.md)
+        n = torch.zeros_like(q)
+        n[..., 2] = 1.0
+        stretch = torch.ones_like(phi)
+    else:
+        stretch = torch.sqrt(1.0 + hx * hx + hy * hy)  # |∇φ| = 1 / n_z
+        n = torch.stack([-hx, -hy, torch.ones_like(hx)], -1) / stretch.unsqueeze(-1)
+    vn = (qd * n).sum(-1)
+    Nmag = m_pts * torch.relu(k * phi * stretch - d * vn) * inside  # [R, N] N, load along n
+    # track surface velocity: u times the forward axis projected on the tangent plane (not
+    # re-normalised: a face perpendicular to the forward axis, e.g. a wall, gets no drive along it)
+    tv = ex - (ex * n).sum(-1, keepdim=True) * n
+    slip = u.unsqueeze(-1) * tv - (qd - vn.unsqueeze(-1) * n)
+    smag = torch.sqrt((slip * slip).sum(-1) + SLIP_EPS * SLIP_EPS)
+    ft_scale = mu * Nmag * torch.tanh(smag * (0.5 / vs)) / smag  # 2σ(x)-1 = tanh(x/2)
+    f = Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip
+    if kx is not None:  # -∂U/∂(x, y) from the stiffness varying along the ground: -½ m φ² ∇k
+        g = -0.5 * m_pts * phi * phi * inside
+        f = f + torch.stack([g * kx, g * ky, torch.zeros_like(g)], -1)
+    return f, phi

@@ -1,0 +1,90 @@
+"""Checked, broadcast inputs of :func:`monoforce.simulate`: controls and the rollout layout, initial
+states, flipper schedules."""
+from __future__ import annotations
+
+import torch
+
+from ..errors import ConfigError, ShapeError
+from ..utils.checks import check_finite
+from .robot import Robot
+from .state import State
+from .terrain import Terrain
+
+
+def as_tensor(x, dtype, device):
+    """``x`` as a tensor of ``dtype`` on ``device`` (tensors keep their autograd history)."""
+    return x.to(dtype=dtype, device=device) if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=dtype, device=device)
+
+
+def broadcast_state(state: State, lead: tuple, dtype, device) -> State:
+    st = State(*(as_tensor(getattr(state, n), dtype, device) for n in ("x", "R", "v", "omega")))
+    bs = tuple(st.x.shape[:-1])
+    if st.R.shape[:-2] != st.x.shape[:-1] or st.v.shape != st.x.shape or st.omega.shape != st.x.shape:
+        raise ShapeError(f"state fields must share a batch shape: x {list(st.x.shape)}, R {list(st.R.shape)}, "
+                         f"v {list(st.v.shape)}, omega {list(st.omega.shape)}")
+    if st.x.shape[-1] != 3 or st.R.shape[-2:] != (3, 3):
+        raise ShapeError(f"state.x must be [..., 3] and state.R [..., 3, 3], got {list(st.x.shape)}, {list(st.R.shape)}")
+    for n in ("x", "R", "v", "omega"):
+        check_finite(f"state.{n}", getattr(st, n))
+    if bs == lead:
+        return st
+    if len(bs) < len(lead) and lead[: len(bs)] == bs:  # [B] state for [B, K] controls
+        extra = (1,) * (len(lead) - len(bs))
+        st = State(st.x.reshape(*bs, *extra, 3), st.R.reshape(*bs, *extra, 3, 3), st.v.reshape(*bs, *extra, 3),
+                   st.omega.reshape(*bs, *extra, 3))
+    try:
+        return st.expand(*lead)
+    except RuntimeError:
+        raise ShapeError(f"state batch shape {list(bs)} does not broadcast to the rollout shape {list(lead)}") from None
+
+
+def flipper_schedule(robot: Robot, flippers, lead, T, dtype, device):
+    """-> None, constant ``[R, N, 3]`` body points, or a callable k -> ``[R, N, 3]``."""
+    if flippers is None or robot.num_flippers == 0:
+        if flippers is not None and robot.num_flippers == 0:
+            raise ShapeError(f"flippers given but robot {robot.name!r} has no flippers")
+        return None, None
+    F = robot.num_flippers
+    fl = as_tensor(flippers, dtype, device)
+    check_finite("flippers", fl)
+    if fl.shape[-1] != F:
+        raise ShapeError(f"flippers must have shape [..., {F}] for robot {robot.name!r}, got {list(fl.shape)}")
+    R_ = int(torch.Size(lead).numel())
+    if fl.dim() == len(lead) + 2:  # time-varying [..., T, F]
+        if fl.shape[-2] != T:
+            raise ShapeError(f"flippers [..., T, F] must have T = {T} like the controls, got {list(fl.shape)}")
+        try:
+            fl = fl.expand(*lead, T, F).reshape(R_, T, F)
+        except RuntimeError:
+            raise ShapeError(f"flippers {list(fl.shape)} do not broadcast to [{', '.join(map(str, lead))}, {T}, {F}]") from None
+        return "time", fl
+    try:
+        if fl.dim() < len(lead) + 1 and fl.dim() > 1:
+            fl = fl.reshape(*fl.shape[:-1], *([1] * (len(lead) + 1 - fl.dim())), F)
+        fl = fl.expand(*lead, F).reshape(R_, F)
+    except RuntimeError:
+        raise ShapeError(f"flippers {list(fl.shape)} do not broadcast to [{', '.join(map(str, lead))}, {F}]") from None
+    return "const", fl
+
+
+def rollout_shape(robot: Robot, terrain: Terrain, controls, control_mode: str):
+    """Checked controls and the rollout layout: ``controls`` as a terrain-typed tensor ``[B, T, C]`` or
+    ``[B, K, T, C]``, ``lead`` (``(B,)`` or ``(B, K)``), ``T``, ``B``, ``K``, ``Rn = B K``, ``C``.
+
+    Raises ConfigError (control mode), ShapeError (controls, terrain batch), NonFiniteError."""
+    if control_mode not in ("twist", "tracks"):
+        raise ConfigError(f"control_mode must be 'twist' or 'tracks', got {control_mode!r}")
+    controls = as_tensor(controls, terrain.dtype, terrain.device)
+    C = 2 if control_mode == "twist" else robot.num_parts
+    if controls.dim() not in (3, 4) or controls.shape[-1] != C or controls.shape[-2] < 1:
+        want = f"[B, T, {C}] or [B, K, T, {C}]"
+        raise ShapeError(f"controls must have shape {want} (control_mode={control_mode!r}), got {list(controls.shape)}")
+    check_finite("controls", controls)
+    lead = tuple(controls.shape[:-2])
+    T = int(controls.shape[-2])
+    B = lead[0]
+    K = lead[1] if len(lead) == 2 else 1
+    if terrain.batch_size not in (1, B):
+        raise ShapeError(f"terrain batch {terrain.batch_size} must be 1 or equal the controls batch B = {B} "
+                         f"(controls {list(controls.shape)})")
+    return controls, lead, T, B, K, B * K, C

@@ -1,0 +1,64 @@
+"""The explicit stability limit of the contact (docs/physics.md, "Stability")."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .constants import DEFAULT_SAFETY, GRAVITY
+from .robot import Robot, point_inertia
+from .terrain import Terrain
+from .validate import check_safety
+
+
+def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY, normal_model: str = "normal",
+                  interpolation: str = "bilinear") -> float:
+    """Largest dt (s) at which semi-implicit Euler is stable on the stiffest contact mode.
+
+    Two modes are checked (docs/physics.md, "Stability"):
+
+    * along the contact normal, ``dt² k_eff + 2 dt d_eff <= 4 safety`` with ``k_eff = c max_cells k (1 +
+      |∇h|²)`` (the potential's stiffness along its gradient: a steep face is stiff horizontally) and
+      ``d_eff = c d_max``;
+    * along the ground, the friction law's damping rate at the robot's weight, ``2 dt d_f <= 4 safety`` with
+      ``d_f = c μ_max g / (2 v_s)`` (beyond it the friction chatters around zero slip).
+
+    ``c = max(1, Σm_i / M, λmax(J⁻¹ J_points)) >= 1`` accounts for a replaced mass or inertia smaller than
+    the point distribution's.
+    """
+    safety = check_safety(safety)
+    c = contact_mode_factor(robot)
+    with torch.no_grad():
+        k = terrain.stiffness.detach()
+        if normal_model == "normal" and interpolation == "bilinear":
+            k = steep_stiffness(terrain.height.detach(), k, terrain.resolution)
+        k = c * float(k.max())
+        d = c * float(terrain.damping.detach().max())
+        d_f = c * float(terrain.friction.detach().max()) * GRAVITY / (2.0 * float(robot.slip_scale))
+    dt_normal = float("inf") if d <= 0 else 2.0 * safety / d
+    if k > 0:
+        dt_normal = (-d + math.sqrt(d * d + 4.0 * safety * k)) / k
+    dt_friction = float("inf") if d_f <= 0 else 2.0 * safety / d_f
+    return min(dt_normal, dt_friction)
+
+
+def steep_stiffness(height: torch.Tensor, stiffness: torch.Tensor, res: float) -> torch.Tensor:
+    """Per cell ``max k · (1 + max hx² + max hy²)`` over the cell's corners and edges ``[B, S-1, S-1]`` s^-2:
+    the stiffness of the contact potential along its gradient, bounded over the bilinear cell."""
+    hx2 = ((height[:, 1:, :] - height[:, :-1, :]) / res) ** 2  # [B, S-1, S] slope along x on each x-edge
+    hy2 = ((height[:, :, 1:] - height[:, :, :-1]) / res) ** 2  # [B, S, S-1]
+    hx2 = torch.maximum(hx2[:, :, 1:], hx2[:, :, :-1])
+    hy2 = torch.maximum(hy2[:, 1:, :], hy2[:, :-1, :])
+    k = torch.maximum(torch.maximum(stiffness[:, 1:, 1:], stiffness[:, :-1, :-1]),
+                      torch.maximum(stiffness[:, 1:, :-1], stiffness[:, :-1, 1:]))
+    return k * (1.0 + hx2 + hy2)
+
+
+def contact_mode_factor(robot: Robot) -> float:
+    with torch.no_grad():
+        pm = robot.point_masses.double()
+        M = float(robot.mass.detach())
+        Jp = point_inertia(robot.points.double(), pm, robot.cog.detach().double())
+        J = robot.inertia.detach().double()
+        lam = torch.linalg.eigvals(torch.linalg.solve(J, Jp)).real.max()
+        return max(1.0, float(pm.sum()) / M, float(lam))
