@@ -92,7 +92,7 @@ def start_at_obstacle(robot, terrain, speed, gap=0.01, flippers=None):
     return State(st.x, st.R, v, torch.zeros_like(st.x))
 
 
-def grid(robot_name, friction=0.8, cases=None, dtype=torch.float32):
+def grid(friction=0.8, cases=None, dtype=torch.float32):
     """A batch of obstacle worlds: ``cases`` = list of (height, cells, speed) -> Terrain, speeds [B]."""
     cases = cases or [(H, c, v) for H in HEIGHTS for c in THICKNESS for v in SPEEDS]
     h = torch.stack([obstacle(H, c, dtype=dtype) for H, c, _ in cases])
@@ -119,7 +119,7 @@ ENERGY_TOL_ABS = 0.5  # J, rounding of float32 energies of ~200 J robots a few d
 
 def _coasting_case(robot_name, friction):
     robot = mf.Robot.preset(robot_name)
-    terrain, speed, cases = grid(robot_name, friction=friction)
+    terrain, speed, cases = grid(friction=friction)
     st = start_at_obstacle(robot, terrain, speed)
     T = 150  # 1.5 s: at 0.5 m/s 0.75 m into the obstacle's place
     tr = mf.simulate(robot, terrain, torch.zeros(len(cases), T, 2), state=st, substeps="auto")
@@ -164,7 +164,7 @@ def test_driving_into_obstacles_gains_at_most_the_track_work(robot_name):
     audit tolerance), with ``W_tracks`` bounded from the per-point contact forces (torch engine)."""
     robot = mf.Robot.preset(robot_name)
     cases = [(H, c, v) for H in HEIGHTS for c in (1, None) for v in SPEEDS]
-    terrain, speed, cases = grid(robot_name, friction=0.8, cases=cases)
+    terrain, speed, cases = grid(friction=0.8, cases=cases)
     st = start_at_obstacle(robot, terrain, speed)
     T = 120
     controls = torch.zeros(len(cases), T, 2)
