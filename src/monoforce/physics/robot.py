@@ -203,7 +203,7 @@ class Robot:
             r1 = torch.rand(m_cand, 1, generator=g, dtype=torch.float64).sqrt()
             r2 = torch.rand(m_cand, 1, generator=g, dtype=torch.float64)
             cand = (1 - r1) * a[tri] + r1 * (1 - r2) * b[tri] + r1 * r2 * c[tri]
-            pts = _farthest_point_sample(cand, n_points)
+            pts = cand[farthest_point_indices(cand, n_points)]
         elif method == "voxel":
             area = 0.5 * torch.linalg.vector_norm(torch.linalg.cross(b - a, c - a, dim=-1), dim=-1)
             tri = torch.multinomial(area / area.sum(), 60 * n_points, replacement=True, generator=g)
@@ -547,12 +547,14 @@ def _build_from_description(desc, dtype, device, source):
         raise ConfigError(f"invalid robot description {source}: {exc!r}") from exc
 
 
-def _farthest_point_sample(cand: torch.Tensor, n: int) -> torch.Tensor:
-    n = min(n, cand.shape[0])
+def farthest_point_indices(pts: torch.Tensor, n: int) -> torch.Tensor:
+    """Indices ``[min(n, M)]`` of farthest-point samples of ``pts [M, 3]`` (deterministic: starts at the first
+    point)."""
+    n = min(n, pts.shape[0])
     chosen = [0]
-    d = torch.linalg.vector_norm(cand - cand[0], dim=-1)
+    d = torch.linalg.vector_norm(pts - pts[0], dim=-1)
     for _ in range(n - 1):
         i = int(torch.argmax(d))
         chosen.append(i)
-        d = torch.minimum(d, torch.linalg.vector_norm(cand - cand[i], dim=-1))
-    return cand[chosen]
+        d = torch.minimum(d, torch.linalg.vector_norm(pts - pts[i], dim=-1))
+    return torch.tensor(chosen, dtype=torch.long, device=pts.device)

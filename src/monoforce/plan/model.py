@@ -62,7 +62,7 @@ def reduced_robot(robot, n_points: int = 48):
     only the contact is coarser. Flippers are not supported (returns the robot
     unchanged if it has any).
     """
-    from ..physics.robot import Robot
+    from ..physics.robot import Robot, farthest_point_indices
 
     N = robot.num_points
     if n_points >= N or robot.num_flippers > 0:
@@ -72,7 +72,7 @@ def reduced_robot(robot, n_points: int = 48):
     for p in parts.tolist():
         idx = torch.nonzero(robot.part == p).flatten()
         n = max(2, int(round(n_points * idx.numel() / N)))
-        keep.append(idx[_farthest(robot.points[idx], min(n, idx.numel()))])
+        keep.append(idx[farthest_point_indices(robot.points[idx], min(n, idx.numel()))])
     keep = torch.cat(keep)
     pm = robot.point_masses[keep]
     # every point of a part is represented by the kept ones of that part
@@ -82,21 +82,10 @@ def reduced_robot(robot, n_points: int = 48):
         scale[sel] = robot.point_masses[robot.part == p].sum() / pm[sel].sum()
     reduced = Robot.from_points(
         robot.points[keep], pm * scale, robot.part[keep], robot.part_names, robot.part_side, robot.track_width,
-        name=robot.name, slip_scale=robot.slip_scale, dtype=robot.dtype, device=robot.device,
+        name=robot.name, slip_scale=robot.slip_scale, drive_dir=robot.drive_dir[keep], dtype=robot.dtype,
+        device=robot.device,
     )
     return reduced.replace(mass=robot.mass, cog=robot.cog, inertia=robot.inertia)
-
-
-def _farthest(pts: torch.Tensor, n: int) -> torch.Tensor:
-    """Indices of ``n`` farthest-point samples of ``pts [M, 3]`` (deterministic: starts at the first point)."""
-    M = pts.shape[0]
-    sel = [0]
-    d = torch.linalg.vector_norm(pts - pts[0], dim=-1)
-    for _ in range(1, n):
-        i = int(torch.argmax(d))
-        sel.append(i)
-        d = torch.minimum(d, torch.linalg.vector_norm(pts - pts[i], dim=-1))
-    return torch.tensor(sel[: min(n, M)], dtype=torch.long)
 
 
 class PhysicsModel:
