@@ -14,8 +14,8 @@ optional ``post_rot [B,C,3,3]`` / ``post_tran [B,C,3]`` (image augmentation;
 identity when absent) or an explicit ``cam_to_map [B,C,4,4]``.
 
 Checkpoints (see docs/training.md) hold the encoder weights and config, the
-robot name and the grid, so the model is rebuilt exactly as it was trained
-(LESSONS.md: settings that silently differ).
+robot name and the grid, so the model is rebuilt exactly as it was trained (a grid or robot
+that silently differs between training and prediction gives plausible but wrong terrain).
 """
 from __future__ import annotations
 

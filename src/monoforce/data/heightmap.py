@@ -9,7 +9,7 @@ Which points count
 1. Non-finite points and points closer than ``min_range`` to the sensor are dropped.
 2. The robot's own points (tracks, flippers, mast) are dropped: a box around base_link,
    ``robot_box = (x_min, x_max, y_min, y_max, z_min, z_max)`` m in the base_link frame.
-3. **Height cap relative to the robot** (LESSONS.md: vegetation tops and overhanging branches):
+3. **Height cap relative to the robot** (vegetation tops and overhanging branches are not ground):
    points with map-frame ``z`` outside ``height_limits = (lo, hi)`` m (relative to base_link's
    origin) are *dropped, not clamped* -- a branch 2 m up says nothing about the ground below it,
    and clamping would build a fake wall of height ``hi``. Within each cell, points more than

@@ -7,7 +7,7 @@ everything a point needs for bilinear interpolation and for the analytic slope o
 height.
 
 Backward: a plain ``index_select`` (or ``grid_sample``) allocates and zero-fills a table-sized
-gradient at every step (PERFORMANCE.md: the dominant cost). :class:`CornerTable` instead adds each
+gradient at every step (measured: the dominant cost of the backward pass). :class:`CornerTable` instead adds each
 step's point gradients in place into ONE table-sized buffer; a tiny "token" tensor computed from
 the table is an input of every step's gather, so autograd runs the token's backward after all the
 gathers' backwards, and it hands the accumulated buffer to the table (and thus to the terrain).
