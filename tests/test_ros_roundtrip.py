@@ -143,3 +143,18 @@ def test_example_config_uses_the_topics_export_sequence_writes(tmp_path):
     r = _run("ros", "import-bag", tmp_path / "bag", tmp_path / "seq2", "--config", tmp_path / "cfg.yaml",
              "--no-progress")
     assert r.exit_code == 0 and "cameras ['camera_front']" in r.output, r.output
+
+
+def test_bag_writer_checks_the_name_against_the_ros_version(tmp_path):
+    from monoforce.errors import ConfigError
+    from monoforce.ros import gridmap_message, write_bag
+
+    msg1 = gridmap_message({"geometric_height": np.zeros((4, 4))}, 0.1, ros_version=1)
+    with pytest.raises(ConfigError, match=r"must be named \*\.bag"):
+        write_bag(tmp_path / "x", {"/t": [msg1]}, version=1)
+    msg2 = gridmap_message({"geometric_height": np.zeros((4, 4))}, 0.1)
+    with pytest.raises(ConfigError, match="ROS 2 bag is a folder"):
+        write_bag(tmp_path / "y.bag", {"/t": [msg2]}, version=2)
+    with pytest.raises(ConfigError, match="metadata_version"):
+        write_bag(tmp_path / "z", {"/t": [msg2]}, metadata_version=5)
+    assert not list(tmp_path.iterdir())
