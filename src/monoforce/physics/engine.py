@@ -120,14 +120,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
     dtype, device = terrain.dtype, terrain.device
     robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
-    if method not in ("euler", "adjoint", "fused"):
-        raise ConfigError(f"method must be 'euler', 'adjoint' or 'fused', got {method!r}")
-    if return_contacts not in (False, True, "total"):
-        raise ConfigError(f"return_contacts must be False, True or 'total', got {return_contacts!r}")
-    if backend not in ("auto", "torch", "kernel"):
-        raise ConfigError(f"backend must be 'auto', 'kernel' or 'torch', got {backend!r}")
-    if backend == "kernel" and method != "euler":
-        raise ConfigError(f"backend='kernel' computes method='euler', not {method!r}")
+    _check_options(method, return_contacts, backend)
     if method == "fused":
         from .fused import simulate_fused
 
@@ -135,10 +128,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                               control_mode=control_mode, external_force=external_force,
                               return_contacts=return_contacts, substeps=substeps, interpolation=interpolation,
                               normal_model=normal_model, safety=safety)
-    if interpolation not in ("bilinear", "nearest"):
-        raise ConfigError(f"interpolation must be 'bilinear' or 'nearest', got {interpolation!r}")
-    if normal_model not in ("normal", "vertical"):
-        raise ConfigError(f"normal_model must be 'normal' or 'vertical', got {normal_model!r}")
+    _check_options(interpolation=interpolation, normal_model=normal_model)
     dt = float(dt)
     if not (dt > 0) or not math.isfinite(dt):
         raise ConfigError(f"dt must be a positive number of seconds, got {dt}")
@@ -160,15 +150,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                                         control_mode=control_mode,
                                         point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0)
         if why is None:
-            pts, dirs = (None, None) if fmode is None else flipper_pose(robot, fl)  # [R, N, 3] or [R, T, N, 3]
-            cog = robot.cog.to(dtype)
-            xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls.reshape(Rn, T, C), dt,
-                                               *cog_state(st0, cog, Rn), n_sub, control_mode, K, points=pts,
-                                               drive_dirs=dirs)
-            out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
-            if return_contacts:
-                out.contact_force_total = Ft.reshape(*lead, T, 3)
-            return out
+            return _run_kernel(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
+                               return_contacts, lead, K)
         if backend == "kernel":
             raise ConfigError(f"backend='kernel' cannot run this call: {why}")
     if method == "adjoint":
@@ -180,6 +163,37 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                                 n_sub, interpolation, normal_model, lead)
     return _run_torch_engine(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
                              interpolation, normal_model, external_force, return_contacts, compile, lead, K)
+
+
+def _check_options(method="euler", return_contacts=False, backend="auto", interpolation="bilinear",
+                   normal_model="normal") -> None:
+    """ConfigError naming the option when one of simulate's string options is not one it knows."""
+    allowed = {"method": ("euler", "adjoint", "fused"), "return_contacts": (False, True, "total"),
+               "backend": ("auto", "kernel", "torch"), "interpolation": ("bilinear", "nearest"),
+               "normal_model": ("normal", "vertical")}
+    given = {"method": method, "return_contacts": return_contacts, "backend": backend,
+             "interpolation": interpolation, "normal_model": normal_model}
+    for name, value in given.items():
+        if not any(value is a or (type(value) is type(a) and value == a) for a in allowed[name]):
+            raise ConfigError(f"{name} must be one of {list(allowed[name])}, got {value!r}")
+    if backend == "kernel" and method != "euler":
+        raise ConfigError(f"backend='kernel' computes method='euler', not {method!r}")
+
+
+def _run_kernel(robot: Robot, terrain: Terrain, controls, dt: float, st0: State, fmode, fl, n_sub: int,
+                control_mode: str, return_contacts, lead: tuple, K: int) -> Trajectory:
+    """The C rollout kernel on ``controls [R, T, C]`` (the caller checked that it supports the call)."""
+    from . import kernel
+
+    Rn, T = controls.shape[:2]
+    pts, dirs = (None, None) if fmode is None else flipper_pose(robot, fl)  # [R, N, 3] or [R, T, N, 3]
+    cog = robot.cog.to(terrain.dtype)
+    xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls, dt, *cog_state(st0, cog, Rn), n_sub, control_mode, K,
+                                       points=pts, drive_dirs=dirs)
+    out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
+    if return_contacts:
+        out.contact_force_total = Ft.reshape(*lead, T, 3)
+    return out
 
 
 def _substeps(robot: Robot, terrain: Terrain, dt: float, substeps, safety: float, normal_model: str,
