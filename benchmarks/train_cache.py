@@ -11,6 +11,12 @@ entries exist), from the trainer's own ``train.csv``::
 
 ``--data``: sequence folders (labelled by ``monoforce fit-terrain`` or not); without it a small
 vegetation world (1 sequence x 24 frames) is generated into ``--work``.
+
+``--interleaved N`` (the robust measurement on a shared machine): one model and one batch list,
+the cache filled first; then N uncached and N cached training steps (forward + backward + AdamW)
+alternate, so both see the same machine load; prints the median step time of each::
+
+    .venv/bin/python benchmarks/train_cache.py --data DIR --interleaved 20 --threads 1
 """
 from __future__ import annotations
 
@@ -46,6 +52,56 @@ def run(data, out, steps, cache, variants, threads, batch):
     return res, wall, rows
 
 
+def interleaved(data, n, variants, threads, batch):
+    """Median seconds per training step, uncached vs cached (all hits), alternating steps."""
+    from monoforce.data import collate_samples
+    from monoforce.learn.config import config_from_dict
+    from monoforce.learn.feature_cache import TrunkFeatureCache
+    from monoforce.learn.train import build_datasets, build_model, compute_losses, derived_seed, prepare_images
+
+    cfg = config_from_dict({"seed": 0, "device": "cpu", "threads": threads, "out_dir": "/tmp/monoforce_train_cache_il",
+                            "grid": {"resolution": 0.1, "size": 128},
+                            "data": {"train": [str(d) for d in data], "val_fraction": 0.0, "image_size": [96, 160],
+                                     "batch_size": batch, "horizon": 4.0},
+                            "model": {"robot": "marv", "encoder": ENCODER}})
+    train_ds, _ = build_datasets(cfg)
+    model = build_model(cfg).train()
+    params = [p for p in model.encoder.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=1e-4)
+    cache = TrunkFeatureCache(variants, 0, True)
+    batches = [collate_samples([train_ds[(k * batch + i) % len(train_ds)] for i in range(batch)]) for k in range(n)]
+    t0 = time.perf_counter()
+    for step, b in enumerate(batches):  # fill the cache for the steps to come
+        cache.prepare(model, b, step=step)
+    fill = time.perf_counter() - t0
+
+    def step_time(b, step, cached):
+        t = time.perf_counter()
+        if cached:
+            b, extra = cache.prepare(model, b, step=step)
+        else:
+            g = torch.Generator().manual_seed(derived_seed(0, step, 0, 3))
+            b, extra = prepare_images(model, b, train=True, generator=g), None
+        loss = compute_losses(model, b, cfg.loss, encoder_kwargs=extra)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return time.perf_counter() - t
+
+    times = {"uncached": [], "cached": []}
+    for step, b in enumerate(batches):
+        for name in (("uncached", "cached") if step % 2 == 0 else ("cached", "uncached")):
+            times[name].append(step_time(b, step, name == "cached"))
+    med = {k: statistics.median(v) for k, v in times.items()}
+    for k in ("uncached", "cached"):
+        print(f"{k:9s}: median {med[k]:.3f} s per step of {batch} -> {batch / med[k]:.2f} samples/s "
+              f"(min {min(times[k]):.3f} s, {len(times[k])} steps)")
+    print(f"speed-up {med['uncached'] / med['cached']:.2f}x; filling the cache for {n} batches took {fill:.1f} s "
+          f"({cache.misses} trunk passes, {cache.bytes / 1e6:.0f} MB)")
+    return {"uncached_s_per_step": med["uncached"], "cached_s_per_step": med["cached"], "fill_s": fill,
+            "speedup": med["uncached"] / med["cached"]}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", nargs="*", default=None, help="sequence folders or folders of sequences")
@@ -56,6 +112,7 @@ def main():
     ap.add_argument("--warm-epochs", type=int, default=4, help="epochs excluded from the steady-state rate")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--interleaved", type=int, default=0, help="alternate N uncached and N cached steps")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     work = Path(a.work)
@@ -68,6 +125,11 @@ def main():
             generate_dataset(d, sequences=1, scene="vegetation", seed=3, frames=24, image_size=(96, 160),
                              duration=8.0, world_size=256)
         data = [str(d)]
+    if a.interleaved:
+        res = interleaved(data, a.interleaved, a.variants, a.threads, a.batch)
+        if a.json:
+            Path(a.json).write_text(json.dumps(res, indent=2))
+        return
     out = {}
     for name, cache in (("uncached", False), ("cached", True)):
         res, wall, rows = run(data, work / name, a.steps, cache, a.variants, a.threads, a.batch)

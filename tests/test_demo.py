@@ -9,6 +9,7 @@ def test_demo_runs_end_to_end_and_writes_metrics(tmp_path):
 
     cfg = DemoConfig.quick()
     cfg.frames, cfg.drive_seconds = 6, 6.0
+    cfg.train_sequences = cfg.val_sequences = cfg.test_sequences = 1
     cfg.pretrain_steps = cfg.finetune_steps = 2
     cfg.completion_steps = 10
     cfg.label_iterations = 3
@@ -26,5 +27,15 @@ def test_demo_runs_end_to_end_and_writes_metrics(tmp_path):
     for split in ("Rigid", "Vegetation"):  # the verdict compares every image row with flat ground
         for row in ("MonoForce H_t", "LSS H_g", "H_t without L_g"):
             assert f"{split}, {row} vs flat ground" in report
+    # checkpoints are selected on held-out worlds; train vs validation curves are in the report
+    import yaml
+
+    run = tmp_path / "seed0" / "runs" / "monoforce-finetune"
+    conf = yaml.safe_load((run / "config.yaml").read_text())
+    assert conf["data"]["val"] and all("vegetation-val" in v for v in conf["data"]["val"])
+    assert conf["data"]["feature_cache"] is True
+    assert len((run / "val.csv").read_text().splitlines()) >= 2
+    assert (tmp_path / "seed0" / "figures" / "training_curves.png").stat().st_size > 5_000
+    assert "training_curves.png" in report
     # resuming does not redo finished steps
     run_demo(tmp_path, cfg)

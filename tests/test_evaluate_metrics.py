@@ -59,3 +59,14 @@ def test_flip_over_detected():
     e = trajectory_errors(x, R_pred, x, R)
     assert bool(e.flipped[0])
     assert e.summary()["flip_rate"] == 1.0
+
+
+def test_far_off_share_counts_samples_whose_mean_error_exceeds_0_2_m():
+    x, R = _straight(B=4, T=5)
+    x_pred = x.clone()
+    x_pred[0] += torch.tensor([0.1, 0.0, 0.0])  # 0.1 m: close
+    x_pred[1] += torch.tensor([0.0, 0.25, 0.0])  # 0.25 m: far off
+    x_pred[2, 2:] += torch.tensor([0.0, 0.0, 0.45])  # mean 0.27 m: far off
+    x_pred[3, 4:] += torch.tensor([0.0, 0.0, 0.9])  # mean 0.18 m (one bad pose): close
+    s = trajectory_errors(x_pred, R, x, R).summary()
+    assert s["far_off_share"] == 0.5 and s["n"] == 4

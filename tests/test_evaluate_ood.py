@@ -24,10 +24,12 @@ class FlatModel:
 def test_add_wall_is_rigid_and_visible():
     from monoforce.world.terrain import make_world
 
-    w = add_wall(make_world("vegetation", seed=3, size=128), 2.0, 0.0, height=1.0)
+    base = make_world("vegetation", seed=3, size=128)
+    w = add_wall(base, 2.0, 0.0, height=1.0)
     i, j = w.grid.xy_to_cell(torch.tensor(2.0), torch.tensor(0.0))
     assert torch.isclose(w.support_height[i, j], w.visible_height[i, j])
-    assert w.support_height[i, j] > w.support_height[i - 10, j] + 0.8
+    assert w.support_height[i, j] > base.support_height[i, j] + 0.8  # 1 m above the ground it stands on
+    assert torch.equal(w.support_height[i - 10, j], base.support_height[i - 10, j])  # nothing else changes
     assert w.vegetation_drag[i, j] == 0
 
 

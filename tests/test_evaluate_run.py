@@ -126,8 +126,13 @@ def test_flat_ground_is_right_on_flat_ground_and_wrong_on_a_ramp(recorded, tmp_p
     # the plane sits at the lowest point of the settled robot, which is pressed into the ground)
     assert on_flat["flat_ground"]["dx_m"] < 0.03, on_flat
     assert on_flat["flat_ground"]["dR_deg"] < 0.5, on_flat
-    # on the 0.2 m/m ramp it misses the climb
+    # on the 0.3 m/m ramp it misses the climb
     assert on_ramp["flat_ground"]["dx_m"] > 2 * on_ramp["oracle"]["dx_m"] + 0.03, on_ramp
+    # the terrain view of the same: the support along the path leaves the plane by 0.6 m/s x 1.5 s x 0.3 m/m
+    assert on_flat["flat_ground"]["terrain_off_share"] == 0.0 and on_flat["flat_ground"]["path_relief_m"] < 0.03
+    assert on_ramp["flat_ground"]["terrain_off_share"] == 1.0
+    assert 0.2 < on_ramp["flat_ground"]["path_relief_m"] < 0.35, on_ramp
+    assert "terrain_off_share" not in on_ramp["oracle"]
     terrain = flat_ground_source(robot, GRID)(collate_samples([flat[0]]))
     assert terrain.height.shape == (1, GRID.size, GRID.size)
     assert bool((terrain.height == terrain.height[0, 0, 0]).all())  # one plane

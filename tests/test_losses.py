@@ -112,3 +112,39 @@ def test_interpolate_rollout_matches_linear_motion_and_rotation():
     trans, rot = trajectory_loss_terms(xi, Ri, xi + torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64), Ri,
                                        torch.tensor([[True, True, False], [True, False, False]]))
     assert float(trans) == pytest.approx(0.01) and float(rot) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_footprint_targets_are_the_track_bottoms_at_the_recorded_pose():
+    from monoforce import Robot
+    from monoforce.geometry import GridSpec, exp_so3
+    from monoforce.learn.losses import FOOTPRINT_BAND_M, footprint_loss, footprint_targets
+
+    robot = Robot.preset("marv")
+    grid = GridSpec(0.1, 64)
+    x0 = torch.tensor([[0.0, 0.0, 0.3], [0.0, 0.0, 0.3], [1.0, 0.5, 0.0]])
+    R0 = exp_so3(torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.0]]))
+    h, m = footprint_targets(robot, x0, R0, grid, valid=torch.tensor([True, True, False]))
+    zmin = float(robot.points[:, 2].min())
+    assert m[0].sum() > 20 and m[2].sum() == 0  # no pose, no cells
+    assert torch.allclose(h[0][m[0]], torch.tensor(zmin + 0.3), atol=FOOTPRINT_BAND_M + 1e-6)
+    assert float(h[0][m[0]].min()) == pytest.approx(zmin + 0.3, abs=1e-6)
+    # only the lowest points (track and body bottoms), inside the robot's outline
+    X, Y = grid.meshgrid()
+    low = robot.points[robot.points[:, 2] <= zmin + FOOTPRINT_BAND_M]
+    assert bool((X[m[0]].abs() <= float(low[:, 0].abs().max()) + 0.1).all())
+    assert bool((Y[m[0]].abs() <= float(low[:, 1].abs().max()) + 0.1).all())
+    ij = {tuple(int(v) for v in grid.xy_to_cell(q[0], q[1])) for q in low}
+    assert int(m[0].sum()) == len(ij)
+    # pitched nose-down (positive rotation about y): the front contacts are lower than the rear ones
+    front, rear = m[1] & (X > 0.2), m[1] & (X < -0.2)
+    assert float(h[1][front].mean()) < float(h[1][rear].mean()) - 0.05
+    # the loss: zero on target, gradient only in the contact cells
+    hg = h.clone().requires_grad_(True)
+    maps = {"height_geom": hg, "height_terrain": hg - 0.0}
+    assert float(footprint_loss(maps, h, m)) == 0.0
+    off = {"height_geom": (h + 0.1).requires_grad_(True), "height_terrain": h + 0.0}
+    loss = footprint_loss(off, h, m)
+    assert float(loss) == pytest.approx(0.01, rel=1e-5)
+    loss.backward()
+    g = off["height_geom"].grad
+    assert bool((g[~m] == 0).all()) and bool((g[m] > 0).all())

@@ -150,3 +150,21 @@ def test_concatenated_per_sample_splat_indices_equal_the_batch_index():
     for f in ("point_index", "pixel_index", "voxel_index", "point_z"):
         assert torch.equal(getattr(whole, f), getattr(parts, f)), f
     assert parts.batch == B
+
+
+def test_successive_trainings_share_the_features_of_one_frozen_trunk(toy_seqs):
+    from monoforce.learn.feature_cache import clear_shared_caches, shared_cache
+
+    clear_shared_caches()
+    cfg = _cfg()
+    torch.manual_seed(0)
+    a = build_model(cfg)
+    b = build_model(cfg)
+    b.encoder.cam_encoder.trunk.load_state_dict(a.encoder.cam_encoder.trunk.state_dict())
+    assert not torch.equal(next(a.encoder.bev.parameters()), next(b.encoder.bev.parameters()))
+    assert shared_cache(a) is shared_cache(b)  # same trunk weights: one cache (the rest differs)
+    torch.manual_seed(1)
+    c = build_model(cfg)  # another random trunk
+    assert shared_cache(c) is not shared_cache(a)
+    assert shared_cache(a, variants=2) is not shared_cache(a)
+    clear_shared_caches()

@@ -69,3 +69,17 @@ def test_monoforce_train_cli_on_sequences_from_disk(toy_seqs, tmp_path):
     path.write_text(yaml.safe_dump({**cfg, "optim": {"epochz": 1}}))
     res = CliRunner().invoke(main, ["train", str(path)])
     assert res.exit_code != 0 and "optim.epochz" in res.output
+
+
+def test_footprint_loss_enters_the_optimised_loss(toy_seqs):
+    torch.manual_seed(0)
+    cfg = _cfg(loss={"footprint_weight": 2.0})
+    model = build_model(cfg).eval()
+    ds = MonoforceDataset([str(toy_seqs[0])], horizon=2.0, grid=cfg.grid.spec(), image_size=IMAGE)
+    batch = prepare_images(model, collate_samples([ds[0], ds[1]]), train=False, generator=None)
+    with torch.no_grad():
+        out = compute_losses(model, batch, cfg.loss)
+        base = compute_losses(model, batch, _cfg(loss={}).loss)
+    assert float(out["L_f"]) > 0 and "L_f" not in base
+    assert float(out["loss"] - base["loss"]) == pytest.approx(2.0 * float(out["L_f"]), rel=1e-5)
+    assert float(out["L"]) == pytest.approx(float(base["L"]))  # model selection stays L_t + λ_g L_g

@@ -100,3 +100,21 @@ def test_generated_sequence_round_trips_through_the_loader(tmp_path):
     seq2 = load_sequence(again[0])
     assert np.array_equal(seq.T_world_base, seq2.T_world_base)
     assert np.array_equal(seq.load_images(1), seq2.load_images(1))
+
+
+def test_drives_aim_at_a_close_obstacle():
+    from monoforce.world import make_world
+    from monoforce.world.driving import _is_free
+
+    w = make_world("rigid", seed=5, size=256)
+    cfg = DriveConfig(duration=2.0, aim_probability=1.0, start_margin=4.0)
+    for s in range(4):
+        d = drive(w, "marv", seed=s, config=cfg)
+        assert d.aimed_at is not None and d.info["aimed_at"] == d.aimed_at["type"]
+        x, y, yaw = d.start
+        o = d.aimed_at
+        dist = np.hypot(o["x"] - x, o["y"] - y)
+        far = (o["size"] if o["type"] in ("step", "ditch") else 1.5) + cfg.aim_distance[1]
+        assert cfg.aim_distance[0] <= dist <= far + 1e-6, (o, dist)
+        assert abs(np.angle(np.exp(1j * (np.arctan2(o["y"] - y, o["x"] - x) - yaw)))) < 0.3  # heading at it
+        assert _is_free(w, x, y)  # the start itself is clear

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from monoforce.world import MATERIAL_NAMES, make_world, rasterize_mesh, uniform_world
-from monoforce.world.materials import BUSH, GRASS, LOG, MUD, ROCK, SOIL, WALL
+from monoforce.world.materials import BUSH, GRASS, LOG, MUD, ROCK, SOIL, WALL, material_table
 from monoforce.geometry import GridSpec
 from monoforce.errors import ConfigError
 
@@ -98,3 +98,40 @@ def test_uniform_world_helper():
     assert float((g.visible_height - g.support_height).min()) > 0.3
     s = uniform_world(SOIL, size=32)
     assert torch.equal(s.visible_height, s.support_height)
+
+
+def test_terraces_are_firm_steps_along_the_ground():
+    import math
+
+    w = make_world("rigid", seed=7, size=320)
+    steps = [o for o in w.obstacles if o["type"] == "step"]
+    checked = 0
+    for o in steps:
+        a, d = o["angle"], o["size"]  # d: half the plateau depth, i.e. its long edge
+        nx, ny = -math.sin(a), math.cos(a)  # across the edge
+        pts = torch.tensor([[o["x"] + (d - 0.3) * nx, o["y"] + (d - 0.3) * ny],
+                            [o["x"] + (d + 0.3) * nx, o["y"] + (d + 0.3) * ny]])
+        if not bool(w.grid.contains(pts[:, 0], pts[:, 1]).all()):
+            continue
+        h = w.lookup("support_height", pts[:, 0], pts[:, 1])
+        # across the edge the support rises by the step height (hills and slope change it a little over 0.6 m)
+        assert float(h[0] - h[1]) > 0.6 * o["height"] - 0.05, o
+        checked += 1
+    assert checked >= 1, steps
+
+
+def test_hidden_obstacles_support_the_robot_under_non_supporting_grass():
+    w = make_world("vegetation", seed=3, size=256)
+    k_rock = float(material_table("stiffness")[ROCK])
+    hidden = (w.material == GRASS) & (w.stiffness > 0.8 * k_rock)  # grass on top, rock's contact below
+    assert int(hidden.sum()) > 0, "some rocks/logs are hidden in the grass"
+    gap = (w.visible_height - w.support_height)[hidden]
+    assert float(gap.min()) > 0.0  # the grass still stands above them (vegetation layer, not support)
+    assert bool((w.vegetation_stiffness[hidden] > 0).all())
+    # without hidden obstacles every rock replaces the grass
+    from dataclasses import replace
+
+    from monoforce.world.terrain import SCENE_CONFIGS
+
+    plain = make_world("vegetation", seed=3, size=256, config=replace(SCENE_CONFIGS["vegetation"], hidden_obstacles=False))
+    assert int(((plain.material == GRASS) & (plain.stiffness > 0.8 * k_rock)).sum()) == 0

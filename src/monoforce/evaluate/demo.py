@@ -27,37 +27,50 @@ from ..utils.io import atomic_save_torch, atomic_write_text
 
 @dataclass
 class DemoConfig:
-    """Sizes of the demo. The defaults take about 15 minutes on 2 CPU cores; ``quick()`` about 2."""
+    """Sizes of the demo. The defaults are sized for about 15 minutes on 2 CPU cores; ``quick()`` about 2.
+
+    **[choice] many worlds, not many epochs.** Each scene's training data is many short sequences
+    (``train_sequences`` x ``frames``), one world each, at the ``train_difficulties`` in turn; the
+    image models select their checkpoint on ``val_sequences`` held-out worlds per scene and are
+    tested on ``test_sequences`` further worlds (all seeds differ). Every training frame is labelled.
+    """
 
     seeds: list = field(default_factory=lambda: [0])
     robot: str = "marv"
-    train_sequences: int = 2  # per scene
-    test_sequences: int = 1  # per scene
-    frames: int = 40  # camera/lidar frames per sequence (10 Hz)
-    drive_seconds: float = 12.0  # length of each drive (>= frames / 10 + horizon)
+    train_sequences: int = 8  # per scene, one world each
+    val_sequences: int = 2  # per scene: held-out worlds for checkpoint selection
+    test_sequences: int = 4  # per scene
+    frames: int = 10  # camera/lidar frames per sequence (10 Hz)
+    drive_seconds: float = 7.0  # length of each drive (>= frames / 10 + eval_horizon)
     image_size: tuple = (96, 160)  # (h, w) rendered and fed to the encoder (the shipped checkpoint's)
     grid_size: int = 128
     resolution: float = 0.1
     label_horizon: float = 4.0  # s of trajectory the labels are fitted to
     label_iterations: int = 30
-    label_every: int = 2  # fit every k-th frame's sample
+    label_every: int = 1  # fit every k-th frame's sample
     label_batch: int = 32  # samples fitted together
     eval_horizon: float = 5.0  # s of trajectory predicted in the evaluation
-    pretrain_steps: int = 60  # optimizer steps on the rigid world
-    finetune_steps: int = 80  # optimizer steps on the vegetation world
+    pretrain_steps: int = 100  # optimizer steps on the rigid world
+    finetune_steps: int = 120  # optimizer steps on the vegetation world
     batch_size: int = 4
     completion_steps: int = 300
     # False: all three image models start from the ImageNet trunk with the same budget (a fair
     # comparison); True: MonoForce and LSS fine-tune the shipped checkpoint (which has seen L_t)
     init_from_shipped: bool = False
     freeze_backbone: bool = True  # train depth/feature head, BEV net and heads on the frozen ImageNet trunk
-    difficulty: float = 0.5
+    feature_cache: bool = True  # with the frozen trunk: compute its features once per image and augmentation
+    augment_variants: int = 4
+    footprint_weight: float = 1.0  # L_f: H_g and H_t at the robot's ground contacts (all image models)
+    difficulty: float = 0.5  # of the validation and test worlds
+    train_difficulties: tuple = (0.3, 0.5, 0.7)  # cycled over the training sequences
+    world_size: int = 384  # cells per side of each world (38.4 m at 0.1 m)
 
     @staticmethod
     def quick() -> "DemoConfig":
-        return DemoConfig(train_sequences=1, test_sequences=1, frames=16, drive_seconds=8.0,
+        return DemoConfig(train_sequences=2, val_sequences=1, test_sequences=1, frames=8, drive_seconds=6.0,
                           label_horizon=3.0, label_iterations=25, label_every=2, eval_horizon=3.0, pretrain_steps=15,
-                          finetune_steps=15, batch_size=2, completion_steps=80)
+                          finetune_steps=15, batch_size=2, completion_steps=80, train_difficulties=(0.5,),
+                          world_size=256)
 
     @property
     def grid(self) -> GridSpec:
@@ -79,19 +92,33 @@ def _complete(seq_root: Path, n: int) -> bool:
 
 
 def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
-    """``{(scene, split): [sequence dirs]}`` for scenes rigid/vegetation and splits train/test."""
+    """``{(scene, split): [sequence dirs]}`` for scenes rigid/vegetation and splits train/val/test.
+
+    Training sequences cycle through ``cfg.train_difficulties`` (one ``generate_dataset`` call, and
+    world seed, per difficulty); every split and difficulty has its own seeds.
+    """
     from ..world import generate_dataset
 
     out = {}
     for scene_k, scene in enumerate(("rigid", "vegetation")):
-        for split_k, (split, n) in enumerate((("train", cfg.train_sequences), ("test", cfg.test_sequences))):
+        splits = (("train", cfg.train_sequences), ("val", cfg.val_sequences), ("test", cfg.test_sequences))
+        for split_k, (split, n) in enumerate(splits):
             d = root / f"{scene}-{split}"
-            world_seed = 1000 * seed + 100 * scene_k + 10 * split_k
+            if n <= 0:
+                out[(scene, split)] = []
+                continue
+            diffs = list(cfg.train_difficulties) if split == "train" else [cfg.difficulty]
+            groups = [(diff, sum(1 for k in range(n) if k % len(diffs) == g)) for g, diff in enumerate(diffs)]
             if not _complete(d, n):
-                log(f"generating {scene} {split}: {n} sequence(s) x {cfg.frames} frames (seed {world_seed})")
-                generate_dataset(d, sequences=n, scene=scene, seed=world_seed, frames=cfg.frames, robot=cfg.robot,
-                                 image_size=tuple(cfg.image_size), progress=True, difficulty=cfg.difficulty,
-                                 duration=cfg.drive_seconds)
+                for g, (diff, count) in enumerate(groups):
+                    if count == 0:
+                        continue
+                    world_seed = 1000 * seed + 100 * scene_k + 10 * split_k + g
+                    log(f"generating {scene} {split}: {count} sequence(s) x {cfg.frames} frames, difficulty {diff} "
+                        f"(seed {world_seed})")
+                    generate_dataset(d, sequences=count, scene=scene, seed=world_seed, frames=cfg.frames,
+                                     robot=cfg.robot, image_size=tuple(cfg.image_size), progress=True, difficulty=diff,
+                                     duration=cfg.drive_seconds, world_size=cfg.world_size)
             out[(scene, split)] = sorted(p for p in d.iterdir() if (p / "meta.yaml").is_file())
     return out
 
@@ -177,18 +204,24 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
         encoder["freeze_backbone"] = cfg.freeze_backbone
     stages = [("pretrain", data[("rigid", "train")], cfg.pretrain_steps),
               ("finetune", data[("vegetation", "train")], cfg.finetune_steps)]
+    scene_of = {"pretrain": "rigid", "finetune": "vegetation"}
     if init is not None:
         stages = stages[1:]  # the shipped checkpoint already saw the rigid world
     for stage, seqs, steps in stages:
         out = run_root / f"{name}-{stage}"
         log(f"training {name}: {stage} for {steps} steps" + (f" from {init}" if init else ""))
+        val = data.get((scene_of[stage], "val")) or []
         conf = {
             "seed": seed, "out_dir": str(out), "init_from": init, "device": "auto",
             "grid": {"resolution": cfg.resolution, "size": cfg.grid_size},
-            "data": {"train": [str(s) for s in seqs], "val_fraction": 0.0 if len(seqs) < 2 else 0.5,
-                     "image_size": list(cfg.image_size), "batch_size": cfg.batch_size, "horizon": cfg.label_horizon},
+            "data": {"train": [str(s) for s in seqs], "val": [str(s) for s in val],
+                     "val_fraction": 0.0 if val or len(seqs) < 2 else 0.5,
+                     "image_size": list(cfg.image_size), "batch_size": cfg.batch_size, "horizon": cfg.label_horizon,
+                     "feature_cache": bool(cfg.feature_cache and cfg.freeze_backbone),
+                     "augment_variants": cfg.augment_variants},
             "model": {"robot": cfg.robot, "encoder": encoder},
-            "loss": {**loss, "traj_weight": 0.0},
+            # L_f for every image model: the support under the robot's contacts (docs/training.md, "Diagnosis")
+            "loss": {**loss, "traj_weight": 0.0, "footprint_weight": cfg.footprint_weight},
             "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": "constant"},
             "log": {"progress": True},
         }
@@ -196,6 +229,46 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
         best = Path(res.out_dir) / "best.pt"
         init = str(best if best.exists() else Path(res.out_dir) / "last.pt")
     return init
+
+
+def training_curves_figure(run_root: Path, path: Path):
+    """Train L (every logged step) vs validation L (held-out worlds, every epoch) of every image model
+    and stage, from the trainer's ``train.csv`` / ``val.csv``; the selected checkpoint is circled."""
+    import csv
+
+    import matplotlib.pyplot as plt
+
+    from ..viz.figures import save_figure
+
+    runs = sorted(p for p in Path(run_root).iterdir() if (p / "train.csv").is_file())
+    if not runs:
+        return None
+    fig, axes = plt.subplots(1, len(VARIANTS), figsize=(4.6 * len(VARIANTS), 3.4), squeeze=False)
+    for ax, name in zip(axes[0], VARIANTS):
+        offset = 0
+        for stage in ("pretrain", "finetune"):
+            d = Path(run_root) / f"{name}-{stage}"
+            if not (d / "train.csv").is_file():
+                continue
+            with open(d / "train.csv") as f:
+                tr = [r for r in csv.DictReader(f) if r.get("L")]
+            va = []
+            if (d / "val.csv").is_file():
+                with open(d / "val.csv") as f:
+                    va = [r for r in csv.DictReader(f) if r.get("L")]
+            st = [offset + int(float(r["step"])) for r in tr]
+            ax.semilogy(st, [float(r["L"]) for r in tr], lw=0.8, label=f"{stage}: train")
+            if va:
+                vs = [offset + int(float(r["step"])) for r in va]
+                ax.semilogy(vs, [float(r["L"]) for r in va], "o-", ms=3, label=f"{stage}: validation")
+                best = [(x, float(r["L"])) for x, r in zip(vs, va) if str(r.get("best")) == "True"]
+                if best:
+                    ax.plot(*best[-1], "ko", mfc="none", ms=9)
+            offset = max(st + [offset])
+        ax.set(title=name, xlabel="step", ylabel="L = L_t + λ_g L_g [m²]")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
@@ -213,10 +286,14 @@ def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
     for seed in cfg.seeds:
         root = out_dir / f"seed{seed}"
         data = generate_worlds(cfg, root / "world", seed, log)
-        fit_labels(cfg, data[("rigid", "train")] + data[("vegetation", "train")], log)
+        # the validation worlds are labelled too: model selection uses L = L_t + λ_g L_g on them
+        fit_labels(cfg, [q for sc in ("rigid", "vegetation") for sp in ("train", "val") for q in data[(sc, sp)]], log)
         completion = train_completion_net(cfg, data[("rigid", "train")] + data[("vegetation", "train")],
                                           root / "completion.pt", log)
         ckpts = {name: train_variant(cfg, name, data, root / "runs", seed, log) for name in VARIANTS}
+        training_curves_figure(root / "runs", root / "figures" / "training_curves.png")
+        figures.append((f"Training vs validation (held-out worlds) loss L, seed {seed}",
+                        f"seed{seed}/figures/training_curves.png"))
         models = Models(completion=completion, robot=Robot.preset(cfg.robot),
                         **{name: MonoForce.from_checkpoint(p) for name, p in ckpts.items()})
         log("evaluating on the rigid and vegetation test splits")
@@ -286,8 +363,11 @@ def _write_demo_report(out_dir: Path, cfg: DemoConfig, agg: dict, figures: list,
     tables = "\n".join([table_markdown(agg, s) for s in ("rigid", "vegetation") if s in agg] +
                        ([ablation_markdown(agg)] if "vegetation" in agg else []))
     sections = [
-        ("What was run", f"Seeds {cfg.seeds}; robot {cfg.robot}; {cfg.train_sequences} train + {cfg.test_sequences} "
-                         f"test sequence(s) per scene of {cfg.frames} frames; images {cfg.image_size[0]}x{cfg.image_size[1]}; "
+        ("What was run", f"Seeds {cfg.seeds}; robot {cfg.robot}; per scene {cfg.train_sequences} train "
+                         f"(difficulties {', '.join(str(d) for d in cfg.train_difficulties)}), {cfg.val_sequences} "
+                         f"validation and {cfg.test_sequences} test sequence(s), one world each, of {cfg.frames} frames; "
+                         f"{cfg.pretrain_steps} + {cfg.finetune_steps} training steps per image model; "
+                         f"images {cfg.image_size[0]}x{cfg.image_size[1]}; "
                          f"grid {cfg.grid_size} x {cfg.resolution} m; labels fitted over {cfg.label_horizon} s; "
                          f"evaluation horizon {cfg.eval_horizon} s. Spread (±) is the standard deviation over seeds."),
         ("The claim", _claim(agg)),

@@ -23,6 +23,10 @@ from ..geometry.grid import GridSpec
 from ..geometry.rotation import rotation_angle
 from ..utils.checks import check_shape
 
+FAR_OFF_M = 0.2
+"""A sample whose mean Δx exceeds this is "far off" (``far_off_share``; for the ``flat_ground`` row: a
+sample where assuming flat ground is wrong, i.e. where seeing the terrain matters)."""
+
 FLIP_ANGLE_RAD = math.radians(70.0)
 """A predicted pose whose body z axis tilts more than this from vertical counts as flipped over."""
 
@@ -63,6 +67,7 @@ class TrajectoryErrors:
             "dR_deg": self.dR_deg,
             "final_dx_m": float(self.final_dx[ok].mean()) if ok.any() else float("nan"),
             "flip_rate": float(self.flipped[ok].float().mean()) if ok.any() else float("nan"),
+            "far_off_share": float((self.dx_per_sample[ok] > FAR_OFF_M).float().mean()) if ok.any() else float("nan"),
             "n": int(ok.sum()),
             "n_poses": int(self.n_poses.sum()),
         }

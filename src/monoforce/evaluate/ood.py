@@ -49,6 +49,18 @@ def _batch_from_render(images: dict, rig, base_to_map: torch.Tensor) -> dict:
     }
 
 
+def gentle_scene(scene: str):
+    """The scene with gentle relief (few rocks/logs, one ditch, 6 % slopes, no terraces, nothing hidden
+    in the grass): in the wall case the wall is to be the only thing on the way that matters."""
+    from dataclasses import replace
+
+    from ..world.terrain import SCENE_CONFIGS
+
+    return replace(SCENE_CONFIGS[scene], rock_density=0.15, log_density=0.06, ditches=1, slope=0.06,
+                   hill_amplitude=min(SCENE_CONFIGS[scene].hill_amplitude, 0.5), step_density=0.0,
+                   hidden_obstacles=False)
+
+
 def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec = GridSpec(), scene: str = "vegetation",
               seed: int = 7, wall_distance: float = 3.0, speed: float = 0.6, seconds: float = 8.0, dt: float = 0.01,
               geometry_only: tuple = ("lss_geom",)) -> dict:
@@ -66,7 +78,7 @@ def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec =
     from ..world.terrain import make_world
     from ..world.sensors import default_rig, render_cameras
 
-    world = make_world(scene, seed=seed, size=256, clear_radius=2.0)
+    world = make_world(scene, seed=seed, size=256, clear_radius=2.0, config=gentle_scene(scene))
     world = add_wall(world, wall_distance, 0.0)
     true_terrain = world.to_terrain()
     st = initial_state(robot, true_terrain, x=0.0, y=0.0, yaw=0.0)

@@ -89,6 +89,14 @@ def flat_ground_verdict(agg: dict) -> list[str]:
         flat = rows.get("flat_ground")
         if flat is None or not math.isfinite(flat.get("dx_m", float("nan"))):
             continue
+        share = flat.get("far_off_share")
+        if share is not None and math.isfinite(share):
+            terr = flat.get("terrain_off_share")
+            terr = (f"; the true support along the path leaves the plane by more than 0.2 m on {terr:.0%}"
+                    if terr is not None and math.isfinite(terr) else "")
+            lines.append(f"{split.capitalize()}: flat ground is more than 0.2 m off (mean Δx of a sample) on "
+                         f"{share:.0%} of the {int(round(flat.get('n', 0)))} test samples{terr} — where seeing the "
+                         f"terrain matters.")
         for key in IMAGE_METHODS:
             if key not in rows:
                 continue
@@ -115,6 +123,13 @@ def table_markdown(agg: dict, split: str) -> str:
         lines.append(f"| {inp} | {enc} | ∇physics | {_fmt(r['dx_m'], r.get('dx_m_std'), 3)} | "
                      f"{_fmt(r['dR_deg'], r.get('dR_deg_std'), 2)} | {_fmt(r.get('final_dx_m'), r.get('final_dx_m_std'), 3)} | "
                      f"{_fmt(r.get('flip_rate'), None, 2)} | {int(round(r.get('n', 0)))} |")
+    flat = rows.get("flat_ground", {})
+    if flat.get("far_off_share") is not None and math.isfinite(flat["far_off_share"]):
+        lines += ["", f"Flat ground is more than 0.2 m off on {_fmt(100 * flat['far_off_share'], 100 * flat.get('far_off_share_std', 0.0), 0)} % "
+                      f"of the test samples (mean Δx of a sample > 0.2 m)."]
+        if flat.get("terrain_off_share") is not None and math.isfinite(flat["terrain_off_share"]):
+            lines[-1] += (f" The true support along the path leaves the plane by more than 0.2 m on "
+                          f"{_fmt(100 * flat['terrain_off_share'], 100 * flat.get('terrain_off_share_std', 0.0), 0)} %.")
     return "\n".join(lines) + "\n"
 
 

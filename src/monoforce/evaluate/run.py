@@ -32,7 +32,7 @@ import torch
 from ..geometry import GridSpec
 from ..physics import State, Terrain, simulate
 from ..physics.terrain import PROPERTY_RANGES
-from .metrics import trajectory_errors
+from .metrics import FAR_OFF_M, trajectory_errors
 
 TerrainSource = Callable[[dict], Terrain]
 
@@ -126,6 +126,31 @@ def flat_ground_source(robot, grid: GridSpec) -> TerrainSource:
     return source
 
 
+def path_relief(robot, batch, grid: GridSpec, horizon: float | None = None) -> torch.Tensor:
+    """``[B]`` m: the largest height difference between the true support under the recorded path
+    (every recorded position within ``horizon`` s, inside the map) and the flat-ground plane
+    (:func:`flat_ground_height`) — how far "the ground is flat" is off along the way. NaN without
+    truth maps or path."""
+    truth = batch.get("truth") or {}
+    B = batch["traj_x"].shape[0]
+    if "support_height" not in truth:
+        return torch.full((B,), float("nan"))
+    sup = truth["support_height"].float()
+    x = batch["traj_x"].float()
+    valid = batch["traj_valid"].bool()
+    if horizon is not None:
+        valid = valid & (batch["traj_t"].float() <= horizon + 1e-6)
+    i, j = grid.xy_to_cell(x[..., 0], x[..., 1])
+    inside = valid & (i >= 0) & (i < grid.size) & (j >= 0) & (j < grid.size)
+    if "valid" in truth:
+        inside = inside & truth["valid"].bool()[torch.arange(B)[:, None], i.clamp(0, grid.size - 1),
+                                                 j.clamp(0, grid.size - 1)]
+    h = sup[torch.arange(B)[:, None], i.clamp(0, grid.size - 1), j.clamp(0, grid.size - 1)]  # [B, T]
+    dev = (h - flat_ground_height(robot, batch)[:, None]).abs()
+    dev = torch.where(inside, dev, torch.full_like(dev, -1.0)).max(1).values
+    return torch.where(dev >= 0, dev, torch.full_like(dev, float("nan")))
+
+
 def oracle_source(grid: GridSpec) -> TerrainSource:
     """The world's true support terrain and properties (needs ``batch["truth"]``)."""
 
@@ -184,17 +209,23 @@ def evaluate_sources(dataset, robot, sources: dict[str, TerrainSource], config: 
     """Evaluate every source on every sample of ``dataset`` that has a trajectory and controls.
 
     Returns:
-        ``{method: summary}`` (pooled Δx m, ΔR deg, final Δx, flip rate, n) and per-sample records
-        ``[{"index", "method", "dx_m", "dR_deg", "final_dx_m", "flipped", "n_poses"}]``.
+        ``{method: summary}`` (pooled Δx m, ΔR deg, final Δx, flip rate, share of samples more than
+        0.2 m off, n; ``flat_ground`` with truth maps also ``terrain_off_share``: the share of samples
+        whose true support along the path leaves the plane by more than 0.2 m, see :func:`path_relief`)
+        and per-sample records ``[{"index", "method", "dx_m", "dR_deg", "final_dx_m", "flipped",
+        "n_poses", "path_relief_m"}]``.
     """
     from ..data import collate_samples
 
     usable = [i for i in range(len(dataset)) if _usable(dataset, i)]
     per_method: dict[str, list] = {m: [] for m in sources}
+    reliefs: list[torch.Tensor] = []
     records: list[dict] = []
     for start in range(0, len(usable), config.batch_size):
         idx = usable[start:start + config.batch_size]
         batch = collate_samples([dataset[i] for i in idx])
+        relief = path_relief(robot, batch, grid, config.horizon)
+        reliefs.append(relief)
         for method, source in sources.items():
             terrain = source(batch)
             x, R, valid = replay(robot, terrain, batch, config)
@@ -204,10 +235,16 @@ def evaluate_sources(dataset, robot, sources: dict[str, TerrainSource], config: 
                 records.append({"index": i, "method": method, "dx_m": float(err.dx_per_sample[k]),
                                 "dR_deg": math.degrees(float(err.dR_per_sample[k])),
                                 "final_dx_m": float(err.final_dx[k]), "flipped": bool(err.flipped[k]),
-                                "n_poses": int(err.n_poses[k])})
+                                "n_poses": int(err.n_poses[k]), "path_relief_m": float(relief[k])})
         if progress is not None:
             progress(len(idx))
     summaries = {m: _pool(errs) for m, errs in per_method.items()}
+    rel = torch.cat(reliefs) if reliefs else torch.zeros(0)
+    rel = rel[torch.isfinite(rel)]
+    if "flat_ground" in summaries and rel.numel():
+        # synthetic data: how often the true support along the path leaves the plane by > 0.2 m
+        summaries["flat_ground"]["terrain_off_share"] = float((rel > FAR_OFF_M).float().mean())
+        summaries["flat_ground"]["path_relief_m"] = float(rel.mean())
     return summaries, records
 
 
@@ -220,7 +257,7 @@ def _usable(dataset, i) -> bool:
 def _pool(errs) -> dict:
     if not errs:
         return {"dx_m": float("nan"), "dR_deg": float("nan"), "final_dx_m": float("nan"), "flip_rate": float("nan"),
-                "n": 0, "n_poses": 0}
+                "far_off_share": float("nan"), "n": 0, "n_poses": 0}
     from .metrics import TrajectoryErrors
 
     cat = TrajectoryErrors(*(torch.cat([getattr(e, f) for e in errs]) for f in

@@ -28,16 +28,44 @@ import torch
 from ..errors import ConfigError
 from .train import _GET, _replace_fields, derived_seed, prepare_images
 
-__all__ = ["TrunkFeatureCache"]
+__all__ = ["TrunkFeatureCache", "shared_cache", "clear_shared_caches"]
+
+_SHARED: dict = {}
 
 
-def _sample_keys(batch) -> list[tuple[str, int]]:
+def trunk_fingerprint(encoder) -> tuple:
+    """Identifies a trunk's weights cheaply (sums of every trunk tensor, float64): two encoders with
+    the same frozen trunk (e.g. the ImageNet one) share cached features."""
+    trunk = encoder.cam_encoder.trunk
+    with torch.no_grad():
+        sums = torch.stack([t.detach().double().sum() for t in trunk.state_dict().values() if t.is_floating_point()])
+    return (tuple(encoder.config.image_size), tuple(float(v) for v in sums[::7]), float(sums.sum()),
+            str(next(trunk.parameters()).device))
+
+
+def shared_cache(model, variants: int = 4, seed: int = 0, augment: bool = True) -> "TrunkFeatureCache":
+    """The process-wide cache for this frozen trunk and augmentation setting: successive trainings
+    (the demo's three image models, pretraining and fine-tuning) compute each image's features once."""
+    key = (trunk_fingerprint(model.encoder), int(variants), int(seed), bool(augment))
+    if key not in _SHARED:
+        _SHARED[key] = TrunkFeatureCache(variants, seed, augment)
+    return _SHARED[key]
+
+
+def clear_shared_caches() -> None:
+    """Free every cache made by :func:`shared_cache`."""
+    _SHARED.clear()
+
+
+def _sample_keys(batch) -> list[tuple]:
+    """``(sequence, frame index, camera names)`` of every sample in the batch."""
     seqs, frames = _GET(batch, "sequence"), _GET(batch, "frame_index")
     if seqs is None or frames is None:
         raise ConfigError("data.feature_cache needs batches with 'sequence' and 'frame_index' (MonoforceDataset "
                           "samples) to key the cache; switch it off for this dataset")
     frames = frames.tolist() if isinstance(frames, torch.Tensor) else list(frames)
-    return [(str(s), int(f)) for s, f in zip(seqs, frames)]
+    cams = _GET(batch, "camera_names") or [()] * len(frames)
+    return [(str(s), int(f), tuple(c)) for s, f, c in zip(seqs, frames, cams)]
 
 
 class TrunkFeatureCache:
@@ -69,7 +97,7 @@ class TrunkFeatureCache:
         g = torch.Generator().manual_seed(derived_seed(self.seed, step, rank, position, 5))
         return int(torch.randint(self.variants, (1,), generator=g))
 
-    def augment_sample(self, model, sample_batch: dict, key: tuple[str, int], variant: int) -> dict:
+    def augment_sample(self, model, sample_batch: dict, key: tuple, variant: int) -> dict:
         """One sample's batch (``[1, ...]`` tensors) with the images and post-transforms of augmentation
         ``variant`` (-1: the eval transform) — what the cache stores the trunk features of."""
         gen = None
@@ -98,7 +126,7 @@ class TrunkFeatureCache:
     def _sample(cls, batch, b: int) -> dict:
         return {f: _GET(batch, f)[b:b + 1] for f in cls._FIELDS if isinstance(_GET(batch, f), torch.Tensor)}
 
-    def _entry(self, model, sample_batch: dict, key: tuple[str, int], variant: int):
+    def _entry(self, model, sample_batch: dict, key: tuple, variant: int):
         hit = self._store.get((key, variant))
         if hit is not None:
             self.hits += 1

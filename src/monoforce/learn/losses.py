@@ -73,6 +73,53 @@ def terrain_loss(height_terrain: torch.Tensor, height_diff: torch.Tensor, hm_ter
     return masked_mse(height_terrain, hm_terrain, hm_terrain_mask) + reg
 
 
+FOOTPRINT_BAND_M = 0.05
+"""Robot points within this height of the robot's lowest point (base_link) are its ground contacts
+(the track bottoms) for :func:`footprint_targets`."""
+
+
+def footprint_targets(robot, x0: torch.Tensor, R0: torch.Tensor, grid, valid: torch.Tensor | None = None,
+                      band: float = FOOTPRINT_BAND_M):
+    """Where the robot stands at the sample time: the support under its ground contacts.
+
+    The robot's points within ``band`` m of its lowest point (base_link z; the track bottoms) are
+    placed at the recorded pose ``x0 [B, 3]`` m, ``R0 [B, 3, 3]`` (map frame) and give, per cell they
+    fall in, the lowest such point's z. Neither lidar (blind spot) nor the cameras measure these
+    cells, yet they are known: the robot stands on them.
+
+    Returns:
+        ``height [B, S, S]`` m (0 where unmeasured) and ``mask [B, S, S]`` bool; ``valid [B]``
+        (samples with a recorded pose) masks whole samples.
+    """
+    pts = robot.points.to(device=x0.device, dtype=x0.dtype)
+    low = pts[pts[:, 2] <= pts[:, 2].min() + band]  # [M, 3] ground contacts in base_link
+    p = torch.einsum("bij,mj->bmi", R0.to(x0.dtype), low) + x0[:, None]  # [B, M, 3] map frame
+    i, j = grid.xy_to_cell(p[..., 0], p[..., 1])
+    S = grid.size
+    B = x0.shape[0]
+    inside = (i >= 0) & (i < S) & (j >= 0) & (j < S)
+    if valid is not None:
+        inside = inside & valid.to(inside.device).bool()[:, None]
+    flat = (torch.arange(B, device=x0.device)[:, None] * S * S + i.clamp(0, S - 1) * S + j.clamp(0, S - 1))
+    z = torch.where(inside, p[..., 2], torch.full_like(p[..., 2], float("inf")))
+    height = torch.full((B * S * S,), float("inf"), dtype=x0.dtype, device=x0.device)
+    height = height.scatter_reduce(0, flat.reshape(-1), z.reshape(-1), reduce="amin")
+    mask = torch.isfinite(height)
+    height = torch.where(mask, height, torch.zeros_like(height))
+    return height.view(B, S, S), mask.view(B, S, S)
+
+
+def footprint_loss(maps: dict, height: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``L_f``: H_g and H_t at the robot's ground contacts (:func:`footprint_targets`), m².
+
+    ``masked_mse(H_g) + masked_mse(H_t)``: the robot occupies that space (vegetation under it is
+    pressed down), so both the geometry and the support are at the track bottoms there. A terrain
+    predicted above them starts the simulated robot buried in it, which the contact resolves by
+    launching it (the flips of briefly trained models, docs/training.md).
+    """
+    return masked_mse(maps["height_geom"], height, mask) + masked_mse(maps["height_terrain"], height, mask)
+
+
 def model_selection_loss(l_t: torch.Tensor, l_g: torch.Tensor, lambda_g: float = 1.0) -> torch.Tensor:
     """``L = L_t + λ_g L_g`` (paper, "Data": the criterion for choosing the best model)."""
     return l_t + lambda_g * l_g

@@ -44,8 +44,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from ..errors import ConfigError, DataFormatError
 from ..utils.io import atomic_save_torch, atomic_write_text
 from .config import TrainConfig, config_from_dict, dump_config, load_config
-from .losses import (geometric_loss, interpolate_rollout, make_trajectory_chunks, model_selection_loss,
-                     terrain_loss, trajectory_loss_terms)
+from .losses import (footprint_loss, footprint_targets, geometric_loss, interpolate_rollout, make_trajectory_chunks,
+                     model_selection_loss, terrain_loss, trajectory_loss_terms)
 
 _GET = lambda batch, name: batch.get(name) if isinstance(batch, dict) else getattr(batch, name, None)
 
@@ -425,6 +425,13 @@ def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool |
     # every head takes part in the graph (DDP needs all parameters to receive a gradient)
     loss = loss_cfg.terrain_weight * l_t + loss_cfg.lambda_g * l_g + 0.0 * sum(m.sum() for m in maps.values())
     out = {"L": L, "L_t": l_t, "L_g": l_g}
+    if getattr(loss_cfg, "footprint_weight", 0.0) > 0 and _GET(batch, "traj_x") is not None:
+        valid = _GET(batch, "has_trajectory")
+        fh, fm = footprint_targets(model.robot, field_on("traj_x")[:, 0].to(maps["height_geom"].dtype),
+                                   field_on("traj_R")[:, 0].to(maps["height_geom"].dtype), model.grid,
+                                   valid=valid)
+        out["L_f"] = footprint_loss(maps, fh, fm)
+        loss = loss + loss_cfg.footprint_weight * out["L_f"]
     use_traj = loss_cfg.traj_weight > 0 if with_trajectory is None else with_trajectory
     if use_traj:
         l_tau, n = trajectory_loss(model, maps, batch, loss_cfg)
@@ -594,11 +601,12 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
 
     cache = None
     if cfg.data.feature_cache:
-        from .feature_cache import TrunkFeatureCache
+        from .feature_cache import shared_cache
 
-        cache = TrunkFeatureCache(cfg.data.augment_variants, cfg.seed, cfg.data.augment)
+        # after init_from / resume: the trunk's weights decide which cached features are valid
+        cache = shared_cache(model, cfg.data.augment_variants, cfg.seed, cfg.data.augment)
 
-    train_cols = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "lr", "samples_per_s", "time_s"]
+    train_cols = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "L_f", "lr", "samples_per_s", "time_s"]
     val_cols = ["epoch", "step", "L", "L_t", "L_g", "L_tau", "best"]
     if is_main:
         train_log = CsvLog(out_dir / "train.csv", train_cols, resume_step=step if resuming else -1)

@@ -76,7 +76,8 @@ def generate_dataset(out_dir, sequences: int = 2, scene: str = "mixed", seed: in
                      robot: str = "marv", image_size=(256, 416), progress: bool = True, difficulty: float = 0.5,
                      duration: float | None = None, image_every: int = 1, world_size: int = 512,
                      resolution: float = 0.1, support_mesh=None, lidar: LidarConfig | None = None,
-                     drive_config: DriveConfig | None = None, render_config: RenderConfig | None = None) -> list:
+                     drive_config: DriveConfig | None = None, render_config: RenderConfig | None = None,
+                     scene_config=None) -> list:
     """Generate ``sequences`` synthetic sequences under ``out_dir`` (one folder each), one world per sequence.
 
     Sequence ``k`` uses world seed ``1000 seed + k`` and drive seed ``1000 seed + k`` (same arguments,
@@ -89,6 +90,7 @@ def generate_dataset(out_dir, sequences: int = 2, scene: str = "mixed", seed: in
         image_every: render images only every k-th frame.
         world_size, resolution: world grid (cells, m); default 512 x 0.1 m = 51.2 m.
         support_mesh: optional OBJ to use as the rigid ground shape.
+        scene_config: a :class:`monoforce.world.terrain.SceneConfig` replacing the scene's defaults.
 
     Returns:
         list of sequence folders.
@@ -113,7 +115,7 @@ def generate_dataset(out_dir, sequences: int = 2, scene: str = "mixed", seed: in
         for k in range(int(sequences)):
             s = 1000 * int(seed) + k
             world = make_world(scene, seed=s, difficulty=difficulty, size=world_size, resolution=resolution,
-                               support_mesh=support_mesh)
+                               support_mesh=support_mesh, config=scene_config)
             p = out_dir / f"{scene}_s{seed}_{k:03d}"
             paths.append(generate_sequence(p, world, seed=s, frames=frames, robot=robot, rig=rig, lidar=lidar,
                                            duration=duration, image_every=image_every, drive_config=dcfg,

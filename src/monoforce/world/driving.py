@@ -35,7 +35,13 @@ class DriveConfig:
         speed: (min, max) commanded forward speed, m/s.
         turn_rate: max |commanded yaw rate|, rad/s.
         segment: (min, max) s between new speed/turn targets; the command follows them smoothly.
-        aim_probability: chance that the drive starts heading at an obstacle (rock/log/wall/bush) 3–10 m away.
+        aim_probability: chance that the drive starts heading at an obstacle (step, ditch, rock, log,
+            wall or bush) from a free spot ``aim_distance`` beyond its edge, the obstacle chosen with
+            probability proportional to
+            ``aim_weights`` (``(type, weight)`` pairs, 1 for unlisted types; bushes 0.25 by default,
+            so most aimed drives meet relief that supports the robot, not vegetation it drives through).
+        aim_distance: (min, max) m from the start to the aimed obstacle (close enough that the
+            first seconds of the drive, which the recorded frames see, meet it).
         vegetation_forces: apply the vegetation spring/drag (False = plain support physics).
         drift_rate: m/s^0.5, random-walk strength of the SLAM position drift (yaw: /10 rad).
         jitter: (m, rad) std of white pose noise.
@@ -48,7 +54,9 @@ class DriveConfig:
     speed: tuple = (0.3, 1.0)
     turn_rate: float = 0.5
     segment: tuple = (2.0, 4.0)
-    aim_probability: float = 0.5
+    aim_probability: float = 0.9
+    aim_distance: tuple = (1.0, 3.0)
+    aim_weights: tuple = (("bush", 0.25),)
     vegetation_forces: bool = True
     drift_rate: float = 0.004
     jitter: tuple = (0.01, 0.002)
@@ -128,23 +136,60 @@ def _smooth_controls(rng: np.random.Generator, n: int, rate: float, cfg: DriveCo
     return out
 
 
+def _is_free(world: World, x: float, y: float) -> bool:
+    """No rigid obstacle within 1 m and less than 0.35 m of support relief under a 2 m square."""
+    mat = world.material
+    i, j = world.grid.xy_to_cell(np.array(x), np.array(y))
+    r = 10  # 1 m at 0.1 m
+    if not (0 <= int(i) < world.size and 0 <= int(j) < world.size):
+        return False
+    sl = (slice(max(int(i) - r, 0), int(i) + r + 1), slice(max(int(j) - r, 0), int(j) + r + 1))
+    patch = mat[sl]
+    rigid = (patch == ROCK) | (patch == LOG) | (patch == WALL)
+    sup = world.support_height[sl]
+    return not bool(rigid.any()) and float(sup.max() - sup.min()) < 0.35
+
+
 def _free_start(world: World, rng: np.random.Generator, margin: float, tries: int = 200):
     """A start (x, y) away from rigid obstacles and steep ground."""
     L2 = world.grid.half_length
     lim = max(L2 - margin, 1.0)
-    mat = world.material
     best = (0.0, 0.0)
     for _ in range(tries):
         x, y = rng.uniform(-lim, lim, size=2)
-        i, j = world.grid.xy_to_cell(np.array(x), np.array(y))
-        r = 10  # 1 m at 0.1 m
-        sl = (slice(max(int(i) - r, 0), int(i) + r + 1), slice(max(int(j) - r, 0), int(j) + r + 1))
-        patch = mat[sl]
-        rigid = (patch == ROCK) | (patch == LOG) | (patch == WALL)
-        sup = world.support_height[sl]
-        if not bool(rigid.any()) and float(sup.max() - sup.min()) < 0.35:
+        if _is_free(world, float(x), float(y)):
             return float(x), float(y)
     return best
+
+
+def _aimed_start(world: World, rng: np.random.Generator, cfg: "DriveConfig", tries: int = 60):
+    """An obstacle (by ``cfg.aim_weights``) and a free start ``cfg.aim_distance`` from its edge,
+    heading at it: ``(x, y, yaw, obstacle)`` or None when no obstacle has a free spot around it."""
+    L2 = world.grid.half_length
+    lim = max(L2 - cfg.start_margin, 1.0)
+    cands = [o for o in world.obstacles if abs(o["x"]) < lim + 3 and abs(o["y"]) < lim + 3]
+    if not cands:
+        return None
+    weights = dict(cfg.aim_weights)
+    w = np.array([float(weights.get(o["type"], 1.0)) for o in cands])
+    if w.sum() <= 0:
+        return None
+    for _ in range(tries):
+        o = cands[int(rng.choice(len(cands), p=w / w.sum()))]
+        # from the obstacle's edge: rocks and bushes from any side (size = radius); long ones (steps,
+        # ditches, logs, walls: "angle" is their long axis) across their long side
+        if "angle" in o:
+            bearing = o["angle"] + math.pi / 2 + math.pi * int(rng.integers(2)) + rng.normal(0, 0.3)
+            edge = {"step": float(o["size"]), "ditch": float(o["size"])}.get(o["type"], 0.5)
+        else:
+            bearing = rng.uniform(-math.pi, math.pi)
+            edge = min(float(o.get("size", 0.5)), 1.5)
+        dist = edge + rng.uniform(*cfg.aim_distance)
+        x, y = o["x"] + dist * math.cos(bearing), o["y"] + dist * math.sin(bearing)
+        if abs(x) < lim and abs(y) < lim and _is_free(world, x, y):
+            yaw = math.atan2(o["y"] - y, o["x"] - x) + rng.normal(0, 0.05)
+            return x, y, yaw, o
+    return None
 
 
 def drive(world: World, robot="marv", seed: int = 0, duration: float | None = None,
@@ -187,13 +232,12 @@ def _drive(world, robot, seed, duration, config, start, controls, dtype):
 
     aimed = None
     if start is None:
-        x, y = _free_start(world, rng, cfg.start_margin)
-        yaw = rng.uniform(-math.pi, math.pi)
-        if rng.random() < cfg.aim_probability and world.obstacles:
-            cands = [o for o in world.obstacles if 3.0 < math.hypot(o["x"] - x, o["y"] - y) < 10.0]
-            if cands:
-                aimed = cands[int(rng.integers(len(cands)))]
-                yaw = math.atan2(aimed["y"] - y, aimed["x"] - x) + rng.normal(0, 0.05)
+        picked = _aimed_start(world, rng, cfg) if rng.random() < cfg.aim_probability and world.obstacles else None
+        if picked is not None:
+            x, y, yaw, aimed = picked
+        else:
+            x, y = _free_start(world, rng, cfg.start_margin)
+            yaw = rng.uniform(-math.pi, math.pi)
     else:
         x, y, yaw = (float(s) for s in start)
     if controls is None:

@@ -38,6 +38,12 @@ class SceneConfig:
         hill_amplitude: std of the rolling ground, m.
         ditches: number of ditches.
         grass_height: (min, max) visible height of grass above the support, m.
+        slope: max planar slope of the whole world (rise over run) at difficulty 0.5.
+        step_density: terraces (raised plateaus of firm ground with a step edge) per 100 m^2.
+        step_height: (min, max) terrace step height, m, at difficulty 0.5.
+        hidden_obstacles: rocks and logs lower than the grass they stand in stay under it (the grass
+            top bulges over them; cameras see the bulge, lidar partly passes to the obstacle);
+            False: every obstacle replaces the vegetation on its footprint.
     """
 
     grass_cover: float
@@ -49,20 +55,28 @@ class SceneConfig:
     hill_amplitude: float
     ditches: int
     grass_height: tuple = (0.15, 0.6)
+    slope: float = 0.06
+    step_density: float = 0.0
+    step_height: tuple = (0.1, 0.3)
+    hidden_obstacles: bool = False
 
 
 SCENE_CONFIGS = {
-    # RELLIS-like: mostly rigid ground and obstacles, few flexible ones.
-    "rigid": SceneConfig(grass_cover=0.06, bush_density=0.1, mud_cover=0.03, rock_density=1.0,
-                         log_density=0.15, wall_density=0.05, hill_amplitude=0.6, ditches=2,
-                         grass_height=(0.1, 0.3)),
-    # RobinGas-like: much tall grass and bushes over firm soil.
-    "vegetation": SceneConfig(grass_cover=0.55, bush_density=2.0, mud_cover=0.05, rock_density=0.15,
-                              log_density=0.06, wall_density=0.01, hill_amplitude=0.5, ditches=1,
-                              grass_height=(0.2, 0.8)),
-    "mixed": SceneConfig(grass_cover=0.30, bush_density=1.0, mud_cover=0.07, rock_density=0.5,
-                         log_density=0.1, wall_density=0.03, hill_amplitude=0.6, ditches=2,
-                         grass_height=(0.15, 0.65)),
+    # RELLIS-like: mostly rigid ground and obstacles, few flexible ones; steps, rocks and slopes
+    # that a flat-ground assumption gets wrong.
+    "rigid": SceneConfig(grass_cover=0.06, bush_density=0.1, mud_cover=0.03, rock_density=1.5,
+                         log_density=0.2, wall_density=0.05, hill_amplitude=0.6, ditches=4,
+                         grass_height=(0.1, 0.3), slope=0.15, step_density=0.5, step_height=(0.1, 0.3)),
+    # RobinGas-like: much tall grass and bushes over firm soil — with relief under the vegetation
+    # (slopes, ditches, rocks and logs hidden in the grass, soft mud).
+    "vegetation": SceneConfig(grass_cover=0.55, bush_density=2.0, mud_cover=0.08, rock_density=1.0,
+                              log_density=0.4, wall_density=0.01, hill_amplitude=1.0, ditches=8,
+                              grass_height=(0.2, 0.8), slope=0.2, step_density=0.3, step_height=(0.1, 0.25),
+                              hidden_obstacles=True),
+    "mixed": SceneConfig(grass_cover=0.30, bush_density=1.0, mud_cover=0.07, rock_density=1.0,
+                         log_density=0.15, wall_density=0.03, hill_amplitude=0.6, ditches=3,
+                         grass_height=(0.15, 0.65), slope=0.10, step_density=0.2, step_height=(0.1, 0.25),
+                         hidden_obstacles=True),
 }
 
 
@@ -77,7 +91,8 @@ class World:
         material: long class ids into ``material_names``.
         vegetation_stiffness: s^-2, vegetation_drag: s^-1 — the vegetation layer's own forces
             (not part of the support contact, not in the learned model).
-        obstacles: list of dicts ``{"type", "x", "y", "size"}`` (rocks, logs, walls, bushes).
+        obstacles: list of dicts ``{"type", "x", "y", "size"}`` (steps, ditches, rocks, logs, walls,
+            bushes; drives may aim at them).
     """
 
     grid: GridSpec
@@ -318,9 +333,23 @@ def _make_world(scene, seed, difficulty, size, resolution, support_mesh, config,
     else:
         ground = cfg.hill_amplitude * dscale * fractal_noise(gen, S, feat(16.0), octaves=4, gain=0.45)
         ang = _uniform(gen, 0, 2 * math.pi)
-        slope = _uniform(gen, 0.0, 0.06) * dscale
+        slope = _uniform(gen, 0.0, cfg.slope) * dscale
         ground = ground + slope * (math.cos(ang) * X + math.sin(ang) * Y)
     ground = ground + 0.015 * fractal_noise(gen, S, feat(0.8), octaves=2)
+    obstacles = []
+    # terraces: a raised plateau of firm ground whose edge is a step (about 10 cm wide transition)
+    n_steps = int(torch.poisson(torch.tensor(cfg.step_density * dscale * area100), generator=gen)) \
+        if cfg.step_density > 0 else 0
+    for _ in range(n_steps):
+        cx, cy = _uniform(gen, -L / 2, L / 2), _uniform(gen, -L / 2, L / 2)
+        a = _uniform(gen, 0, math.pi)
+        length, depth = _uniform(gen, 4.0, 12.0), _uniform(gen, 3.0, 8.0)
+        h = _uniform(gen, *cfg.step_height) * dscale
+        u = (X - cx) * math.cos(a) + (Y - cy) * math.sin(a)
+        v = -(X - cx) * math.sin(a) + (Y - cy) * math.cos(a)
+        ground = ground + h * torch.sigmoid((length / 2 - u.abs()) / 0.03) * torch.sigmoid((depth / 2 - v.abs()) / 0.03)
+        if math.hypot(cx, cy) >= clear_radius + depth / 2:
+            obstacles.append({"type": "step", "x": cx, "y": cy, "size": depth / 2, "height": h, "angle": a})
     ditch_mask = torch.zeros(S, S)
     for _ in range(int(round(cfg.ditches * dscale))):
         cx, cy = _uniform(gen, -L / 2.5, L / 2.5), _uniform(gen, -L / 2.5, L / 2.5)
@@ -333,6 +362,7 @@ def _make_world(scene, seed, difficulty, size, resolution, support_mesh, config,
         prof = torch.exp(-(v / width) ** 2) * along
         ground = ground - depth * prof
         ditch_mask = torch.maximum(ditch_mask, prof)
+        obstacles.append({"type": "ditch", "x": cx, "y": cy, "size": width, "height": -depth, "angle": a})
     ground = ground - ground[S // 2 - 1:S // 2 + 1, S // 2 - 1:S // 2 + 1].mean()  # origin at z ~ 0
 
     material = torch.full((S, S), SOIL, dtype=torch.long)
@@ -358,8 +388,6 @@ def _make_world(scene, seed, difficulty, size, resolution, support_mesh, config,
     grass_h = torch.where(grass, grass_h, torch.zeros_like(grass_h))
     material[grass & (grass_h > 0.03)] = GRASS
     visible = visible + grass_h
-
-    obstacles = []
 
     def place(n_per_100, min_r):
         n = int(torch.poisson(torch.tensor(n_per_100 * dscale * area100), generator=gen))
@@ -433,17 +461,26 @@ def _make_world(scene, seed, difficulty, size, resolution, support_mesh, config,
     obst_m = torch.where((obst_m < 0) & (obst_h > 0.03), _dilate_labels(obst_m), obst_m)
     solid = obst_m >= 0
     support = ground + obst_h
-    # obstacles override vegetation on their footprint (visible = support there)
-    visible = torch.where(solid, support, torch.maximum(visible, support))
-    material = torch.where(solid, obst_m, material)
+    hidden = torch.zeros_like(solid)
+    if cfg.hidden_obstacles:
+        # a rock or log lower than the grass it stands in stays under it: the support is the obstacle
+        # (rigid, its own properties), the grass grows over it thinner (the top bulges by half the
+        # obstacle's height), so the camera sees a bump in the grass and the lidar partly reaches the
+        # obstacle; taller obstacles stick out as before
+        hidden = solid & (material == GRASS) & (obst_h + 0.05 < grass_h) & ((obst_m == ROCK) | (obst_m == LOG))
+        visible = torch.where(hidden, torch.maximum(visible + 0.5 * obst_h, support + 0.05), visible)
+    # obstacles override vegetation on their footprint (visible = support there), unless hidden
+    visible = torch.where(solid & ~hidden, support, torch.maximum(visible, support))
+    support_material = torch.where(solid, obst_m, material)  # what the robot's contact meets
+    material = torch.where(solid & ~hidden, obst_m, material)
     veg = (material == GRASS) | (material == BUSH)
     visible = torch.where(veg, visible, support)  # only vegetation is above the support
 
     # ---- physical properties per cell, with mild spatial variation --------------------------
     var = 1.0 + 0.1 * smooth_noise(gen, S, feat(4.0)).clamp(-2, 2)
-    k = material_table("stiffness")[material] * var
-    d = material_table("damping")[material] * var.sqrt()
-    mu = (material_table("friction")[material] + 0.04 * smooth_noise(gen, S, feat(5.0)).clamp(-2, 2))
+    k = material_table("stiffness")[support_material] * var
+    d = material_table("damping")[support_material] * var.sqrt()
+    mu = (material_table("friction")[support_material] + 0.04 * smooth_noise(gen, S, feat(5.0)).clamp(-2, 2))
     ranges = apply_property_ranges()
     for name, t in (("stiffness", k), ("damping", d), ("friction", mu)):
         if name in ranges:
