@@ -2,7 +2,7 @@
 
 Grid (648 cases): presets marv / tradr / husky x obstacles 0.3 / 0.5 / 1.0 m high, one, two or three
 cells (0.1 m) thick or a full step x start speed 0.5 / 1 / 2 m/s x stiffness 1000 / 3000 / 5000 s^-2 x
-damping 8 / 50 s^-1, friction 0.8, dt = 0.01 s, substeps="auto". Each robot starts at the commanded speed
+damping 20 / 50 s^-1, friction 0.8, dt = 0.01 s, substeps="auto". Each robot starts at the commanded speed
 on flat ground, its front 0.2 m before the obstacle's foot, and drives at that speed for 3 s.
 Outcome per case (first that applies):
 
@@ -51,7 +51,7 @@ HEIGHTS = (0.3, 0.5, 1.0)
 SHAPES = (1, 2, 3, None)  # cells thick; None = a full step
 SPEEDS = (0.5, 1.0, 2.0)
 STIFFNESS = (1000.0, 3000.0, 5000.0)
-DAMPING = (8.0, 50.0)
+DAMPING = (20.0, 50.0)  # s^-1: the low end of PROPERTY_RANGES["damping"] and the default
 RES, SIZE = 0.1, 64
 FRICTION = 0.8
 GAP = 0.2  # m between the robot's front point and the obstacle's foot at the start

@@ -185,7 +185,7 @@ def test_driving_into_obstacles_gains_at_most_the_track_work(robot_name):
 
 # ----------------------------------------------------------------------------- tunnelling
 _WALL_RUNS = {}
-WALL_CONTACTS = [(3000.0, 50.0), (1000.0, 8.0), (5000.0, 8.0)]  # (stiffness s^-2, damping s^-1): default, soft, stiff
+WALL_CONTACTS = [(3000.0, 50.0), (1000.0, 20.0), (5000.0, 20.0)]  # (stiffness s^-2, damping s^-1): default, soft, stiff
 
 
 def _one_cell_wall_runs(robot_name):
@@ -210,7 +210,7 @@ def _one_cell_wall_runs(robot_name):
 
 
 SOFT_WALL_TUNNELS = ("a one-cell wall is a finite potential barrier (1/2 m k phi^2 per point, phi <= the wall height): "
-                     "at stiffness 1000 s^-2, damping 8 s^-1 the tracks' traction pushes the points through it at "
+                     "at stiffness 1000 s^-2, damping 20 s^-1 the tracks' traction pushes the points through it at "
                      "2 m/s (no non-penetration / wall thickness in the heightmap contact)")
 WALL_IS_A_RAMP = ("steep faces do not act as walls: a one-cell wall is a 0.1 m wide tent with 72 deg faces at 0.3 m, "
                   "and friction on a face that steep can carry a robot pushed by its rear traction up it (lift "

@@ -54,7 +54,7 @@ def controls():
 def run(height=None, friction=None, stiffness=None, ctrl=None, mass=None, damping=None):
     terr = mf.Terrain(BUMP if height is None else height,
                       stiffness=2000.0 if stiffness is None else stiffness,
-                      damping=5.0 if damping is None else damping,
+                      damping=20.0 if damping is None else damping,
                       friction=0.7 if friction is None else friction, resolution=0.1)
     robot = ROBOT if mass is None else ROBOT.replace(mass=mass)
     tr = mf.simulate(robot, terr, controls() if ctrl is None else ctrl, state=state0())
@@ -62,7 +62,7 @@ def run(height=None, friction=None, stiffness=None, ctrl=None, mass=None, dampin
 
 
 def test_contacts_start_and_end_in_the_gradcheck_rollout():
-    terr = mf.Terrain(BUMP, stiffness=2000.0, damping=5.0, friction=0.7)
+    terr = mf.Terrain(BUMP, stiffness=2000.0, damping=20.0, friction=0.7)
     tr = mf.simulate(ROBOT, terr, controls(), state=state0(), return_contacts=True)
     in_contact = tr.contact_forces[0].norm(dim=-1) > 0  # [T, N]
     starts = (in_contact[1:] & ~in_contact[:-1]).sum()
@@ -73,7 +73,7 @@ def test_contacts_start_and_end_in_the_gradcheck_rollout():
 @pytest.mark.parametrize("what", ["height", "friction", "stiffness", "damping"])
 def test_gradcheck_terrain_properties(what):
     base = {"height": BUMP, "friction": torch.full_like(BUMP, 0.7), "stiffness": torch.full_like(BUMP, 2000.0),
-            "damping": torch.full_like(BUMP, 5.0)}[what]
+            "damping": torch.full_like(BUMP, 20.0)}[what]
     g = torch.Generator().manual_seed(0)
     scale = {"height": 0.005, "friction": 0.1, "stiffness": 100.0, "damping": 2.0}[what]
     x = (base + scale * torch.rand(base.shape, generator=g, dtype=DT)).requires_grad_(True)

@@ -69,12 +69,6 @@ BAD_INPUT = "bad_input"  # NaN/inf in the recorded poses or controls
 FLIPPED = "flipped"  # the recorded robot tilts more than FitConfig.max_tilt_deg
 SIM_FAILED = "sim_failed"  # the rollout on the start terrain is not finite
 
-# Fallback property ranges if the physics does not provide PROPERTY_RANGES.
-_DEFAULT_RANGES = {
-    "stiffness": (50.0, 5000.0),  # s^-2 (per unit point mass)
-    "damping": (5.0, 300.0),  # s^-1
-    "friction": (0.05, 1.5),
-}
 
 
 @dataclass
@@ -353,12 +347,10 @@ def _physics():
 
 
 def _property_ranges() -> dict:
-    try:
-        from monoforce.physics.terrain import PROPERTY_RANGES
+    """The physics' ``PROPERTY_RANGES`` (the one table of physical property ranges) as floats."""
+    from monoforce.physics.terrain import PROPERTY_RANGES
 
-        return {k: (float(v[0]), float(v[1])) for k, v in dict(PROPERTY_RANGES).items()}
-    except Exception:  # noqa: BLE001 - physics may not define it yet
-        return dict(_DEFAULT_RANGES)
+    return {k: (float(v[0]), float(v[1])) for k, v in dict(PROPERTY_RANGES).items()}
 
 
 def _default_properties(height: torch.Tensor, grid: GridSpec) -> dict:

@@ -19,7 +19,7 @@ from .validate import terrain_fields
 PROPERTY_RANGES = {
     "height": (-10.0, 10.0),      # m, relative to the map origin
     "stiffness": (500.0, 5000.0),  # s^-2: below 500 a preset robot sinks > 12 cm into flat ground
-    "damping": (0.0, 80.0),       # s^-1
+    "damping": (20.0, 80.0),      # s^-1: below 20 a robot dropped on stiff ground still rocks after 3 s
     "friction": (0.0, 1.5),       # μ, dimensionless
 }
 

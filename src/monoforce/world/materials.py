@@ -90,9 +90,7 @@ def material_table(field: str, device=None, dtype=torch.float32) -> torch.Tensor
 
 
 def apply_property_ranges() -> dict:
-    """The physics engine's ``PROPERTY_RANGES`` if it exists, else ``{}`` (used to clip maps)."""
-    try:
-        from monoforce.physics.terrain import PROPERTY_RANGES  # type: ignore
-    except Exception:  # physics not importable: keep our documented values
-        return {}
+    """The physics engine's ``PROPERTY_RANGES`` (used to clip the world's maps into them)."""
+    from monoforce.physics.terrain import PROPERTY_RANGES
+
     return dict(PROPERTY_RANGES)
