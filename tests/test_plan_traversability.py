@@ -48,7 +48,11 @@ def test_cost_map_marks_wall_and_steep_slope_costly_and_flat_cheap(robot):
     cm = traversability_map(model, MapConfig(stride=0.6, n_headings=2, margin=0.5, use_contact_forces=True))
     e = cm.expected
     seen = cm.count > 0
-    assert torch.equal(torch.isnan(e), ~seen)  # unvisited cells are unknown
+    assert torch.equal(torch.isnan(e), ~(seen | (cm.blocked > 0)))  # cells nothing visited or touched are unknown
+    # the wall's own cells (too thin to stand on) are costly, not unknown: robots that hit it mark them
+    wall = (X > 1.0) & (X < 1.3) & (Y < -0.4) & (Y > -1.8)
+    assert float(cm.known[wall].float().mean()) > 0.5
+    assert float(cm.untraversable[wall & cm.known].mean()) > 0.5
     flat = seen & (X.abs() < 0.6) & (Y.abs() < 1.5)
     wall_front = seen & (X > 0.5) & (X < 1.4) & (Y < -0.4) & (Y > -1.8)
     slope = seen & (X < -1.3) & (X > -2.3) & (Y > 0.7) & (Y < 2.0)

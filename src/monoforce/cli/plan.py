@@ -170,9 +170,7 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
     if bar is not None:
         bar.close()
     # the cost map combines the dense lattice and every segment the search simulated
-    for attr in ("sum", "bad", "count"):
-        getattr(acc, attr).add_(getattr(_acc_of(path.cost_map), attr))
-    acc.max = torch.maximum(acc.max, _acc_of(path.cost_map).max)
+    acc.merge(path.search_accumulator)
     cm = acc.result()
 
     out = Path(out_dir)
@@ -201,7 +199,7 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
         "duration_s": float(t[-1]) if len(t) else 0.0, "max_roll_deg": math.degrees(path.max_roll),
         "max_pitch_deg": math.degrees(path.max_pitch), "expanded_nodes": path.n_expanded,
         "search_rollouts": path.n_rollouts, "search_s": path.latency,
-        "known_cells_fraction": float((cm.count > 0).float().mean()),
+        "known_cells_fraction": float(cm.known.float().mean()),
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     _figure(out / "plan.png", terrain, cm, path, grid, goal, start, vegetation,
@@ -209,21 +207,6 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
                   f"known cells {summary['known_cells_fraction']:.0%}")
     click.echo(json.dumps(summary, indent=2))
     click.echo(f"wrote {out}/costmap.npz, path.csv, path.npz, plan.png, summary.json")
-
-
-def _acc_of(cost_map):
-    """Rebuild accumulator sums from a CostMap (to merge the search's map into the dense one)."""
-    import torch
-
-    from monoforce.plan.traversability import CostMapAccumulator
-
-    acc = CostMapAccumulator(cost_map.grid)
-    c = cost_map.count.reshape(-1).double()
-    acc.count = c
-    acc.sum = torch.nan_to_num(cost_map.expected.reshape(-1).double()) * c
-    acc.bad = torch.nan_to_num(cost_map.untraversable.reshape(-1).double()) * c
-    acc.max = torch.where(c > 0, torch.nan_to_num(cost_map.worst.reshape(-1).double()), torch.full_like(c, -math.inf))
-    return acc
 
 
 def _figure(path, terrain, cm, plan_res, grid, goal, start, vegetation=None, title=""):

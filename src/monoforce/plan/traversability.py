@@ -18,7 +18,12 @@ limits, contact-force peaks relative to the weight, flip-over); steps are
 binned by the cell of the robot's base_link position. A cell's *expected*
 cost is the mean danger of all steps in it, its *worst* cost the maximum;
 ``untraversable`` is the fraction of those steps beyond a limit (roll,
-pitch, force or flipped). Cells no rollout visited are NaN (unknown). Steps
+pitch, force or flipped). Cells under the robot's footprint at a rollout's
+first untraversable step (the wall it pushed against, the ledge it tipped
+over) that no robot's base_link reached in a normal state take that step's
+danger and count as untraversable (``blocked``): an obstacle too thin or
+steep to stand on is costly, not unknown. Cells nothing touched are NaN
+(unknown). Steps
 in the first ``settle`` s after placing the robot are not binned (the robot
 drops onto the terrain from its placement pose), nor the steps of a rollout
 after its first untraversable step (a robot tumbling off a wall top would
@@ -99,6 +104,8 @@ class CostMap:
         untraversable: fraction of those steps beyond a limit (roll/pitch/force/flip).
         count: number of steps binned (0 = never visited).
         grid: the grid.
+        blocked: number of footprint samples of first-untraversable steps in the cell; cells with
+            ``count == 0`` and ``blocked > 0`` carry that danger (mean, max) and ``untraversable = 1``.
     """
 
     expected: torch.Tensor
@@ -106,6 +113,12 @@ class CostMap:
     untraversable: torch.Tensor
     count: torch.Tensor
     grid: GridSpec
+    blocked: torch.Tensor | None = None
+
+    @property
+    def known(self) -> torch.Tensor:
+        """``[H, W]`` bool: cells with a cost (visited, or blocked by an obstacle)."""
+        return ~torch.isnan(self.expected)
 
     def cost(self, mode: str = "expected") -> torch.Tensor:
         """The map a planner should use: ``expected`` (default), ``worst`` or ``untraversable``."""
@@ -122,18 +135,46 @@ class CostMapAccumulator:
         self.max = torch.full((n * n,), -math.inf, dtype=torch.float64)
         self.bad = torch.zeros(n * n, dtype=torch.float64)
         self.count = torch.zeros(n * n, dtype=torch.float64)
+        self.block_sum = torch.zeros(n * n, dtype=torch.float64)
+        self.block_max = torch.full((n * n,), -math.inf, dtype=torch.float64)
+        self.blocked = torch.zeros(n * n, dtype=torch.float64)
         self.dtype = dtype
+
+    def _cells(self, xy: torch.Tensor):
+        i, j = self.grid.xy_to_cell(xy[:, 0], xy[:, 1])
+        inside = (i >= 0) & (i < self.grid.size) & (j >= 0) & (j < self.grid.size)
+        return i * self.grid.size + j, inside
+
+    def add_blocked(self, footprint_xy: torch.Tensor, danger: torch.Tensor) -> None:
+        """Footprint samples ``footprint_xy [K, P, 2]`` m of ``K`` first-untraversable steps with their
+        ``danger [K]``."""
+        K, P = footprint_xy.shape[:2]
+        xy = footprint_xy.detach().reshape(-1, 2).cpu()
+        d = danger.detach().cpu().double().reshape(K, 1).expand(K, P).reshape(-1)
+        idx, ok = self._cells(xy)
+        ok &= torch.isfinite(d)
+        idx = idx[ok]
+        self.block_sum.index_add_(0, idx, d[ok])
+        self.blocked.index_add_(0, idx, torch.ones_like(d[ok]))
+        self.block_max.scatter_reduce_(0, idx, d[ok], reduce="amax")
+
+    def merge(self, other: "CostMapAccumulator") -> None:
+        """Add another accumulator's sums over the same grid (e.g. the search's into a dense map's)."""
+        for name in ("sum", "bad", "count", "block_sum", "blocked"):
+            getattr(self, name).add_(getattr(other, name))
+        self.max = torch.maximum(self.max, other.max)
+        self.block_max = torch.maximum(self.block_max, other.block_max)
 
     def add(self, xy: torch.Tensor, danger: torch.Tensor, untraversable: torch.Tensor, mask: torch.Tensor | None = None) -> None:
         """Add steps: ``xy [..., 2]`` m, ``danger [...]``, ``untraversable [...]`` bool, ``mask [...]`` bool (True = use)."""
         xy = xy.detach().reshape(-1, 2).cpu()
         danger = danger.detach().reshape(-1).cpu().double()
         bad = untraversable.detach().reshape(-1).cpu().double()
-        i, j = self.grid.xy_to_cell(xy[:, 0], xy[:, 1])
-        ok = (i >= 0) & (i < self.grid.size) & (j >= 0) & (j < self.grid.size) & torch.isfinite(danger)
+        idx, ok = self._cells(xy)
+        ok &= torch.isfinite(danger)
         if mask is not None:
             ok &= mask.detach().reshape(-1).cpu().bool()
-        idx = (i * self.grid.size + j)[ok]
+        idx = idx[ok]
         self.sum.index_add_(0, idx, danger[ok])
         self.bad.index_add_(0, idx, bad[ok])
         self.count.index_add_(0, idx, torch.ones_like(danger[ok]))
@@ -143,12 +184,17 @@ class CostMapAccumulator:
         n = self.grid.size
         c = self.count
         seen = c > 0
+        blocked = ~seen & (self.blocked > 0)
         nan = torch.full_like(c, math.nan)
         expected = torch.where(seen, self.sum / c.clamp_min(1), nan)
         worst = torch.where(seen, self.max, nan)
         bad = torch.where(seen, self.bad / c.clamp_min(1), nan)
+        expected = torch.where(blocked, self.block_sum / self.blocked.clamp_min(1), expected)
+        worst = torch.where(blocked, self.block_max, worst)
+        bad = torch.where(blocked, torch.ones_like(bad), bad)
         f = lambda t: t.reshape(n, n).to(self.dtype)  # noqa: E731
-        return CostMap(f(expected), f(worst), f(bad), c.reshape(n, n).long(), self.grid)
+        return CostMap(f(expected), f(worst), f(bad), c.reshape(n, n).long(), self.grid,
+                       self.blocked.reshape(n, n).long())
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,6 +240,17 @@ def start_lattice(grid: GridSpec, stride: float, n_headings: int, margin: float,
     return xy, yaw
 
 
+def _add_first_bad_footprints(acc: CostMapAccumulator, model: PhysicsModel, ro, danger, first_bad) -> None:
+    """Bin the robot's contact points (xy) at each rollout's first untraversable step ``first_bad [K, T]``
+    (at most one True per row) as blocked cells."""
+    k, t = torch.nonzero(first_bad, as_tuple=True)
+    if k.numel() == 0:
+        return
+    pts = model.robot.points.to(ro.x)  # [N, 3] base_link
+    world = ro.x[k, t][:, None, :] + torch.matmul(pts, ro.R[k, t].transpose(-1, -2))  # [K', N, 3]
+    acc.add_blocked(world[..., :2], danger[k, t])
+
+
 def _until_first_bad(untraversable: torch.Tensor) -> torch.Tensor:
     """``[K, T]`` bool: steps up to and including the first untraversable one of each rollout."""
     bad = torch.cummax(untraversable.to(torch.uint8), dim=1).values.bool()
@@ -226,6 +283,7 @@ def traversability_map(model: PhysicsModel, cfg: MapConfig | None = None, accumu
         settled = (ro.t > cfg.settle)[None, :].expand_as(sc.danger)
         mask = settled & _until_first_bad(sc.untraversable & settled)
         acc.add(ro.x[..., :2], sc.danger, sc.untraversable, mask & ~sc.left_map)
+        _add_first_bad_footprints(acc, model, ro, sc.danger, mask & sc.untraversable & ~sc.left_map)
         if progress is not None:
             progress(sl.stop, S)
     return acc.result()
@@ -282,6 +340,8 @@ class PathResult:
         n_expanded / n_rollouts: search effort.
         cost_map: danger of all simulated segments binned per cell (see :class:`CostMap`).
         latency: wall time, s.
+        search_accumulator: the sums behind ``cost_map`` (to merge into a dense map's
+            :class:`CostMapAccumulator`).
     """
 
     xy: torch.Tensor
@@ -298,6 +358,7 @@ class PathResult:
     n_rollouts: int
     cost_map: CostMap
     latency: float
+    search_accumulator: CostMapAccumulator | None = None
 
 
 @dataclass
@@ -373,7 +434,9 @@ def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | N
         ro = model.rollout(states, knots, cfg.control_dt, contact_forces=cfg.use_contact_forces)
         n_rollouts += knots.shape[0]
         sc = step_costs(ro.R, ro.left_map, cfg.costs, ro.force_ratio)
-        acc.add(ro.x[..., :2], sc.danger, sc.untraversable, ~sc.left_map & _until_first_bad(sc.untraversable))
+        use = ~sc.left_map & _until_first_bad(sc.untraversable)
+        acc.add(ro.x[..., :2], sc.danger, sc.untraversable, use)
+        _add_first_bad_footprints(acc, model, ro, sc.danger, use & sc.untraversable)
         edge = seg_time + cfg.w_danger * sc.danger.sum(1) * ro.dt
         bad = sc.flipped.any(1) | sc.left_map.any(1)
         if cfg.prune_untraversable:
@@ -428,4 +491,5 @@ def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | N
         xy=x[:, :2], x=x, R=R, knots=knots, control_dt=cfg.control_dt, cost=fin.g,
         reached=dist(fin) <= cfg.goal_tolerance, final_distance=dist(fin), max_roll=roll, max_pitch=pitch,
         n_expanded=n_expanded, n_rollouts=n_rollouts, cost_map=acc.result(), latency=time.perf_counter() - t0,
+        search_accumulator=acc,
     )
