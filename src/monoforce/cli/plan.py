@@ -248,8 +248,7 @@ def _figure(path, terrain, cm, plan_res, grid, goal, start, vegetation=None, tit
     cmap = plt.get_cmap("magma_r").with_extremes(bad="lightgrey")
     im = axes[1].imshow(np.ma.masked_invalid(cost), origin="lower", extent=ext, cmap=cmap, vmin=0.0, vmax=2.0)
     fig.colorbar(im, ax=axes[1], label="expected danger (1 = at a roll/pitch/force limit)")
-    axes[1].legend(handles=[Patch(facecolor="lightgrey", label="unknown: no rollout's base reached the cell "
-                                                               "(obstacles stop rollouts before them)")],
+    axes[1].legend(handles=[Patch(facecolor="lightgrey", label="unknown: no rollout reached or touched the cell")],
                    loc="lower left", fontsize=7)
     axes[1].set_title("traversability cost and best path")
     for ax in axes:
