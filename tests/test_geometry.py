@@ -110,3 +110,20 @@ def test_real_camera_model_matches_opencv_formula():
     expected = np.array([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]])
     uv, _, _ = project_points(torch.from_numpy(p[None]), torch.tensor(K), torch.tensor([k1, k2, p1, p2, k3], dtype=torch.float64))
     assert np.allclose(uv[0].numpy(), expected, atol=1e-9)
+
+
+def test_one_quaternion_convention_w_first_and_ros_order_at_the_boundary():
+    """monoforce quaternions put w first; monoforce.ros speaks ROS order (x, y, z, w) for the same rotation."""
+    from monoforce.geometry import matrix_to_quaternion, quaternion_from_xyzw, quaternion_to_matrix, quaternion_to_xyzw
+    from monoforce.geometry import yaw_matrix
+    from monoforce.ros.transforms import matrix_to_quat, quat_to_matrix
+
+    R = yaw_matrix(torch.tensor(1.0, dtype=torch.float64))
+    q = matrix_to_quaternion(R)  # yaw 1 rad about z: (cos 0.5, 0, 0, sin 0.5), w first
+    assert torch.allclose(q, torch.tensor([math.cos(0.5), 0.0, 0.0, math.sin(0.5)], dtype=torch.float64), atol=1e-12)
+    ros = matrix_to_quat(R.numpy())
+    assert np.allclose(ros, [0.0, 0.0, math.sin(0.5), math.cos(0.5)], atol=1e-12)  # the wire order
+    assert np.allclose(quaternion_to_xyzw(q).numpy(), ros) and torch.allclose(quaternion_from_xyzw(torch.from_numpy(ros)), q)
+    assert np.allclose(quat_to_matrix(ros), quaternion_to_matrix(q).numpy(), atol=1e-12)
+    half = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))  # 180 deg about x: w = 0
+    assert torch.allclose(quaternion_to_matrix(matrix_to_quaternion(half)), half, atol=1e-12)

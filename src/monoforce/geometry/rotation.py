@@ -1,4 +1,9 @@
-"""Rotation helpers on batched tensors ``[..., 3, 3]`` (rotation matrices map body -> world)."""
+"""Rotation helpers on batched tensors ``[..., 3, 3]`` (rotation matrices map body -> world).
+
+Quaternions in monoforce are ``(w, x, y, z)`` (scalar first) everywhere except at the ROS boundary
+(``monoforce.ros``), where messages and bag-import configs use ROS order ``(x, y, z, w)``; the ROS
+helpers convert with :func:`quaternion_to_xyzw` / :func:`quaternion_from_xyzw`.
+"""
 from __future__ import annotations
 
 import torch
@@ -91,3 +96,42 @@ def orthonormalize(R: torch.Tensor) -> torch.Tensor:
     y = b / torch.linalg.vector_norm(b, dim=-1, keepdim=True)
     z = torch.linalg.cross(x, y, dim=-1)
     return torch.stack([x, y, z], -1)
+
+
+def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
+    """``R [..., 3, 3]`` -> unit quaternion ``[..., 4]`` (w, x, y, z), ``w >= 0`` (Shepperd's method: it
+    divides by the largest of w, x, y, z, so it is accurate for every rotation, half turns included)."""
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cands = torch.stack([
+        torch.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1),
+        torch.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0]], -1),
+        torch.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22, R[..., 1, 2] + R[..., 2, 1]], -1),
+        torch.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 - m00 - m11 + m22], -1),
+    ], -2)  # [..., 4 candidates, 4]
+    diag = torch.stack([1 + tr, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    best = torch.argmax(diag, dim=-1)
+    q = torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    return torch.where(q[..., :1] < 0, -q, q)
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Quaternion ``[..., 4]`` (w, x, y, z; any norm > 0, normalised here) -> ``R [..., 3, 3]``."""
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def quaternion_to_xyzw(q):
+    """``(w, x, y, z)`` -> ROS order ``(x, y, z, w)`` on the last dim (tensor or numpy array)."""
+    return q[..., [1, 2, 3, 0]]
+
+
+def quaternion_from_xyzw(q):
+    """ROS order ``(x, y, z, w)`` -> ``(w, x, y, z)`` on the last dim (tensor or numpy array)."""
+    return q[..., [3, 0, 1, 2]]

@@ -9,7 +9,8 @@ It may pass more leading batch dims (``[M, K, nx]``); they are flattened here.
 Flat state layout (``layout="quat"``, ``nx = 13``)::
 
     [ x, y, z,  qw, qx, qy, qz,  vx, vy, vz,  wx, wy, wz ]
-      base_link position m, map frame | rotation body->map (unit quaternion, w first)
+      base_link position m, map frame | rotation body->map (unit quaternion, w first,
+      as everywhere in monoforce: ``monoforce.geometry.matrix_to_quaternion``)
       | base_link velocity m/s (map frame) | angular velocity rad/s (map frame)
 
 ``layout="rotmat"`` (``nx = 18``) stores the 9 entries of ``R`` (row-major)
@@ -29,38 +30,11 @@ import math
 import torch
 
 from ..errors import ConfigError, ShapeError
+from ..geometry import matrix_to_quaternion, quaternion_to_matrix  # noqa: F401 (also importable from here)
 from .costs import CostConfig
 from .model import PhysicsModel
 
 LAYOUTS = {"quat": 13, "rotmat": 18}
-
-
-def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
-    """``R [..., 3, 3]`` -> unit quaternion ``[..., 4]`` (w, x, y, z), ``w >= 0`` (Shepperd's method)."""
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    tr = m00 + m11 + m22
-    cands = torch.stack([
-        torch.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1),
-        torch.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0]], -1),
-        torch.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22, R[..., 1, 2] + R[..., 2, 1]], -1),
-        torch.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 - m00 - m11 + m22], -1),
-    ], -2)  # [..., 4 candidates, 4]
-    diag = torch.stack([1 + tr, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    best = torch.argmax(diag, dim=-1)
-    q = torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
-    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
-    return torch.where(q[..., :1] < 0, -q, q)
-
-
-def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """Quaternion ``[..., 4]`` (w, x, y, z; normalised here) -> ``R [..., 3, 3]``."""
-    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
 
 
 def state_to_flat(state, layout: str = "quat") -> torch.Tensor:

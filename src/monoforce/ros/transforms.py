@@ -1,14 +1,17 @@
 """Small numpy helpers for ROS interop: quaternions, 4x4 transforms, stamps.
 
-Quaternions are in ROS order ``(x, y, z, w)``. Rotations map body -> parent
+Quaternions here are in ROS order ``(x, y, z, w)``, as on the wire (the rest of monoforce puts w
+first: ``monoforce.geometry.matrix_to_quaternion``; these helpers convert). Rotations map body -> parent
 (``p_parent = R p_body + t``), as everywhere in monoforce. Stamps are int
 nanoseconds (``int64``) internally; ROS ``Time`` is ``(sec, nanosec)``.
 """
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from ..errors import ShapeError
+from ..geometry import matrix_to_quaternion, quaternion_from_xyzw, quaternion_to_matrix, quaternion_to_xyzw
 
 
 def to_numpy(a, dtype=np.float64) -> np.ndarray:
@@ -19,51 +22,26 @@ def to_numpy(a, dtype=np.float64) -> np.ndarray:
 
 
 def quat_to_matrix(q) -> np.ndarray:
-    """``q [..., 4]`` (x, y, z, w), any norm > 0 -> ``R [..., 3, 3]``."""
+    """``q [..., 4]`` in ROS order (x, y, z, w), any norm > 0 -> ``R [..., 3, 3]`` (float64).
+
+    The ROS-order face of :func:`monoforce.geometry.quaternion_to_matrix` (which takes w first).
+    """
     q = to_numpy(q)
     if q.shape[-1:] != (4,):
         raise ShapeError(f"quaternion must have shape [..., 4] (x, y, z, w), got {list(q.shape)}")
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    R = np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], axis=-1)
-    return R.reshape(q.shape[:-1] + (3, 3))
+    return quaternion_to_matrix(torch.from_numpy(quaternion_from_xyzw(q))).numpy()
 
 
 def matrix_to_quat(R) -> np.ndarray:
-    """``R [..., 3, 3]`` -> unit quaternion ``[..., 4]`` (x, y, z, w) with ``w >= 0``.
+    """``R [..., 3, 3]`` -> unit quaternion ``[..., 4]`` in ROS order (x, y, z, w) with ``w >= 0`` (float64).
 
-    Shepperd's method: picks the largest of w, x, y, z to divide by, so it is
-    accurate for every rotation (incl. 180 deg).
+    The ROS-order face of :func:`monoforce.geometry.matrix_to_quaternion` (Shepperd's method,
+    accurate for every rotation incl. 180 deg).
     """
     R = to_numpy(R)
     if R.shape[-2:] != (3, 3):
         raise ShapeError(f"rotation must have shape [..., 3, 3], got {list(R.shape)}")
-    flat = R.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for n, m in enumerate(flat):
-        tr = np.trace(m)
-        cands = [tr, m[0, 0], m[1, 1], m[2, 2]]
-        k = int(np.argmax(cands))
-        if k == 0:
-            s = 2.0 * np.sqrt(max(1.0 + tr, 1e-300))
-            q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-        elif k == 1:
-            s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 1e-300))
-            q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-        elif k == 2:
-            s = 2.0 * np.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 1e-300))
-            q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-        else:
-            s = 2.0 * np.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 1e-300))
-            q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-        q = np.asarray(q)
-        q /= np.linalg.norm(q)
-        out[n] = -q if q[3] < 0 else q
-    return out.reshape(R.shape[:-2] + (4,))
+    return quaternion_to_xyzw(matrix_to_quaternion(torch.from_numpy(np.ascontiguousarray(R))).numpy())
 
 
 def make_transform(R=None, t=None) -> np.ndarray:
