@@ -54,6 +54,7 @@ from dataclasses import asdict, dataclass, field, replace
 import torch
 import torch.nn.functional as F
 
+from ..data.heightmap import interpolate_holes
 from ..errors import ConfigError, ShapeError
 from ..geometry import GridSpec, exp_so3, log_so3, rotation_angle
 from ..utils.checks import check_shape
@@ -383,33 +384,18 @@ def _rollout(robot, height, props, controls, state, dt, grid):
 
 # ----------------------------------------------------------------------------- helpers
 def fill_holes(hm: torch.Tensor, mask: torch.Tensor, fallback: torch.Tensor | float = 0.0,
-               iterations: int = 400) -> torch.Tensor:
-    """Fill unmeasured cells of ``hm [B, H, W]`` by diffusion from the measured ones.
+               iterations: int = 100) -> torch.Tensor:
+    """Fill unmeasured cells of ``hm [B, H, W]`` with :func:`monoforce.data.interpolate_holes`.
 
-    Measured cells (``mask [B, H, W]``) are kept; a map with no measured cell becomes
-    ``fallback`` (scalar or ``[B]``). Far holes converge slowly, so after ``iterations``
-    Jacobi sweeps any cell still unreached takes the mean of the measured cells.
+    Measured, finite cells (``mask [B, H, W]``) are kept; holes get the harmonic interpolation of the
+    measured cells (``iterations`` Laplace sweeps after push-pull); a map with no measured cell becomes
+    ``fallback`` (scalar or ``[B]``).
     """
-    B = hm.shape[0]
     mask = mask.bool() & torch.isfinite(hm)
-    fb = torch.as_tensor(fallback, dtype=hm.dtype, device=hm.device).expand(B)
-    known = mask.float()
-    mean = torch.where(known.sum((1, 2)) > 0,
-                       torch.nan_to_num(hm * known).sum((1, 2)) / known.sum((1, 2)).clamp_min(1), fb)
-    h = torch.where(mask, torch.nan_to_num(hm), mean[:, None, None])
-    w = known.clone()
-    kernel = torch.tensor([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=hm.dtype, device=hm.device)[None, None]
-    for _ in range(iterations):
-        if bool((w > 0).all()):
-            break
-        num = F.conv2d(F.pad((h * (w > 0))[:, None], (1, 1, 1, 1), mode="replicate"), kernel)[:, 0]
-        den = F.conv2d(F.pad((w > 0).to(hm.dtype)[:, None], (1, 1, 1, 1), mode="replicate"), kernel)[:, 0]
-        new = (den > 0) & (w == 0)
-        if not bool(new.any()):  # nothing measured to grow from
-            break
-        h = torch.where(new, num / den.clamp_min(1e-9), h)
-        w = torch.where(new, torch.ones_like(w), w)
-    return torch.where(w > 0, h, mean[:, None, None])
+    out = interpolate_holes(torch.nan_to_num(hm), mask, smooth_iterations=iterations)
+    fb = torch.as_tensor(fallback, dtype=hm.dtype, device=hm.device).expand(hm.shape[0])
+    empty = ~mask.flatten(1).any(1)
+    return torch.where(empty[:, None, None], fb[:, None, None], out)
 
 
 def resample_controls(control_t, controls, control_valid, t_start, steps, dt):
