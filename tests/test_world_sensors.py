@@ -139,3 +139,25 @@ def test_render_is_deterministic_and_has_sky():
         assert np.array_equal(a[k], b[k])
     top = a["camera_front"][:8].reshape(-1, 3).mean(0)
     assert top[2] > top[0]  # blue sky above the horizon
+
+
+def test_rig_is_read_by_the_dataset_calibration_readers_and_scales_like_them():
+    """load_rig reads through monoforce.data.format (one calibration reader, one intrinsics rescaling)."""
+    from importlib import resources
+    from pathlib import Path
+
+    from monoforce.data.format import read_camera_info, read_transformations
+
+    folder = Path(str(resources.files("monoforce") / "assets" / "world" / "marv_calibration"))
+    tfs = read_transformations(folder / "transformations.yaml")
+    native, small = default_rig(None), default_rig((120, 192))
+    for cam, cam_small in zip(native.cameras, small.cameras):
+        cal = read_camera_info(folder / "cameras" / f"{cam.name}.yaml", tfs[cam.name], cam.name)
+        assert (cam.width, cam.height) == (cal.width, cal.height)
+        assert np.allclose(cam.K.numpy(), cal.K) and np.allclose(cam.T_base_camera.numpy(), cal.T_base_camera, atol=1e-6)
+        res = cal.resized(192, 120)
+        assert (cam_small.width, cam_small.height) == (192, 120)
+        assert np.allclose(cam_small.K.numpy(), res.K, rtol=1e-6)
+        assert np.allclose(cam.scaled(120, 192).K.numpy(), res.K, rtol=1e-6)
+        # pixel-centre convention: the image centre stays the image centre
+        assert np.isclose((res.K[0, 2] + 0.5) / 192, (cal.K[0, 2] + 0.5) / cal.width)

@@ -36,6 +36,7 @@ import numpy as np
 import yaml
 
 from ..errors import CalibrationError, DataFormatError, NonFiniteError, ShapeError
+from ..geometry.camera import scale_intrinsics
 from ..utils.io import atomic_write, atomic_write_text
 
 FORMAT_VERSION = 1
@@ -109,13 +110,7 @@ class CameraCalibration:
         ``u' = (u + 0.5) sx - 0.5``: ``fx' = sx fx``, ``cx' = sx (cx + 0.5) - 0.5`` (same for y).
         Distortion acts on normalized coordinates and is unchanged.
         """
-        sx, sy = width / self.width, height / self.height
-        K = self.K.copy()
-        K[0, 0] *= sx
-        K[0, 1] *= sx
-        K[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
-        K[1, 1] *= sy
-        K[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
+        K = scale_intrinsics(self.K, width / self.width, height / self.height)
         return CameraCalibration(self.name, width, height, K, self.dist.copy(), self.T_base_camera.copy(), self.distortion_model)
 
     def to_camera_info(self) -> dict:

@@ -25,6 +25,8 @@ from .camera import (
     distort_normalized,
     undistort_normalized,
     pixel_rays,
+    resize_matrix,
+    scale_intrinsics,
 )
 
 __all__ = [
@@ -32,4 +34,5 @@ __all__ = [
     "matrix_to_rpy", "yaw_matrix", "orthonormalize",
     "matrix_to_quaternion", "quaternion_to_matrix", "quaternion_to_xyzw", "quaternion_from_xyzw", "transform_points", "invert_transform",
     "project_points", "distort_normalized", "undistort_normalized", "pixel_rays",
+    "resize_matrix", "scale_intrinsics",
 ]

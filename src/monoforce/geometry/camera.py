@@ -12,7 +12,26 @@ Conventions
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
+
+
+def resize_matrix(sx: float, sy: float, dtype=torch.float64) -> torch.Tensor:
+    """``[3, 3]`` homogeneous map from the pixels of an image to those of the image resized by ``sx``
+    (width) and ``sy`` (height): ``u' = (u + 0.5) sx - 0.5`` (pixel-centre convention above)."""
+    return torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype=dtype)
+
+
+def scale_intrinsics(K, sx: float, sy: float):
+    """Intrinsics ``K [3, 3]`` of the same camera for its image resized by ``sx`` (width), ``sy`` (height).
+
+    ``K' = resize_matrix(sx, sy) @ K``: ``fx' = sx fx``, ``cx' = sx (cx + 0.5) - 0.5`` (same for y);
+    distortion acts on normalized coordinates and is unchanged. Takes and returns a tensor (its dtype and
+    device) or a numpy array (float64); ``K`` is not modified.
+    """
+    if isinstance(K, torch.Tensor):
+        return resize_matrix(sx, sy).to(K) @ K
+    return resize_matrix(sx, sy).numpy() @ np.asarray(K, dtype=np.float64)
 
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:

@@ -17,10 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-import yaml
 
 from ..errors import CalibrationError, ShapeError
-from ..geometry import invert_transform, orthonormalize, pixel_rays, project_points, transform_points
+from ..geometry import invert_transform, pixel_rays, project_points, scale_intrinsics, transform_points
 from .materials import BUSH, GRASS, LOG, MATERIALS, MUD, ROCK, SOIL, WALL, material_table
 from .terrain import World, bilinear
 
@@ -67,14 +66,14 @@ class Camera:
 
     def scaled(self, height: int, width: int) -> "Camera":
         """The same camera at another resolution (pixel-centre convention: centre of pixel 0 is 0)."""
-        sx, sy = width / self.width, height / self.height
-        K = self.K.clone()
-        K[0, 0] *= sx
-        K[0, 1] *= sx
-        K[1, 1] *= sy
-        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        K = scale_intrinsics(self.K, width / self.width, height / self.height)
         return Camera(self.name, int(width), int(height), K, self.dist.clone(), self.T_base_camera.clone())
+
+    @classmethod
+    def from_calibration(cls, cal) -> "Camera":
+        """A :class:`monoforce.data.format.CameraCalibration` (numpy, float64) as a float32 torch camera."""
+        return cls(cal.name, cal.width, cal.height, torch.tensor(cal.K, dtype=torch.float32),
+                   torch.tensor(cal.dist, dtype=torch.float32), torch.tensor(cal.T_base_camera, dtype=torch.float32))
 
     def project(self, points_world: torch.Tensor, T_world_base: torch.Tensor):
         """World points ``[N, 3]`` m -> ``uv [N, 2]`` px, ``depth [N]`` m, ``valid [N]`` (in front and in image)."""
@@ -121,31 +120,27 @@ class CameraRig:
                 for c in self.cameras]
 
 
-def _read_T(entry) -> torch.Tensor:
-    data = [float(x) for x in entry["data"]]
-    if len(data) != 16:
-        raise CalibrationError(f"transform must have 16 entries, got {len(data)}")
-    T = torch.tensor(data, dtype=torch.float64).reshape(4, 4)
-    # the sample's rotations are rounded to 3 decimals (0.707): re-orthonormalize
-    T[:3, :3] = orthonormalize(T[:3, :3])
-    return T.float()
-
-
 def load_rig(calibration_dir=None, image_size=(256, 416), cameras=None) -> CameraRig:
     """Read a ROUGH ``calibration/`` folder (``cameras/*.yaml`` + ``transformations.yaml``).
+
+    The files are read by the dataset's readers (:func:`monoforce.data.format.read_camera_info`,
+    :func:`~monoforce.data.format.read_transformations`: checked, rotations projected onto the nearest
+    rotation).
 
     Args:
         calibration_dir: folder; default the MARV rig shipped in ``monoforce/assets/world``.
         image_size: ``(H, W)`` px to scale the intrinsics to, or None for the native size.
         cameras: names to keep (default all four of the MARV rig, order left, front, right, rear).
     """
+    from ..data.format import read_camera_info, read_transformations
+
     if calibration_dir is None:
         calibration_dir = Path(str(resources.files("monoforce") / "assets" / "world" / "marv_calibration"))
     calibration_dir = Path(calibration_dir)
     tf_path = calibration_dir / "transformations.yaml"
     if not tf_path.is_file():
         raise CalibrationError(f"calibration_dir: missing {tf_path}")
-    tfs = yaml.safe_load(tf_path.read_text())
+    tfs = read_transformations(tf_path)
     names = cameras or [n for n in ("camera_left", "camera_front", "camera_right", "camera_rear")
                         if (calibration_dir / "cameras" / f"{n}.yaml").is_file()]
     cams = []
@@ -153,21 +148,15 @@ def load_rig(calibration_dir=None, image_size=(256, 416), cameras=None) -> Camer
         p = calibration_dir / "cameras" / f"{name}.yaml"
         if not p.is_file():
             raise CalibrationError(f"cameras: missing {p}")
-        info = yaml.safe_load(p.read_text())
-        K = torch.tensor(info["camera_matrix"]["data"], dtype=torch.float32).reshape(3, 3)
-        dist = torch.tensor(info["distortion_coefficients"]["data"], dtype=torch.float32)
-        if dist.numel() != 5:
-            raise CalibrationError(f"{p}: distortion must have 5 plumb_bob coefficients, got {dist.numel()}")
-        key = f"T_base_link__{name}"
-        if key not in tfs:
-            raise CalibrationError(f"{tf_path}: missing {key}")
-        cam = Camera(name, int(info["image_width"]), int(info["image_height"]), K, dist, _read_T(tfs[key]))
+        if name not in tfs:
+            raise CalibrationError(f"{tf_path}: missing T_base_link__{name}")
+        cal = read_camera_info(p, tfs[name], name)
         if image_size is not None:
-            cam = cam.scaled(int(image_size[0]), int(image_size[1]))
-        cams.append(cam)
-    if "T_base_link__os_sensor" not in tfs:
+            cal = cal.resized(int(image_size[1]), int(image_size[0]))
+        cams.append(Camera.from_calibration(cal))
+    if "os_sensor" not in tfs:
         raise CalibrationError(f"{tf_path}: missing T_base_link__os_sensor")
-    return CameraRig(cams, _read_T(tfs["T_base_link__os_sensor"]))
+    return CameraRig(cams, torch.tensor(tfs["os_sensor"], dtype=torch.float32))
 
 
 def default_rig(image_size=(256, 416)) -> CameraRig:
