@@ -1,6 +1,6 @@
 """Benchmark of terrain fitting (H_t*): horizon strategies, accuracy against the true support, time.
 
-Synthetic known-truth case (``monoforce.learn.fit_terrain.synthetic_case``: a robot drives through
+Synthetic known-truth case (``monoforce.learn.testing.synthetic_case``: a robot drives through
 a vegetation patch whose lidar-visible top is ``--grass`` m above the true support), or a dataset
 written by ``monoforce world generate`` (``--dataset``; uses the samples' truth maps).
 
@@ -63,11 +63,13 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     ft = importlib.import_module("monoforce.learn.fit_terrain")
+    from monoforce.learn.testing import synthetic_case
     from monoforce.geometry import GridSpec
 
     if a.dataset:
         from monoforce import Robot
-        from monoforce.cli.fit_terrain import _robot_name, _samples, find_sequences
+        from monoforce.data import find_sequences
+        from monoforce.learn.labelling import robot_name as _robot_name, sequence_samples as _samples
 
         samples, seq0 = [], None
         for seq in find_sequences(a.dataset):
@@ -81,7 +83,7 @@ def main():
         case = f"dataset {a.dataset} ({len(samples)} samples, {a.duration} s)"
     else:
         t0 = time.perf_counter()
-        batch, robot = ft.synthetic_case(batch=a.batch, grid=GridSpec(0.1, a.size), duration=a.duration,
+        batch, robot = synthetic_case(batch=a.batch, grid=GridSpec(0.1, a.size), duration=a.duration,
                                          grass_height=a.grass, grass_drag=a.drag)
         case = (f"synthetic vegetation, B={a.batch}, {a.size}x{a.size} @ 0.1 m, {a.duration} s, grass {a.grass} m, "
                 f"drag {a.drag} (generated in {time.perf_counter() - t0:.1f} s)")

@@ -406,6 +406,24 @@ def _structured_cloud(cloud, name="cloud") -> np.ndarray:
     return cloud.reshape(-1)
 
 
+# --------------------------------------------------------------------------- labels
+def write_label(path, label: dict) -> None:
+    """Atomically write one terrain label ``SEQ/labels/<stamp>.npz`` (``FitResult.label(b)``: height,
+    mask, properties, grid and the fit report); a reader sees the old file or the complete new one."""
+    with atomic_write(Path(path)) as f:
+        np.savez_compressed(f, **label)
+
+
+def read_label_status(path) -> str | None:
+    """The fit ``status`` stored in a label file, or None when there is none or the file cannot be read
+    (a damaged label is treated as missing: it is fitted again)."""
+    try:
+        with np.load(path) as z:
+            return str(z["status"]) if "status" in z.files else None
+    except Exception:  # noqa: BLE001 - any unreadable file is simply "no label"
+        return None
+
+
 # --------------------------------------------------------------------------- writer
 class SequenceWriter:
     """Write one sequence folder in the ROUGH layout, file by file, atomically.

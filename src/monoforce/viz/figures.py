@@ -297,3 +297,56 @@ def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces
     if title:
         fig.suptitle(title)
     return save_figure(fig, path)
+
+
+def plot_fit(res, b: int, out: Path, title: str = "") -> None:
+    """PNG of one fitted sample ``b`` of a ``FitResult``: start (lidar) map, fitted map, truth (if known)
+    inside W_t with the recorded path, and z over time recorded / on the lidar map / on the fitted map
+    (``monoforce fit-terrain --figures``)."""
+    g = res.grid
+    m = res.mask[b].cpu().numpy()
+    start = (res.lidar_height if res.lidar_height is not None else res.start_height)[b].cpu().numpy()
+    fitted = res.height[b].detach().cpu().numpy()
+    truth = None if res.truth is None else res.truth[b].cpu().numpy()
+    panels = [("lidar map", start), ("fitted H_t*", fitted)]
+    if truth is not None:
+        panels.append(("true support", truth))
+    vals = np.concatenate([p[m] for _, p in panels if m.any()]) if m.any() else start.ravel()
+    vmin, vmax = np.nanpercentile(vals, 2), np.nanpercentile(vals, 98)
+    n = len(panels) + 1
+    fig, axes = plt.subplots(1, n, figsize=(4 * n, 4), constrained_layout=True)
+    rec = res.recorded[b]
+    for ax, (name, img) in zip(axes, panels):
+        shown = np.where(m, img, np.nan)
+        im = ax.imshow(shown.T, origin="lower", extent=g.extent, vmin=vmin, vmax=vmax, cmap="terrain")
+        ax.contour(np.linspace(g.extent[0], g.extent[1], g.size), np.linspace(g.extent[2], g.extent[3], g.size),
+                   m.T.astype(float), levels=[0.5], colors="k", linewidths=0.5)
+        ax.plot(rec[:, 0], rec[:, 1], "b-", lw=1)
+        ax.set_title(f"{name} in W_t")
+        if m.any():  # zoom on W_t
+            ii, jj = np.nonzero(m)
+            xs, ys = g.cell_centers().numpy()[ii], g.cell_centers().numpy()[jj]
+            ax.set_xlim(xs.min() - 0.5, xs.max() + 0.5)
+            ax.set_ylim(ys.min() - 0.5, ys.max() + 0.5)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+    fig.colorbar(im, ax=axes[:-1], shrink=0.8, label="height [m]")
+    ax = axes[-1]
+    t = res.sim_after["t"][b].cpu().numpy()
+    v = res.sim_after["valid"][b].cpu().numpy()
+    xb = res.sim_before["x"][b].cpu().numpy()
+    xa = res.sim_after["x"][b].cpu().numpy()
+    ax.plot(t[v], rec[v, 2], "b-", label="recorded z")
+    ax.plot(t[v], xb[v, 2], "g--", label="lidar map z")
+    ax.plot(t[v], xa[v, 2], "r-", label="fitted map z")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("z [m]")
+    r = res.report[b]
+    ax.set_title(f"dx {r['dx_before']:.3f}->{r['dx_after']:.3f} m, dR {r['dR_before_deg']:.1f}->{r['dR_after_deg']:.1f} deg",
+                 fontsize=8)
+    ax.legend(fontsize=7)
+    fig.suptitle(f"{title}  [{r['status']}]")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(out) as f:
+        fig.savefig(f, format="png", dpi=80)
+    plt.close(fig)
