@@ -354,178 +354,220 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
     """
     from rosbags.highlevel import AnyReader
 
-    from ..data.format import CameraCalibration, SequenceWriter, read_camera_info
+    from ..data.format import SequenceWriter
 
     cfg = None if config is None else load_import_config(config)
     bag_path = Path(bag_path)
     if not bag_path.exists():
         raise FileNotFoundError(f"bag {bag_path} does not exist")
     is_ros1 = bag_path.suffix == ".bag"
-    warnings: list[str] = []
-
     with AnyReader([bag_path], default_typestore=typestore(1 if is_ros1 else 2)) as reader:
-        by_topic: dict[str, list] = {}
+        imp = _BagImport(reader, bag_path, is_ros1, cfg)
+        imp.read_small()                                           # pass 1
+        calibs = imp.calibrations()
+        ref, frames, skipped = imp.match_frames()
+        T_bl, lidar_name, extra = imp.lidar_and_static_frames(ref, calibs)
+        pose_stamps, T_wb = imp.in_window(*_base_poses(imp.cfg, imp.tf, imp.odom, imp.base, imp.extrinsic,
+                                                       imp.warnings))
+        cmd_ns, cmd_arr = imp.controls()
+        meta = {"import": {"bag": str(bag_path.resolve()), "ros_version": 1 if is_ros1 else 2,
+                           "config": imp.cfg.to_dict(), "base_frame": imp.base,
+                           "world_frame": _world_name(imp.cfg, imp.odom, imp.tf, imp.base)}}
+        writer = SequenceWriter(out_dir, robot=imp.cfg.robot, source="real", cameras=calibs, T_base_lidar=T_bl,
+                                extra_transforms=extra, lidar_frame=lidar_name, meta=meta, overwrite=overwrite)
+        imp.write_frames(writer, frames, calibs, progress)         # pass 2
+        if len(pose_stamps):
+            writer.write_base_poses(ns_to_seconds(pose_stamps), T_wb)
+        else:
+            imp.warnings.append("no poses written (no odometry and no TF chain world <- base)")
+        if len(cmd_ns):
+            order = np.argsort(cmd_ns, kind="stable")
+            cmd_ns, cmd_arr = cmd_ns[order], cmd_arr[order]
+            keep = np.concatenate([cmd_ns[1:] != cmd_ns[:-1], [True]])
+            writer.write_controls(ns_to_seconds(cmd_ns[keep]), cmd_arr[keep, 1], cmd_arr[keep, 2])
+        writer.close()
+    return ImportReport(Path(out_dir), len(frames), len(ref), len(pose_stamps), int(len(cmd_ns)),
+                        [c.name for c in calibs], skipped, imp.warnings)
+
+
+_IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+
+
+def _conn_key(c):
+    """A connection's identity across the readers of a multi-file bag."""
+    return (id(c.owner), c.id)
+
+
+class _BagImport:
+    """The state of one :func:`import_bag` run on an open ``AnyReader``: the config, which connection plays
+    which role, what pass 1 read (TF, calibration, odometry, cmd_vel, sensor stamps) and the warnings."""
+
+    def __init__(self, reader, bag_path: Path, is_ros1: bool, cfg: ImportConfig | None):
+        self.reader, self.bag_path, self.is_ros1 = reader, bag_path, is_ros1
+        self.warnings: list[str] = []
+        self.by_topic: dict[str, list] = {}
         for c in reader.connections:
-            by_topic.setdefault(c.topic, []).append(c)
-        if cfg is None:
-            cfg = bag_import_config(reader) or ImportConfig()
-        if not cfg.cameras:
-            images = sorted(t for t, cs in by_topic.items()
-                            if any(c.msgtype in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage") for c in cs))
+            self.by_topic.setdefault(c.topic, []).append(c)
+        self.cfg = cfg if cfg is not None else (bag_import_config(reader) or ImportConfig())
+        if not self.cfg.cameras:
+            images = sorted(t for t, cs in self.by_topic.items() if any(c.msgtype in _IMAGE_TYPES for c in cs))
             raise ConfigError(
                 "import config names no camera, and a monoforce sequence needs images: list them under "
                 "'cameras:' in a config file (`monoforce ros example-config` prints one; image topics in "
                 f"{bag_path.name}: {images or 'none'})")
-        base = cfg.base_frame.lstrip("/")
-        use_hdr = cfg.sync.use_header_stamps
-
-        def conns(topic, types, what, required=True, warn=True):
-            if topic is None:
-                return []
-            cs = by_topic.get(topic, [])
-            if not cs:
-                if required:
-                    raise ConfigError(f"import config {what}: topic {topic!r} is not in the bag; "
-                                      f"topics: {sorted(by_topic)}")
-                if warn:
-                    warnings.append(f"{what} topic {topic!r} not in the bag")
-                return []
-            for c in cs:
-                if c.msgtype not in types:
-                    raise ConfigError(f"import config {what}: topic {topic!r} has type {c.msgtype}, expected one of {types}")
-            return cs
-
-        IMG = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
-        cloud_c = conns(cfg.cloud, ("sensor_msgs/msg/PointCloud2",), "cloud")
-        cam_c = {cam.name: conns(cam.image, IMG, f"cameras[{cam.name}].image") for cam in cfg.cameras}
-        info_c = {cam.name: conns(cam.info, ("sensor_msgs/msg/CameraInfo",), f"cameras[{cam.name}].info")
-                  for cam in cfg.cameras if cam.info_file is None}
-        odom_c = conns(cfg.odometry, ("nav_msgs/msg/Odometry",), "odometry", required=False,
-                       warn=False)  # _base_poses says it
-        tf_c = conns(cfg.tf, ("tf2_msgs/msg/TFMessage",), "tf", required=False, warn=False)
-        tfs_c = conns(cfg.tf_static, ("tf2_msgs/msg/TFMessage",), "tf_static", required=False, warn=False)
-        cmd_c = conns(cfg.cmd_vel, ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped"), "cmd_vel",
-                      required=False)
-        if not cloud_c and not cfg.cameras:
-            raise ConfigError("import config: neither a cloud topic nor cameras are configured; nothing to import")
-
+        self.base = self.cfg.base_frame.lstrip("/")
         t0 = reader.start_time
-        start = None if cfg.start is None else t0 + int(cfg.start * 1e9)
-        stop = None if cfg.end is None else t0 + int(cfg.end * 1e9)
+        self.start = None if self.cfg.start is None else t0 + int(self.cfg.start * 1e9)
+        self.stop = None if self.cfg.end is None else t0 + int(self.cfg.end * 1e9)
+        self._assign_roles()
 
-        def key(c):
-            return (id(c.owner), c.id)
+    def _conns(self, topic, types, what, required=True, warn=True):
+        """The connections of ``topic`` (checked to have one of ``types``); a missing topic is an error
+        when ``required``, else a warning (``warn``) and no connections."""
+        if topic is None:
+            return []
+        cs = self.by_topic.get(topic, [])
+        if not cs:
+            if required:
+                raise ConfigError(f"import config {what}: topic {topic!r} is not in the bag; "
+                                  f"topics: {sorted(self.by_topic)}")
+            if warn:
+                self.warnings.append(f"{what} topic {topic!r} not in the bag")
+            return []
+        for c in cs:
+            if c.msgtype not in types:
+                raise ConfigError(f"import config {what}: topic {topic!r} has type {c.msgtype}, expected one of {types}")
+        return cs
 
-        role = {}
-        for c in cloud_c:
-            role[key(c)] = ("cloud", None)
-        for name, cs in cam_c.items():
-            for c in cs:
-                role[key(c)] = ("image", name)
-        for name, cs in info_c.items():
-            for c in cs:
-                role[key(c)] = ("info", name)
-        for c in odom_c:
-            role[key(c)] = ("odom", None)
-        for c in tf_c:
-            role[key(c)] = ("tf", None)
-        for c in tfs_c:
-            role[key(c)] = ("tf_static", None)
-        for c in cmd_c:
-            role[key(c)] = ("cmd", None)
+    def _assign_roles(self):
+        """``self.role[conn key] = (role, camera name or None)`` for every configured topic."""
+        cfg = self.cfg
+        self.cloud_c = self._conns(cfg.cloud, ("sensor_msgs/msg/PointCloud2",), "cloud")
+        cam_c = {cam.name: self._conns(cam.image, _IMAGE_TYPES, f"cameras[{cam.name}].image") for cam in cfg.cameras}
+        info_c = {cam.name: self._conns(cam.info, ("sensor_msgs/msg/CameraInfo",), f"cameras[{cam.name}].info")
+                  for cam in cfg.cameras if cam.info_file is None}
+        odom_c = self._conns(cfg.odometry, ("nav_msgs/msg/Odometry",), "odometry", required=False,
+                             warn=False)  # _base_poses says it
+        tf_c = self._conns(cfg.tf, ("tf2_msgs/msg/TFMessage",), "tf", required=False, warn=False)
+        tfs_c = self._conns(cfg.tf_static, ("tf2_msgs/msg/TFMessage",), "tf_static", required=False, warn=False)
+        cmd_c = self._conns(cfg.cmd_vel, ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped"), "cmd_vel",
+                            required=False)
+        if not self.cloud_c and not cfg.cameras:
+            raise ConfigError("import config: neither a cloud topic nor cameras are configured; nothing to import")
+        self.camera_slots = list(cam_c)
+        roles = [("cloud", None, self.cloud_c)]
+        roles += [("image", name, cs) for name, cs in cam_c.items()] + [("info", name, cs) for name, cs in info_c.items()]
+        roles += [("odom", None, odom_c), ("tf", None, tf_c), ("tf_static", None, tfs_c), ("cmd", None, cmd_c)]
+        self.role = {_conn_key(c): (r, name) for r, name, cs in roles for c in cs}  # a later role wins
 
-        # ---- pass 1: everything small, and the stamps of images and clouds
-        tf = TFTree()
-        infos: dict[str, object] = {}
-        sensor_stamps: dict[str, list] = {"cloud": []} | {n: [] for n in cam_c}  # (stamp, conn key, index)
+    def _in_range(self, ns) -> bool:
+        return not ((self.start is not None and ns < self.start) or (self.stop is not None and ns >= self.stop))
+
+    def read_small(self):
+        """Pass 1: TF, camera infos, odometry and cmd_vel in full; of images and clouds only the stamps
+        (parsed from the raw header) inside ``[start, end)``, plus frame id and size of the first."""
+        reader, use_hdr = self.reader, self.cfg.sync.use_header_stamps
+        self.tf = TFTree()
+        self.infos: dict[str, object] = {}
+        self.sensor_stamps: dict[str, list] = {"cloud": []} | {n: [] for n in self.camera_slots}  # (stamp, key, index)
+        self.odom, self.cmd = [], []
+        self.frame_ids: dict[str, str] = {}
+        self.first_sizes: dict[str, tuple[int, int]] = {}
         counters: dict[tuple, int] = {}
-        odom, cmd = [], []
-        frame_ids: dict[str, str] = {}
-        first_sizes: dict[str, tuple[int, int]] = {}
-        all_conns = [c for c in reader.connections if key(c) in role]
-        for c, ns, raw in reader.messages(connections=all_conns):
-            k = key(c)
-            r, name = role[k]
+        for c, ns, raw in reader.messages(connections=[c for c in reader.connections if _conn_key(c) in self.role]):
+            k = _conn_key(c)
+            r, name = self.role[k]
             idx = counters.get(k, 0)
             counters[k] = idx + 1
             if r in ("cloud", "image"):
                 # static TF and calibration are read over the whole bag; sensors only inside [start, end)
-                if (start is not None and ns < start) or (stop is not None and ns >= stop):
-                    continue
-                stamp = _raw_header_stamp(raw, is_ros1) if use_hdr else ns
-                sensor_stamps["cloud" if r == "cloud" else name].append((stamp, k, idx))
-                slot = "cloud" if r == "cloud" else name
-                if slot not in frame_ids:
-                    first = reader.deserialize(raw, c.msgtype)
-                    frame_ids[slot] = first.header.frame_id.lstrip("/")
-                    if r == "image":  # image size, for CameraInfos that leave width/height 0
-                        first_sizes[name] = image_to_array(first).shape[:2]
+                if self._in_range(ns):
+                    self._note_sensor(c, raw, ns, k, idx, "cloud" if r == "cloud" else name)
                 continue
             msg = reader.deserialize(raw, c.msgtype)
             if r == "info":
-                infos.setdefault(name, msg)
+                self.infos.setdefault(name, msg)
             elif r in ("tf", "tf_static"):
                 for t in msg.transforms:
-                    tf.add(t.header.frame_id, t.child_frame_id, transform_to_matrix(t.transform),
-                           time_to_ns(t.header.stamp), static=(r == "tf_static"))
+                    self.tf.add(t.header.frame_id, t.child_frame_id, transform_to_matrix(t.transform),
+                                time_to_ns(t.header.stamp), static=(r == "tf_static"))
             elif r == "odom":
-                odom.append((time_to_ns(msg.header.stamp) if use_hdr else ns, msg.header.frame_id,
-                             msg.child_frame_id, pose_to_matrix(msg.pose.pose)))
+                self.odom.append((time_to_ns(msg.header.stamp) if use_hdr else ns, msg.header.frame_id,
+                                  msg.child_frame_id, pose_to_matrix(msg.pose.pose)))
             elif r == "cmd":
                 tw = msg.twist if hasattr(msg, "twist") else msg
                 st = time_to_ns(msg.header.stamp) if (use_hdr and hasattr(msg, "header")) else ns
-                cmd.append((st, float(tw.linear.x), float(tw.angular.z)))
-        tf.finalize()
+                self.cmd.append((st, float(tw.linear.x), float(tw.angular.z)))
+        self.tf.finalize()
 
-        def extrinsic(frame: str, what: str, at_ns: int) -> np.ndarray:
-            """T_base_frame: config ``extrinsics`` (override), else /tf_static (or /tf at the first stamp)."""
-            frame = frame.lstrip("/")
-            if frame == base:
-                return np.eye(4)
-            if frame in cfg.extrinsics:
-                return parse_extrinsic(frame, cfg.extrinsics[frame])
-            got = tf.lookup(base, frame, [at_ns])
-            if got is not None:
-                if not tf.is_static_path(base, frame):
-                    warnings.append(f"{what}: {base} <- {frame} uses /tf (not static); taken at the first frame")
-                return got[0][0]
-            raise CalibrationError(f"{what}: no transform {base} <- {frame!r} in /tf_static or /tf, and no "
-                                   f"config extrinsics[{frame!r}]; known frames: "
-                                   f"{sorted(set(tf.static) | set(tf.dynamic))}")
+    def _note_sensor(self, c, raw, ns, k, idx, slot):
+        """Record the stamp of one image or cloud; the first of a slot is decoded for its frame id (and an
+        image for its size, for CameraInfos that leave width/height 0)."""
+        stamp = _raw_header_stamp(raw, self.is_ros1) if self.cfg.sync.use_header_stamps else ns
+        self.sensor_stamps[slot].append((stamp, k, idx))
+        if slot not in self.frame_ids:
+            first = self.reader.deserialize(raw, c.msgtype)
+            self.frame_ids[slot] = first.header.frame_id.lstrip("/")
+            if slot != "cloud":
+                self.first_sizes[slot] = image_to_array(first).shape[:2]
 
-        # ---- cameras
+    def extrinsic(self, frame: str, what: str, at_ns: int) -> np.ndarray:
+        """T_base_frame: config ``extrinsics`` (override), else /tf_static (or /tf at the first stamp)."""
+        frame, base, tf = frame.lstrip("/"), self.base, self.tf
+        if frame == base:
+            return np.eye(4)
+        if frame in self.cfg.extrinsics:
+            return parse_extrinsic(frame, self.cfg.extrinsics[frame])
+        got = tf.lookup(base, frame, [at_ns])
+        if got is not None:
+            if not tf.is_static_path(base, frame):
+                self.warnings.append(f"{what}: {base} <- {frame} uses /tf (not static); taken at the first frame")
+            return got[0][0]
+        raise CalibrationError(f"{what}: no transform {base} <- {frame!r} in /tf_static or /tf, and no "
+                               f"config extrinsics[{frame!r}]; known frames: "
+                               f"{sorted(set(tf.static) | set(tf.dynamic))}")
+
+    def calibrations(self) -> list:
+        """One ``CameraCalibration`` per configured camera: intrinsics from CameraInfo (or ``info_file``),
+        extrinsics from :meth:`extrinsic` at the camera's first image."""
+        from ..data.format import CameraCalibration, read_camera_info
+
         calibs = []
-        for cam in cfg.cameras:
-            if not sensor_stamps[cam.name]:
+        for cam in self.cfg.cameras:
+            if not self.sensor_stamps[cam.name]:
                 raise ConfigError(f"camera {cam.name!r}: no images on {cam.image!r} in the selected time range")
-            at = sensor_stamps[cam.name][0][0]
+            at = self.sensor_stamps[cam.name][0][0]
             if cam.info_file is not None:
                 cal0 = read_camera_info(cam.info_file, name=cam.name)
                 K, D, w, h = cal0.K, cal0.dist, cal0.width, cal0.height
-                frame = cam.frame or frame_ids[cam.name]
+                frame = cam.frame or self.frame_ids[cam.name]
             else:
-                info = infos.get(cam.name)
+                info = self.infos.get(cam.name)
                 if info is None:
                     raise CalibrationError(f"camera {cam.name!r}: no CameraInfo on {cam.info!r}")
                 K, D, w, h = camera_info_to_arrays(info)
                 if w == 0 or h == 0:  # some drivers leave the size unset
-                    h, w = first_sizes[cam.name]
-                frame = cam.frame or info.header.frame_id or frame_ids[cam.name]
-            T_bc = extrinsic(frame, f"camera {cam.name!r}", at)
-            calibs.append(CameraCalibration(cam.name, w, h, K, D, T_bc))
+                    h, w = self.first_sizes[cam.name]
+                frame = cam.frame or info.header.frame_id or self.frame_ids[cam.name]
+            calibs.append(CameraCalibration(cam.name, w, h, K, D, self.extrinsic(frame, f"camera {cam.name!r}", at)))
+        return calibs
 
-        # ---- frames: reference stamps (lidar, else first camera), nearest image per camera
-        ref_slot = "cloud" if cloud_c else cfg.cameras[0].name
-        ref = sorted(sensor_stamps[ref_slot])
+    def match_frames(self):
+        """Frames: the reference stamps (lidar, else the first camera), each with the nearest image of every
+        camera within ``sync.max_image_offset``, at most one per ``sync.min_frame_period``.
+
+        Returns ``(ref, frames, skipped)``: the sorted reference ``(stamp, key, index)`` list, the frames
+        ``[(stamp, {slot: (key, index)})]`` and how many were dropped for a missing camera."""
+        cfg = self.cfg
+        self.ref_slot = ref_slot = "cloud" if self.cloud_c else cfg.cameras[0].name
+        ref = sorted(self.sensor_stamps[ref_slot])
         if not ref:
             raise ConfigError(f"no messages on the reference topic {cfg.cloud!r} in the selected time range "
                               f"(start={cfg.start}, end={cfg.end})")
         tol = int(cfg.sync.max_image_offset * 1e9)
-        cam_arrays = {n: np.array([s for s, _, _ in sorted(v)], dtype=np.int64) for n, v in sensor_stamps.items() if n != "cloud"}
-        cam_sorted = {n: sorted(v) for n, v in sensor_stamps.items() if n != "cloud"}
-        frames = []  # (stamp, {slot: (conn key, idx)})
-        skipped = 0
-        last = None
+        cam_sorted = {n: sorted(v) for n, v in self.sensor_stamps.items() if n != "cloud"}
+        cam_arrays = {n: np.array([s for s, _, _ in v], dtype=np.int64) for n, v in cam_sorted.items()}
+        frames, skipped, last = [], 0, None
         period = int(cfg.sync.min_frame_period * 1e9)
         for stamp, k, idx in ref:
             if last is not None and stamp - last < max(period, 1):
@@ -544,45 +586,47 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
                 continue
             frames.append((stamp, parts))
             last = stamp
+        return ref, frames, skipped
 
-        # ---- lidar extrinsic
-        if cloud_c:
-            lidar_src = frame_ids["cloud"]
-            T_bl = extrinsic(lidar_src, "lidar", ref[0][0])
+    def lidar_and_static_frames(self, ref, calibs):
+        """``(T_base_lidar, lidar frame name, {frame: T_base_frame})``: the lidar mount and every other static
+        frame of the robot (as ROUGH's transformations.yaml has)."""
+        cfg, tf, base = self.cfg, self.tf, self.base
+        if self.cloud_c:
+            lidar_src = self.frame_ids["cloud"]
+            T_bl = self.extrinsic(lidar_src, "lidar", ref[0][0])
             lidar_name = cfg.lidar_frame or lidar_src
         else:
             T_bl, lidar_name = np.eye(4), cfg.lidar_frame or "os_sensor"
         extra = {}
-        for f in tf.static:  # every other static frame of the robot, as ROUGH's transformations.yaml has
+        for f in tf.static:
             if f in (base, lidar_name) or f in {c.name for c in calibs}:
                 continue
             if tf.is_static_path(base, f):
                 got = tf.lookup(base, f, [0])
                 if got is not None:
                     extra[f] = got[0][0]
+        return T_bl, lidar_name, extra
 
-        # ---- poses of base_link
-        pose_stamps, T_wb = _base_poses(cfg, tf, odom, base, extrinsic, warnings)
-        if start is not None or stop is not None:
-            sel = np.ones(len(pose_stamps), bool)
-            sel &= True if start is None else pose_stamps >= start
-            sel &= True if stop is None else pose_stamps < stop
-            pose_stamps, T_wb = pose_stamps[sel], T_wb[sel]
-        cmd_arr = np.array(cmd, dtype=np.float64).reshape(-1, 3) if cmd else np.zeros((0, 3))
-        cmd_ns = np.array([c[0] for c in cmd], dtype=np.int64)
-        if start is not None or stop is not None:
-            sel = np.ones(len(cmd_ns), bool)
-            sel &= True if start is None else cmd_ns >= start
-            sel &= True if stop is None else cmd_ns < stop
-            cmd_arr, cmd_ns = cmd_arr[sel], cmd_ns[sel]
+    def in_window(self, stamps, *values):
+        """``stamps`` (int ns) and the matching ``values`` restricted to ``[start, end)``."""
+        if self.start is None and self.stop is None:
+            return (stamps, *values)
+        sel = np.ones(len(stamps), bool)
+        sel &= True if self.start is None else stamps >= self.start
+        sel &= True if self.stop is None else stamps < self.stop
+        return (stamps[sel], *(v[sel] for v in values))
 
-        meta = {"import": {"bag": str(bag_path.resolve()), "ros_version": 1 if is_ros1 else 2,
-                           "config": cfg.to_dict(), "base_frame": base,
-                           "world_frame": _world_name(cfg, odom, tf, base)}}
-        writer = SequenceWriter(out_dir, robot=cfg.robot, source="real", cameras=calibs, T_base_lidar=T_bl,
-                                extra_transforms=extra, lidar_frame=lidar_name, meta=meta, overwrite=overwrite)
+    def controls(self):
+        """cmd_vel as ``(stamps [N] int ns, [N, 3] (stamp, v, omega))`` inside ``[start, end)``, bag order."""
+        cmd_arr = np.array(self.cmd, dtype=np.float64).reshape(-1, 3) if self.cmd else np.zeros((0, 3))
+        cmd_ns = np.array([c[0] for c in self.cmd], dtype=np.int64)
+        return self.in_window(cmd_ns, cmd_arr)
 
-        # ---- pass 2: decode the chosen images and clouds, write frames in stamp order
+    def write_frames(self, writer, frames, calibs, progress: bool):
+        """Pass 2: decode just the images and clouds of ``frames`` and write each frame, in stamp order, as
+        soon as all its parts are read (memory stays bounded by the frames in flight)."""
+        reader, role = self.reader, self.role
         need: dict[tuple, list] = {}
         for fk, (_, parts) in enumerate(frames):
             for slot, (k, idx) in parts.items():
@@ -596,23 +640,15 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
 
             bar = tqdm(total=len(frames), desc="frames")
         counters = {}
-        sensor_conns = [c for c in reader.connections if role.get(key(c), ("",))[0] in ("cloud", "image")]
+        sensor_conns = [c for c in reader.connections if role.get(_conn_key(c), ("",))[0] in ("cloud", "image")]
         for c, ns, raw in reader.messages(connections=sensor_conns) if frames else ():
-            k = key(c)
+            k = _conn_key(c)
             idx = counters.get(k, 0)
             counters[k] = idx + 1
             targets = need.pop((k, idx), None)
             if targets is None:
                 continue
-            msg = reader.deserialize(raw, c.msgtype)
-            if role[k][0] == "cloud":
-                data = pointcloud2_to_array(msg, drop_invalid=cfg.drop_invalid_points)
-            else:
-                data = image_to_array(msg)
-                want = sizes[role[k][1]]
-                if data.shape[:2] != want:
-                    raise CalibrationError(f"camera {role[k][1]!r}: image is {data.shape[1]}x{data.shape[0]} but "
-                                           f"CameraInfo says {want[1]}x{want[0]}")
+            data = self._decode(c, raw, sizes)
             for fk, slot in targets:
                 pending.setdefault(fk, {})[slot] = data
             while next_frame < len(frames) and len(pending.get(next_frame, ())) == len(frames[next_frame][1]):
@@ -627,21 +663,21 @@ def import_bag(bag_path, out_dir, config=None, overwrite: bool = False, progress
         if bar is not None:
             bar.close()
         if next_frame != len(frames):
-            raise DataFormatError(f"bag {bag_path}: {len(frames) - next_frame} frames could not be completed "
+            raise DataFormatError(f"bag {self.bag_path}: {len(frames) - next_frame} frames could not be completed "
                                   "(messages missing on the second read)")
-        if len(pose_stamps):
-            writer.write_base_poses(ns_to_seconds(pose_stamps), T_wb)
-        else:
-            warnings.append("no poses written (no odometry and no TF chain world <- base)")
-        if len(cmd_ns):
-            order = np.argsort(cmd_ns, kind="stable")
-            cmd_ns, cmd_arr = cmd_ns[order], cmd_arr[order]
-            keep = np.concatenate([cmd_ns[1:] != cmd_ns[:-1], [True]])
-            writer.write_controls(ns_to_seconds(cmd_ns[keep]), cmd_arr[keep, 1], cmd_arr[keep, 2])
-        writer.close()
 
-    return ImportReport(Path(out_dir), len(frames), len(ref), len(pose_stamps), int(len(cmd_ns)),
-                        [c.name for c in calibs], skipped, warnings)
+    def _decode(self, c, raw, sizes):
+        """One cloud (structured points) or image (checked against its CameraInfo size) of pass 2."""
+        msg = self.reader.deserialize(raw, c.msgtype)
+        r, name = self.role[_conn_key(c)]
+        if r == "cloud":
+            return pointcloud2_to_array(msg, drop_invalid=self.cfg.drop_invalid_points)
+        data = image_to_array(msg)
+        want = sizes[name]
+        if data.shape[:2] != want:
+            raise CalibrationError(f"camera {name!r}: image is {data.shape[1]}x{data.shape[0]} but "
+                                   f"CameraInfo says {want[1]}x{want[0]}")
+        return data
 
 
 def _world_name(cfg, odom, tf, base):
