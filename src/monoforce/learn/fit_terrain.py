@@ -670,219 +670,282 @@ def fit_terrain(samples, robot, config: FitConfig | None = None, grid: GridSpec 
     cfg = config or FitConfig()
     t_wall = time.perf_counter()
     batch = samples if isinstance(samples, FitBatch) else FitBatch.from_samples(list(samples), grid)
-    dtype = getattr(torch, cfg.dtype)
-    device = torch.device(cfg.device)
+    dtype, device = getattr(torch, cfg.dtype), torch.device(cfg.device)
     prob = _Problem(batch, robot, cfg, dtype, device)
-    B, S = prob.B, prob.grid.size
-    ranges = _property_ranges()
-    props0 = _default_properties(prob.start, prob.grid)
-    active = prob.active
-
-    # ---- before: the lidar map as it is (what the physics does without labels)
-    ev0 = _evaluate(prob, prob.lidar_start, props0)
-
-    # ---- parameters
-    region = prob.region & active[:, None, None]
-    regf = region.to(dtype)
-    delta = torch.zeros(B, S, S, dtype=dtype, device=device, requires_grad=True)
-    params = [{"params": [delta], "lr": cfg.lr_height}]
-    logits = {}
-    for name, on in (("stiffness", cfg.fit_stiffness), ("damping", cfg.fit_damping), ("friction", cfg.fit_friction)):
-        if on:
-            lo, hi = ranges[name]
-            logits[name] = _logit(props0[name], lo, hi).detach().clone().requires_grad_(True)
-            params.append({"params": [logits[name]], "lr": cfg.lr_properties})
-    opt = torch.optim.Adam(params)
-
-    def maps():
-        h = prob.start + delta * regf
-        props = {}
-        for name in ("stiffness", "damping", "friction"):
-            if name in logits:
-                lo, hi = ranges[name]
-                p = lo + (hi - lo) * torch.sigmoid(logits[name])
-                props[name] = torch.where(region, p, props0[name])
-            else:
-                props[name] = props0[name]
-        return h, props
-
-    # ---- rollout layout per strategy
-    dur = cfg.chunk_duration
-    horizon = float(prob.t_end.max())
-    if cfg.strategy in ("chunks", "multiple_shooting"):
-        idx, live = prob.chunk_layout(dur)
-        cx0, cR0, cv0, cw0, ct0 = prob.recorded_state(idx)
-        steps_chunk = max(1, int(math.ceil(dur / cfg.dt - 1e-6)))
-        # the last chunk may be shorter; all share `steps_chunk` steps, targets limited by time
-        rel, wts = prob.targets(ct0, dur, live)
-    else:
-        idx = torch.zeros(B, 1, dtype=torch.long, device=device)
-        live = torch.ones(B, 1, dtype=torch.bool, device=device)
-        cx0, cR0, cv0, cw0, ct0 = prob.recorded_state(idx)
-    shoot = None
-    if cfg.strategy == "multiple_shooting":
-        # free start-state corrections for chunks 1..K-1 (chunk 0 starts at the recorded state)
-        K = idx.shape[1]
-        shoot = {k: torch.zeros(B, K, 3, dtype=dtype, device=device, requires_grad=True)
-                 for k in ("dx", "dphi", "dv", "dw")}
-        opt.add_param_group({"params": list(shoot.values()), "lr": 0.01})
-        first = torch.zeros(B, K, 1, dtype=dtype, device=device)
-        first[:, 1:] = 1.0
-        # chunk c's end time is chunk c+1's start time
-        next_t0 = torch.cat([ct0[:, 1:], ct0[:, -1:]], 1)
-        has_next = torch.cat([live[:, 1:], torch.zeros_like(live[:, :1])], 1)
-
-    n_iter = cfg.iterations
-    best = torch.full((B,), float("inf"), dtype=dtype, device=device)
-    best_delta = torch.zeros_like(delta)
-    best_logits = {k: v.detach().clone() for k, v in logits.items()}
-    stall = torch.zeros(B, dtype=torch.long, device=device)
-    done = ~active
-    iters = torch.zeros(B, dtype=torch.long, device=device)
-    history = []
-    loss_first = None
-    n_stages = max(1, int(math.ceil(horizon / dur - 1e-6)))
-    cur_stage = None
-    for it in range(n_iter):
-        if bool(done.all()):
+    params = _Parameters(prob, cfg, dtype, device)
+    ev0 = _evaluate(prob, prob.lidar_start, params.props0)  # before: the lidar map as it is
+    strategy = (_ChunkRollouts if cfg.strategy in ("chunks", "multiple_shooting") else _HorizonRollouts)(
+        prob, cfg, params.opt, dtype, device)
+    progress = _Progress(prob, dtype, device)
+    for it in range(cfg.iterations):
+        if bool(progress.done.all()):
             break
-        h, props = maps()
-        can_stop = True
-        if cfg.strategy in ("chunks", "multiple_shooting"):
-            x0, R0, v0, w0 = cx0, cR0, cv0, cw0
-            if shoot is not None:
-                x0 = cx0 + first * shoot["dx"]
-                R0 = exp_so3(first * shoot["dphi"]) @ cR0
-                v0 = cv0 + first * shoot["dv"]
-                w0 = cw0 + first * shoot["dw"]
-            sx, sR = prob.simulate(h, props, x0, R0, v0, w0, ct0, steps_chunk)
-            qx, qR = interpolate_poses(sx, sR, cfg.dt, rel)
-            wt = wts
-        else:
-            if cfg.strategy == "curriculum":
-                stage = min(n_stages, 1 + (it * n_stages) // max(1, int(0.7 * n_iter)))
-                hz = min(horizon, stage * dur)
-                can_stop = hz >= horizon - 1e-6
-                if stage != cur_stage:
-                    # losses over different horizons are not comparable: restart the bookkeeping
-                    cur_stage = stage
-                    best = torch.full_like(best, float("inf"))
-                    stall = torch.zeros_like(stall)
-            else:
-                hz = horizon
-            steps = max(1, int(math.ceil(hz / cfg.dt - 1e-6)))
-            sx, sR = prob.simulate(h, props, cx0, cR0, cv0, cw0, ct0, steps)
-            rel, wt = prob.targets(ct0, hz, live)
-            qx, qR = interpolate_poses(sx, sR, cfg.dt, rel)
-        ex = ((qx - prob.x[:, None]) ** 2).sum(-1)  # [B, K, T] m^2
-        eR = ((qR - prob.R[:, None]) ** 2).sum((-1, -2)) * 0.5  # ~ angle^2 for small angles
-        n = wt.sum((1, 2)).clamp_min(1.0)
-        track = (cfg.w_position * ex + cfg.w_rotation * eR) * wt
-        data_loss = track.sum((1, 2)) / n  # [B]
-        loss = data_loss.clone()
-        if shoot is not None:
-            # defect: chunk c simulated at chunk c+1's start vs chunk c+1's start state
-            tq = (next_t0 - ct0)[..., None]
-            ex_, eR_ = interpolate_poses(sx, sR, cfg.dt, tq)
-            nx0 = torch.cat([x0[:, 1:], x0[:, -1:]], 1)
-            nR0 = torch.cat([R0[:, 1:], R0[:, -1:]], 1)
-            hn = has_next.to(dtype)
-            dfx = ((ex_[:, :, 0] - nx0) ** 2).sum(-1) + 0.5 * ((eR_[:, :, 0] - nR0) ** 2).sum((-1, -2))
-            loss = loss + cfg.w_defect * (dfx * hn).sum(-1) / hn.sum(-1).clamp_min(1.0)
-        nreg = regf.sum((1, 2)).clamp_min(1.0)
-        loss = loss + cfg.w_smooth * _smoothness(h, region) / nreg * 100.0
-        loss = loss + cfg.w_prior * ((delta * regf) ** 2).sum((1, 2)) / nreg
-        finite = torch.isfinite(loss)
-        lv = torch.where(finite, loss, torch.full_like(loss, float("inf"))).detach()
-        if loss_first is None:
-            loss_first = lv.clone()
-        # keep the best parameters of each sample (the loss of the current parameters)
-        improved = (lv < best * (1 - cfg.tol)) & active & ~done
-        better = (lv < best) & active
-        best_delta = torch.where(better[:, None, None], delta.detach(), best_delta)
-        for k in logits:
-            best_logits[k] = torch.where(better[:, None, None], logits[k].detach(), best_logits[k])
-        best = torch.where(better, lv, best)
-        stall = torch.where(improved, torch.zeros_like(stall), stall + 1)
-        iters = torch.where(done, iters, iters + 1)
-        if can_stop:
-            done = done | (stall >= cfg.patience)
-        history.append(lv.cpu())
+        h, props = params.maps()
+        qx, qR, wt, penalty, can_stop, restart = strategy.rollout(h, props, it)
+        if restart:  # losses over different horizons are not comparable
+            progress.restart()
+        loss = _fit_loss(prob, cfg, params, h, qx, qR, wt, penalty)
+        lv = progress.record(loss, params, can_stop, cfg)
         if callback is not None:
             callback(it, lv)
-        opt.zero_grad(set_to_none=False)
-        torch.where(finite & active & ~done, loss, torch.zeros_like(loss)).sum().backward()
-        with torch.no_grad():
-            keep = (finite & active & ~done)
-            for g in opt.param_groups:
-                for p in g["params"]:
-                    if p.grad is not None:
-                        p.grad.nan_to_num_(0.0, 0.0, 0.0)
-                        p.grad.mul_(keep.reshape(B, *([1] * (p.dim() - 1))).to(p.dtype))
-            # a blown-up sample goes back to its best parameters
-            bad = ~finite & active
-            if bool(bad.any()):
-                delta.data = torch.where(bad[:, None, None], best_delta, delta.data)
-        opt.step()
-    # final parameters = best seen (curriculum: best at the final, full horizon)
-    with torch.no_grad():
-        delta.data.copy_(best_delta)
-        for k in logits:
-            logits[k].data.copy_(best_logits[k])
-        h, props = maps()
+        params.step(loss, keep=torch.isfinite(loss) & prob.active & ~progress.done,
+                    bad=~torch.isfinite(loss) & prob.active)
+    with torch.no_grad():  # final parameters = best seen (curriculum: best at the final, full horizon)
+        params.restore_best()
+        h, props = params.maps()
         h, props = h.detach(), {k: v.detach() for k, v in props.items()}
-    ev1 = ev0 if int(iters.max()) == 0 else _evaluate(prob, h, props)
-
-    for b in range(B):  # a rollout that was never finite on the start map cannot be fitted
-        if prob.status[b] == OK and int(iters[b]) > 0 and not math.isfinite(float(best[b])):
+    ev1 = ev0 if int(progress.iters.max()) == 0 else _evaluate(prob, h, props)
+    for b in range(prob.B):  # a rollout that was never finite on the start map cannot be fitted
+        if prob.status[b] == OK and int(progress.iters[b]) > 0 and not math.isfinite(float(progress.best[b])):
             prob.status[b] = SIM_FAILED
-    seconds = (time.perf_counter() - t_wall) / max(1, B)
-    report = []
-    for b in range(B):
-        st = prob.status[b]
-        r = {"status": st, "strategy": cfg.strategy}
-        if st in (OK,):
-            converged = bool(stall[b] >= cfg.patience)
-            if not converged:
-                st = NOT_CONVERGED
-            # never return a fit that reproduces the trajectory worse than the start
-            if not (float(ev1["dx"][b]) <= float(ev0["dx"][b]) * 1.5 + 0.05) or not torch.isfinite(h[b]).all():
-                h[b] = prob.start[b]
-                for k in props:
-                    props[k][b] = props0[k][b]
-                st = "fit_worse"
-            r.update(status=st, converged=converged)
-        else:
-            r.update(converged=False)
-            h[b] = prob.start[b]
-        r.update(
-            dx_before=float(ev0["dx"][b]), dx_after=float(ev1["dx"][b]),
-            dR_before_deg=math.degrees(float(ev0["dR"][b])), dR_after_deg=math.degrees(float(ev1["dR"][b])),
-            dx_chunk_before=float(ev0["dx_chunk"][b]), dx_chunk_after=float(ev1["dx_chunk"][b]),
-            dR_chunk_before_deg=math.degrees(float(ev0["dR_chunk"][b])),
-            dR_chunk_after_deg=math.degrees(float(ev1["dR_chunk"][b])),
-            iterations=int(iters[b]), seconds=seconds,
-            loss_before=float(loss_first[b]) if loss_first is not None else float("nan"),
-            loss_after=float(best[b]),
-            mask_cells=int(prob.mask[b].sum()),
-        )
-        if prob.truth is not None:
-            m = prob.mask[b] & torch.isfinite(prob.truth[b])
-            if bool(m.any()):
-                r["truth_err_lidar_cm"] = 100 * float((prob.lidar_start[b][m] - prob.truth[b][m]).abs().median())
-                r["truth_err_start_cm"] = 100 * float((prob.start[b][m] - prob.truth[b][m]).abs().median())
-                r["truth_err_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).abs().median())
-                r["truth_bias_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).median())
-        if st not in (OK, NOT_CONVERGED, "fit_worse"):
-            for k in ("dx_after", "dR_after_deg", "dx_chunk_after", "dR_chunk_after_deg"):
-                r[k] = float("nan")
-        report.append(r)
+    seconds = (time.perf_counter() - t_wall) / max(1, prob.B)
+    report = [_sample_report(b, prob, cfg, params, progress, h, props, ev0, ev1, seconds) for b in range(prob.B)]
     return FitResult(height=h, mask=prob.mask, stiffness=props["stiffness"], damping=props["damping"],
                      friction=props["friction"], start_height=prob.start, report=report,
                      sim_before={"x": ev0["x"], "R": ev0["R"], "t": prob.t, "valid": prob.valid},
                      sim_after={"x": ev1["x"], "R": ev1["R"], "t": prob.t, "valid": prob.valid},
-                     grid=prob.grid, config=cfg, history=history, truth=prob.truth,
+                     grid=prob.grid, config=cfg, history=progress.history, truth=prob.truth,
                      recorded=prob.x.detach(), lidar_height=prob.lidar_start)
+
+
+class _Parameters:
+    """What the fit optimises, per sample: a height offset ``delta`` inside the region, and the sigmoid
+    logits of the fitted properties (mapped into the physics' property ranges); with their optimiser
+    and the best values seen."""
+
+    def __init__(self, prob: _Problem, cfg: FitConfig, dtype, device):
+        B, S = prob.B, prob.grid.size
+        self.start, self.ranges = prob.start, _property_ranges()
+        self.props0 = _default_properties(prob.start, prob.grid)
+        self.region = prob.region & prob.active[:, None, None]
+        self.regf = self.region.to(dtype)
+        self.delta = torch.zeros(B, S, S, dtype=dtype, device=device, requires_grad=True)
+        groups = [{"params": [self.delta], "lr": cfg.lr_height}]
+        self.logits = {}
+        for name, on in (("stiffness", cfg.fit_stiffness), ("damping", cfg.fit_damping), ("friction", cfg.fit_friction)):
+            if on:
+                lo, hi = self.ranges[name]
+                self.logits[name] = _logit(self.props0[name], lo, hi).detach().clone().requires_grad_(True)
+                groups.append({"params": [self.logits[name]], "lr": cfg.lr_properties})
+        self.opt = torch.optim.Adam(groups)
+        self.best_delta = torch.zeros_like(self.delta)
+        self.best_logits = {k: v.detach().clone() for k, v in self.logits.items()}
+
+    def maps(self):
+        """``(height [B, H, W], {property: [B, H, W]})`` of the current parameters."""
+        h = self.start + self.delta * self.regf
+        props = {}
+        for name in ("stiffness", "damping", "friction"):
+            if name in self.logits:
+                lo, hi = self.ranges[name]
+                p = lo + (hi - lo) * torch.sigmoid(self.logits[name])
+                props[name] = torch.where(self.region, p, self.props0[name])
+            else:
+                props[name] = self.props0[name]
+        return h, props
+
+    def keep_best(self, better):
+        """Remember the current parameters of the samples where ``better [B]``."""
+        self.best_delta = torch.where(better[:, None, None], self.delta.detach(), self.best_delta)
+        for k in self.logits:
+            self.best_logits[k] = torch.where(better[:, None, None], self.logits[k].detach(), self.best_logits[k])
+
+    def restore_best(self):
+        self.delta.data.copy_(self.best_delta)
+        for k in self.logits:
+            self.logits[k].data.copy_(self.best_logits[k])
+
+    def step(self, loss, keep, bad):
+        """One Adam step on the samples where ``keep [B]`` (finite, active, not done); a sample whose loss
+        blew up (``bad``) goes back to its best height."""
+        B = loss.shape[0]
+        self.opt.zero_grad(set_to_none=False)
+        torch.where(keep, loss, torch.zeros_like(loss)).sum().backward()
+        with torch.no_grad():
+            for g in self.opt.param_groups:
+                for p in g["params"]:
+                    if p.grad is not None:
+                        p.grad.nan_to_num_(0.0, 0.0, 0.0)
+                        p.grad.mul_(keep.reshape(B, *([1] * (p.dim() - 1))).to(p.dtype))
+            if bool(bad.any()):
+                self.delta.data = torch.where(bad[:, None, None], self.best_delta, self.delta.data)
+        self.opt.step()
+
+
+class _ChunkRollouts:
+    """Horizon strategies ``chunks`` and ``multiple_shooting``: rollouts of ``chunk_duration`` from the
+    recorded states, all chunks in parallel. Multiple shooting frees the start states of chunks 1..K-1
+    (corrections optimised with the map) and penalises the defect between a chunk's end and the next
+    chunk's start."""
+
+    def __init__(self, prob: _Problem, cfg: FitConfig, opt, dtype, device):
+        self.prob, self.cfg = prob, cfg
+        dur = cfg.chunk_duration
+        idx, self.live = prob.chunk_layout(dur)
+        self.x0, self.R0, self.v0, self.w0, self.t0 = prob.recorded_state(idx)
+        # the last chunk may be shorter; all share `steps` steps, targets limited by time
+        self.steps = max(1, int(math.ceil(dur / cfg.dt - 1e-6)))
+        self.rel, self.wts = prob.targets(self.t0, dur, self.live)
+        self.shoot = None
+        if cfg.strategy == "multiple_shooting":
+            B, K = prob.B, idx.shape[1]
+            self.shoot = {k: torch.zeros(B, K, 3, dtype=dtype, device=device, requires_grad=True)
+                          for k in ("dx", "dphi", "dv", "dw")}
+            opt.add_param_group({"params": list(self.shoot.values()), "lr": 0.01})
+            self.first = torch.zeros(B, K, 1, dtype=dtype, device=device)
+            self.first[:, 1:] = 1.0
+            # chunk c's end time is chunk c+1's start time
+            self.next_t0 = torch.cat([self.t0[:, 1:], self.t0[:, -1:]], 1)
+            self.has_next = torch.cat([self.live[:, 1:], torch.zeros_like(self.live[:, :1])], 1)
+
+    def rollout(self, h, props, it):
+        """``(qx, qR, weights, penalty [B] or None, can_stop, restart)``: the simulated poses at the recorded
+        stamps of every chunk, their weights and the multiple-shooting defect term."""
+        cfg, sh = self.cfg, self.shoot
+        x0, R0, v0, w0 = self.x0, self.R0, self.v0, self.w0
+        if sh is not None:
+            x0 = self.x0 + self.first * sh["dx"]
+            R0 = exp_so3(self.first * sh["dphi"]) @ self.R0
+            v0 = self.v0 + self.first * sh["dv"]
+            w0 = self.w0 + self.first * sh["dw"]
+        sx, sR = self.prob.simulate(h, props, x0, R0, v0, w0, self.t0, self.steps)
+        qx, qR = interpolate_poses(sx, sR, cfg.dt, self.rel)
+        penalty = None
+        if sh is not None:
+            # defect: chunk c simulated at chunk c+1's start vs chunk c+1's start state
+            ex_, eR_ = interpolate_poses(sx, sR, cfg.dt, (self.next_t0 - self.t0)[..., None])
+            nx0 = torch.cat([x0[:, 1:], x0[:, -1:]], 1)
+            nR0 = torch.cat([R0[:, 1:], R0[:, -1:]], 1)
+            hn = self.has_next.to(qx.dtype)
+            dfx = ((ex_[:, :, 0] - nx0) ** 2).sum(-1) + 0.5 * ((eR_[:, :, 0] - nR0) ** 2).sum((-1, -2))
+            penalty = cfg.w_defect * (dfx * hn).sum(-1) / hn.sum(-1).clamp_min(1.0)
+        return qx, qR, self.wts, penalty, True, False
+
+
+class _HorizonRollouts:
+    """Horizon strategies ``single`` (one rollout over the whole horizon from the recorded start state) and
+    ``curriculum`` (the same with a horizon that grows by ``chunk_duration`` per stage over the first 70 %
+    of the iterations; the fit may stop only at the full horizon)."""
+
+    def __init__(self, prob: _Problem, cfg: FitConfig, opt, dtype, device):
+        self.prob, self.cfg = prob, cfg
+        idx = torch.zeros(prob.B, 1, dtype=torch.long, device=device)
+        self.live = torch.ones(prob.B, 1, dtype=torch.bool, device=device)
+        self.x0, self.R0, self.v0, self.w0, self.t0 = prob.recorded_state(idx)
+        self.horizon = float(prob.t_end.max())
+        self.n_stages = max(1, int(math.ceil(self.horizon / cfg.chunk_duration - 1e-6)))
+        self.stage = None
+
+    def rollout(self, h, props, it):
+        """``(qx, qR, weights, None, can_stop, restart)`` over this iteration's horizon; ``restart`` when a
+        curriculum stage begins."""
+        cfg, hz, can_stop, restart = self.cfg, self.horizon, True, False
+        if cfg.strategy == "curriculum":
+            stage = min(self.n_stages, 1 + (it * self.n_stages) // max(1, int(0.7 * cfg.iterations)))
+            hz = min(self.horizon, stage * cfg.chunk_duration)
+            can_stop = hz >= self.horizon - 1e-6
+            restart, self.stage = stage != self.stage, stage
+        steps = max(1, int(math.ceil(hz / cfg.dt - 1e-6)))
+        sx, sR = self.prob.simulate(h, props, self.x0, self.R0, self.v0, self.w0, self.t0, steps)
+        rel, wt = self.prob.targets(self.t0, hz, self.live)
+        qx, qR = interpolate_poses(sx, sR, cfg.dt, rel)
+        return qx, qR, wt, None, can_stop, restart
+
+
+def _fit_loss(prob: _Problem, cfg: FitConfig, params: _Parameters, h, qx, qR, wt, penalty):
+    """Per-sample loss ``[B]``: weighted squared pose error at the recorded stamps, the strategy's penalty,
+    smoothness of the map in the region and a prior on the height offset."""
+    ex = ((qx - prob.x[:, None]) ** 2).sum(-1)  # [B, K, T] m^2
+    eR = ((qR - prob.R[:, None]) ** 2).sum((-1, -2)) * 0.5  # ~ angle^2 for small angles
+    n = wt.sum((1, 2)).clamp_min(1.0)
+    track = (cfg.w_position * ex + cfg.w_rotation * eR) * wt
+    loss = (track.sum((1, 2)) / n).clone()  # [B]
+    if penalty is not None:
+        loss = loss + penalty
+    nreg = params.regf.sum((1, 2)).clamp_min(1.0)
+    loss = loss + cfg.w_smooth * _smoothness(h, params.region) / nreg * 100.0
+    return loss + cfg.w_prior * ((params.delta * params.regf) ** 2).sum((1, 2)) / nreg
+
+
+class _Progress:
+    """Per-sample bookkeeping of the iterations: best loss, iterations without improvement (``stall``),
+    done (converged or inactive), iterations run, the loss history and the first loss."""
+
+    def __init__(self, prob: _Problem, dtype, device):
+        B = prob.B
+        self.active = prob.active
+        self.best = torch.full((B,), float("inf"), dtype=dtype, device=device)
+        self.stall = torch.zeros(B, dtype=torch.long, device=device)
+        self.done = ~prob.active
+        self.iters = torch.zeros(B, dtype=torch.long, device=device)
+        self.history, self.loss_first = [], None
+
+    def restart(self):
+        self.best = torch.full_like(self.best, float("inf"))
+        self.stall = torch.zeros_like(self.stall)
+
+    def record(self, loss, params: _Parameters, can_stop: bool, cfg: FitConfig):
+        """Book one iteration's ``loss [B]`` (keeping the best parameters); returns the detached loss
+        (inf where not finite)."""
+        active, done = self.active, self.done
+        lv = torch.where(torch.isfinite(loss), loss, torch.full_like(loss, float("inf"))).detach()
+        if self.loss_first is None:
+            self.loss_first = lv.clone()
+        improved = (lv < self.best * (1 - cfg.tol)) & active & ~done
+        better = (lv < self.best) & active
+        params.keep_best(better)
+        self.best = torch.where(better, lv, self.best)
+        self.stall = torch.where(improved, torch.zeros_like(self.stall), self.stall + 1)
+        self.iters = torch.where(done, self.iters, self.iters + 1)
+        if can_stop:
+            self.done = done | (self.stall >= cfg.patience)
+        self.history.append(lv.cpu())
+        return lv
+
+
+def _sample_report(b: int, prob: _Problem, cfg: FitConfig, params: _Parameters, progress: _Progress, h, props,
+                   ev0, ev1, seconds: float) -> dict:
+    """The report of sample ``b`` (status, errors before/after, iterations, truth errors when known). A fit
+    that reproduces the drive worse than its start, or any failed sample, gets the start map back (in
+    ``h`` and ``props``, in place)."""
+    st = prob.status[b]
+    r = {"status": st, "strategy": cfg.strategy}
+    if st in (OK,):
+        converged = bool(progress.stall[b] >= cfg.patience)
+        if not converged:
+            st = NOT_CONVERGED
+        # never return a fit that reproduces the trajectory worse than the start
+        if not (float(ev1["dx"][b]) <= float(ev0["dx"][b]) * 1.5 + 0.05) or not torch.isfinite(h[b]).all():
+            h[b] = prob.start[b]
+            for k in props:
+                props[k][b] = params.props0[k][b]
+            st = "fit_worse"
+        r.update(status=st, converged=converged)
+    else:
+        r.update(converged=False)
+        h[b] = prob.start[b]
+    r.update(
+        dx_before=float(ev0["dx"][b]), dx_after=float(ev1["dx"][b]),
+        dR_before_deg=math.degrees(float(ev0["dR"][b])), dR_after_deg=math.degrees(float(ev1["dR"][b])),
+        dx_chunk_before=float(ev0["dx_chunk"][b]), dx_chunk_after=float(ev1["dx_chunk"][b]),
+        dR_chunk_before_deg=math.degrees(float(ev0["dR_chunk"][b])),
+        dR_chunk_after_deg=math.degrees(float(ev1["dR_chunk"][b])),
+        iterations=int(progress.iters[b]), seconds=seconds,
+        loss_before=float(progress.loss_first[b]) if progress.loss_first is not None else float("nan"),
+        loss_after=float(progress.best[b]),
+        mask_cells=int(prob.mask[b].sum()),
+    )
+    if prob.truth is not None:
+        m = prob.mask[b] & torch.isfinite(prob.truth[b])
+        if bool(m.any()):
+            r["truth_err_lidar_cm"] = 100 * float((prob.lidar_start[b][m] - prob.truth[b][m]).abs().median())
+            r["truth_err_start_cm"] = 100 * float((prob.start[b][m] - prob.truth[b][m]).abs().median())
+            r["truth_err_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).abs().median())
+            r["truth_bias_fit_cm"] = 100 * float((h[b][m] - prob.truth[b][m]).median())
+    if st not in (OK, NOT_CONVERGED, "fit_worse"):
+        for k in ("dx_after", "dR_after_deg", "dx_chunk_after", "dR_chunk_after_deg"):
+            r[k] = float("nan")
+    return r
 
 
 def __getattr__(name):
