@@ -191,6 +191,43 @@ def load_sequence(path, robot: str | None = None, validate: bool = False) -> Seq
         NonFiniteError: NaN/inf in poses, controls or calibration.
     """
     path = Path(path)
+    meta, source = _read_meta(path)
+    frame_names = fmt.list_frame_names(path)
+    if not frame_names:
+        raise DataFormatError(f"{path}: no frames (no images/<stamp>_<camera>.png and no clouds/<stamp>.npz)")
+    images_per_cam = _images_per_camera(path)
+    tr_path = path / "calibration" / "transformations.yaml"
+    if not tr_path.exists():
+        raise CalibrationError(f"{path}: missing calibration file {tr_path}")
+    transforms = fmt.read_transformations(tr_path)
+    cameras = _read_cameras(path, meta, transforms, images_per_cam)
+    any_image = _check_images(path, frame_names, list(cameras), images_per_cam)
+    has_clouds, lidar_frame, T_base_lidar = _read_lidar(path, meta, transforms, frame_names)
+    seq = Sequence(path=path, robot=str(robot or meta.get("robot") or "marv"), source=str(source), meta=meta,
+                   frame_names=frame_names, stamps=np.array([fmt.str_to_stamp(n) for n in frame_names]),
+                   cameras=cameras, camera_names=list(cameras), transforms=transforms, lidar_frame=lidar_frame,
+                   T_base_lidar=T_base_lidar, has_clouds=has_clouds,
+                   image_frames=frozenset(n for n in frame_names if n in any_image))
+    # poses are stored as lidar poses; the sequence keeps base_link poses
+    pose_file = path / "poses" / "lidar_poses.csv"
+    if pose_file.exists():
+        ps, T_wl = fmt.read_poses_csv(pose_file)
+        if T_base_lidar is None:
+            raise CalibrationError(f"{pose_file}: lidar poses need 'T_base_link__{lidar_frame or fmt.DEFAULT_LIDAR_FRAME}' in {tr_path}")
+        seq.pose_stamps = ps
+        seq.T_world_base = T_wl @ np.linalg.inv(T_base_lidar)
+    ctrl_file = path / "controls" / "cmd_vel.csv"
+    if ctrl_file.exists():
+        seq.control_stamps, seq.controls = fmt.read_cmd_vel_csv(ctrl_file)
+    seq.truth = _read_truth(path / "terrain")
+    if validate:
+        seq.validate(full=True)
+    return seq
+
+
+def _read_meta(path: Path) -> tuple[dict, str]:
+    """``(meta.yaml contents, source)`` of a sequence folder; a real ROUGH folder without meta.yaml is
+    recognised by its layout (source ``"real"``). Refuses a missing, incomplete or foreign folder."""
     if not path.is_dir():
         raise DataFormatError(f"sequence folder {path} does not exist")
     meta_path = path / "meta.yaml"
@@ -200,31 +237,28 @@ def load_sequence(path, robot: str | None = None, validate: bool = False) -> Seq
         meta = fmt._read_yaml(meta_path) or {}
         if not isinstance(meta, dict):
             raise DataFormatError(f"{meta_path}: expected a mapping, got {type(meta).__name__}")
-        source = meta.get("source", "synthetic")
-    elif is_sequence_dir(path):
-        meta, source = {}, "real"  # a real ROUGH folder: recognised by its layout
-    else:
-        raise DataFormatError(f"{path} is not a sequence folder: no meta.yaml and no ROUGH layout "
-                              "(calibration/ with images/ or clouds/)")
-    robot = robot or meta.get("robot") or "marv"
+        return meta, meta.get("source", "synthetic")
+    if is_sequence_dir(path):
+        return {}, "real"
+    raise DataFormatError(f"{path} is not a sequence folder: no meta.yaml and no ROUGH layout "
+                          "(calibration/ with images/ or clouds/)")
 
-    # --- frames and images
-    frame_names = fmt.list_frame_names(path)
-    if not frame_names:
-        raise DataFormatError(f"{path}: no frames (no images/<stamp>_<camera>.png and no clouds/<stamp>.npz)")
-    images_per_cam: dict[str, set] = {}
+
+def _images_per_camera(path: Path) -> dict[str, set]:
+    """``{camera: {stamp names}}`` of the files ``images/<stamp>_<camera>.png``."""
+    out: dict[str, set] = {}
     if (path / "images").is_dir():
         for p in (path / "images").glob("*.png"):
             m = fmt._IMAGE_RE.match(p.name)
             if m:
-                images_per_cam.setdefault(m.group(2), set()).add(m.group(1))
+                out.setdefault(m.group(2), set()).add(m.group(1))
+    return out
 
-    # --- calibration
+
+def _read_cameras(path: Path, meta: dict, transforms: dict, images_per_cam: dict) -> dict[str, CameraCalibration]:
+    """Calibration of every camera that has images, in meta.yaml's order (then by name); each needs its
+    ``calibration/cameras/<camera>.yaml`` and extrinsics."""
     cal_dir = path / "calibration"
-    tr_path = cal_dir / "transformations.yaml"
-    if not tr_path.exists():
-        raise CalibrationError(f"{path}: missing calibration file {tr_path}")
-    transforms = fmt.read_transformations(tr_path)
     order = list(meta.get("cameras") or sorted(images_per_cam))
     order += [c for c in sorted(images_per_cam) if c not in order]
     cameras: dict[str, CameraCalibration] = {}
@@ -236,68 +270,55 @@ def load_sequence(path, robot: str | None = None, validate: bool = False) -> Seq
             example = sorted(images_per_cam[cam])[0]
             raise CalibrationError(f"{path}: images/{example}_{cam}.png has no camera calibration file {cam_file}")
         if cam not in transforms:
-            raise CalibrationError(f"{tr_path}: missing extrinsics 'T_base_link__{cam}' for camera {cam!r} "
-                                   f"(has {sorted(transforms)})")
+            raise CalibrationError(f"{cal_dir / 'transformations.yaml'}: missing extrinsics 'T_base_link__{cam}' "
+                                   f"for camera {cam!r} (has {sorted(transforms)})")
         cameras[cam] = fmt.read_camera_info(cam_file, transforms[cam], name=cam)
-    camera_names = list(cameras)
+    return cameras
+
+
+def _check_images(path: Path, frame_names: list, camera_names: list, images_per_cam: dict) -> set:
+    """The frames that have images. Frames with no image at all are lidar-only frames (``world generate
+    --image-every k``); a frame with some cameras but not others is an error."""
     frame_set = set(frame_names)
-    # frames with no image at all are lidar-only frames (``world generate --image-every k``); a frame
-    # with some cameras but not others is an error
     any_image = set().union(*images_per_cam.values()) if images_per_cam else set()
     for cam in camera_names:
         missing = sorted((frame_set & any_image) - images_per_cam[cam])
         if missing:
             raise DataFormatError(f"{path}: missing image file images/{missing[0]}_{cam}.png "
                                   f"({len(missing)} frame(s) lack camera {cam!r})")
+    return any_image
 
-    # --- lidar
+
+def _read_lidar(path: Path, meta: dict, transforms: dict, frame_names: list):
+    """``(has_clouds, lidar_frame, T_base_lidar or None)``; with clouds every frame needs one and the lidar
+    needs its extrinsics."""
     cloud_names = {p.stem for p in (path / "clouds").glob("*.npz")} if (path / "clouds").is_dir() else set()
     has_clouds = bool(cloud_names)
     lidar_frame = meta.get("lidar_frame") or (fmt.DEFAULT_LIDAR_FRAME if fmt.DEFAULT_LIDAR_FRAME in transforms else None)
-    T_base_lidar = None
     if has_clouds:
-        missing = sorted(frame_set - cloud_names)
+        missing = sorted(set(frame_names) - cloud_names)
         if missing:
             raise DataFormatError(f"{path}: missing cloud file clouds/{missing[0]}.npz ({len(missing)} frame(s) without a scan)")
         if lidar_frame is None or lidar_frame not in transforms:
+            tr_path = path / "calibration" / "transformations.yaml"
             raise CalibrationError(f"{tr_path}: missing lidar extrinsics 'T_base_link__{lidar_frame or fmt.DEFAULT_LIDAR_FRAME}' "
                                    f"(has {sorted(transforms)})")
-    if lidar_frame in transforms:
-        T_base_lidar = transforms[lidar_frame]
+    return has_clouds, lidar_frame, transforms.get(lidar_frame)
 
-    seq = Sequence(path=path, robot=str(robot), source=str(source), meta=meta, frame_names=frame_names,
-                   stamps=np.array([fmt.str_to_stamp(n) for n in frame_names]), cameras=cameras,
-                   camera_names=camera_names, transforms=transforms, lidar_frame=lidar_frame,
-                   T_base_lidar=T_base_lidar, has_clouds=has_clouds,
-                   image_frames=frozenset(n for n in frame_names if n in any_image))
 
-    # --- poses (stored as lidar poses; we keep base_link poses)
-    pose_file = path / "poses" / "lidar_poses.csv"
-    if pose_file.exists():
-        ps, T_wl = fmt.read_poses_csv(pose_file)
-        if T_base_lidar is None:
-            raise CalibrationError(f"{pose_file}: lidar poses need 'T_base_link__{lidar_frame or fmt.DEFAULT_LIDAR_FRAME}' in {tr_path}")
-        seq.pose_stamps = ps
-        seq.T_world_base = T_wl @ np.linalg.inv(T_base_lidar)
-    ctrl_file = path / "controls" / "cmd_vel.csv"
-    if ctrl_file.exists():
-        seq.control_stamps, seq.controls = fmt.read_cmd_vel_csv(ctrl_file)
-
-    # --- truth
-    tdir = path / "terrain"
-    if (tdir / "maps.npz").exists():
-        tmeta = fmt._read_yaml(tdir / "meta.yaml") if (tdir / "meta.yaml").exists() else None
-        if not isinstance(tmeta, dict) or "resolution" not in tmeta:
-            raise DataFormatError(f"{tdir / 'meta.yaml'}: missing or lacks 'resolution' for terrain/maps.npz")
-        maps = fmt.read_npz(tdir / "maps.npz")
-        shapes = {k: v.shape for k, v in maps.items()}
-        first = next(iter(shapes.values()), None)
-        if first is None or len(first) != 2 or first[0] != first[1] or any(s != first for s in shapes.values()):
-            raise DataFormatError(f"{tdir / 'maps.npz'}: maps must all be square [S, S] of one size, got {shapes}")
-        seq.truth = Truth(maps, float(tmeta["resolution"]), tmeta.get("material_names"), tmeta.get("meta") or {})
-    if validate:
-        seq.validate(full=True)
-    return seq
+def _read_truth(tdir: Path) -> Truth | None:
+    """The synthetic truth ``terrain/maps.npz`` + ``terrain/meta.yaml``, or None without maps."""
+    if not (tdir / "maps.npz").exists():
+        return None
+    tmeta = fmt._read_yaml(tdir / "meta.yaml") if (tdir / "meta.yaml").exists() else None
+    if not isinstance(tmeta, dict) or "resolution" not in tmeta:
+        raise DataFormatError(f"{tdir / 'meta.yaml'}: missing or lacks 'resolution' for terrain/maps.npz")
+    maps = fmt.read_npz(tdir / "maps.npz")
+    shapes = {k: v.shape for k, v in maps.items()}
+    first = next(iter(shapes.values()), None)
+    if first is None or len(first) != 2 or first[0] != first[1] or any(s != first for s in shapes.values()):
+        raise DataFormatError(f"{tdir / 'maps.npz'}: maps must all be square [S, S] of one size, got {shapes}")
+    return Truth(maps, float(tmeta["resolution"]), tmeta.get("material_names"), tmeta.get("meta") or {})
 
 
 def yaml_dump(x) -> str:
