@@ -189,7 +189,6 @@ def _read_hm_cache(path: Path, grid: GridSpec) -> dict | None:
 def make_sample(seq: Sequence, k: int, ds: MonoforceDataset) -> Sample:
     """Build the :class:`Sample` of frame ``k`` of ``seq`` with the settings of ``ds``."""
     dt = ds.dtype
-    grid = ds.grid
     stamp = float(seq.stamps[k])
     cams = ds.cameras or seq.camera_names
     cals = [seq.cameras[c] for c in cams]
@@ -201,18 +200,7 @@ def make_sample(seq: Sequence, k: int, ds: MonoforceDataset) -> Sample:
         imgs = seq.load_images(k, cams, ds.image_size)
         images = torch.from_numpy(imgs).permute(0, 3, 1, 2).to(dt) / 255.0
         image_hw = tuple(images.shape[-2:])
-
-    # --- pose and map frame
-    T_wb, valid = seq.pose_at([stamp])
-    has_pose = bool(valid[0])
-    if has_pose:
-        R_mb = roll_pitch_matrix(T_wb[0, :3, :3])
-        base_to_map = np.eye(4)
-        base_to_map[:3, :3] = R_mb
-        T_world_map = T_wb[0] @ np.linalg.inv(base_to_map)
-    else:
-        base_to_map, T_world_map = np.eye(4), None
-
+    T_wb, has_pose, base_to_map, T_world_map = _map_frame(seq, stamp)
     sample = Sample(
         robot=seq.robot, sequence=str(seq.path), stamp=stamp, stamp_name=seq.frame_names[k], frame_index=k,
         camera_names=list(cams),
@@ -222,71 +210,96 @@ def make_sample(seq: Sequence, k: int, ds: MonoforceDataset) -> Sample:
         image_hw=image_hw, base_to_map=torch.tensor(base_to_map, dtype=dt), has_pose=has_pose, images=images,
         T_world_map=None if T_world_map is None else torch.tensor(T_world_map, dtype=torch.float64),
     )
-
-    # --- cloud and lidar heightmap
     if seq.has_clouds:
-        cloud = torch.from_numpy(seq.cloud_base(k)).to(dt)
-        sample.cloud = cloud
-        if ds.heightmap is not None:
-            cache = ds._hm_cache_path(seq, k)
-            d = _read_hm_cache(cache, grid) if cache is not None and cache.exists() else None
-            if d is not None:
-                sample.hm_geom, sample.hm_geom_mask = d["height"].to(dt), d["mask"]
-            else:
-                b2m = sample.base_to_map.to(torch.float32)
-                origin = torch.tensor(seq.T_base_lidar[:3, 3], dtype=torch.float32) @ b2m[:3, :3].T
-                h, m = heightmap_from_config(cloud_to_map(cloud.float(), b2m), grid, ds.heightmap, b2m, origin)
-                sample.hm_geom, sample.hm_geom_mask = h.to(dt), m
-                if cache is not None:
-                    atomic_save_torch({"height": h, "mask": m}, cache)
-
-    # --- future trajectory: the pose at t = 0 (interpolated) + recorded poses in (0, horizon]
+        _add_cloud_and_heightmap(sample, seq, k, ds)
     if has_pose and seq.pose_stamps is not None:
-        ps = seq.pose_stamps
-        sel = (ps > stamp + 1e-6) & (ps <= stamp + ds.horizon + 1e-9)
-        t = np.concatenate([[0.0], ps[sel] - stamp])
-        T = np.concatenate([T_wb, seq.T_world_base[sel]])
-        T_m = np.linalg.inv(T_world_map) @ T
-        sample.traj_t = torch.tensor(t, dtype=dt)
-        sample.traj_x = torch.tensor(T_m[:, :3, 3], dtype=dt)
-        sample.traj_R = torch.tensor(T_m[:, :3, :3], dtype=dt)
-        sample.has_trajectory = len(t) >= 2
-
-    # --- controls in the window; the command in effect at t = 0 (the last one before it, at most
-    # CONTROL_HOLD_S old, when the recording continues into the window) has control_t < 0
+        _add_trajectory(sample, seq, stamp, T_wb, T_world_map, ds.horizon, dt)
     if seq.controls is not None and len(seq.control_stamps):
-        cs = seq.control_stamps
-        sel = (cs >= stamp - 1e-9) & (cs <= stamp + ds.horizon + 1e-9)
-        before = np.nonzero((cs < stamp - 1e-9) & (cs >= stamp - CONTROL_HOLD_S))[0]
-        if len(before) and sel.any():
-            sel[before[-1]] = True
-        if sel.any():
-            sample.controls = torch.tensor(seq.controls[sel], dtype=dt)
-            sample.control_t = torch.tensor(cs[sel] - stamp, dtype=dt)
-            sample.has_controls = True
-
-    # --- labels
-    lab = seq.load_label(k)
-    if lab is not None:
-        p = seq.label_path(k)
-        res = float(lab.get("grid_resolution", grid.resolution))
-        size = int(lab.get("grid_size", lab["height"].shape[-1]))
-        if abs(res - grid.resolution) > 1e-6 * grid.resolution or size != grid.size or lab["height"].shape != (grid.size, grid.size):
-            raise DataFormatError(f"{p}: label grid {size} x {res} m (height {list(lab['height'].shape)}) does not match "
-                                  f"the dataset grid {grid.size} x {grid.resolution} m")
-        sample.hm_terrain = torch.tensor(lab["height"], dtype=dt)
-        sample.hm_terrain_mask = torch.tensor(lab["mask"]).bool()
-        sample.terrain_labels = {kk: (torch.tensor(v, dtype=dt) if v.ndim == 2 else
-                                      (v.item() if v.ndim == 0 else torch.tensor(v)))
-                                 for kk, v in lab.items() if kk not in ("height", "mask")}
-        sample.has_labels = True
-
-    # --- synthetic truth resampled onto this sample's grid
-    if seq.truth is not None and has_pose:
-        sample.truth = resample_truth(seq.truth, T_world_map, grid, dt)
+        _add_controls(sample, seq, stamp, ds.horizon, dt)
+    _add_labels(sample, seq, k, ds.grid, dt)
+    if seq.truth is not None and has_pose:  # synthetic truth resampled onto this sample's grid
+        sample.truth = resample_truth(seq.truth, T_world_map, ds.grid, dt)
         sample.truth_material_names = seq.truth.material_names
         sample.has_truth = True
     return sample
+
+
+def _map_frame(seq: Sequence, stamp: float):
+    """``(T_world_base [1, 4, 4], has_pose, base_to_map [4, 4], T_world_map [4, 4] or None)`` at ``stamp``:
+    the map frame is base_link without its roll and pitch (identity without a pose)."""
+    T_wb, valid = seq.pose_at([stamp])
+    if not bool(valid[0]):
+        return T_wb, False, np.eye(4), None
+    base_to_map = np.eye(4)
+    base_to_map[:3, :3] = roll_pitch_matrix(T_wb[0, :3, :3])
+    return T_wb, True, base_to_map, T_wb[0] @ np.linalg.inv(base_to_map)
+
+
+def _add_cloud_and_heightmap(sample: Sample, seq: Sequence, k: int, ds: MonoforceDataset) -> None:
+    """The frame's cloud (base_link) and, with ``ds.heightmap``, its lidar heightmap (from the cache
+    when one is valid, else built and cached)."""
+    dt, grid = ds.dtype, ds.grid
+    cloud = torch.from_numpy(seq.cloud_base(k)).to(dt)
+    sample.cloud = cloud
+    if ds.heightmap is None:
+        return
+    cache = ds._hm_cache_path(seq, k)
+    d = _read_hm_cache(cache, grid) if cache is not None and cache.exists() else None
+    if d is not None:
+        sample.hm_geom, sample.hm_geom_mask = d["height"].to(dt), d["mask"]
+        return
+    b2m = sample.base_to_map.to(torch.float32)
+    origin = torch.tensor(seq.T_base_lidar[:3, 3], dtype=torch.float32) @ b2m[:3, :3].T
+    h, m = heightmap_from_config(cloud_to_map(cloud.float(), b2m), grid, ds.heightmap, b2m, origin)
+    sample.hm_geom, sample.hm_geom_mask = h.to(dt), m
+    if cache is not None:
+        atomic_save_torch({"height": h, "mask": m}, cache)
+
+
+def _add_trajectory(sample: Sample, seq: Sequence, stamp: float, T_wb, T_world_map, horizon: float, dt) -> None:
+    """The future trajectory in the map frame: the pose at t = 0 (interpolated) and the recorded poses in
+    ``(0, horizon]``."""
+    ps = seq.pose_stamps
+    sel = (ps > stamp + 1e-6) & (ps <= stamp + horizon + 1e-9)
+    t = np.concatenate([[0.0], ps[sel] - stamp])
+    T = np.concatenate([T_wb, seq.T_world_base[sel]])
+    T_m = np.linalg.inv(T_world_map) @ T
+    sample.traj_t = torch.tensor(t, dtype=dt)
+    sample.traj_x = torch.tensor(T_m[:, :3, 3], dtype=dt)
+    sample.traj_R = torch.tensor(T_m[:, :3, :3], dtype=dt)
+    sample.has_trajectory = len(t) >= 2
+
+
+def _add_controls(sample: Sample, seq: Sequence, stamp: float, horizon: float, dt) -> None:
+    """The commands in the window; the command in effect at t = 0 (the last one before it, at most
+    CONTROL_HOLD_S old, when the recording continues into the window) has ``control_t < 0``."""
+    cs = seq.control_stamps
+    sel = (cs >= stamp - 1e-9) & (cs <= stamp + horizon + 1e-9)
+    before = np.nonzero((cs < stamp - 1e-9) & (cs >= stamp - CONTROL_HOLD_S))[0]
+    if len(before) and sel.any():
+        sel[before[-1]] = True
+    if sel.any():
+        sample.controls = torch.tensor(seq.controls[sel], dtype=dt)
+        sample.control_t = torch.tensor(cs[sel] - stamp, dtype=dt)
+        sample.has_controls = True
+
+
+def _add_labels(sample: Sample, seq: Sequence, k: int, grid: GridSpec, dt) -> None:
+    """The frame's terrain label (``labels/<stamp>.npz``), if any; its grid must be the dataset's."""
+    lab = seq.load_label(k)
+    if lab is None:
+        return
+    res = float(lab.get("grid_resolution", grid.resolution))
+    size = int(lab.get("grid_size", lab["height"].shape[-1]))
+    if abs(res - grid.resolution) > 1e-6 * grid.resolution or size != grid.size or lab["height"].shape != (grid.size, grid.size):
+        raise DataFormatError(f"{seq.label_path(k)}: label grid {size} x {res} m (height {list(lab['height'].shape)}) "
+                              f"does not match the dataset grid {grid.size} x {grid.resolution} m")
+    sample.hm_terrain = torch.tensor(lab["height"], dtype=dt)
+    sample.hm_terrain_mask = torch.tensor(lab["mask"]).bool()
+    sample.terrain_labels = {kk: (torch.tensor(v, dtype=dt) if v.ndim == 2 else
+                                  (v.item() if v.ndim == 0 else torch.tensor(v)))
+                             for kk, v in lab.items() if kk not in ("height", "mask")}
+    sample.has_labels = True
 
 
 def resample_truth(truth, T_world_map: np.ndarray, grid: GridSpec, dtype=torch.float32) -> dict:
