@@ -379,65 +379,95 @@ class _Node:
 def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | None = None, progress=None) -> PathResult:
     """Best path from ``start_state`` (default: at rest at the map origin heading +x) to ``goal (x, y)`` m.
 
-    ``progress(expanded, max_expansions)``, if given, is called after each batch of expansions."""
+    A best-first (A*) search over the motion primitives: each round pops up to ``batch_nodes`` open nodes,
+    simulates every primitive from each of them in one batched rollout, and keeps a child per
+    (x, y, yaw) bin when it is the cheapest seen there. ``progress(expanded, max_expansions)``, if given,
+    is called after each batch of expansions."""
     t0 = time.perf_counter()
-    cfg = cfg or SearchConfig()
-    goal_t = torch.as_tensor(goal, dtype=model.dtype).reshape(-1)
-    if goal_t.numel() != 2:
-        raise ShapeError(f"goal must be (x, y) in m, got {list(goal_t.shape)} values")
-    gx, gy = float(goal_t[0]), float(goal_t[1])
-    prims = (cfg.primitives if cfg.primitives is not None else control_fan(control_dt=cfg.control_dt)).to(model.device, model.dtype)
-    M, Tk = prims.shape[0], prims.shape[1]
-    v_max = max(float(prims[..., 0].abs().max()), 1e-3)
-    seg_time = Tk * cfg.control_dt
-    if start_state is None:
-        start_state = model.states_at(torch.zeros(1, 2, dtype=model.dtype), torch.zeros(1, dtype=model.dtype))
-    pos, yaw = model.planar_pose(start_state)
-    nodes = [_Node(start_state, (float(pos[0, 0]), float(pos[0, 1])), float(yaw[0]), 0.0, -1, None, None, None)]
-    acc = CostMapAccumulator(model.grid, model.dtype)
+    search = _Search(model, goal, start_state, cfg or SearchConfig())
+    cfg = search.cfg
+    while search.open_heap and search.n_expanded < cfg.max_expansions:
+        if search.goal_node is not None and search.open_heap[0][0] >= search.nodes[search.goal_node].g:
+            break  # no open node can beat the goal node found
+        batch = search.pop_batch()
+        if not batch:
+            break
+        search.n_expanded += len(batch)
+        if progress is not None:
+            progress(search.n_expanded, cfg.max_expansions)
+        search.expand(batch)
+    return search.result(t0)
 
-    def h(xy):
-        return cfg.heuristic_weight * math.hypot(xy[0] - gx, xy[1] - gy) / v_max
 
-    def bin_of(xy, yw):
+class _Search:
+    """The state of one :func:`plan_path` search: nodes, open heap, cheapest cost per bin, closed set, the
+    goal node and the node closest to the goal so far, and the cost-map accumulator."""
+
+    def __init__(self, model: PhysicsModel, goal, start_state, cfg: SearchConfig):
+        self.model, self.cfg = model, cfg
+        goal_t = torch.as_tensor(goal, dtype=model.dtype).reshape(-1)
+        if goal_t.numel() != 2:
+            raise ShapeError(f"goal must be (x, y) in m, got {list(goal_t.shape)} values")
+        self.gx, self.gy = float(goal_t[0]), float(goal_t[1])
+        prims = cfg.primitives if cfg.primitives is not None else control_fan(control_dt=cfg.control_dt)
+        self.prims = prims.to(model.device, model.dtype)
+        self.M, Tk = self.prims.shape[0], self.prims.shape[1]
+        self.v_max = max(float(self.prims[..., 0].abs().max()), 1e-3)
+        self.seg_time = Tk * cfg.control_dt
+        if start_state is None:
+            start_state = model.states_at(torch.zeros(1, 2, dtype=model.dtype), torch.zeros(1, dtype=model.dtype))
+        pos, yaw = model.planar_pose(start_state)
+        self.nodes = [_Node(start_state, (float(pos[0, 0]), float(pos[0, 1])), float(yaw[0]), 0.0, -1, None, None, None)]
+        self.acc = CostMapAccumulator(model.grid, model.dtype)
+        self.open_heap = [(self.h(self.nodes[0].xy), 0)]
+        self.best_g = {self.bin_of(self.nodes[0].xy, self.nodes[0].yaw): 0.0}
+        self.closed = set()
+        self.goal_node, self.closest = None, 0
+        if self.dist(self.nodes[0]) <= cfg.goal_tolerance:
+            self.goal_node = 0
+        self.n_expanded = self.n_rollouts = 0
+
+    def h(self, xy) -> float:
+        """Heuristic: the weighted time to the goal in a straight line at the fastest primitive speed."""
+        return self.cfg.heuristic_weight * math.hypot(xy[0] - self.gx, xy[1] - self.gy) / self.v_max
+
+    def bin_of(self, xy, yw) -> tuple:
+        """The (x, y, yaw) bin of a pose."""
+        cfg = self.cfg
         b = int(math.floor((yw % (2 * math.pi)) / (2 * math.pi) * cfg.yaw_bins)) % cfg.yaw_bins
         return (int(math.floor(xy[0] / cfg.bin_size)), int(math.floor(xy[1] / cfg.bin_size)), b)
 
-    open_heap = [(h(nodes[0].xy), 0)]
-    best_g = {bin_of(nodes[0].xy, nodes[0].yaw): 0.0}
-    closed = set()
-    goal_node, closest = None, 0
-    dist = lambda n: math.hypot(n.xy[0] - gx, n.xy[1] - gy)  # noqa: E731
-    if dist(nodes[0]) <= cfg.goal_tolerance:
-        goal_node = 0
-    n_expanded = n_rollouts = 0
-    while open_heap and n_expanded < cfg.max_expansions:
-        if goal_node is not None and open_heap[0][0] >= nodes[goal_node].g:
-            break  # no open node can beat the goal node found
+    def dist(self, n) -> float:
+        return math.hypot(n.xy[0] - self.gx, n.xy[1] - self.gy)
+
+    def pop_batch(self) -> list:
+        """Up to ``batch_nodes`` open nodes to expand (skipping closed ones and those whose bin was reached
+        more cheaply later); they are closed."""
         batch = []
-        while open_heap and len(batch) < cfg.batch_nodes:
-            f, idx = heapq.heappop(open_heap)
-            if idx in closed:
+        while self.open_heap and len(batch) < self.cfg.batch_nodes:
+            f, idx = heapq.heappop(self.open_heap)
+            if idx in self.closed:
                 continue
-            node = nodes[idx]
-            if node.g > best_g.get(bin_of(node.xy, node.yaw), math.inf) + 1e-9:
+            node = self.nodes[idx]
+            if node.g > self.best_g.get(self.bin_of(node.xy, node.yaw), math.inf) + 1e-9:
                 continue  # a cheaper node reached this bin later
-            closed.add(idx)
+            self.closed.add(idx)
             batch.append(idx)
-        if not batch:
-            break
-        n_expanded += len(batch)
-        if progress is not None:
-            progress(n_expanded, cfg.max_expansions)
-        states = model.cat_states([nodes[i].state for i in batch], repeat=M)
-        knots = prims.repeat(len(batch), 1, 1)
+        return batch
+
+    def expand(self, batch: list) -> None:
+        """Simulate every primitive from every node of ``batch`` (one rollout), feed the cost map and add
+        the children that survive (not flipped, not off the map, optionally not untraversable)."""
+        model, cfg, M = self.model, self.cfg, self.M
+        states = model.cat_states([self.nodes[i].state for i in batch], repeat=M)
+        knots = self.prims.repeat(len(batch), 1, 1)
         ro = model.rollout(states, knots, cfg.control_dt, contact_forces=cfg.use_contact_forces)
-        n_rollouts += knots.shape[0]
+        self.n_rollouts += knots.shape[0]
         sc = step_costs(ro.R, ro.left_map, cfg.costs, ro.force_ratio)
         use = ~sc.left_map & _until_first_bad(sc.untraversable)
-        acc.add(ro.x[..., :2], sc.danger, sc.untraversable, use)
-        _add_first_bad_footprints(acc, model, ro, sc.danger, use & sc.untraversable)
-        edge = seg_time + cfg.w_danger * sc.danger.sum(1) * ro.dt
+        self.acc.add(ro.x[..., :2], sc.danger, sc.untraversable, use)
+        _add_first_bad_footprints(self.acc, model, ro, sc.danger, use & sc.untraversable)
+        edge = self.seg_time + cfg.w_danger * sc.danger.sum(1) * ro.dt
         bad = sc.flipped.any(1) | sc.left_map.any(1)
         if cfg.prune_untraversable:
             bad |= sc.untraversable.any(1)
@@ -449,47 +479,51 @@ def plan_path(model: PhysicsModel, goal, start_state=None, cfg: SearchConfig | N
             if bool(bad[r]):
                 continue
             parent = batch[r // M]
-            g = nodes[parent].g + float(edge[r])
+            g = self.nodes[parent].g + float(edge[r])
             xy = (float(end_xy[r, 0]), float(end_xy[r, 1]))
             yw = float(end_yaw[r])
-            key = bin_of(xy, yw)
-            if g >= best_g.get(key, math.inf):
+            key = self.bin_of(xy, yw)
+            if g >= self.best_g.get(key, math.inf):
                 continue
-            best_g[key] = g
-            node = _Node(
-                model.index_state(end_states, r), xy, yw, g, parent, knots[r], ro.x[r].clone(), ro.R[r].clone(),
-                float(max_roll[r]), float(max_pitch[r]),
-            )
-            nodes.append(node)
-            k = len(nodes) - 1
-            if dist(node) < dist(nodes[closest]):
-                closest = k
-            if dist(node) <= cfg.goal_tolerance and (goal_node is None or g < nodes[goal_node].g):
-                goal_node = k
-            heapq.heappush(open_heap, (g + h(xy), k))
-    end = goal_node if goal_node is not None else closest
-    # reconstruct
-    chain = []
-    k = end
-    while k >= 0:
-        chain.append(k)
-        k = nodes[k].parent
-    chain.reverse()
-    start_x, start_R = model.pose(nodes[0].state)
-    xs, Rs, ks = [start_x[0:1]], [start_R[0:1]], []
-    roll = pitch = 0.0
-    for k in chain[1:]:
-        xs.append(nodes[k].seg_x)
-        Rs.append(nodes[k].seg_R)
-        ks.append(nodes[k].knots)
-        roll, pitch = max(roll, nodes[k].seg_roll), max(pitch, nodes[k].seg_pitch)
-    x = torch.cat(xs, 0).cpu()
-    R = torch.cat(Rs, 0).cpu()
-    knots = torch.cat(ks, 0).cpu() if ks else torch.zeros(0, 2, dtype=model.dtype)
-    fin = nodes[end]
-    return PathResult(
-        xy=x[:, :2], x=x, R=R, knots=knots, control_dt=cfg.control_dt, cost=fin.g,
-        reached=dist(fin) <= cfg.goal_tolerance, final_distance=dist(fin), max_roll=roll, max_pitch=pitch,
-        n_expanded=n_expanded, n_rollouts=n_rollouts, cost_map=acc.result(), latency=time.perf_counter() - t0,
-        search_accumulator=acc,
-    )
+            self.best_g[key] = g
+            self._add(_Node(model.index_state(end_states, r), xy, yw, g, parent, knots[r], ro.x[r].clone(),
+                            ro.R[r].clone(), float(max_roll[r]), float(max_pitch[r])))
+
+    def _add(self, node) -> None:
+        """Open a new node; update the closest node and the goal node."""
+        self.nodes.append(node)
+        k = len(self.nodes) - 1
+        if self.dist(node) < self.dist(self.nodes[self.closest]):
+            self.closest = k
+        if self.dist(node) <= self.cfg.goal_tolerance and (self.goal_node is None or node.g < self.nodes[self.goal_node].g):
+            self.goal_node = k
+        heapq.heappush(self.open_heap, (node.g + self.h(node.xy), k))
+
+    def result(self, t0: float) -> PathResult:
+        """The path to the goal node (else to the node closest to the goal): its poses, knots and costs;
+        ``latency`` counted from ``t0`` (``time.perf_counter()``)."""
+        model = self.model
+        end = self.goal_node if self.goal_node is not None else self.closest
+        chain, k = [], end
+        while k >= 0:
+            chain.append(k)
+            k = self.nodes[k].parent
+        chain.reverse()
+        start_x, start_R = model.pose(self.nodes[0].state)
+        xs, Rs, ks = [start_x[0:1]], [start_R[0:1]], []
+        roll = pitch = 0.0
+        for k in chain[1:]:
+            xs.append(self.nodes[k].seg_x)
+            Rs.append(self.nodes[k].seg_R)
+            ks.append(self.nodes[k].knots)
+            roll, pitch = max(roll, self.nodes[k].seg_roll), max(pitch, self.nodes[k].seg_pitch)
+        x = torch.cat(xs, 0).cpu()
+        R = torch.cat(Rs, 0).cpu()
+        knots = torch.cat(ks, 0).cpu() if ks else torch.zeros(0, 2, dtype=model.dtype)
+        fin = self.nodes[end]
+        return PathResult(
+            xy=x[:, :2], x=x, R=R, knots=knots, control_dt=self.cfg.control_dt, cost=fin.g,
+            reached=self.dist(fin) <= self.cfg.goal_tolerance, final_distance=self.dist(fin), max_roll=roll,
+            max_pitch=pitch, n_expanded=self.n_expanded, n_rollouts=self.n_rollouts, cost_map=self.acc.result(),
+            latency=time.perf_counter() - t0, search_accumulator=self.acc,
+        )
