@@ -133,6 +133,38 @@ def fit_robot_parameters(
     t_start = time.perf_counter()
     cfg = cfg or RobotFitConfig()
     fit = tuple(fit)
+    times = _check_drives(fit, controls, times, x, R, cfg)
+    params = _RobotParameters(robot, fit, cfg)
+    history, rmse_hist = [], []
+    best = (float("inf"), None)
+    for it in range(cfg.iterations + 1):
+        params.opt.zero_grad(set_to_none=True)
+        mass, cog, J = params.build()
+        rb = robot.replace(mass=mass, cog=cog, inertia=J)
+        traj = monoforce.simulate(rb, terrain, controls, dt=cfg.dt, state=state, **cfg.simulate_kwargs)
+        xi, Ri = traj.interpolate(times.to(traj.t))  # per-rollout stamps, geodesic in rotation
+        pos = ((xi - x) ** 2).sum(-1).mean() / cfg.position_scale**2
+        rot = ((Ri - R) ** 2).sum((-1, -2)).mean() * 0.5
+        loss = pos + cfg.w_rotation * rot / cfg.position_scale + params.prior()
+        lv = float(loss.detach())
+        history.append(lv)
+        rmse_hist.append(float(((xi - x) ** 2).sum(-1).mean().sqrt().detach()))
+        if lv < best[0]:
+            best = (lv, tuple(t.detach().clone() for t in (mass, cog, J)))
+        if callback is not None:
+            callback(it, lv, rb)
+        if it == cfg.iterations:
+            break
+        params.step(loss)
+    mass, cog, J = best[1]
+    fitted = robot.replace(mass=mass, cog=cog, inertia=J)
+    return RobotFitResult(fitted, mass, cog, J, history, rmse_hist, time.perf_counter() - t_start)
+
+
+def _check_drives(fit: tuple, controls, times, x, R, cfg: RobotFitConfig) -> torch.Tensor:
+    """Check the fitted names and the recorded drives (shapes, finite values, stamps inside the simulated
+    horizon: NaN poses would make every loss NaN, later stamps would silently be compared with the last
+    simulated pose); returns ``times`` as ``[B, Tr]``."""
     bad = [f for f in fit if f not in FITTABLE]
     if bad or not fit:
         raise ConfigError(f"fit must be a non-empty subset of {FITTABLE}, got {fit}")
@@ -149,70 +181,62 @@ def fit_robot_parameters(
         times = times[None].expand(B, -1)
     if times.shape != (B, Tr):
         raise ShapeError(f"times must have shape [{Tr}] or [{B}, {Tr}], got {list(times.shape)}")
-    # NaN poses would make every loss NaN (no best iterate, nothing to return); stamps past the simulated
-    # horizon would silently be compared with the last simulated pose
     for name, value in (("controls", controls), ("times", times), ("x", x), ("R", R)):
         check_finite(name, value)
     horizon = controls.shape[1] * cfg.dt
     if bool((times < -1e-9).any()) or bool((times > horizon + 1e-6).any()):
         raise ConfigError(f"times must lie in [0, {horizon:.4g}] s (controls: {controls.shape[1]} steps of "
                           f"dt = {cfg.dt} s), got [{float(times.min()):.4g}, {float(times.max()):.4g}] s")
+    return times
 
-    dtype, device = robot.dtype, robot.device
-    m0 = robot.mass.detach().to(dtype)
-    c0 = robot.cog.detach().to(dtype)
-    p0, Q0 = _principal(robot.inertia.detach().to(dtype))
-    a = torch.zeros((), dtype=dtype, device=device, requires_grad="mass" in fit)
-    delta = torch.zeros(3, dtype=dtype, device=device, requires_grad="cog" in fit)
-    b = torch.zeros(3, dtype=dtype, device=device, requires_grad="inertia" in fit)
-    phi = torch.zeros(3, dtype=dtype, device=device, requires_grad="inertia" in fit)
-    groups = []
-    if "mass" in fit:
-        groups.append({"params": [a], "lr": cfg.lr})
-    if "cog" in fit:
-        groups.append({"params": [delta], "lr": cfg.lr_cog})
-    if "inertia" in fit:
-        groups.append({"params": [b, phi], "lr": cfg.lr})
-    opt = torch.optim.Adam(groups)
 
-    def build():
-        mass = m0 * torch.exp(a)
-        cog = c0 + delta
-        Rq = Q0 @ exp_so3(phi)
-        J = Rq @ torch.diag(p0 * torch.exp(b)) @ Rq.T
+class _RobotParameters:
+    """The optimised quantities relative to the nominal robot: log mass ratio ``a``, CoG offset ``delta``,
+    log principal-moment ratios ``b`` and a rotation ``phi`` of the principal axes; with their optimiser."""
+
+    def __init__(self, robot, fit: tuple, cfg: RobotFitConfig):
+        dtype, device = robot.dtype, robot.device
+        self.cfg = cfg
+        self.m0 = robot.mass.detach().to(dtype)
+        self.c0 = robot.cog.detach().to(dtype)
+        self.p0, self.Q0 = _principal(robot.inertia.detach().to(dtype))
+        self.a = torch.zeros((), dtype=dtype, device=device, requires_grad="mass" in fit)
+        self.delta = torch.zeros(3, dtype=dtype, device=device, requires_grad="cog" in fit)
+        self.b = torch.zeros(3, dtype=dtype, device=device, requires_grad="inertia" in fit)
+        self.phi = torch.zeros(3, dtype=dtype, device=device, requires_grad="inertia" in fit)
+        groups = []
+        if "mass" in fit:
+            groups.append({"params": [self.a], "lr": cfg.lr})
+        if "cog" in fit:
+            groups.append({"params": [self.delta], "lr": cfg.lr_cog})
+        if "inertia" in fit:
+            groups.append({"params": [self.b, self.phi], "lr": cfg.lr})
+        self.opt = torch.optim.Adam(groups)
+
+    def build(self):
+        """``(mass, cog [3], inertia [3, 3])`` of the current parameters (inertia symmetric, positive)."""
+        mass = self.m0 * torch.exp(self.a)
+        cog = self.c0 + self.delta
+        Rq = self.Q0 @ exp_so3(self.phi)
+        J = Rq @ torch.diag(self.p0 * torch.exp(self.b)) @ Rq.T
         return mass, cog, 0.5 * (J + J.T)
 
-    history, rmse_hist = [], []
-    best = (float("inf"), None)
-    for it in range(cfg.iterations + 1):
-        opt.zero_grad(set_to_none=True)
-        mass, cog, J = build()
-        rb = robot.replace(mass=mass, cog=cog, inertia=J)
-        traj = monoforce.simulate(rb, terrain, controls, dt=cfg.dt, state=state, **cfg.simulate_kwargs)
-        xi, Ri = traj.interpolate(times.to(traj.t))  # per-rollout stamps, geodesic in rotation
-        pos = ((xi - x) ** 2).sum(-1).mean() / cfg.position_scale**2
-        rot = ((Ri - R) ** 2).sum((-1, -2)).mean() * 0.5
-        loss = pos + cfg.w_rotation * rot / cfg.position_scale
-        if cfg.prior_weight:
-            loss = loss + cfg.prior_weight * (a**2 + (delta**2).sum() / 0.01 + (b**2).sum() + (phi**2).sum())
-        lv = float(loss.detach())
-        history.append(lv)
-        rmse_hist.append(float(((xi - x) ** 2).sum(-1).mean().sqrt().detach()))
-        if lv < best[0]:
-            best = (lv, tuple(t.detach().clone() for t in (mass, cog, J)))
-        if callback is not None:
-            callback(it, lv, rb)
-        if it == cfg.iterations:
-            break
+    def prior(self):
+        """``prior_weight`` times the squared distance from the nominal robot (0 when the weight is 0)."""
+        if not self.cfg.prior_weight:
+            return 0.0
+        a, delta, b, phi = self.a, self.delta, self.b, self.phi
+        return self.cfg.prior_weight * (a**2 + (delta**2).sum() / 0.01 + (b**2).sum() + (phi**2).sum())
+
+    def step(self, loss):
+        """Backward, drop non-finite gradients, one Adam step, and keep the parameters in their bounds."""
+        cfg = self.cfg
         loss.backward()
-        for p in (a, delta, b, phi):
+        for p in (self.a, self.delta, self.b, self.phi):
             if p.grad is not None:
                 p.grad.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
-        opt.step()
+        self.opt.step()
         with torch.no_grad():
-            delta.clamp_(-cfg.cog_bound, cfg.cog_bound)
-            a.clamp_(-2.0, 2.0)
-            b.clamp_(-3.0, 3.0)
-    mass, cog, J = best[1]
-    fitted = robot.replace(mass=mass, cog=cog, inertia=J)
-    return RobotFitResult(fitted, mass, cog, J, history, rmse_hist, time.perf_counter() - t_start)
+            self.delta.clamp_(-cfg.cog_bound, cfg.cog_bound)
+            self.a.clamp_(-2.0, 2.0)
+            self.b.clamp_(-3.0, 3.0)
