@@ -111,44 +111,23 @@ def _bar(enabled, desc, unit):
 
 def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, start, robot_name, points, scene_size,
           stride, headings, max_expansions, threads, out_dir, progress=True):
-    import numpy as np
+    """The ``monoforce plan`` run: the map (scene or heightmap files), an optional dense cost map, the path
+    search, and the outputs (costmap.npz, path.csv, path.npz, summary.json, plan.png)."""
     import torch
 
-    from monoforce.physics import Robot, Terrain
-    from monoforce.plan import MapConfig, PhysicsModel, SearchConfig, make_scene, plan_path, reduced_robot, traversability_map
+    from monoforce.physics import Robot
+    from monoforce.plan import MapConfig, PhysicsModel, SearchConfig, plan_path, reduced_robot, traversability_map
     from monoforce.plan.traversability import CostMapAccumulator
-    from monoforce.utils.io import atomic_write, atomic_write_text
 
     if threads > 0:
         torch.set_num_threads(threads)
     if (scene is None) == (heightmap is None):
         raise click.UsageError("give exactly one of --scene NAME or --heightmap FILE")
-    vegetation = None
     if scene is not None:
-        sc = make_scene(scene, size=scene_size)
-        terrain = sc.terrain
-        vegetation = sc.vegetation if bool(sc.vegetation.any()) else None
-        goal = tuple(goal) if goal else sc.goal
-        start = tuple(start) if start else sc.start
-        source = f"scene:{scene}"
+        terrain, vegetation, goal, start, source = _scene_map(scene, scene_size, goal, start)
     else:
-        h, meta = _load_map(heightmap, "--heightmap")
-        res = resolution or float(meta.get("resolution", 0.1))
-        props = {}
-        for name, path in (("stiffness", stiffness), ("damping", damping), ("friction", friction)):
-            if path is not None:
-                arr, _ = _load_map(path, f"--{name}")
-                if arr.shape != h.shape:
-                    raise click.UsageError(f"--{name} has shape {list(arr.shape)}, the heightmap {list(h.shape)}")
-                props[name] = torch.from_numpy(arr)[None]
-            elif name in meta:
-                props[name] = torch.from_numpy(np.asarray(meta[name], dtype="float32"))[None]
-        terrain = Terrain(torch.from_numpy(h)[None], resolution=res, **props)
-        if goal is None:
-            raise click.UsageError("--goal X Y is required with --heightmap")
-        goal = tuple(goal)
-        start = tuple(start) if start else (0.0, 0.0, 0.0)
-        source = str(heightmap)
+        terrain, goal, start = _heightmap_terrain(heightmap, resolution, stiffness, damping, friction, goal, start)
+        vegetation, source = None, str(heightmap)
     grid = terrain.grid
     if not bool(grid.contains(torch.tensor(goal[0]), torch.tensor(goal[1]))):
         raise click.UsageError(f"--goal {_fmt(goal)} lies outside the map: x and y in {_fmt(grid.extent[:2])} m")
@@ -172,16 +151,65 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
     # the cost map combines the dense lattice and every segment the search simulated
     acc.merge(path.search_accumulator)
     cm = acc.result()
-
     out = Path(out_dir)
+    summary = _write_plan(out, terrain, cm, path, model.sim_dt, goal, start, source, robot_name, robot.num_points)
+    _figure(out / "plan.png", terrain, cm, path, grid, goal, start, vegetation,
+            title=f"{robot_name} on {source}: {'reached' if path.reached else 'NOT reached'}, "
+                  f"known cells {summary['known_cells_fraction']:.0%}")
+    click.echo(json.dumps(summary, indent=2))
+    click.echo(f"wrote {out}/costmap.npz, path.csv, path.npz, plan.png, summary.json")
+
+
+def _scene_map(scene, scene_size, goal, start):
+    """``(terrain, vegetation or None, goal, start, source)`` of a named scene (its own goal and start
+    unless given)."""
+    from monoforce.plan import make_scene
+
+    sc = make_scene(scene, size=scene_size)
+    vegetation = sc.vegetation if bool(sc.vegetation.any()) else None
+    return (sc.terrain, vegetation, tuple(goal) if goal else sc.goal, tuple(start) if start else sc.start,
+            f"scene:{scene}")
+
+
+def _heightmap_terrain(heightmap, resolution, stiffness, damping, friction, goal, start):
+    """``(terrain, goal, start)`` from ``--heightmap`` and the optional property maps (files, else the
+    heightmap file's own entries); ``--goal`` is required, the start defaults to the origin heading +x."""
+    import numpy as np
+    import torch
+
+    from monoforce.physics import Terrain
+
+    h, meta = _load_map(heightmap, "--heightmap")
+    res = resolution or float(meta.get("resolution", 0.1))
+    props = {}
+    for name, path in (("stiffness", stiffness), ("damping", damping), ("friction", friction)):
+        if path is not None:
+            arr, _ = _load_map(path, f"--{name}")
+            if arr.shape != h.shape:
+                raise click.UsageError(f"--{name} has shape {list(arr.shape)}, the heightmap {list(h.shape)}")
+            props[name] = torch.from_numpy(arr)[None]
+        elif name in meta:
+            props[name] = torch.from_numpy(np.asarray(meta[name], dtype="float32"))[None]
+    terrain = Terrain(torch.from_numpy(h)[None], resolution=res, **props)
+    if goal is None:
+        raise click.UsageError("--goal X Y is required with --heightmap")
+    return terrain, tuple(goal), tuple(start) if start else (0.0, 0.0, 0.0)
+
+
+def _write_plan(out: Path, terrain, cm, path, sim_dt, goal, start, source, robot_name, contact_points) -> dict:
+    """Write costmap.npz, path.csv, path.npz and summary.json (atomically) into ``out``; returns the summary."""
+    import numpy as np
+    import torch
+
+    from monoforce.geometry import matrix_to_rpy
+    from monoforce.utils.io import atomic_write, atomic_write_text
+
     out.mkdir(parents=True, exist_ok=True)
     with atomic_write(out / "costmap.npz") as f:
         np.savez(f, expected=cm.expected.numpy(), worst=cm.worst.numpy(), untraversable=cm.untraversable.numpy(),
-                 count=cm.count.numpy(), height=terrain.height[0].detach().numpy(), resolution=grid.resolution)
-    from monoforce.geometry import matrix_to_rpy
-
+                 count=cm.count.numpy(), height=terrain.height[0].detach().numpy(), resolution=terrain.grid.resolution)
     rpy = matrix_to_rpy(path.R)
-    t = np.arange(path.x.shape[0]) * model.sim_dt
+    t = np.arange(path.x.shape[0]) * sim_dt
     buf = io.StringIO()
     buf.write("t,x,y,z,roll,pitch,yaw\n")
     for k in range(path.x.shape[0]):
@@ -193,7 +221,7 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
         np.savez(f, t=t, x=path.x.numpy(), R=path.R.numpy(), knots=path.knots.numpy(), control_dt=path.control_dt,
                  goal=np.asarray(goal), reached=path.reached)
     summary = {
-        "source": source, "robot": robot_name, "contact_points": robot.num_points, "goal": list(goal), "start": list(start),
+        "source": source, "robot": robot_name, "contact_points": contact_points, "goal": list(goal), "start": list(start),
         "reached": bool(path.reached), "final_distance_m": path.final_distance, "path_cost": path.cost,
         "path_length_m": float(torch.linalg.vector_norm(path.xy[1:] - path.xy[:-1], dim=-1).sum()),
         "duration_s": float(t[-1]) if len(t) else 0.0, "max_roll_deg": math.degrees(path.max_roll),
@@ -202,11 +230,7 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
         "known_cells_fraction": float(cm.known.float().mean()),
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    _figure(out / "plan.png", terrain, cm, path, grid, goal, start, vegetation,
-            title=f"{robot_name} on {source}: {'reached' if path.reached else 'NOT reached'}, "
-                  f"known cells {summary['known_cells_fraction']:.0%}")
-    click.echo(json.dumps(summary, indent=2))
-    click.echo(f"wrote {out}/costmap.npz, path.csv, path.npz, plan.png, summary.json")
+    return summary
 
 
 def _figure(path, terrain, cm, plan_res, grid, goal, start, vegetation=None, title=""):
