@@ -196,22 +196,29 @@ def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces
     # signed progress along the heading: a robot pushed back by an obstacle goes back in the side view
     seg = (np.diff(x[:, :2], axis=0) * heading[:-1]).sum(-1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    ground = height_under(height, grid, x[:, :2])
     fig = plt.figure(figsize=(13, 8.5), constrained_layout=True)
     gs = fig.add_gridspec(2, 2, width_ratios=[1.0, 1.25])
     ax_top, ax_side, ax_att = fig.add_subplot(gs[:, 0]), fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[1, 1])
+    snap = np.unique(np.linspace(0, len(x) - 1, max(2, snapshots)).round().astype(int))
+    _top_view(ax_top, height, grid, x, points, forces, other_paths, snap)
+    _side_view(ax_side, height, grid, t, x, R, s, heading, points, forces, other_paths, snap)
+    _attitude_view(ax_att, t, rpy, tilt, x[:, 2] - height_under(height, grid, x[:, :2]), flip_deg)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
 
-    # --- top view
-    plot_map(ax_top, height, grid, title="top view: support height, path, horizontal contact forces (red)",
+
+def _top_view(ax, height, grid: GridSpec, x, points, forces, other_paths, snap):
+    """:func:`trajectory_figure`'s top view: the map, the paths, start and end, and the horizontal contact
+    forces at the ``snap`` steps (the longest arrow 0.4 m), zoomed on the path."""
+    plot_map(ax, height, grid, title="top view: support height, path, horizontal contact forces (red)",
              label="support height [m]", cmap="viridis")
-    ax_top.plot(x[:, 0], x[:, 1], "k-", lw=1.5, label="base_link path")
+    ax.plot(x[:, 0], x[:, 1], "k-", lw=1.5, label="base_link path")
     for name, p in (other_paths or {}).items():
         p = _np(p)
-        ax_top.plot(p[:, 0], p[:, 1], "--", color=PATH_COLORS.get(name, "tab:blue"), lw=1.5, label=name)
-    ax_top.plot(x[0, 0], x[0, 1], "go", label="start")
-    ax_top.plot(x[-1, 0], x[-1, 1], "rs", label="end")
-    T = len(x)
-    snap = np.unique(np.linspace(0, T - 1, max(2, snapshots)).round().astype(int))
+        ax.plot(p[:, 0], p[:, 1], "--", color=PATH_COLORS.get(name, "tab:blue"), lw=1.5, label=name)
+    ax.plot(x[0, 0], x[0, 1], "go", label="start")
+    ax.plot(x[-1, 0], x[-1, 1], "rs", label="end")
     if points is not None and forces is not None:
         p, f = _np(points), _np(forces)
         fmax = float(np.abs(f[..., :2]).max()) if f.size else 0.0
@@ -220,29 +227,31 @@ def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces
             for k in snap:
                 on = np.abs(f[k]).sum(-1) > 0
                 if on.any():
-                    ax_top.quiver(p[k, on, 0], p[k, on, 1], f[k, on, 0] * sc, f[k, on, 1] * sc, color="tab:red",
-                                  angles="xy", scale_units="xy", scale=1.0, width=0.004)
-            ax_top.plot([], [], color="tab:red", label=f"contact force xy (longest {fmax:.0f} N = 0.4 m)")
-    span = np.ptp(x[:, :2], axis=0).max() if T > 1 else 0.0
+                    ax.quiver(p[k, on, 0], p[k, on, 1], f[k, on, 0] * sc, f[k, on, 1] * sc, color="tab:red",
+                              angles="xy", scale_units="xy", scale=1.0, width=0.004)
+            ax.plot([], [], color="tab:red", label=f"contact force xy (longest {fmax:.0f} N = 0.4 m)")
+    span = np.ptp(x[:, :2], axis=0).max() if len(x) > 1 else 0.0
     cx, cy = (x[:, 0].max() + x[:, 0].min()) / 2, (x[:, 1].max() + x[:, 1].min()) / 2
     half = max(1.5, span / 2 + 1.0)
     e = grid.extent
-    ax_top.set_xlim(max(e[0], cx - half), min(e[1], cx + half))
-    ax_top.set_ylim(max(e[2], cy - half), min(e[3], cy + half))
-    ax_top.set_aspect("equal")
-    ax_top.legend(loc="upper left", fontsize=7)
+    ax.set_xlim(max(e[0], cx - half), min(e[1], cx + half))
+    ax.set_ylim(max(e[2], cy - half), min(e[3], cy + half))
+    ax.set_aspect("equal")
+    ax.legend(loc="upper left", fontsize=7)
 
-    # --- side view along the distance driven
-    # terrain profile: under the path, and 1 m beyond its rear-most and front-most points along the heading
+
+def _side_view(ax, height, grid: GridSpec, t, x, R, s, heading, points, forces, other_paths, snap):
+    """:func:`trajectory_figure`'s side view along the signed progress ``s``: the terrain profile under the
+    path (1 m beyond both ends), base z, the robot outline and up axis at the ``snap`` steps, normal forces."""
     lo, hi = int(np.argmin(s)), int(np.argmax(s))
     ext = np.linspace(0.0, 1.0, 40)
     prof_s = np.concatenate([s[lo] - ext[::-1], s, s[hi] + ext])
     prof_xy = np.concatenate([x[lo, :2] - heading[lo] * ext[::-1, None], x[:, :2], x[hi, :2] + heading[hi] * ext[:, None]])
     order = np.argsort(prof_s, kind="stable")
     prof_h = height_under(height, grid, prof_xy)
-    ax_side.fill_between(prof_s[order], prof_h[order], np.nanmin(prof_h) - 0.3 if np.isfinite(prof_h).any() else -0.3,
-                         color="tan", alpha=0.6, label="terrain under the path")
-    ax_side.plot(s, x[:, 2], "k-", lw=1.5, label="base_link z")
+    ax.fill_between(prof_s[order], prof_h[order], np.nanmin(prof_h) - 0.3 if np.isfinite(prof_h).any() else -0.3,
+                    color="tan", alpha=0.6, label="terrain under the path")
+    ax.plot(s, x[:, 2], "k-", lw=1.5, label="base_link z")
     if points is not None:
         p = _np(points)
         cmap = plt.get_cmap("plasma")
@@ -251,52 +260,52 @@ def trajectory_figure(path, height, grid: GridSpec, t, x, R, points=None, forces
             sp = s[k] + rel @ heading[k]
             c = cmap(0.85 * n_ / max(1, len(snap) - 1))
             hull = _hull(np.stack([sp, p[k, :, 2]], -1))
-            ax_side.plot(hull[:, 0], hull[:, 1], "-", color=c, lw=1.2, label=f"robot outline t={t[k]:.1f} s")
+            ax.plot(hull[:, 0], hull[:, 1], "-", color=c, lw=1.2, label=f"robot outline t={t[k]:.1f} s")
             # the body's up direction: a short stick from the base, so upside down reads at a glance
             up = R[k, :, 2]
-            ax_side.plot([s[k], s[k] + 0.25 * float(up[:2] @ heading[k])], [x[k, 2], x[k, 2] + 0.25 * up[2]],
-                         "-", color=c, lw=2.5)
+            ax.plot([s[k], s[k] + 0.25 * float(up[:2] @ heading[k])], [x[k, 2], x[k, 2] + 0.25 * up[2]],
+                    "-", color=c, lw=2.5)
             if forces is not None:
                 f = _np(forces)[k]
                 fz = f[:, 2]
                 on = np.abs(fz) > 0
                 if on.any():
                     sc = 0.3 / max(float(np.abs(_np(forces)[..., 2]).max()), 1e-9)
-                    ax_side.quiver(sp[on], p[k, on, 2], np.zeros(on.sum()), fz[on] * sc, color="tab:red",
-                                   angles="xy", scale_units="xy", scale=1.0, width=0.003)
+                    ax.quiver(sp[on], p[k, on, 2], np.zeros(on.sum()), fz[on] * sc, color="tab:red",
+                              angles="xy", scale_units="xy", scale=1.0, width=0.003)
     for name, q in (other_paths or {}).items():
         q = _np(q)
         sq = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q[:, :2], axis=0), axis=1))])
-        ax_side.plot(sq, q[:, 2], "--", color=PATH_COLORS.get(name, "tab:blue"), lw=1.2, label=f"{name} z")
-    ax_side.set_xlabel("progress along the heading [m]")
-    ax_side.set_ylabel("z [m]")
-    ax_side.set_title("side view along the path: robot outline and its up axis (thick), normal contact "
-                      "forces (red)", fontsize=9)
-    ax_side.set_aspect("equal", adjustable="datalim")
-    ax_side.legend(loc="upper left", fontsize=6, ncol=2)
+        ax.plot(sq, q[:, 2], "--", color=PATH_COLORS.get(name, "tab:blue"), lw=1.2, label=f"{name} z")
+    ax.set_xlabel("progress along the heading [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_title("side view along the path: robot outline and its up axis (thick), normal contact "
+                 "forces (red)", fontsize=9)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="upper left", fontsize=6, ncol=2)
 
-    # --- attitude over time
-    ax_att.plot(t, rpy[:, 0], color="tab:blue", label="roll")
-    ax_att.plot(t, rpy[:, 1], color="tab:orange", label="pitch")
-    ax_att.plot(t, tilt, color="tab:red", lw=1.8, label="tilt (body z vs vertical)")
-    ax_att.axhline(flip_deg, color="tab:red", ls=":", lw=0.8, label=f"tip-over threshold {flip_deg:g}°")
-    ax_att.set_xlabel("t [s]")
-    ax_att.set_ylabel("angle [deg]")
+
+def _attitude_view(ax, t, rpy, tilt, above, flip_deg: float):
+    """:func:`trajectory_figure`'s attitude panel: roll, pitch, tilt (deg) over time with the first step
+    beyond ``flip_deg`` marked, and the base height ``above`` the terrain on a second axis."""
+    ax.plot(t, rpy[:, 0], color="tab:blue", label="roll")
+    ax.plot(t, rpy[:, 1], color="tab:orange", label="pitch")
+    ax.plot(t, tilt, color="tab:red", lw=1.8, label="tilt (body z vs vertical)")
+    ax.axhline(flip_deg, color="tab:red", ls=":", lw=0.8, label=f"tip-over threshold {flip_deg:g}°")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("angle [deg]")
     flips = np.nonzero(tilt > flip_deg)[0]
     if len(flips):
-        ax_att.axvline(t[flips[0]], color="tab:red", ls="--")
-        ax_att.annotate(f"tipped over at t={t[flips[0]]:.2f} s", (t[flips[0]], flip_deg), fontsize=8,
-                        color="tab:red", xytext=(5, 5), textcoords="offset points")
-    ax2 = ax_att.twinx()
-    ax2.plot(t, x[:, 2] - ground, color="k", ls="--", lw=1.0, label="base height above terrain")
+        ax.axvline(t[flips[0]], color="tab:red", ls="--")
+        ax.annotate(f"tipped over at t={t[flips[0]]:.2f} s", (t[flips[0]], flip_deg), fontsize=8,
+                    color="tab:red", xytext=(5, 5), textcoords="offset points")
+    ax2 = ax.twinx()
+    ax2.plot(t, above, color="k", ls="--", lw=1.0, label="base height above terrain")
     ax2.set_ylabel("base above terrain [m]")
-    h1, l1 = ax_att.get_legend_handles_labels()
+    h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax_att.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=7)
-    ax_att.set_title("attitude (degrees) and height above the terrain over time", fontsize=9)
-    if title:
-        fig.suptitle(title)
-    return save_figure(fig, path)
+    ax.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=7)
+    ax.set_title("attitude (degrees) and height above the terrain over time", fontsize=9)
 
 
 def plot_fit(res, b: int, out: Path, title: str = "") -> None:
