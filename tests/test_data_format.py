@@ -263,3 +263,25 @@ def test_csv_readers_direct(toy):
     assert T.shape == (24, 4, 4) and np.allclose(T[:, 3], [0, 0, 0, 1])
     s, c = read_cmd_vel_csv(toy / "controls/cmd_vel.csv")
     assert c.shape == (48, 2)
+
+
+def test_read_map_file_one_reader_for_heightmap_files(tmp_path):
+    """The one reader of .npy/.npz map files (``monoforce plan`` and ``monoforce simulate``)."""
+    from monoforce.data.format import read_map_file
+    from monoforce.errors import DataFormatError
+
+    h = np.arange(16, dtype=np.float64).reshape(4, 4)
+    np.savez(tmp_path / "m.npz", height=h, friction=np.full((4, 4), 0.7), resolution=0.2)
+    arr, extras = read_map_file(tmp_path / "m.npz", "--heightmap")
+    assert arr.dtype == np.float32 and np.array_equal(arr, h) and sorted(extras) == ["friction", "resolution"]
+    np.save(tmp_path / "m.npy", h)
+    assert np.array_equal(read_map_file(tmp_path / "m.npy")[0], h)
+    np.savez(tmp_path / "two.npz", a=h, b=h)  # which one is the height? refused, not guessed
+    with pytest.raises(DataFormatError, match="'height' array or a single array"):
+        read_map_file(tmp_path / "two.npz", "--heightmap")
+    np.save(tmp_path / "rect.npy", np.zeros((4, 5)))
+    with pytest.raises(DataFormatError, match="square"):
+        read_map_file(tmp_path / "rect.npy", "--heightmap")
+    (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(DataFormatError, match="cut.npz is not a readable .npz"):
+        read_map_file(tmp_path / "cut.npz", "--heightmap")

@@ -21,34 +21,10 @@ import click
 
 
 def _load_map(path, name):
-    import numpy as np
+    """``(map float32 [H, W], other arrays)`` of a map file (:func:`monoforce.data.format.read_map_file`)."""
+    from monoforce.data.format import read_map_file
 
-    from monoforce.errors import DataFormatError
-
-    p = Path(path)
-    if p.suffix not in (".npy", ".npz"):
-        raise DataFormatError(f"{name} must be a .npy or .npz file, got {p.name!r}")
-    try:
-        if p.suffix == ".npy":
-            arr = np.load(p)
-            meta = {}
-        else:
-            with np.load(p) as z:
-                keys = list(z.keys())
-                if not keys:
-                    raise DataFormatError(f"{name} {p} holds no arrays")
-                key = "height" if "height" in keys else keys[0]
-                arr = z[key]
-                meta = {k: z[k] for k in keys if k != key}
-    except DataFormatError:
-        raise
-    except Exception as exc:  # truncated zip, bad header, pickled object array ...
-        raise DataFormatError(f"{name} {p} is not a readable {p.suffix} file ({type(exc).__name__}: {exc})") from None
-    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
-        raise DataFormatError(f"{name} must hold a square [H, W] map, got shape {list(arr.shape)} in {p}")
-    if not np.isfinite(arr).all():
-        raise DataFormatError(f"{name} contains NaN/inf values ({p}); fill holes first")
-    return arr.astype("float32"), meta
+    return read_map_file(path, name)
 
 
 @click.command("plan")

@@ -133,33 +133,20 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
 
 
 def _load_heightmap(path, resolution):
+    """Terrain from a heightmap file (:func:`monoforce.data.format.read_map_file`): ``height`` plus optional
+    ``stiffness``/``damping``/``friction`` maps and ``resolution`` (which overrides ``--resolution``)."""
     import numpy as np
     import torch
 
-    from monoforce.errors import ConfigError
+    from monoforce.data.format import read_map_file
     from monoforce.physics import Terrain
 
-    path = Path(path)
-    if path.suffix not in (".npy", ".npz"):
-        raise ConfigError(f"{path}: heightmap must be .npy or .npz")
-    try:
-        if path.suffix == ".npy":
-            data = {"height": np.load(path)}
-        else:
-            with np.load(path) as z:
-                data = {k: z[k] for k in z.files}
-    except Exception as exc:  # truncated/corrupt files: zipfile.BadZipFile, EOFError, ValueError, ...
-        raise ConfigError(f"{path}: cannot read heightmap ({type(exc).__name__}: {exc})") from None
-    if path.suffix == ".npz":
-        if "height" not in data:
-            if len(data) != 1:
-                raise ConfigError(f"{path}: .npz must contain a 'height' array (has {sorted(data)})")
-            data = {"height": next(iter(data.values()))}
-    props = {k: torch.as_tensor(np.asarray(v, dtype=np.float32)) for k, v in data.items()
-             if k in ("height", "stiffness", "damping", "friction")}
-    if "resolution" in data:
-        resolution = float(data["resolution"])
-    return Terrain(props.pop("height"), resolution=resolution, **props)
+    height, extras = read_map_file(path, "--heightmap")
+    props = {k: torch.as_tensor(np.asarray(v, dtype=np.float32)) for k, v in extras.items()
+             if k in ("stiffness", "damping", "friction")}
+    if "resolution" in extras:
+        resolution = float(extras["resolution"])
+    return Terrain(torch.as_tensor(height), resolution=resolution, **props)
 
 
 def _load_controls(path, T, dt):

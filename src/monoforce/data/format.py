@@ -339,6 +339,38 @@ def read_npz(path) -> dict[str, np.ndarray]:
         raise DataFormatError(f"{path}: corrupt or truncated npz ({type(exc).__name__}: {exc})") from None
 
 
+def read_map_file(path, what: str = "map") -> tuple[np.ndarray, dict]:
+    """A square map ``[H, W]`` from a ``.npy`` file, or from a ``.npz`` file's ``height`` array (or its only
+    array), with the npz's other arrays (e.g. ``stiffness``, ``damping``, ``friction``, ``resolution``).
+
+    Returns ``(map float32 [H, W], {name: array})``. Raises DataFormatError naming ``what`` and the file
+    when it is not .npy/.npz, unreadable, holds no (or several unnamed) arrays, or the map is not a
+    finite square.
+    """
+    p = Path(path)
+    if p.suffix not in (".npy", ".npz"):
+        raise DataFormatError(f"{what} must be a .npy or .npz file, got {p.name!r}")
+    try:
+        if p.suffix == ".npy":
+            arr, extras = np.load(p, allow_pickle=False), {}
+        else:
+            with np.load(p, allow_pickle=False) as z:
+                keys = list(z.files)
+                if "height" not in keys and len(keys) != 1:
+                    raise DataFormatError(f"{what} {p} must hold a 'height' array or a single array (has {keys})")
+                key = "height" if "height" in keys else keys[0]
+                arr, extras = z[key], {k: z[k] for k in keys if k != key}
+    except DataFormatError:
+        raise
+    except Exception as exc:  # missing, truncated zip, bad header, pickled object array ...
+        raise DataFormatError(f"{what} {p} is not a readable {p.suffix} file ({type(exc).__name__}: {exc})") from None
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise DataFormatError(f"{what} must hold a square [H, W] map, got shape {list(arr.shape)} in {p}")
+    if not np.all(np.isfinite(arr)):
+        raise DataFormatError(f"{what} contains NaN/inf values ({p}); fill holes first")
+    return arr.astype(np.float32), extras
+
+
 def read_image(path, size: tuple[int, int] | None = None) -> np.ndarray:
     """PNG -> ``uint8 [H, W, 3]`` RGB; ``size=(width, height)`` resizes (bilinear, antialiased)."""
     from PIL import Image

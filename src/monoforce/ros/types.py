@@ -13,40 +13,30 @@ import functools
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-GRIDMAP_MSGS_ROS2 = {
-    "grid_map_msgs/msg/GridMapInfo": """
+# grid_map_msgs: ROS 1 keeps the header in GridMapInfo, ROS 2 in GridMap; the other fields are the same
+_GRIDMAP_INFO_FIELDS = """
 float64 resolution
 float64 length_x
 float64 length_y
 geometry_msgs/Pose pose
-""",
-    "grid_map_msgs/msg/GridMap": """
-std_msgs/Header header
+"""
+_GRIDMAP_FIELDS = """
 grid_map_msgs/GridMapInfo info
 string[] layers
 string[] basic_layers
 std_msgs/Float32MultiArray[] data
 uint16 outer_start_index
 uint16 inner_start_index
-""",
+"""
+
+GRIDMAP_MSGS_ROS2 = {
+    "grid_map_msgs/msg/GridMapInfo": _GRIDMAP_INFO_FIELDS,
+    "grid_map_msgs/msg/GridMap": "\nstd_msgs/Header header" + _GRIDMAP_FIELDS,
 }
 
 GRIDMAP_MSGS_ROS1 = {
-    "grid_map_msgs/msg/GridMapInfo": """
-Header header
-float64 resolution
-float64 length_x
-float64 length_y
-geometry_msgs/Pose pose
-""",
-    "grid_map_msgs/msg/GridMap": """
-grid_map_msgs/GridMapInfo info
-string[] layers
-string[] basic_layers
-std_msgs/Float32MultiArray[] data
-uint16 outer_start_index
-uint16 inner_start_index
-""",
+    "grid_map_msgs/msg/GridMapInfo": "\nHeader header" + _GRIDMAP_INFO_FIELDS,
+    "grid_map_msgs/msg/GridMap": _GRIDMAP_FIELDS,
 }
 
 #: standard ROS 1 types that rosbags' noetic store lacks (tf2_msgs is not in ros_comm)
