@@ -46,19 +46,49 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
 
     Example: monoforce simulate --robot tradr --scene step --v 1.0 --duration 4 --out step_run
     """
-    import numpy as np
     import torch
 
-    from monoforce.errors import ConfigError
-    from monoforce.physics import Robot, Terrain, initial_state, simulate as run_sim
-    from monoforce.physics.scenes import scene as make_scene
-    from monoforce.geometry import matrix_to_rpy
-    from monoforce.utils.io import atomic_write, atomic_write_text
+    from monoforce.physics import initial_state, simulate as run_sim
+    from monoforce.utils.io import atomic_write_text
 
     if not duration > 0:
         raise click.BadParameter(f"--duration must be > 0 s, got {duration}")
     if not dt > 0:
         raise click.BadParameter(f"--dt must be > 0 s, got {dt}")
+    robot, terrain, scene_name, ctrl, fl, (sx, sy, syaw) = _inputs(
+        robot_name, scene, heightmap, resolution, size, speed, yaw_rate, controls_file, duration, dt, flippers, start)
+    st = initial_state(robot, terrain, x=sx, y=sy, yaw=syaw, settle=True, dt=dt, flippers=fl)
+    with torch.no_grad():
+        tr = run_sim(robot, terrain, ctrl, dt=dt, state=st, flippers=fl, return_contacts=True, substeps="auto")
+    out = Path(out_dir)
+    rpy = _write_trajectory(out, tr, ctrl, terrain, robot)
+    if not no_figure:
+        from monoforce.viz.figures import trajectory_figure
+
+        trajectory_figure(out / "figure.png", terrain.height[0], terrain.grid, tr.t, tr.x[0], tr.R[0],
+                          points=tr.points[0], forces=tr.contact_forces[0], flip_deg=TIP_OVER_DEG,
+                          title=f"{robot.name} on {scene_name}: {duration:g} s at v={speed:g} m/s, w={yaw_rate:g} rad/s"
+                          if controls_file is None else f"{robot.name} on {scene_name}: controls {controls_file}")
+    summary = _summary(tr, rpy, ctrl, robot, scene_name, dt, controls_file, speed, yaw_rate, (sx, sy, syaw), no_figure)
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    fin, tipped = summary["final_position_m"], summary["tipped_over"]
+    click.echo(f"{robot.name} on {scene_name}: {summary['steps']} steps of {dt} s; final position "
+               f"({fin[0]:.2f}, {fin[1]:.2f}, {fin[2]:.2f}) m; max |roll| {summary['max_abs_roll_deg']:.1f}°, "
+               f"max |pitch| {summary['max_abs_pitch_deg']:.1f}°; "
+               f"{'TIPPED OVER at t=%.2f s; ' % summary['tipped_over_at_s'] if tipped else ''}"
+               f"left map: {summary['left_map']}; wrote {out}/")
+
+
+def _inputs(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, controls_file, duration, dt, flippers,
+            start):
+    """``(robot, terrain, scene name, controls [1, T, 2], flipper angles or None, (x, y, yaw))`` from the
+    options; a malformed value is a BadParameter, a bad file or preset a one-line error."""
+    import torch
+
+    from monoforce.errors import ConfigError
+    from monoforce.physics import Robot
+    from monoforce.physics.scenes import scene as make_scene
+
     try:
         robot = Robot.from_yaml(robot_name) if robot_name.endswith((".yaml", ".yml")) else Robot.preset(robot_name)
         if heightmap is not None:
@@ -78,15 +108,21 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
         parts = start.split(",")
         if len(parts) != 3:
             raise ValueError(f"--start must be 'x,y,yaw' (three numbers), got {start!r}")
-        sx, sy, syaw = (float(a) for a in parts)
+        pose = tuple(float(a) for a in parts)
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from exc
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from exc
-    st = initial_state(robot, terrain, x=sx, y=sy, yaw=syaw, settle=True, dt=dt, flippers=fl)
-    with torch.no_grad():
-        tr = run_sim(robot, terrain, ctrl, dt=dt, state=st, flippers=fl, return_contacts=True, substeps="auto")
-    out = Path(out_dir)
+    return robot, terrain, scene_name, ctrl, fl, pose
+
+
+def _write_trajectory(out: Path, tr, ctrl, terrain, robot):
+    """Write trajectory.npz and trajectory.csv (atomically) into ``out``; returns roll, pitch, yaw ``[T, 3]`` rad."""
+    import numpy as np
+
+    from monoforce.geometry import matrix_to_rpy
+    from monoforce.utils.io import atomic_write
+
     out.mkdir(parents=True, exist_ok=True)
     arrays = {"t": tr.t.numpy(), "x": tr.x[0].numpy(), "R": tr.R[0].numpy(), "v": tr.v[0].numpy(),
               "omega": tr.omega[0].numpy(), "left_map": tr.left_map[0].numpy(),
@@ -101,18 +137,21 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
     np.savetxt(buf, rows, delimiter=",", fmt="%.6f", header="t,x,y,z,roll,pitch,yaw,vx,vy,vz,wx,wy,wz", comments="")
     with atomic_write(out / "trajectory.csv", "w") as f:
         f.write(buf.getvalue())
-    from monoforce.viz.figures import tilt_deg, trajectory_figure
+    return rpy
 
-    if not no_figure:
-        trajectory_figure(out / "figure.png", terrain.height[0], terrain.grid, tr.t, tr.x[0], tr.R[0],
-                          points=tr.points[0], forces=tr.contact_forces[0], flip_deg=TIP_OVER_DEG,
-                          title=f"{robot.name} on {scene_name}: {duration:g} s at v={speed:g} m/s, w={yaw_rate:g} rad/s"
-                          if controls_file is None else f"{robot.name} on {scene_name}: controls {controls_file}")
+
+def _summary(tr, rpy, ctrl, robot, scene_name, dt, controls_file, speed, yaw_rate, start, no_figure) -> dict:
+    """The summary.json of a run (angles in degrees; tipped over = tilt beyond TIP_OVER_DEG)."""
+    import numpy as np
+
+    from monoforce.viz.figures import tilt_deg
+
+    sx, sy, syaw = start
     fin = tr.x[0, -1].numpy()
     tilt = tilt_deg(tr.R[0].numpy())
     tipped = bool(tilt.max() > TIP_OVER_DEG)
-    summary = {
-        "robot": robot.name, "scene": scene_name, "steps": T, "dt_s": dt, "duration_s": float(tr.t[-1]),
+    return {
+        "robot": robot.name, "scene": scene_name, "steps": int(ctrl.shape[1]), "dt_s": dt, "duration_s": float(tr.t[-1]),
         "controls": str(controls_file) if controls_file else {"v_mps": speed, "w_radps": yaw_rate},
         "start": {"x_m": sx, "y_m": sy, "yaw_deg": float(np.degrees(syaw))},
         "final_position_m": [float(a) for a in fin],
@@ -124,12 +163,6 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
         "left_map": bool(tr.left_map[0].any()),
         "files": ["trajectory.npz", "trajectory.csv"] + ([] if no_figure else ["figure.png"]) + ["summary.json"],
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    click.echo(f"{robot.name} on {scene_name}: {T} steps of {dt} s; final position "
-               f"({fin[0]:.2f}, {fin[1]:.2f}, {fin[2]:.2f}) m; max |roll| {summary['max_abs_roll_deg']:.1f}°, "
-               f"max |pitch| {summary['max_abs_pitch_deg']:.1f}°; "
-               f"{'TIPPED OVER at t=%.2f s; ' % summary['tipped_over_at_s'] if tipped else ''}"
-               f"left map: {summary['left_map']}; wrote {out}/")
 
 
 def _load_heightmap(path, resolution):
