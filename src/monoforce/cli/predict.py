@@ -269,62 +269,13 @@ def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot,
             no_figures):
     """Predict terrain maps, the robot trajectory and contact forces from the camera images of one
     frame of SEQUENCE (a synthetic sequence or a real ROUGH folder, e.g. the MARV sample)."""
-    import torch
-
-    from ..data import MonoforceDataset
-    from ..errors import MonoforceError
-    from ..geometry import matrix_to_rpy
-    from ..learn.train import prepare_images, resolve_device
-    from ..model import MonoForce
     from ..utils.io import atomic_write_text
 
     out = Path(out_dir)
-    try:
-        dev = resolve_device(device)
-        model = MonoForce.from_checkpoint(checkpoint, device=dev)
-        ds = MonoforceDataset([sequence], horizon=max(duration, 0.1), grid=model.grid, image_size=None,
-                              cameras=cameras.split(",") if cameras else None, robot=robot or model.robot_name,
-                              heightmap=None)
-        k = _pick_frame(ds, stamp, index)
-        sample = ds[k]
-        for msg in distribution_warnings(model, checkpoint, sample, ds.sequences[0].source):
-            click.echo(f"warning: {msg}", err=True)
-        if sample.robot != model.robot_name:
-            click.echo(f"warning: the sequence is for robot {sample.robot!r}, the checkpoint for "
-                       f"{model.robot_name!r}; simulating {model.robot_name!r}", err=True)
-        ctrl, ctrl_desc = _load_controls(controls, v, w, duration, model.dt, sample)
-        batch = {name: (getattr(sample, name)[None] if isinstance(getattr(sample, name), torch.Tensor) else None)
-                 for name in ("images", "intrinsics", "distortion", "cam_to_base", "base_to_map")}
-        batch = prepare_images(model, batch, train=False, generator=None)
-        with torch.no_grad():
-            pred = model.predict(batch, torch.as_tensor(ctrl, device=dev)[None])
-    except MonoforceError as exc:
-        raise click.ClickException(str(exc)) from None
-
-    maps = {k2: v2[0].detach().cpu().numpy() for k2, v2 in pred.maps.items()}
-    traj = pred.trajectory
-    t = traj.t.cpu().numpy()
-    x, R = traj.x[0].cpu().numpy(), traj.R[0].cpu().numpy()
-    vel, om = traj.v[0].cpu().numpy(), traj.omega[0].cpu().numpy()
-    rpy = matrix_to_rpy(traj.R[0].double()).cpu().numpy()
-    out.mkdir(parents=True, exist_ok=True)
-    g = model.grid
-    visible = visible_cells(sample, maps["height_terrain"], g)
-    _savez(out / "terrain.npz", **maps, visible=visible, resolution=g.resolution, size=g.size,
-           extent=np.array(g.extent))
-    _savez(out / "trajectory.npz", t=t, x=x, R=R, v=vel, omega=om, left_map=traj.left_map[0].cpu().numpy(),
-           x0=traj.initial.x[0].cpu().numpy(), R0=traj.initial.R[0].cpu().numpy())
-    _write_csv(out / "trajectory.csv", ["t", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "wx", "wy", "wz"],
-               np.concatenate([t[:, None], x, rpy, vel, om], 1))
-    forces = points = None
-    if pred.contact_forces is not None:
-        forces = pred.contact_forces[0].cpu().numpy()
-        points = traj.points[0].cpu().numpy() if getattr(traj, "points", None) is not None else None
-        arrays = {"forces": forces, "t": t}
-        if points is not None:
-            arrays["points"] = points
-        _savez(out / "contact_forces.npz", **arrays)
-    _write_csv(out / "controls.csv", ["t", "v", "w"], np.concatenate([model.dt * np.arange(len(ctrl))[:, None], ctrl], 1))
+    model, sample, k, ctrl, ctrl_desc, pred = _run_model(sequence, stamp, index, checkpoint, v, w, controls, duration,
+                                                         robot, cameras, device)
+    traj, g = pred.trajectory, model.grid
+    maps, t, x, rpy, visible, forces, points = _write_arrays(out, model, sample, pred, ctrl)
     recorded = score = None
     if controls == "recorded":
         score = score_recorded(traj, sample, g)
@@ -352,3 +303,72 @@ def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot,
                f"max |roll| {summary['max_abs_roll_deg']:.1f}°, max |pitch| {summary['max_abs_pitch_deg']:.1f}°"
                + (f"; vs recorded: dx {score['dx_m']:.3f} m, dR {score['dR_deg']:.1f}°" if score else "")
                + f"; outputs in {out}")
+
+
+def _run_model(sequence, stamp, index, checkpoint, v, w, controls, duration, robot, cameras, device):
+    """Load the checkpoint and the frame, warn about inputs unlike the training data, and predict.
+
+    Returns ``(model, sample, frame index, controls [T, 2], controls description, prediction)``; any
+    library error becomes a one-line ClickException."""
+    import torch
+
+    from ..data import MonoforceDataset
+    from ..errors import MonoforceError
+    from ..learn.train import prepare_images, resolve_device
+    from ..model import MonoForce
+
+    try:
+        dev = resolve_device(device)
+        model = MonoForce.from_checkpoint(checkpoint, device=dev)
+        ds = MonoforceDataset([sequence], horizon=max(duration, 0.1), grid=model.grid, image_size=None,
+                              cameras=cameras.split(",") if cameras else None, robot=robot or model.robot_name,
+                              heightmap=None)
+        k = _pick_frame(ds, stamp, index)
+        sample = ds[k]
+        for msg in distribution_warnings(model, checkpoint, sample, ds.sequences[0].source):
+            click.echo(f"warning: {msg}", err=True)
+        if sample.robot != model.robot_name:
+            click.echo(f"warning: the sequence is for robot {sample.robot!r}, the checkpoint for "
+                       f"{model.robot_name!r}; simulating {model.robot_name!r}", err=True)
+        ctrl, ctrl_desc = _load_controls(controls, v, w, duration, model.dt, sample)
+        batch = {name: (getattr(sample, name)[None] if isinstance(getattr(sample, name), torch.Tensor) else None)
+                 for name in ("images", "intrinsics", "distortion", "cam_to_base", "base_to_map")}
+        batch = prepare_images(model, batch, train=False, generator=None)
+        with torch.no_grad():
+            pred = model.predict(batch, torch.as_tensor(ctrl, device=dev)[None])
+    except MonoforceError as exc:
+        raise click.ClickException(str(exc)) from None
+    return model, sample, k, ctrl, ctrl_desc, pred
+
+
+def _write_arrays(out: Path, model, sample, pred, ctrl):
+    """Write terrain.npz, trajectory.npz/.csv, contact_forces.npz (when predicted) and controls.csv.
+
+    Returns ``(maps, t [T], x [T, 3], rpy [T, 3] rad, visible [H, W], forces or None, points or None)``."""
+    from ..geometry import matrix_to_rpy
+
+    maps = {k2: v2[0].detach().cpu().numpy() for k2, v2 in pred.maps.items()}
+    traj = pred.trajectory
+    t = traj.t.cpu().numpy()
+    x, R = traj.x[0].cpu().numpy(), traj.R[0].cpu().numpy()
+    vel, om = traj.v[0].cpu().numpy(), traj.omega[0].cpu().numpy()
+    rpy = matrix_to_rpy(traj.R[0].double()).cpu().numpy()
+    out.mkdir(parents=True, exist_ok=True)
+    g = model.grid
+    visible = visible_cells(sample, maps["height_terrain"], g)
+    _savez(out / "terrain.npz", **maps, visible=visible, resolution=g.resolution, size=g.size,
+           extent=np.array(g.extent))
+    _savez(out / "trajectory.npz", t=t, x=x, R=R, v=vel, omega=om, left_map=traj.left_map[0].cpu().numpy(),
+           x0=traj.initial.x[0].cpu().numpy(), R0=traj.initial.R[0].cpu().numpy())
+    _write_csv(out / "trajectory.csv", ["t", "x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "wx", "wy", "wz"],
+               np.concatenate([t[:, None], x, rpy, vel, om], 1))
+    forces = points = None
+    if pred.contact_forces is not None:
+        forces = pred.contact_forces[0].cpu().numpy()
+        points = traj.points[0].cpu().numpy() if getattr(traj, "points", None) is not None else None
+        arrays = {"forces": forces, "t": t}
+        if points is not None:
+            arrays["points"] = points
+        _savez(out / "contact_forces.npz", **arrays)
+    _write_csv(out / "controls.csv", ["t", "v", "w"], np.concatenate([model.dt * np.arange(len(ctrl))[:, None], ctrl], 1))
+    return maps, t, x, rpy, visible, forces, points
