@@ -83,50 +83,72 @@ def write_synthetic_bag(path, version: int = 2, poses: str = "odometry", storage
         for cam in K:
             bag.write(f"/{cam}/camera_info",
                       camera_info_message(K[cam], dist[cam], width, height, t0, frames[cam], ros_version=v))
-        # base poses at 50 Hz over the whole recording (+ margins): drive forward while turning
-        pose_ns = t0 - 50_000_000 + np.arange(int((num_scans + 1) * 5 + 6), dtype=np.int64) * 20_000_000
-        tt = (pose_ns - t0) * 1e-9
-        yaw = 0.2 * tt
-        T_wb = np.stack([make_transform(_yaw(a) @ make_transform(None)[:3, :3],
-                                        [1.0 + 0.5 * t, 2.0 + 0.1 * t * t, 0.3]) for a, t in zip(yaw, tt)])
-        # a bit of roll so rotations are not only about z
-        for k, a in enumerate(0.05 * np.sin(tt)):
-            c, s = np.cos(a), np.sin(a)
-            T_wb[k, :3, :3] = T_wb[k, :3, :3] @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-        out["pose_ns"], out["T_world_base"] = pose_ns, T_wb
-        for ns, T in zip(pose_ns, T_wb):
-            if poses == "odometry":
-                bag.write("/odom", odometry_message(T, int(ns), "odom", "base_link", ros_version=v))
-            else:
-                bag.write("/tf", tf_message([(int(ns), "odom", "base_link", T)], ros_version=v))
-        cmd_ns = t0 + np.arange((num_scans + 1) * 2, dtype=np.int64) * 50_000_000
-        cmd = np.stack([0.5 + 0.1 * np.sin(np.arange(len(cmd_ns))), 0.2 * np.cos(np.arange(len(cmd_ns)))], -1)
-        out["cmd_ns"], out["cmd"] = cmd_ns, cmd
-        for ns, (cv, cw) in zip(cmd_ns, cmd):
-            if v == 2:
-                bag.write("/cmd_vel", twist_message(cv, cw, stamp=int(ns), ros_version=v))
-            else:
-                bag.write("/cmd_vel", twist_message(cv, cw, ros_version=v), stamp=int(ns))
+        out["pose_ns"], out["T_world_base"] = _write_poses(bag, v, poses, t0, num_scans)
+        out["cmd_ns"], out["cmd"] = _write_controls(bag, v, t0, num_scans)
         for cam, off in offsets.items():
-            stamps = scan_ns[:num_scans] + off
-            imgs = rng.integers(0, 256, size=(num_scans, height, width, 3), dtype=np.uint8)
-            out["images"][cam] = (stamps, imgs)
-            for ns, img in zip(stamps, imgs):
-                # recorded a few ms after capture: header stamp != bag stamp
-                if cam == "camera_left" and v == 2:
-                    msg = compressed_image_message(img, int(ns), frames[cam], fmt="png", ros_version=v)
-                else:
-                    msg = image_message(img, int(ns), frames[cam], encoding="rgb8" if cam == "camera_front" else "bgr8",
-                                        ros_version=v)
-                bag.write(f"/{cam}/image_color", msg, stamp=int(ns) + 3_000_000)
-        for k, ns in enumerate(scan_ns):
-            n = 50 + 10 * k
-            cloud = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2")])
-            for f in ("x", "y", "z"):
-                cloud[f] = rng.uniform(-5, 5, n).astype(np.float32)
-            cloud["intensity"] = rng.uniform(0, 100, n).astype(np.float32)
-            cloud["ring"] = rng.integers(0, 64, n).astype(np.uint16)
-            if k < num_scans:
-                out["clouds"].append(cloud)
-            bag.write("/points", pointcloud2_message(cloud, int(ns), "os_sensor", ros_version=v), stamp=int(ns) + 5_000_000)
+            out["images"][cam] = _write_images(bag, v, rng, cam, frames[cam], scan_ns[:num_scans] + off, width, height)
+        out["clouds"] = _write_clouds(bag, v, rng, scan_ns, num_scans)
     return out
+
+
+def _write_poses(bag, v: int, poses: str, t0: int, num_scans: int):
+    """Base poses at 50 Hz over the whole recording (+ margins), driving forward while turning with a bit
+    of roll, on ``/odom`` or ``/tf``; returns ``(stamps ns, T_world_base)``."""
+    pose_ns = t0 - 50_000_000 + np.arange(int((num_scans + 1) * 5 + 6), dtype=np.int64) * 20_000_000
+    tt = (pose_ns - t0) * 1e-9
+    yaw = 0.2 * tt
+    T_wb = np.stack([make_transform(_yaw(a) @ make_transform(None)[:3, :3],
+                                    [1.0 + 0.5 * t, 2.0 + 0.1 * t * t, 0.3]) for a, t in zip(yaw, tt)])
+    # a bit of roll so rotations are not only about z
+    for k, a in enumerate(0.05 * np.sin(tt)):
+        c, s = np.cos(a), np.sin(a)
+        T_wb[k, :3, :3] = T_wb[k, :3, :3] @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    for ns, T in zip(pose_ns, T_wb):
+        if poses == "odometry":
+            bag.write("/odom", odometry_message(T, int(ns), "odom", "base_link", ros_version=v))
+        else:
+            bag.write("/tf", tf_message([(int(ns), "odom", "base_link", T)], ros_version=v))
+    return pose_ns, T_wb
+
+
+def _write_controls(bag, v: int, t0: int, num_scans: int):
+    """cmd_vel at 20 Hz (TwistStamped in ROS 2, Twist in ROS 1); returns ``(stamps ns, [C, 2])``."""
+    cmd_ns = t0 + np.arange((num_scans + 1) * 2, dtype=np.int64) * 50_000_000
+    cmd = np.stack([0.5 + 0.1 * np.sin(np.arange(len(cmd_ns))), 0.2 * np.cos(np.arange(len(cmd_ns)))], -1)
+    for ns, (cv, cw) in zip(cmd_ns, cmd):
+        if v == 2:
+            bag.write("/cmd_vel", twist_message(cv, cw, stamp=int(ns), ros_version=v))
+        else:
+            bag.write("/cmd_vel", twist_message(cv, cw, ros_version=v), stamp=int(ns))
+    return cmd_ns, cmd
+
+
+def _write_images(bag, v: int, rng, cam: str, frame: str, stamps, width: int, height: int):
+    """Random images of one camera at ``stamps`` (recorded 3 ms after capture: header stamp != bag stamp;
+    the left camera compressed in ROS 2, bgr8 in ROS 1); returns ``(stamps, uint8 [S, H, W, 3])``."""
+    imgs = rng.integers(0, 256, size=(len(stamps), height, width, 3), dtype=np.uint8)
+    for ns, img in zip(stamps, imgs):
+        if cam == "camera_left" and v == 2:
+            msg = compressed_image_message(img, int(ns), frame, fmt="png", ros_version=v)
+        else:
+            msg = image_message(img, int(ns), frame, encoding="rgb8" if cam == "camera_front" else "bgr8",
+                                ros_version=v)
+        bag.write(f"/{cam}/image_color", msg, stamp=int(ns) + 3_000_000)
+    return stamps, imgs
+
+
+def _write_clouds(bag, v: int, rng, scan_ns, num_scans: int) -> list:
+    """Random lidar scans at ``scan_ns`` (the last one has no images near it); returns the first
+    ``num_scans`` clouds."""
+    clouds = []
+    for k, ns in enumerate(scan_ns):
+        n = 50 + 10 * k
+        cloud = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2")])
+        for f in ("x", "y", "z"):
+            cloud[f] = rng.uniform(-5, 5, n).astype(np.float32)
+        cloud["intensity"] = rng.uniform(0, 100, n).astype(np.float32)
+        cloud["ring"] = rng.integers(0, 64, n).astype(np.uint16)
+        if k < num_scans:
+            clouds.append(cloud)
+        bag.write("/points", pointcloud2_message(cloud, int(ns), "os_sensor", ros_version=v), stamp=int(ns) + 5_000_000)
+    return clouds
