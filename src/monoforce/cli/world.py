@@ -116,31 +116,11 @@ def plot_cameras(seq, k: int, path, horizon: float = 5.0) -> str | None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-    import torch
-
-    from ..geometry import project_points
 
     names = seq.camera_names
     imgs = [seq.load_images(k, [c])[0] if (seq.image_path(k, c)).exists() else None for c in names]
     cloud = seq.cloud_base(k)
-    T_wb, ok = seq.pose_at([seq.stamps[k]])
-    fut_t = seq.pose_stamps[(seq.pose_stamps > seq.stamps[k]) & (seq.pose_stamps <= seq.stamps[k] + horizon)] \
-        if seq.pose_stamps is not None else np.zeros(0)
-    fut = None
-    if ok[0] and len(fut_t):
-        T_f, okf = seq.pose_at(fut_t)
-        # the path of the point under base_link at the track bottom (lowest robot point), in the
-        # current base frame
-        try:
-            from ..physics import Robot
-
-            drop = -float(Robot.preset(seq.robot).points[:, 2].min())
-        except Exception:  # unknown robot name: a typical track bottom
-            drop = 0.1
-        p_w = T_f[okf, :3, 3] - T_f[okf, :3, 2] * drop
-        Tinv = np.linalg.inv(T_wb[0])
-        fut = p_w @ Tinv[:3, :3].T + Tinv[:3, 3]
+    has_pose, fut = _future_ground_path(seq, k, horizon)
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names) + 0.8, 3.4), squeeze=False)
     axes = axes[0]
     sc = None
@@ -152,28 +132,14 @@ def plot_cameras(seq, k: int, path, horizon: float = 5.0) -> str | None:
             ax.axis("off")
             continue
         ax.imshow(img)
-        Tcb = np.linalg.inv(cal.T_base_camera)
-        K = torch.as_tensor(cal.K, dtype=torch.float64)
-        dist = torch.as_tensor(cal.dist, dtype=torch.float64)
-        if cloud is not None and len(cloud):
-            pc = torch.as_tensor(cloud.astype(np.float64) @ Tcb[:3, :3].T + Tcb[:3, 3])
-            uv, z, val = project_points(pc, K, dist)
-            uv, z, val = uv.numpy(), z.numpy(), val.numpy()
-            val &= (uv[:, 0] >= 0) & (uv[:, 0] < cal.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cal.height) & (z < 30)
-            sc = ax.scatter(uv[val, 0], uv[val, 1], c=z[val], s=0.4, cmap="turbo", vmin=0, vmax=15, alpha=0.7)
-        if fut is not None:
-            pc = torch.as_tensor(fut @ Tcb[:3, :3].T + Tcb[:3, 3])
-            uv, z, val = project_points(pc, K, dist)
-            uv, val = uv.numpy(), val.numpy()
-            val &= (uv[:, 0] > -cal.width) & (uv[:, 0] < 2 * cal.width) & (uv[:, 1] > -cal.height) & (uv[:, 1] < 2 * cal.height)
-            if val.any():
-                ax.plot(uv[val, 0], uv[val, 1], "-", color="magenta", lw=2)
-                drawn = True
+        sc_k, drawn_k = _draw_projected(ax, cal, cloud, fut)
+        sc = sc if sc_k is None else sc_k
+        drawn = drawn or drawn_k
         ax.set_xlim(0, cal.width)
         ax.set_ylim(cal.height, 0)
         ax.set_title(name, fontsize=9)
         ax.axis("off")
-    if not ok[0]:
+    if not has_pose:
         note = "no recorded pose at this frame: no future path"
     elif fut is None:
         note = f"no recorded pose in the next {horizon:g} s: no future path"
@@ -189,6 +155,57 @@ def plot_cameras(seq, k: int, path, horizon: float = 5.0) -> str | None:
 
     save_figure(fig, path)
     return note
+
+
+def _future_ground_path(seq, k: int, horizon: float):
+    """``(has a pose at frame k, future path [P, 3] or None)``: the recorded poses of the next ``horizon`` s
+    as the point under base_link at the track bottom (lowest robot point), in frame k's base frame."""
+    import numpy as np
+
+    T_wb, ok = seq.pose_at([seq.stamps[k]])
+    fut_t = seq.pose_stamps[(seq.pose_stamps > seq.stamps[k]) & (seq.pose_stamps <= seq.stamps[k] + horizon)] \
+        if seq.pose_stamps is not None else np.zeros(0)
+    if not (ok[0] and len(fut_t)):
+        return bool(ok[0]), None
+    T_f, okf = seq.pose_at(fut_t)
+    try:
+        from ..physics import Robot
+
+        drop = -float(Robot.preset(seq.robot).points[:, 2].min())
+    except Exception:  # unknown robot name: a typical track bottom
+        drop = 0.1
+    p_w = T_f[okf, :3, 3] - T_f[okf, :3, 2] * drop
+    Tinv = np.linalg.inv(T_wb[0])
+    return True, p_w @ Tinv[:3, :3].T + Tinv[:3, 3]
+
+
+def _draw_projected(ax, cal, cloud, fut):
+    """Project the lidar points (coloured by depth, up to 30 m) and the future path (magenta) of base-frame
+    coordinates into one camera's image axes; returns ``(scatter or None, whether the path was drawn)``."""
+    import numpy as np
+    import torch
+
+    from ..geometry import project_points
+
+    Tcb = np.linalg.inv(cal.T_base_camera)
+    K = torch.as_tensor(cal.K, dtype=torch.float64)
+    dist = torch.as_tensor(cal.dist, dtype=torch.float64)
+    sc, drawn = None, False
+    if cloud is not None and len(cloud):
+        pc = torch.as_tensor(cloud.astype(np.float64) @ Tcb[:3, :3].T + Tcb[:3, 3])
+        uv, z, val = project_points(pc, K, dist)
+        uv, z, val = uv.numpy(), z.numpy(), val.numpy()
+        val &= (uv[:, 0] >= 0) & (uv[:, 0] < cal.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cal.height) & (z < 30)
+        sc = ax.scatter(uv[val, 0], uv[val, 1], c=z[val], s=0.4, cmap="turbo", vmin=0, vmax=15, alpha=0.7)
+    if fut is not None:
+        pc = torch.as_tensor(fut @ Tcb[:3, :3].T + Tcb[:3, 3])
+        uv, z, val = project_points(pc, K, dist)
+        uv, val = uv.numpy(), val.numpy()
+        val &= (uv[:, 0] > -cal.width) & (uv[:, 0] < 2 * cal.width) & (uv[:, 1] > -cal.height) & (uv[:, 1] < 2 * cal.height)
+        if val.any():
+            ax.plot(uv[val, 0], uv[val, 1], "-", color="magenta", lw=2)
+            drawn = True
+    return sc, drawn
 
 
 def plot_maps(seq, path):
