@@ -367,89 +367,101 @@ def _sun(cfg: RenderConfig) -> torch.Tensor:
 def _shade(world: World, p: torch.Tensor, d: torch.Tensor, t: torch.Tensor, cfg: RenderConfig,
            gen: torch.Generator) -> torch.Tensor:
     """Colour ``[N, 3]`` 0..1 of rays ``d [N, 3]`` hitting at ``p [N, 3]`` (``t`` inf = sky)."""
-    sc = _scene(world)
-    N = d.shape[0]
-    sky_dir = d[:, 2].clamp(-1, 1)
     sun = _sun(cfg)
-    horizon = torch.tensor([0.78, 0.83, 0.88])
-    zenith = torch.tensor([0.33, 0.52, 0.82])
-    s = sky_dir.clamp_min(0)[:, None] ** 0.6
-    sky = horizon * (1 - s) + zenith * s
-    sky = sky + 0.25 * torch.clamp((d @ sun - 0.97) / 0.03, 0, 1)[:, None] ** 2
-    out = sky.clone()
+    out = _sky(d, sun)
     hit = torch.isfinite(t)
     if bool(hit.any()):
-        ph = p[hit]
-        x, y, z = ph[:, 0], ph[:, 1], ph[:, 2]
-        m = world.cell_value("material", x, y)
-        sh = _sample(sc.shade, world.grid.half_length, x, y)  # [5, N]
-        nrm = sh[:3].T
-        nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        t0, t1, t2 = sc.textures
-        low = _tex_bilinear(t0, x, y, 0.12)      # ~1-2 m blotches
-        mid = _tex_bilinear(t1, x, y, 0.02)      # ~0.3 m
-        fine = _tex(t2, x, y, 0.01)              # ~1-3 cm grain (nearest: sharp)
-        fine2 = _tex(t2, y * 1.7 + 3.1, x * 1.7, 0.006)
-        detail = sh[3]
-        depth = z - sh[4]  # height above the support (vegetation)
-        base = material_table("color")[m]
-        alt = material_table("color_alt")[m]
-        # per-material pattern -> blend factor between base and alt colour, and brightness
-        a = torch.zeros_like(x)
-        br = torch.ones_like(x)
-        is_ = lambda k: (m == k)  # noqa: E731
-        # soil: blotchy earth with light pebbles
-        sel = is_(SOIL)
-        a = torch.where(sel, 0.5 + 0.35 * low + 0.15 * mid, a)
-        br = torch.where(sel, 1 + 0.10 * fine + 0.25 * (fine2 > 1.6).float(), br)
-        # grass: strong blade grain, yellow tips, dark between blades
-        sel = is_(GRASS)
-        a = torch.where(sel, 0.45 + 0.25 * low + 0.35 * fine + 2.0 * detail, a)
-        br = torch.where(sel, 0.8 + 0.25 * fine2.clamp(-2, 2) + 0.6 * depth.clamp(0, 0.6), br)
-        # bush: dark leafy clumps with deep gaps
-        sel = is_(BUSH)
-        leaves = (mid + 0.6 * fine)
-        a = torch.where(sel, 0.5 + 0.4 * leaves, a)
-        br = torch.where(sel, 0.75 + 0.22 * leaves.clamp(-2, 2) + 0.2 * (depth / 1.2).clamp(0, 1), br)
-        # mud: smooth, dark, wet patches (low texture contrast), specular glints below
-        sel = is_(MUD)
-        a = torch.where(sel, 0.5 + 0.45 * low, a)
-        br = torch.where(sel, 0.95 + 0.04 * fine, br)
-        # rock: grey with dark ridged cracks and speckle
-        sel = is_(ROCK)
-        cracks = (1 - 3 * mid.abs()).clamp(0, 1)
-        a = torch.where(sel, 0.3 + 0.3 * low + 0.6 * cracks, a)
-        br = torch.where(sel, 1.0 + 0.12 * fine - 0.35 * cracks, br)
-        # log: bark with stripes along its axis (stripes follow the lateral slope direction)
-        sel = is_(LOG)
-        ang = torch.atan2(nrm[:, 1], nrm[:, 0])
-        bark = torch.sin(60 * (x * torch.cos(ang) + y * torch.sin(ang)) + 3 * mid)
-        a = torch.where(sel, 0.5 + 0.4 * bark, a)
-        br = torch.where(sel, 0.9 + 0.15 * fine, br)
-        # wall: concrete blocks with mortar lines (0.25 m courses, 0.5 m blocks)
-        sel = is_(WALL)
-        course = torch.remainder(z / 0.25, 1.0)
-        along = torch.remainder((x + y) / 0.5 + 0.5 * torch.floor(z / 0.25), 1.0)
-        mortar = ((course < 0.08) | (along < 0.05)).float()
-        a = torch.where(sel, 0.3 + 0.2 * low + 0.6 * mortar, a)
-        br = torch.where(sel, 1.0 + 0.06 * fine - 0.3 * mortar, br)
-        a = a.clamp(0, 1)[:, None]
-        col = base * (1 - a) + alt * a
-        col = col * br.clamp(0.3, 1.6)[:, None]
-        lam = (nrm @ sun).clamp_min(0)
-        light = cfg.ambient + cfg.diffuse * lam
-        col = col * light[:, None]
-        # wet mud: a little Blinn-Phong specular
-        hvec = sun[None] - d[hit]
-        hvec = hvec / hvec.norm(dim=-1, keepdim=True)
-        spec = (nrm * hvec).sum(-1).clamp_min(0) ** 40 * (m == MUD).float() * (0.5 + 0.5 * low).clamp(0, 1)
-        col = col + 0.5 * spec[:, None]
-        fog = torch.exp(-t[hit] / cfg.haze_distance)[:, None]
-        col = col * fog + horizon * (1 - fog)
-        out[hit] = col
+        out[hit] = _surface_colour(world, p[hit], d[hit], t[hit], cfg, sun)
     if cfg.sensor_noise > 0:
-        out = out + cfg.sensor_noise * torch.randn(N, 3, generator=gen)
+        out = out + cfg.sensor_noise * torch.randn(d.shape[0], 3, generator=gen)
     return out.clamp(0, 1)
+
+
+_SKY_HORIZON = (0.78, 0.83, 0.88)
+_SKY_ZENITH = (0.33, 0.52, 0.82)
+
+
+def _sky(d: torch.Tensor, sun: torch.Tensor) -> torch.Tensor:
+    """Sky colour ``[N, 3]`` along ``d``: horizon to zenith gradient plus the sun's glow."""
+    horizon, zenith = torch.tensor(_SKY_HORIZON), torch.tensor(_SKY_ZENITH)
+    s = d[:, 2].clamp(-1, 1).clamp_min(0)[:, None] ** 0.6
+    sky = horizon * (1 - s) + zenith * s
+    return sky + 0.25 * torch.clamp((d @ sun - 0.97) / 0.03, 0, 1)[:, None] ** 2
+
+
+def _surface_colour(world: World, ph: torch.Tensor, d: torch.Tensor, t: torch.Tensor, cfg: RenderConfig,
+                    sun: torch.Tensor) -> torch.Tensor:
+    """Colour ``[M, 3]`` of the surface hit at ``ph [M, 3]`` by rays ``d`` at distance ``t``: the material's
+    pattern, Lambert light, a specular glint on mud, and haze towards the horizon colour."""
+    sc = _scene(world)
+    x, y, z = ph[:, 0], ph[:, 1], ph[:, 2]
+    m = world.cell_value("material", x, y)
+    sh = _sample(sc.shade, world.grid.half_length, x, y)  # [5, N]
+    nrm = sh[:3].T
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    t0, t1, t2 = sc.textures
+    tex = {"low": _tex_bilinear(t0, x, y, 0.12),      # ~1-2 m blotches
+           "mid": _tex_bilinear(t1, x, y, 0.02),      # ~0.3 m
+           "fine": _tex(t2, x, y, 0.01),              # ~1-3 cm grain (nearest: sharp)
+           "fine2": _tex(t2, y * 1.7 + 3.1, x * 1.7, 0.006)}
+    a, br = _material_pattern(m, x, y, z, nrm, sh[3], z - sh[4], tex)
+    a = a.clamp(0, 1)[:, None]
+    col = material_table("color")[m] * (1 - a) + material_table("color_alt")[m] * a
+    col = col * br.clamp(0.3, 1.6)[:, None]
+    lam = (nrm @ sun).clamp_min(0)
+    light = cfg.ambient + cfg.diffuse * lam
+    col = col * light[:, None]
+    # wet mud: a little Blinn-Phong specular
+    hvec = sun[None] - d
+    hvec = hvec / hvec.norm(dim=-1, keepdim=True)
+    spec = (nrm * hvec).sum(-1).clamp_min(0) ** 40 * (m == MUD).float() * (0.5 + 0.5 * tex["low"]).clamp(0, 1)
+    col = col + 0.5 * spec[:, None]
+    fog = torch.exp(-t / cfg.haze_distance)[:, None]
+    return col * fog + torch.tensor(_SKY_HORIZON) * (1 - fog)
+
+
+def _material_pattern(m, x, y, z, nrm, detail, depth, tex: dict):
+    """Per-material pattern of the surface points: the blend factor ``a`` between the material's base and
+    alternative colour, and the brightness ``br`` (``depth``: height above the support, vegetation)."""
+    low, mid, fine, fine2 = tex["low"], tex["mid"], tex["fine"], tex["fine2"]
+    a = torch.zeros_like(x)
+    br = torch.ones_like(x)
+    # soil: blotchy earth with light pebbles
+    sel = m == SOIL
+    a = torch.where(sel, 0.5 + 0.35 * low + 0.15 * mid, a)
+    br = torch.where(sel, 1 + 0.10 * fine + 0.25 * (fine2 > 1.6).float(), br)
+    # grass: strong blade grain, yellow tips, dark between blades
+    sel = m == GRASS
+    a = torch.where(sel, 0.45 + 0.25 * low + 0.35 * fine + 2.0 * detail, a)
+    br = torch.where(sel, 0.8 + 0.25 * fine2.clamp(-2, 2) + 0.6 * depth.clamp(0, 0.6), br)
+    # bush: dark leafy clumps with deep gaps
+    sel = m == BUSH
+    leaves = (mid + 0.6 * fine)
+    a = torch.where(sel, 0.5 + 0.4 * leaves, a)
+    br = torch.where(sel, 0.75 + 0.22 * leaves.clamp(-2, 2) + 0.2 * (depth / 1.2).clamp(0, 1), br)
+    # mud: smooth, dark, wet patches (low texture contrast), specular glints below
+    sel = m == MUD
+    a = torch.where(sel, 0.5 + 0.45 * low, a)
+    br = torch.where(sel, 0.95 + 0.04 * fine, br)
+    # rock: grey with dark ridged cracks and speckle
+    sel = m == ROCK
+    cracks = (1 - 3 * mid.abs()).clamp(0, 1)
+    a = torch.where(sel, 0.3 + 0.3 * low + 0.6 * cracks, a)
+    br = torch.where(sel, 1.0 + 0.12 * fine - 0.35 * cracks, br)
+    # log: bark with stripes along its axis (stripes follow the lateral slope direction)
+    sel = m == LOG
+    ang = torch.atan2(nrm[:, 1], nrm[:, 0])
+    bark = torch.sin(60 * (x * torch.cos(ang) + y * torch.sin(ang)) + 3 * mid)
+    a = torch.where(sel, 0.5 + 0.4 * bark, a)
+    br = torch.where(sel, 0.9 + 0.15 * fine, br)
+    # wall: concrete blocks with mortar lines (0.25 m courses, 0.5 m blocks)
+    sel = m == WALL
+    course = torch.remainder(z / 0.25, 1.0)
+    along = torch.remainder((x + y) / 0.5 + 0.5 * torch.floor(z / 0.25), 1.0)
+    mortar = ((course < 0.08) | (along < 0.05)).float()
+    a = torch.where(sel, 0.3 + 0.2 * low + 0.6 * mortar, a)
+    br = torch.where(sel, 1.0 + 0.06 * fine - 0.3 * mortar, br)
+    return a, br
 
 
 def render_cameras(world: World, T_world_base, rig: CameraRig | None = None, config: RenderConfig | None = None,
