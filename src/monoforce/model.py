@@ -28,6 +28,7 @@ from torch import nn
 
 from .errors import ConfigError, DataFormatError, ShapeError
 from .geometry import GridSpec
+from .utils.batch import batch_field
 
 CHECKPOINT_FORMAT = "monoforce-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -40,12 +41,6 @@ def shipped_checkpoint_path(name: str = "synthetic") -> Path:
     if name not in SHIPPED_CHECKPOINTS:
         raise ConfigError(f"checkpoint name must be one of {sorted(SHIPPED_CHECKPOINTS)} or a path, got {name!r}")
     return Path(__file__).resolve().parent / SHIPPED_CHECKPOINTS[name]
-
-
-def _field(batch, name):
-    if isinstance(batch, dict):
-        return batch.get(name)
-    return getattr(batch, name, None)
 
 
 def _batched(x: torch.Tensor | None, dims: int):
@@ -64,23 +59,23 @@ def encoder_inputs(batch, device=None, dtype=torch.float32) -> dict[str, torch.T
     ``cam_to_map [B,C,4,4]`` (= ``base_to_map @ cam_to_base``), ``post_rot [B,C,3,3]``,
     ``post_tran [B,C,3]``.
     """
-    images = _batched(_field(batch, "images"), 5)
+    images = _batched(batch_field(batch, "images"), 5)
     if images is None:
         raise DataFormatError("batch has no 'images' field [B, C, 3, h, w]")
     B, C = images.shape[:2]
-    intrinsics = _batched(_field(batch, "intrinsics"), 4)
-    distortion = _batched(_field(batch, "distortion"), 3)
-    cam_to_map = _batched(_field(batch, "cam_to_map"), 4)
+    intrinsics = _batched(batch_field(batch, "intrinsics"), 4)
+    distortion = _batched(batch_field(batch, "distortion"), 3)
+    cam_to_map = _batched(batch_field(batch, "cam_to_map"), 4)
     if cam_to_map is None:
-        cam_to_base = _batched(_field(batch, "cam_to_base"), 4)
-        base_to_map = _batched(_field(batch, "base_to_map"), 3)
+        cam_to_base = _batched(batch_field(batch, "cam_to_base"), 4)
+        base_to_map = _batched(batch_field(batch, "base_to_map"), 3)
         if cam_to_base is None:
             raise DataFormatError("batch needs 'cam_to_map' or 'cam_to_base' [B, C, 4, 4]")
         cam_to_map = cam_to_base if base_to_map is None else base_to_map[:, None] @ cam_to_base
     if distortion is None:
         distortion = torch.zeros(B, C, 5, dtype=intrinsics.dtype, device=intrinsics.device)
-    post_rot = _batched(_field(batch, "post_rot"), 4)
-    post_tran = _batched(_field(batch, "post_tran"), 3)
+    post_rot = _batched(batch_field(batch, "post_rot"), 4)
+    post_tran = _batched(batch_field(batch, "post_tran"), 3)
     if post_rot is None:
         post_rot = torch.eye(3, dtype=intrinsics.dtype, device=intrinsics.device).expand(B, C, 3, 3)
     if post_tran is None:

@@ -9,6 +9,7 @@ from .rotation import (
     exp_so3,
     log_so3,
     rotation_angle,
+    rotation_error,
     rpy_to_matrix,
     matrix_to_rpy,
     yaw_matrix,
@@ -30,7 +31,7 @@ from .camera import (
 )
 
 __all__ = [
-    "GridSpec", "cross", "skew", "exp_so3", "log_so3", "rotation_angle", "rpy_to_matrix",
+    "GridSpec", "cross", "skew", "exp_so3", "log_so3", "rotation_angle", "rotation_error", "rpy_to_matrix",
     "matrix_to_rpy", "yaw_matrix", "orthonormalize",
     "matrix_to_quaternion", "quaternion_to_matrix", "quaternion_to_xyzw", "quaternion_from_xyzw", "transform_points", "invert_transform",
     "project_points", "distort_normalized", "undistort_normalized", "pixel_rays",

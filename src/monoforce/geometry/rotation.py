@@ -51,6 +51,12 @@ def rotation_angle(R: torch.Tensor) -> torch.Tensor:
     return torch.atan2(sin, cos.clamp(-1.0, 1.0))
 
 
+def rotation_error(R: torch.Tensor, R_ref: torch.Tensor) -> torch.Tensor:
+    """Angle ``[...]`` rad in [0, pi] of the rotation between ``R`` and ``R_ref`` (``[..., 3, 3]``):
+    ``rotation_angle(R^T R_ref)``, the geodesic error used by every trajectory metric and fit."""
+    return rotation_angle(R.transpose(-1, -2) @ R_ref)
+
+
 def log_so3(R: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`exp_so3` for angles below pi: ``[..., 3, 3] -> [..., 3]`` rad."""
     theta = rotation_angle(R)

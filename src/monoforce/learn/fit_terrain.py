@@ -56,7 +56,8 @@ import torch.nn.functional as F
 
 from ..data.heightmap import interpolate_holes
 from ..errors import ConfigError, ShapeError
-from ..geometry import GridSpec, exp_so3, log_so3, rotation_angle
+from ..geometry import GridSpec, exp_so3, log_so3, rotation_error
+from ..utils.batch import batch_field
 from ..utils.checks import check_shape
 from .footprint import footprint_box, footprint_mask
 
@@ -197,8 +198,7 @@ class FitBatch:
         the recorded trajectory starts later. Samples without a trajectory get zero valid
         poses (status ``no_trajectory`` later), never fabricated ones.
         """
-        get = (lambda s, k, d=None: s.get(k, d)) if samples and isinstance(samples[0], dict) else \
-            (lambda s, k, d=None: getattr(s, k, d))
+        get = batch_field
         B = len(samples)
         if B == 0:
             raise ShapeError("fit_terrain needs at least one sample, got 0")
@@ -462,7 +462,7 @@ def finite_difference_velocity(t, x, R, valid, index):
 def pose_errors(x, R, x_ref, R_ref, w):
     """Mean position error (m) and rotation angle (rad) over weighted poses ``w [..., Q]``."""
     dx = torch.linalg.vector_norm(x - x_ref, dim=-1)
-    dR = rotation_angle(R.transpose(-1, -2) @ R_ref)
+    dR = rotation_error(R, R_ref)
     n = w.sum(-1).clamp_min(1e-9)
     return (torch.nan_to_num(dx, nan=1e3) * w).sum(-1) / n, (torch.nan_to_num(dR, nan=math.pi) * w).sum(-1) / n
 
