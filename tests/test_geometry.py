@@ -127,3 +127,11 @@ def test_one_quaternion_convention_w_first_and_ros_order_at_the_boundary():
     assert np.allclose(quat_to_matrix(ros), quaternion_to_matrix(q).numpy(), atol=1e-12)
     half = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))  # 180 deg about x: w = 0
     assert torch.allclose(quaternion_to_matrix(matrix_to_quaternion(half)), half, atol=1e-12)
+
+
+def test_rotation_error_is_the_geodesic_angle_between_rotations():
+    from monoforce.geometry import rotation_error, yaw_matrix
+
+    R = yaw_matrix(torch.tensor([0.0, 0.3, 3.0]))
+    R_ref = yaw_matrix(torch.tensor([0.5, 0.3, -3.0]))
+    assert torch.allclose(rotation_error(R, R_ref), torch.tensor([0.5, 0.0, 2 * math.pi - 6.0]), atol=1e-5)

@@ -20,3 +20,12 @@ def test_atomic_write_replaces_whole_file_and_keeps_old_on_error(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert stat.S_IMODE(os.stat(p).st_mode) == 0o666 & ~mask  # the permissions a plain open() gives
+
+
+def test_batch_field_reads_dicts_and_objects_alike():
+    from types import SimpleNamespace
+
+    from monoforce.utils.batch import batch_field
+
+    assert batch_field({"a": 1}, "a") == 1 and batch_field(SimpleNamespace(a=1), "a") == 1
+    assert batch_field({}, "a") is None and batch_field(SimpleNamespace(), "a", 7) == 7
