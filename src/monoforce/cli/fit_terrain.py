@@ -88,10 +88,13 @@ def fit_terrain(dataset, config, strategy, iterations, horizon, grid_size, resol
         cfg = _load_config(config, {"strategy": strategy, "iterations": iterations})
     except MonoforceError as exc:
         raise click.ClickException(f"--config {config}: {exc}" if config else str(exc)) from None
+    figure = None
+    if figures:
+        from monoforce.viz.figures import plot_fit as figure
     try:
         summary = label_dataset(dataset, cfg, GridSpec(resolution, grid_size), horizon=horizon, batch_size=batch_size,
                                 limit=limit, every=every, overwrite=overwrite, retry_failed=retry_failed,
-                                figures=figures, log=click.echo, warn=lambda msg: click.echo(msg, err=True))
+                                figure=figure, log=click.echo, warn=lambda msg: click.echo(msg, err=True))
     except MonoforceError as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(summary.table())

@@ -254,7 +254,7 @@ def _load_group(summary: LabellingSummary, datasets: dict, group: list):
     return samples, names
 
 
-def _write_results(summary: LabellingSummary, res, seq: Path, names: list, figures: bool) -> None:
+def _write_results(summary: LabellingSummary, res, seq: Path, names: list, figure) -> None:
     """Write the label (and figure) of every sample of one fitted group; record reports and failures."""
     for b, name in enumerate(names):
         rep = res.report[b]
@@ -262,18 +262,16 @@ def _write_results(summary: LabellingSummary, res, seq: Path, names: list, figur
         summary.reports.append(rep)
         if rep["status"] not in SUCCESS:
             summary.failures.append(f"{seq.name}/{name}: {rep['status']}")
-        if figures:
+        if figure is not None:
             try:
-                from ..viz.figures import plot_fit
-
-                plot_fit(res, b, seq / "labels" / "figures" / f"{name}.png", title=f"{seq.name} {name}")
+                figure(res, b, seq / "labels" / "figures" / f"{name}.png", f"{seq.name} {name}")
             except Exception as exc:  # noqa: BLE001 - a figure is never worth a lost label
                 summary.failures.append(f"{seq.name}/{name}: figure failed: {exc}")
 
 
 def label_dataset(dataset, config: FitConfig | None = None, grid: GridSpec | None = None,
                   horizon: float | None = None, batch_size: int = 4, limit: int | None = None, every: int = 1,
-                  overwrite: bool = False, retry_failed: bool = True, figures: bool = False,
+                  overwrite: bool = False, retry_failed: bool = True, figure: Callable | None = None,
                   progress: bool = True, log: Callable[[str], None] = print,
                   warn: Callable[[str], None] | None = None) -> LabellingSummary:
     """Fit and write the terrain labels of every sample of ``dataset`` (a sequence folder or a folder of them).
@@ -286,7 +284,8 @@ def label_dataset(dataset, config: FitConfig | None = None, grid: GridSpec | Non
         every: fit only every k-th frame of each sequence.
         overwrite: refit also samples with a successful label.
         retry_failed: refit samples whose label records a failure (else skip them like successful ones).
-        figures: also write ``SEQ/labels/figures/<stamp>.png`` per sample.
+        figure: ``figure(result, b, png_path, title)`` draws sample ``b`` of a FitResult into
+            ``SEQ/labels/figures/<stamp>.png`` (e.g. :func:`monoforce.viz.figures.plot_fit`); None: no figures.
         progress: show a progress bar. log / warn: where the start line and problems are reported.
 
     Returns:
@@ -334,7 +333,7 @@ def label_dataset(dataset, config: FitConfig | None = None, grid: GridSpec | Non
             summary.load_failures += len(names)
             bar.update(len(samples))
             continue
-        _write_results(summary, res, seq, names, figures)
+        _write_results(summary, res, seq, names, figure)
         bar.update(len(samples))
         bar.set_postfix(dx=f"{_median(summary.reports, 'dx_after'):.3f}")
         del res
