@@ -98,6 +98,43 @@ def interleaved(data, n, variants, threads, batch):
               f"(min {min(times[k]):.3f} s, {len(times[k])} steps)")
     print(f"speed-up {med['uncached'] / med['cached']:.2f}x; filling the cache for {n} batches took {fill:.1f} s "
           f"({cache.misses} trunk passes, {cache.bytes / 1e6:.0f} MB)")
+    # where a cached step's time goes (forward parts, then the backward + AdamW of the whole step)
+    from monoforce.encoder.splat import splat, splat_geometry
+    from monoforce.model import encoder_inputs
+
+    enc = model.encoder
+    parts = {"trunk (skipped when cached)": [], "camera head (fuse + depth/feature conv)": [], "splat": [],
+             "BEV net": [], "heads": [], "backward + AdamW": []}
+    for step, b in enumerate(batches[: min(n, 6)]):
+        bc, extra = cache.prepare(model, b, step=step)
+        inp = encoder_inputs(bc)
+        t = time.perf_counter()
+        with torch.no_grad():
+            enc.trunk_features(inp["images"])
+        parts["trunk (skipped when cached)"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        depth, feats = enc.encode_images(trunk_features=extra["trunk_features"])
+        parts["camera head (fuse + depth/feature conv)"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        vox, geo = splat(depth, feats, extra["splat_index"]), splat_geometry(depth, extra["splat_index"])
+        bev_in, _, _ = enc.bev_input(vox, geo)
+        parts["splat"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        if enc.config.channels_last:
+            bev_in = bev_in.contiguous(memory_format=torch.channels_last)
+        f = enc.bev(bev_in)
+        parts["BEV net"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        out = enc.heads(f)
+        parts["heads"].append(time.perf_counter() - t)
+        loss = sum(v.float().mean() for v in out.values())
+        t = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        parts["backward + AdamW"].append(time.perf_counter() - t)
+    for k, v in parts.items():
+        print(f"  {k:42s} {1000 * statistics.median(v):7.0f} ms per batch of {batch}")
     return {"uncached_s_per_step": med["uncached"], "cached_s_per_step": med["cached"], "fill_s": fill,
             "speedup": med["uncached"] / med["cached"]}
 

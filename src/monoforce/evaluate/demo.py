@@ -50,8 +50,8 @@ class DemoConfig:
     label_every: int = 1  # fit every k-th frame's sample
     label_batch: int = 32  # samples fitted together
     eval_horizon: float = 5.0  # s of trajectory predicted in the evaluation
-    pretrain_steps: int = 100  # optimizer steps on the rigid world
-    finetune_steps: int = 120  # optimizer steps on the vegetation world
+    pretrain_steps: int = 60  # optimizer steps on the rigid world
+    finetune_steps: int = 80  # optimizer steps on the vegetation world
     batch_size: int = 4
     completion_steps: int = 300
     # False: all three image models start from the ImageNet trunk with the same budget (a fair
