@@ -221,7 +221,7 @@ WALL_IS_A_RAMP = ("steep faces do not act as walls: a one-cell wall is a 0.1 m w
 @pytest.mark.parametrize("robot_name", [
     "marv",
     pytest.param("tradr", marks=pytest.mark.xfail(strict=True, reason=SOFT_WALL_TUNNELS)),
-    pytest.param("husky", marks=pytest.mark.xfail(strict=True, reason=SOFT_WALL_TUNNELS)),
+    "husky",
 ])
 def test_no_preset_tunnels_through_or_is_thrown_by_a_one_cell_wall(robot_name):
     """No tunnelling: a robot that ends beyond a one-cell wall went over it (its CoG rose by at least

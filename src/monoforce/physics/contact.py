@@ -133,7 +133,9 @@ def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float):
         stretch = torch.sqrt(1.0 + hx * hx + hy * hy)  # |∇φ| = 1 / n_z
         n = torch.stack([-hx, -hy, torch.ones_like(hx)], -1) / stretch.unsqueeze(-1)
     vn = (qd * n).sum(-1)
-    Nmag = m_pts * torch.relu(k * phi * stretch - d * vn) * inside  # [R, N] N, load along n
+    # spring k φ L and damping d L v_n along n: the damping scales with the stiffness along ∇φ (k L²) so
+    # that a steep face is as well damped as flat ground (same damping ratio), not an elastic wall
+    Nmag = m_pts * stretch * torch.relu(k * phi - d * vn) * inside  # [R, N] N, load along n
     # track surface velocity: u times the forward axis projected on the tangent plane (not
     # re-normalised: a face perpendicular to the forward axis, e.g. a wall, gets no drive along it)
     tv = ex - (ex * n).sum(-1, keepdim=True) * n

@@ -17,9 +17,9 @@ def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY
 
     Two modes are checked (docs/physics.md, "Stability"):
 
-    * along the contact normal, ``dt² k_eff + 2 dt d_eff <= 4 safety`` with ``k_eff = c max_cells k (1 +
-      |∇h|²)`` (the potential's stiffness along its gradient: a steep face is stiff horizontally) and
-      ``d_eff = c d_max``;
+    * along the contact normal, ``dt² k_eff + 2 dt d_eff <= 4 safety`` with ``k_eff = c max_cells k L²`` and
+      ``d_eff = c max_cells d L``, ``L² = 1 + |∇h|²`` (the contact's stiffness and damping along the
+      potential's gradient: a steep face is stiff horizontally);
     * along the ground, the friction law's damping rate at the robot's weight, ``2 dt d_f <= 4 safety`` with
       ``d_f = c μ_max g / (2 v_s)`` (beyond it the friction chatters around zero slip).
 
@@ -29,11 +29,11 @@ def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY
     safety = check_safety(safety)
     c = contact_mode_factor(robot)
     with torch.no_grad():
-        k = terrain.stiffness.detach()
+        k, d = terrain.stiffness.detach(), terrain.damping.detach()
         if normal_model == "normal" and interpolation == "bilinear":
-            k = steep_stiffness(terrain.height.detach(), k, terrain.resolution)
+            k, d = steep_contact(terrain.height.detach(), k, d, terrain.resolution)
         k = c * float(k.max())
-        d = c * float(terrain.damping.detach().max())
+        d = c * float(d.max())
         d_f = c * float(terrain.friction.detach().max()) * GRAVITY / (2.0 * float(robot.slip_scale))
     dt_normal = float("inf") if d <= 0 else 2.0 * safety / d
     if k > 0:
@@ -42,16 +42,19 @@ def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY
     return min(dt_normal, dt_friction)
 
 
-def steep_stiffness(height: torch.Tensor, stiffness: torch.Tensor, res: float) -> torch.Tensor:
-    """Per cell ``max k · (1 + max hx² + max hy²)`` over the cell's corners and edges ``[B, S-1, S-1]`` s^-2:
-    the stiffness of the contact potential along its gradient, bounded over the bilinear cell."""
+def steep_contact(height: torch.Tensor, stiffness: torch.Tensor, damping: torch.Tensor, res: float):
+    """Per cell ``[B, S-1, S-1]``: ``max k · L²`` s^-2 and ``max d · L`` s^-1 with ``L² = 1 + max hx² + max hy²``
+    over the cell's corners and edges — the stiffness and damping of the contact along the potential's
+    gradient, bounded over the bilinear cell."""
     hx2 = ((height[:, 1:, :] - height[:, :-1, :]) / res) ** 2  # [B, S-1, S] slope along x on each x-edge
     hy2 = ((height[:, :, 1:] - height[:, :, :-1]) / res) ** 2  # [B, S, S-1]
     hx2 = torch.maximum(hx2[:, :, 1:], hx2[:, :, :-1])
     hy2 = torch.maximum(hy2[:, 1:, :], hy2[:, :-1, :])
-    k = torch.maximum(torch.maximum(stiffness[:, 1:, 1:], stiffness[:, :-1, :-1]),
-                      torch.maximum(stiffness[:, 1:, :-1], stiffness[:, :-1, 1:]))
-    return k * (1.0 + hx2 + hy2)
+    def cell_max(t):
+        return torch.maximum(torch.maximum(t[:, 1:, 1:], t[:, :-1, :-1]), torch.maximum(t[:, 1:, :-1], t[:, :-1, 1:]))
+
+    L2 = 1.0 + hx2 + hy2
+    return cell_max(stiffness) * L2, cell_max(damping) * torch.sqrt(L2)
 
 
 def contact_mode_factor(robot: Robot) -> float:

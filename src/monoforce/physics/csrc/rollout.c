@@ -8,7 +8,7 @@
  *                 analytic slopes hx, hy (zero where the lookup is clamped),
  *                 analytic stiffness slopes kx, ky (likewise),
  *                 phi = h - q_z (vertical penetration), L = sqrt(1 + hx^2 + hy^2), n = (-hx, -hy, 1) / L,
- *                 N = m_i relu(k phi L - d (q'.n)) [phi > 0]   (spring = -grad of 1/2 m k phi^2 along n),
+ *                 N = m_i L relu(k phi - d (q'.n)) [phi > 0]   (spring = -grad of 1/2 m k phi^2 along n),
  *                 e_i = R d_i (the point's drive direction: its belt's pushing direction),
  *                 slip = u_i (e_i - (e_i.n) n) - (q' - (q'.n) n),
  *                 f = N n + mu N tanh(|slip|_eps / (2 v_s)) slip / |slip|_eps - 1/2 m phi^2 (kx, ky, 0) [phi > 0]
@@ -247,7 +247,7 @@ static inline int contact_normal(const mf_args *p, const real *tab, const state_
     cross(s->w, q->r, q->qd);
     for (int l = 0; l < 3; l++) q->qd[l] += s->vc[l];
     q->vn = q->qd[0] * q->n[0] + q->qd[1] * q->n[1] + q->qd[2] * q->n[2];
-    q->Nraw = q->kk * q->dh * L - q->dd * q->vn;
+    q->Nraw = L * (q->kk * q->dh - q->dd * q->vn);
     q->push = q->Nraw > 0;
     return q->push || q->kx != 0 || q->ky != 0;
 }
@@ -541,15 +541,15 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             gex[l] += gtv[l] - gtn * n[l];
             gn[l] += -en * gtv[l] - gtn * ex[l];
         }
-        /* Nm = m (kk dh L - dd vn) where it pushes, else 0 */
+        /* Nm = m L (kk dh - dd vn) where it pushes, else 0 */
         real gNraw = 0;
         if (q.push) {
             wk->g_m_pts[i] += gNm * Nraw;
             gNraw = mi * gNm;
         }
-        real gkk = gNraw * dh * L, gL = gNraw * kk * dh, gdd = -gNraw * vn;
+        real gkk = gNraw * dh * L, gL = gNraw * (kk * dh - dd * vn), gdd = -gNraw * L * vn;
         gdh += gNraw * kk * L;
-        gvn += -gNraw * dd;
+        gvn += -gNraw * L * dd;
         /* vn = qd . n */
         for (int l = 0; l < 3; l++) {
             gqd[l] += gvn * n[l];
