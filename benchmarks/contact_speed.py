@@ -4,7 +4,7 @@ Process CPU time on one thread is far less sensitive to other load than wall tim
 be compared on a busy machine. Run it on each revision (e.g. a ``git worktree`` of the old one on
 PYTHONPATH) and compare:
 
-    MONOFORCE_CACHE=/tmp/kc_old PYTHONPATH=<old worktree>/src .venv/bin/python benchmarks/contact_speed.py
+    MONOFORCE_CACHE=kernel_cache_old PYTHONPATH=<old worktree>/src .venv/bin/python benchmarks/contact_speed.py
     .venv/bin/python benchmarks/contact_speed.py
 
 Cases: B = 64 marv rollouts x T = 500 steps forward + backward (physics.py's ``euler_fb`` setup), and

@@ -12,7 +12,7 @@ with ``--json``.
 Produce the shipped checkpoint (generates the rigid and vegetation worlds if absent, fits the
 terrain labels, pretrains on rigid, fine-tunes on vegetation, exports fp16)::
 
-    .venv/bin/python benchmarks/train.py --produce-checkpoint --work /tmp/ship
+    .venv/bin/python benchmarks/train.py --produce-checkpoint --work runs/ship
 """
 from __future__ import annotations
 
