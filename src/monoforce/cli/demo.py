@@ -30,3 +30,11 @@ def demo(out_dir, quick, seeds, robot, from_shipped):
     metrics = run_demo(out_dir, cfg)
     for split, methods in metrics.items():
         click.echo(f"{split}: " + ", ".join(f"{m} Δx {r['dx_m']:.3f} m ΔR {r['dR_deg']:.2f}°" for m, r in methods.items()))
+    from monoforce.utils.io import write_summary
+
+    write_summary(out_dir, {"command": "demo", "quick": quick, "seeds": cfg.seeds, "robot": robot,
+                            "from_shipped": from_shipped, "report": "report.html", "metrics": "metrics.json",
+                            "dx_m": {split: {m: r.get("dx_m") for m, r in methods.items()}
+                                     for split, methods in metrics.items()},
+                            "dR_deg": {split: {m: r.get("dR_deg") for m, r in methods.items()}
+                                       for split, methods in metrics.items()}})

@@ -74,5 +74,13 @@ def evaluate(rigid, vegetation, model_ckpt, lss_ckpt, nogeom_ckpt, completion_pa
     click.echo((Path(out_dir) / "tables.md").read_text())
     from monoforce.evaluate.report import flat_ground_verdict
 
-    for line in flat_ground_verdict(agg):
+    verdict = flat_ground_verdict(agg)
+    for line in verdict:
         click.echo(line)
+    from monoforce.utils.io import write_summary
+
+    files = ["tables.md", "tables.json", "metrics.json", "per_sample.json"]
+    if not no_figures:
+        files += ["figures/", "ood_wall.json"]
+    write_summary(out_dir, {"command": "evaluate", "splits": {k: [str(p) for p in v] for k, v in splits.items()},
+                            "horizon_s": horizon, "files": files + ["summary.json"], "verdict": verdict})

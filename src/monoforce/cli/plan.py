@@ -201,7 +201,9 @@ def _plan(scene, heightmap, resolution, stiffness, damping, friction, goal, star
         "search_rollouts": path.n_rollouts, "search_s": path.latency,
         "known_cells_fraction": float(cm.known.float().mean()),
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    from monoforce.utils.io import write_summary
+
+    write_summary(out, summary)
     _figure(out / "plan.png", terrain, cm, path, grid, goal, start, vegetation,
             title=f"{robot_name} on {source}: {'reached' if path.reached else 'NOT reached'}, "
                   f"known cells {summary['known_cells_fraction']:.0%}")

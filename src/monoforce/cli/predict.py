@@ -21,7 +21,6 @@ far from what the checkpoint was trained on (image size, synthetic checkpoint on
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -276,7 +275,6 @@ def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot,
     from ..geometry import matrix_to_rpy
     from ..learn.train import prepare_images, resolve_device
     from ..model import MonoForce
-    from ..utils.io import atomic_write_text
 
     out = Path(out_dir)
     try:
@@ -346,7 +344,9 @@ def predict(sequence, stamp, index, checkpoint, v, w, controls, duration, robot,
         "recorded_path_errors": score,
         "files": sorted(p.name for p in out.iterdir() if not p.name.startswith(".")),
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    from ..utils.io import write_summary
+
+    write_summary(out, summary)
     click.echo(f"frame {sample.stamp_name} of {sequence}: final position "
                f"({x[-1, 0]:.2f}, {x[-1, 1]:.2f}, {x[-1, 2]:.2f}) m after {t[-1]:.1f} s; "
                f"max |roll| {summary['max_abs_roll_deg']:.1f}°, max |pitch| {summary['max_abs_pitch_deg']:.1f}°"

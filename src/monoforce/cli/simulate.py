@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 
 import click
@@ -53,7 +52,7 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
     from monoforce.physics import Robot, Terrain, initial_state, simulate as run_sim
     from monoforce.physics.scenes import scene as make_scene
     from monoforce.geometry import matrix_to_rpy
-    from monoforce.utils.io import atomic_write, atomic_write_text
+    from monoforce.utils.io import atomic_write
 
     if not duration > 0:
         raise click.BadParameter(f"--duration must be > 0 s, got {duration}")
@@ -124,7 +123,9 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
         "left_map": bool(tr.left_map[0].any()),
         "files": ["trajectory.npz", "trajectory.csv"] + ([] if no_figure else ["figure.png"]) + ["summary.json"],
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    from ..utils.io import write_summary
+
+    write_summary(out, summary)
     click.echo(f"{robot.name} on {scene_name}: {T} steps of {dt} s; final position "
                f"({fin[0]:.2f}, {fin[1]:.2f}, {fin[2]:.2f}) m; max |roll| {summary['max_abs_roll_deg']:.1f}°, "
                f"max |pitch| {summary['max_abs_pitch_deg']:.1f}°; "

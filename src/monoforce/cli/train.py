@@ -49,6 +49,11 @@ def train(config, overrides, out_dir, device, no_resume, print_config):
     if int(os.environ.get("RANK", "0")) == 0:
         best = "n/a" if result.best_val is None else f"{result.best_val:.5g}"
         click.echo(f"trained {result.step} steps; best validation L = {best}; checkpoints in {result.out_dir}")
+        from ..utils.io import write_summary
+
+        write_summary(result.out_dir, {"command": "train", "config": config, "overrides": ov, "steps": result.step,
+                                       "best_validation_loss": result.best_val,
+                                       "files": ["last.pt", "best.pt", "train.csv", "val.csv", "config.yaml"]})
 
 
 train.help = train.help.replace("SHIPPED_CONFIGS", _shipped())

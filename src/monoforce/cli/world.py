@@ -1,7 +1,6 @@
 """``monoforce world``: generate and inspect the synthetic off-road world."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -53,11 +52,11 @@ def generate(out, sequences, scene, seed, frames, robot, image_size, difficulty,
     dt = time.perf_counter() - t0
     for p in paths:
         click.echo(str(p))
-    from ..utils.io import atomic_write_text
+    from ..utils.io import write_summary
 
-    atomic_write_text(Path(out) / "summary.json", json.dumps({
+    write_summary(out, {
         "sequences": [Path(p).name for p in paths], "scene": scene, "seed": seed, "frames": frames, "robot": robot,
-        "image_size": list(hw), "difficulty": difficulty, "world_size": world_size, "seconds": dt}, indent=2))
+        "image_size": list(hw), "difficulty": difficulty, "world_size": world_size, "seconds": dt})
     click.echo(f"{len(paths)} sequence(s) x {frames} frames in {dt:.1f} s ({dt / (len(paths) * frames):.2f} s/frame); "
                f"summary in {Path(out) / 'summary.json'}")
 
@@ -99,11 +98,10 @@ def show(dataset, out, frame_list, horizon):
             plot_maps(seq, f)
             click.echo(str(f))
             written.append(f.name)
-    from ..utils.io import atomic_write_text
+    from ..utils.io import write_summary
 
-    atomic_write_text(out / "summary.json", json.dumps({"dataset": str(root), "sequences": [p.name for p in seqs],
-                                                        "horizon_s": horizon, "figures": written, "notes": notes},
-                                                       indent=2))
+    write_summary(out, {"dataset": str(root), "sequences": [p.name for p in seqs], "horizon_s": horizon,
+                        "figures": written, "notes": notes})
     click.echo(f"wrote {len(written)} figure(s) and summary.json into {out}")
 
 

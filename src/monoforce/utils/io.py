@@ -50,3 +50,15 @@ def atomic_save_torch(obj, path) -> None:
 def atomic_write_text(path, text: str) -> None:
     with atomic_write(path, "w") as f:
         f.write(text)
+
+
+def write_summary(folder, summary: dict) -> Path:
+    """``folder/summary.json`` (atomically): what a command did and produced, for people and scripts.
+
+    Every command that writes results writes one (angles in degrees, like the printed output). Values
+    that are not JSON types (paths, numpy scalars) are written as strings."""
+    import json
+
+    path = Path(folder) / "summary.json"
+    atomic_write_text(path, json.dumps(summary, indent=2, default=str))
+    return path
