@@ -287,7 +287,9 @@ class TerrainEncoder(nn.Module):
     def from_checkpoint(cls, ckpt: dict, map_location=None) -> "TerrainEncoder":
         """Rebuild from :meth:`checkpoint` output (or a path to a saved one); no ImageNet load needed."""
         if not isinstance(ckpt, dict):
-            ckpt = torch.load(ckpt, map_location=map_location or "cpu", weights_only=True)
+            from ..utils.torchfile import load_torch_file  # weights only, errors name the file
+
+            ckpt = load_torch_file(ckpt, "terrain-encoder checkpoint", map_location=map_location or "cpu")
         cfg = dict(ckpt["config"])
         cfg["pretrained"] = False  # the state dict carries the weights
         cfg["property_ranges"] = ckpt.get("property_ranges", cfg.get("property_ranges"))
