@@ -59,7 +59,7 @@ def interleaved(data, n, variants, threads, batch):
     from monoforce.learn.feature_cache import TrunkFeatureCache
     from monoforce.learn.train import build_datasets, build_model, compute_losses, derived_seed, prepare_images
 
-    cfg = config_from_dict({"seed": 0, "device": "cpu", "threads": threads, "out_dir": "/tmp/monoforce_train_cache_il",
+    cfg = config_from_dict({"seed": 0, "device": "cpu", "threads": threads, "out_dir": "runs/train_cache_interleaved",
                             "grid": {"resolution": 0.1, "size": 128},
                             "data": {"train": [str(d) for d in data], "val_fraction": 0.0, "image_size": [96, 160],
                                      "batch_size": batch, "horizon": 4.0},
@@ -142,7 +142,7 @@ def interleaved(data, n, variants, threads, batch):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", nargs="*", default=None, help="sequence folders or folders of sequences")
-    ap.add_argument("--work", default="/tmp/monoforce_train_cache")
+    ap.add_argument("--work", default="runs/train_cache")
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--variants", type=int, default=4)

@@ -35,7 +35,7 @@ def main():
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--horizon", type=float, default=5.0)
-    ap.add_argument("--work", default="/tmp/monoforce_world_flatness")
+    ap.add_argument("--work", default="runs/world_flatness")
     ap.add_argument("--scenes", default="rigid,vegetation")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
