@@ -37,3 +37,12 @@ def test_train_and_evaluate_write_a_summary(tmp_path):
     summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
     assert summary["command"] == "evaluate" and "metrics.json" in summary["files"]
     assert all((tmp_path / "ev" / f).exists() for f in summary["files"] if not f.endswith("/"))
+
+
+def test_ros_import_bag_writes_a_summary(tmp_path):
+    seq = write_toy_sequence(tmp_path / "seq", frames=3, pose_frames=40)
+    assert CliRunner().invoke(main, ["ros", "export-sequence", str(seq), str(tmp_path / "bag")]).exit_code == 0
+    res = CliRunner().invoke(main, ["ros", "import-bag", str(tmp_path / "bag"), str(tmp_path / "imp")])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "imp" / "summary.json").read_text())
+    assert summary["command"] == "ros import-bag" and summary["num_frames"] == 3

@@ -98,6 +98,11 @@ def import_bag_cmd(bag, out, config_path, robot, overwrite, progress):
             raise _bag_error(bag, exc) from None
         raise
     click.echo(str(report))
+    import dataclasses
+
+    from monoforce.utils.io import write_summary
+
+    write_summary(out, {"command": "ros import-bag", "bag": str(bag), **dataclasses.asdict(report)})
 
 
 @ros.command("example-config")
