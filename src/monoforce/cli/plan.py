@@ -178,7 +178,7 @@ def _write_plan(out: Path, terrain, cm, path, sim_dt, goal, start, source, robot
     import torch
 
     from monoforce.geometry import matrix_to_rpy
-    from monoforce.utils.io import atomic_write, atomic_write_text
+    from monoforce.utils.io import atomic_write, atomic_write_text, write_summary
 
     out.mkdir(parents=True, exist_ok=True)
     with atomic_write(out / "costmap.npz") as f:
@@ -205,7 +205,7 @@ def _write_plan(out: Path, terrain, cm, path, sim_dt, goal, start, source, robot
         "search_rollouts": path.n_rollouts, "search_s": path.latency,
         "known_cells_fraction": float(cm.known.float().mean()),
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    write_summary(out, summary)
     return summary
 
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 
 import click
@@ -49,7 +48,7 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
     import torch
 
     from monoforce.physics import initial_state, simulate as run_sim
-    from monoforce.utils.io import atomic_write_text
+    from monoforce.utils.io import write_summary
 
     if not duration > 0:
         raise click.BadParameter(f"--duration must be > 0 s, got {duration}")
@@ -70,7 +69,7 @@ def simulate(robot_name, scene, heightmap, resolution, size, speed, yaw_rate, co
                           title=f"{robot.name} on {scene_name}: {duration:g} s at v={speed:g} m/s, w={yaw_rate:g} rad/s"
                           if controls_file is None else f"{robot.name} on {scene_name}: controls {controls_file}")
     summary = _summary(tr, rpy, ctrl, robot, scene_name, dt, controls_file, speed, yaw_rate, (sx, sy, syaw), no_figure)
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    write_summary(out, summary)
     fin, tipped = summary["final_position_m"], summary["tipped_over"]
     click.echo(f"{robot.name} on {scene_name}: {summary['steps']} steps of {dt} s; final position "
                f"({fin[0]:.2f}, {fin[1]:.2f}, {fin[2]:.2f}) m; max |roll| {summary['max_abs_roll_deg']:.1f}°, "

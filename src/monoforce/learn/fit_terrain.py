@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -58,7 +58,6 @@ from ..data.heightmap import interpolate_holes
 from ..errors import ConfigError, ShapeError
 from ..geometry import GridSpec, exp_so3, log_so3, rotation_error
 from ..utils.batch import batch_field
-from ..utils.checks import check_shape
 from .footprint import footprint_box, footprint_mask
 
 STRATEGIES = ("single", "chunks", "multiple_shooting", "curriculum")
