@@ -363,7 +363,9 @@ def read_map_file(path, what: str = "map") -> tuple[np.ndarray, dict]:
     except DataFormatError:
         raise
     except Exception as exc:  # missing, truncated zip, bad header, pickled object array ...
-        raise DataFormatError(f"{what} {p} is not a readable {p.suffix} file ({type(exc).__name__}: {exc})") from None
+        kind = "heightmap" if "height" in what else "map"
+        raise DataFormatError(f"{what}: cannot read {kind}: {p} is not a readable {p.suffix} file "
+                              f"({type(exc).__name__}: {exc})") from None
     if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
         raise DataFormatError(f"{what} must hold a square [H, W] map, got shape {list(arr.shape)} in {p}")
     if not np.all(np.isfinite(arr)):
