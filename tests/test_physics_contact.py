@@ -353,7 +353,8 @@ def _plane(slope, size=96, dtype=torch.float32):
     return (slope * X)[None]
 
 
-NO_STATIC_FRICTION = "no static friction yet: regularized Coulomb creeps (|s| = 2 v_s atanh(tan θ / μ))"
+NO_STATIC_FRICTION = ("the default (regularized Coulomb) law creeps (|s| = 2 v_s atanh(tan θ / μ)); "
+                      "friction_model='stick' holds (tests/test_physics_friction.py)")
 
 
 @pytest.mark.xfail(strict=True, reason=NO_STATIC_FRICTION)

@@ -64,7 +64,7 @@ class ContactModel:
         """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
         ``u [R, N]`` m/s, drive directions ``ex [R, N, 3]`` (map frame); also returns the penetration
         ``[R, N]`` m."""
-        return terrain_forces(*self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs)
+        return terrain_forces(*self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs)[:2]
 
 
 def grid_coords(qx, qy, S: int, res: float):
@@ -114,7 +114,7 @@ def bilinear_slopes(corners, a, b, a1, b1, sx, sy):
     return ((c10 - c00) * b1 + (c11 - c01) * b) * sx, ((c01 - c00) * a1 + (c11 - c10) * a) * sy
 
 
-def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float):
+def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float, bristle=None, dt: float = 0.0):
     """Passive spring-damper contact + friction-circle traction per point (docs/physics.md).
 
     The spring force is minus the gradient of the contact potential ``U_i = ½ m_i k φ_i²`` with
@@ -122,7 +122,11 @@ def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float):
     conservative even where the surface is steep); damping acts along the unit normal, and the normal
     load is clamped at zero (no adhesion), which only ever removes energy.
 
-    Returns ``f [R, N, 3]`` N and the penetration ``φ [R, N]`` m."""
+    Friction: the regularized Coulomb law (``bristle=None``), or, with ``bristle [R, N, 3]`` m (each
+    point's tangential deflection, map frame) and the step ``dt`` s, static friction
+    (:func:`stick_friction`).
+
+    Returns ``f [R, N, 3]`` N, the penetration ``φ [R, N]`` m and the new bristle deflections (or None)."""
     phi = h - q[..., 2]
     inside = (phi > 0).to(q.dtype)
     if hx is None:  # vertical normal: the paper's simpler model (not passive on slopes, docs/physics.md)
@@ -140,10 +144,37 @@ def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float):
     # re-normalised: a face perpendicular to the forward axis, e.g. a wall, gets no drive along it)
     tv = ex - (ex * n).sum(-1, keepdim=True) * n
     slip = u.unsqueeze(-1) * tv - (qd - vn.unsqueeze(-1) * n)
-    smag = torch.sqrt((slip * slip).sum(-1) + SLIP_EPS * SLIP_EPS)
-    ft_scale = mu * Nmag * torch.tanh(smag * (0.5 / vs)) / smag  # 2σ(x)-1 = tanh(x/2)
-    f = Nmag.unsqueeze(-1) * n + ft_scale.unsqueeze(-1) * slip
+    if bristle is None:
+        smag = torch.sqrt((slip * slip).sum(-1) + SLIP_EPS * SLIP_EPS)
+        ft_scale = mu * Nmag * torch.tanh(smag * (0.5 / vs)) / smag  # 2σ(x)-1 = tanh(x/2)
+        ft = ft_scale.unsqueeze(-1) * slip
+    else:
+        ft, bristle = stick_friction(bristle, n, slip, k, d, mu, Nmag, m_pts, dt)
+    f = Nmag.unsqueeze(-1) * n + ft
     if kx is not None:  # -∂U/∂(x, y) from the stiffness varying along the ground: -½ m φ² ∇k
         g = -0.5 * m_pts * phi * phi * inside
         f = f + torch.stack([g * kx, g * ky, torch.zeros_like(g)], -1)
-    return f, phi
+    return f, phi, bristle
+
+
+def stick_friction(bristle, n, slip, k, d, mu, Nmag, m_pts, dt: float):
+    """Static (stick-slip) friction: a tangential spring-damper per contact point, capped at ``μ N``.
+
+    Each point in contact carries a deflection ``z [R, N, 3]`` m of a bristle anchored on the ground
+    (``friction_model="stick"``, docs/physics.md): kept in the current tangent plane, stretched by the slip
+    ``s`` (m/s) over the step, it pulls with ``m (k z + d s)`` — the contact's own stiffness and damping per
+    unit mass — while that is inside the friction circle (the point sticks: no creep); beyond it the force
+    is ``μ N`` along it and the bristle yields to match. A point that leaves contact releases its bristle.
+
+    Returns the friction force ``[R, N, 3]`` N and the new deflections ``[R, N, 3]`` m."""
+    z = bristle - (bristle * n).sum(-1, keepdim=True) * n
+    z = z + dt * slip
+    m, kk, dd = m_pts.unsqueeze(-1), k.unsqueeze(-1), d.unsqueeze(-1)
+    trial = m * (kk * z + dd * slip)
+    size = torch.sqrt((trial * trial).sum(-1) + 1e-24)
+    cap = mu * Nmag
+    slide = (size > cap).unsqueeze(-1)
+    ft = torch.where(slide, (cap / size).unsqueeze(-1) * trial, trial)
+    z = torch.where(slide, (ft / m - dd * slip) / kk, z)
+    pushing = (Nmag > 0).unsqueeze(-1)
+    return torch.where(pushing, ft, torch.zeros_like(ft)), torch.where(pushing, z, torch.zeros_like(z))

@@ -68,7 +68,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
              flippers=None, method: str = "euler", control_mode: str = "twist",
              external_force: Callable | None = None, return_contacts: bool | str = False, substeps="auto",
              interpolation: str = "bilinear", normal_model: str = "normal", safety: float = DEFAULT_SAFETY,
-             compile: bool = False, backend: str = "auto") -> Trajectory:
+             compile: bool = False, backend: str = "auto", friction_model: str = "regularized") -> Trajectory:
     """Simulate robots driving over terrain.
 
     Args:
@@ -100,6 +100,9 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         normal_model: ``"normal"`` (force along the surface normal, default) or ``"vertical"``.
         safety: fraction of the explicit stability limit allowed (see :func:`max_stable_dt`).
         compile: run the torch engine's step through ``torch.compile`` (warm-up cost; see BENCHMARKS.md).
+        friction_model: ``"regularized"`` (default, the paper's: a regularized Coulomb law, smooth in the
+            slip, but a parked robot creeps) or ``"stick"`` (static friction: a tangential spring-damper per
+            contact capped at μN, so a robot below the friction angle stays put; torch engine only).
         backend: how ``method="euler"`` is computed — ``"auto"`` (default): the compiled C rollout kernel
             (:mod:`monoforce.physics.kernel`, forward and hand-derived reverse pass, parallel over
             rollouts) when the call is on the CPU and uses only what it supports, else the torch engine;
@@ -120,14 +123,14 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
     dtype, device = terrain.dtype, terrain.device
     robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
-    _check_options(method, return_contacts, backend)
+    _check_options(method, return_contacts, backend, friction_model=friction_model)
     if method == "fused":
         from .fused import simulate_fused
 
         return simulate_fused(robot, terrain, controls, dt=dt, state=state, compile=compile, flippers=flippers,
                               control_mode=control_mode, external_force=external_force,
                               return_contacts=return_contacts, substeps=substeps, interpolation=interpolation,
-                              normal_model=normal_model, safety=safety)
+                              normal_model=normal_model, safety=safety, friction_model=friction_model)
     _check_options(interpolation=interpolation, normal_model=normal_model)
     dt = float(dt)
     if not (dt > 0) or not math.isfinite(dt):
@@ -148,7 +151,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         why = kernel.unsupported_reason(robot, terrain, external_force=external_force, return_contacts=return_contacts,
                                         interpolation=interpolation, normal_model=normal_model,
                                         control_mode=control_mode,
-                                        point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0)
+                                        point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0,
+                                        friction_model=friction_model)
         if why is None:
             return _run_kernel(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
                                return_contacts, lead, K)
@@ -157,22 +161,26 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     if method == "adjoint":
         if return_contacts:
             raise ConfigError("method='adjoint' does not return contact forces; use method='euler'")
+        if friction_model != "regularized":
+            raise ConfigError("method='adjoint' integrates an ODE; friction_model='stick' has per-point bristle "
+                              "state updated per step: use method='euler'")
         from .adjoint import simulate_adjoint
 
         return simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode, external_force,
                                 n_sub, interpolation, normal_model, lead)
     return _run_torch_engine(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
-                             interpolation, normal_model, external_force, return_contacts, compile, lead, K)
+                             interpolation, normal_model, external_force, return_contacts, compile, lead, K,
+                             friction_model == "stick")
 
 
 def _check_options(method="euler", return_contacts=False, backend="auto", interpolation="bilinear",
-                   normal_model="normal") -> None:
+                   normal_model="normal", friction_model="regularized") -> None:
     """ConfigError naming the option when one of simulate's string options is not one it knows."""
     allowed = {"method": ("euler", "adjoint", "fused"), "return_contacts": (False, True, "total"),
                "backend": ("auto", "kernel", "torch"), "interpolation": ("bilinear", "nearest"),
-               "normal_model": ("normal", "vertical")}
+               "normal_model": ("normal", "vertical"), "friction_model": ("regularized", "stick")}
     given = {"method": method, "return_contacts": return_contacts, "backend": backend,
-             "interpolation": interpolation, "normal_model": normal_model}
+             "interpolation": interpolation, "normal_model": normal_model, "friction_model": friction_model}
     for name, value in given.items():
         if not any(value is a or (type(value) is type(a) and value == a) for a in allowed[name]):
             raise ConfigError(f"{name} must be one of {list(allowed[name])}, got {value!r}")
@@ -218,8 +226,9 @@ def _substeps(robot: Robot, terrain: Terrain, dt: float, substeps, safety: float
 
 def _run_torch_engine(robot: Robot, terrain: Terrain, controls, dt: float, st0: State, fmode, fl, n_sub: int,
                       control_mode: str, interpolation: str, normal_model: str, external_force, return_contacts,
-                      compile: bool, lead: tuple, K: int) -> Trajectory:
-    """The torch engine: the step as torch ops with autograd through every step (``backend="torch"``)."""
+                      compile: bool, lead: tuple, K: int, stick: bool = False) -> Trajectory:
+    """The torch engine: the step as torch ops with autograd through every step (``backend="torch"``);
+    ``stick``: static friction (per-point bristle deflections carried in the step state)."""
     dtype, device = terrain.dtype, terrain.device
     Rn, T, C = controls.shape[0], controls.shape[1], controls.shape[2]
     B = lead[0]
@@ -234,6 +243,8 @@ def _run_torch_engine(robot: Robot, terrain: Terrain, controls, dt: float, st0: 
         pts_const, dirs_const = flipper_pose(robot, fl)  # [R, N, 3] each
     # CoG state from the base_link state
     state = cog_state(st0, cog, Rn)
+    if stick:
+        state = state + (torch.zeros(Rn, robot.num_points, 3, dtype=dtype, device=device),)
     step = model.step
     xs, Rs, vs, ws, fs, qs = [], [], [], [], [], []
     hdt = dt / n_sub
@@ -245,7 +256,7 @@ def _run_torch_engine(robot: Robot, terrain: Terrain, controls, dt: float, st0: 
             want = bool(return_contacts) and j == n_sub - 1
             state, f, q = step(state, u, pb, db, world_off, hdt, (k * n_sub + j) * hdt, external_force, want,
                                compile)
-        xc, vc, Rm, w = state
+        xc, vc, Rm, w = state[:4]
         xs.append(xc)
         Rs.append(Rm)
         vs.append(vc)

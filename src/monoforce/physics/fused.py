@@ -195,9 +195,10 @@ class _Rollout(torch.autograd.Function):
 # ----------------------------------------------------------------------------- public entry point
 def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None, control_mode: str = "twist",
                     external_force=None, return_contacts: bool = False, substeps="auto", interpolation: str = "bilinear",
-                    normal_model: str = "normal") -> bool:
+                    normal_model: str = "normal", friction_model: str = "regularized") -> bool:
     """Whether :func:`simulate_fused` runs these settings itself (else it calls ``engine.simulate``)."""
     return (interpolation == "bilinear" and normal_model == "normal" and external_force is None
+            and friction_model == "regularized"
             and not return_contacts and substeps in (1, "auto") and control_mode in ("twist", "tracks")
             and flippers is None)
 
@@ -218,7 +219,7 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
         :class:`Trajectory` with rollout shape ``[B]`` or ``[B, K]`` (no contact forces).
     """
     opts = {k: kwargs[k] for k in ("flippers", "control_mode", "external_force", "return_contacts", "substeps",
-                                   "interpolation", "normal_model") if k in kwargs}
+                                   "interpolation", "normal_model", "friction_model") if k in kwargs}
     unknown = set(kwargs) - set(opts) - {"safety"}
     if unknown:
         raise ConfigError(f"simulate_fused got unknown arguments {sorted(unknown)}")

@@ -52,9 +52,9 @@ class Points(NamedTuple):
 
 
 def kinematics(state, pb, S: int, res: float) -> Points:
-    """Points of the CoG ``state = (xc [R, 3], vc [R, 3], Rm [R, 3, 3], w [R, 3])`` with body points
+    """Points of the CoG ``state = (xc [R, 3], vc [R, 3], Rm [R, 3, 3], w [R, 3][, bristle])`` with body points
     ``pb [N, 3]`` or ``[R, N, 3]`` m relative to the CoG (body axes)."""
-    xc, vc, Rm, w = state
+    xc, vc, Rm, w = state[:4]
     r = torch.matmul(pb, Rm.transpose(-1, -2))  # [R, N, 3]
     q = xc.unsqueeze(-2) + r
     qd = vc.unsqueeze(-2) + cross(w.unsqueeze(-2), r)
@@ -79,10 +79,14 @@ def dynamics(vals, pts: Points, u, db, ext, state, body: Body, cfg: StepConfig):
     """Forces from the gathered corners ``vals [R, N, 4 ch, 4 corners]``, then one semi-implicit Euler step.
 
     ``u [R, N]`` m/s track speeds, ``db`` drive directions ``[N, 3]`` or ``[R, N, 3]`` (body axes), ``ext``
-    external forces ``[R, N, 3]`` N or None. Returns the next ``state`` and the terrain forces ``f [R, N, 3]``."""
-    xc, vc, Rm, w = state
-    f, _ = terrain_forces(*interpolate(vals, pts.a, pts.b, pts.inx, pts.iny, cfg.res, cfg.nearest, cfg.vertical),
-                          pts.q, pts.qd, u, torch.matmul(db, Rm.transpose(-1, -2)), body.m_pts, cfg.vs)
+    external forces ``[R, N, 3]`` N or None. ``state`` is ``(xc, vc, Rm, w)``, with a fifth entry, the
+    points' bristle deflections ``[R, N, 3]`` m, under static friction. Returns the next ``state`` and the
+    terrain forces ``f [R, N, 3]``."""
+    xc, vc, Rm, w = state[:4]
+    bristle = state[4] if len(state) > 4 else None
+    f, _, bristle = terrain_forces(*interpolate(vals, pts.a, pts.b, pts.inx, pts.iny, cfg.res, cfg.nearest,
+                                                cfg.vertical), pts.q, pts.qd, u, torch.matmul(db, Rm.transpose(-1, -2)),
+                                   body.m_pts, cfg.vs, bristle, cfg.dt)
     ftot = f if ext is None else f + ext
     vdot, wdot = rigid_body_rates(ftot.sum(-2), cross(pts.r, ftot).sum(-2), Rm, w, body)
     dt = cfg.dt
@@ -90,7 +94,7 @@ def dynamics(vals, pts: Points, u, db, ext, state, body: Body, cfg: StepConfig):
     w = w + dt * wdot
     xc = xc + dt * vc
     Rm = exp_so3(w * dt) @ Rm
-    return (xc, vc, Rm, w), f
+    return ((xc, vc, Rm, w) if bristle is None else (xc, vc, Rm, w, bristle)), f
 
 
 def full_step(table, world_off, state, u, pb, db, body: Body, cfg: StepConfig):

@@ -1,0 +1,114 @@
+"""Static friction (``simulate(..., friction_model="stick")``): a parked robot stays parked below the friction
+angle, slides above it, drives and turns like the default law, creates no energy, and stays differentiable.
+
+The default regularized Coulomb law creeps on slopes (tests/test_physics_contact.py keeps that as a strict
+xfail); this option is its fix, on the torch engine."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+import monoforce as mf
+from monoforce.physics import State, place_on_terrain
+
+STICK = dict(friction_model="stick")
+
+
+def _slope(deg: float, size: int = 96, res: float = 0.1, dtype=torch.float32):
+    X, _ = mf.Terrain.flat(size=size, resolution=res).grid.meshgrid()
+    return (X * math.tan(math.radians(deg))).to(dtype)[None]
+
+
+def _parked(robot, terrain, settle_steps=100, steps=1000, **kw):
+    """Place, let the robot settle with zero controls, then return how far it moves in ``steps`` more."""
+    st = place_on_terrain(robot, terrain)
+    first = mf.simulate(robot, terrain, torch.zeros(1, settle_steps, 2), state=st, **kw).final
+    tr = mf.simulate(robot, terrain, torch.zeros(1, steps, 2), state=first, **kw)
+    return float((tr.x[0, -1] - first.x[0]).norm()), tr
+
+
+def test_parked_at_half_the_friction_angle_stays_put():
+    mu = 0.6
+    deg = 0.5 * math.degrees(math.atan(mu))  # 15.5 deg
+    moved, tr = _parked(mf.Robot.preset("tradr"), mf.Terrain(_slope(deg), friction=mu), **STICK)
+    assert moved < 0.01  # < 1 cm in 10 s (the regularized law creeps ~0.5 m here)
+    assert float(tr.v[0, -1].norm()) < 1e-3
+
+
+@pytest.mark.parametrize("robot_name", ["tradr", "husky"])
+def test_the_hold_slide_threshold_is_the_friction_angle(robot_name):
+    mu = 0.6
+    robot = mf.Robot.preset(robot_name)
+    _, below = _parked(robot, mf.Terrain(_slope(math.degrees(math.atan(mu)) - 1.0), friction=mu), steps=300, **STICK)
+    _, above = _parked(robot, mf.Terrain(_slope(math.degrees(math.atan(mu)) + 1.0), friction=mu), steps=300, **STICK)
+    # 1 deg below atan mu it holds: after a few cm (the unevenly loaded contacts near the limit re-share the
+    # load; each simulate call starts with relaxed bristles) it stands still
+    assert float((below.x[0, -1] - below.x[0, -100]).norm()) < 1e-3 and float(below.v[0, -1].norm()) < 1e-3
+    # 1 deg above it slides, accelerating at about g (sin - mu cos) = 0.14 m/s^2
+    assert float(above.v[0, -1].norm()) > 0.5 and float(above.v[0, -1].norm()) > float(above.v[0, 0].norm())
+
+
+def test_drives_at_track_speed_and_turns_like_the_regularized_law():
+    robot, terrain = mf.Robot.preset("marv"), mf.Terrain.flat(size=128)
+    straight = mf.simulate(robot, terrain, torch.tensor([0.6, 0.0]).expand(1, 400, 2), **STICK)
+    assert float(straight.v[0, -50:, 0].mean()) == pytest.approx(0.6, abs=0.01)
+    turns = [float(mf.simulate(robot, terrain, torch.tensor([0.4, 0.5]).expand(1, 400, 2), friction_model=fm)
+                   .omega[0, -50:, 2].mean()) for fm in ("stick", "regularized")]
+    assert 0.0 < turns[0] < 0.5 and turns[0] == pytest.approx(turns[1], rel=0.2)  # skid-steer: slower than 0.5
+
+
+def test_coasting_into_a_step_never_gains_energy():
+    dt64 = torch.float64
+    robot = mf.Robot.preset("tradr").to(dt64)
+    X, _ = mf.Terrain.flat(size=96).grid.meshgrid()
+    terrain = mf.Terrain(torch.where(X > 1.0, 0.6, 0.0).to(dt64)[None], friction=0.8)
+    st = place_on_terrain(robot, terrain, x=-1.0)
+    st = State(st.x, st.R, torch.tensor([[1.0, 0.0, 0.0]], dtype=dt64), torch.zeros(1, 3, dtype=dt64))
+    tr = mf.simulate(robot, terrain, torch.zeros(1, 300, 2, dtype=dt64), state=st, **STICK)
+    M, J, cog = float(robot.mass), robot.inertia, robot.cog
+    R = tr.R[0]
+    xc = tr.x[0] + R @ cog
+    vc = tr.v[0] + torch.linalg.cross(tr.omega[0], R @ cog)
+    wb = (R.transpose(-1, -2) @ tr.omega[0].unsqueeze(-1)).squeeze(-1)
+    E = 0.5 * M * (vc ** 2).sum(-1) + 0.5 * (wb * (wb @ J.T)).sum(-1) + M * 9.81 * xc[:, 2]
+    E0 = 0.5 * M * 1.0 + M * 9.81 * float((st.x[0] + st.R[0] @ cog)[2])
+    assert float(E.max()) <= E0 + 0.05 * 0.5 * M  # within 5 % of the start's kinetic energy (integrator)
+    assert float(R[:, 2, 2].min()) > 0.9  # not flipped
+
+
+@pytest.mark.parametrize("what", ["height", "friction"])
+def test_gradients_match_finite_differences(what):
+    dt64 = torch.float64
+    robot = mf.Robot.preset("husky").to(dt64)
+    g = torch.Generator().manual_seed(0)
+    bump = 0.03 * torch.randn(1, 24, 24, generator=g, dtype=dt64)
+    ctrl = torch.zeros(1, 40, 2, dtype=dt64)
+    ctrl[..., 0], ctrl[..., 1] = 0.5, 0.6  # driving and turning: sticking and sliding points
+    st = place_on_terrain(robot, mf.Terrain(bump))
+    st = State(st.x - torch.tensor([[0, 0, 0.01]], dtype=dt64), st.R, torch.tensor([[0.3, 0, 0]], dtype=dt64),
+               torch.zeros(1, 3, dtype=dt64))
+
+    def run(v):
+        terrain = mf.Terrain(v if what == "height" else bump, friction=v if what == "friction" else 0.7)
+        tr = mf.simulate(robot, terrain, ctrl, state=st, **STICK)
+        return torch.cat([tr.x[0, -1], tr.R[0, -1].flatten(), tr.v[0, -1]])
+
+    base = bump + 0.002 * torch.rand(bump.shape, generator=g, dtype=dt64) if what == "height" else \
+        0.7 + 0.05 * torch.rand(bump.shape, generator=g, dtype=dt64)
+    assert gradcheck(run, (base.requires_grad_(True),), eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True)
+
+
+def test_runs_on_the_torch_engine_and_the_kernel_says_why_not():
+    robot, terrain = mf.Robot.preset("husky"), mf.Terrain(_slope(10.0, size=32))
+    ctrl = torch.zeros(1, 20, 2)
+    auto = mf.simulate(robot, terrain, ctrl, **STICK)
+    torch.testing.assert_close(auto.x, mf.simulate(robot, terrain, ctrl, backend="torch", **STICK).x)
+    with pytest.raises(mf.errors.ConfigError, match="friction_model='regularized' only"):
+        mf.simulate(robot, terrain, ctrl, backend="kernel", **STICK)
+    with pytest.raises(mf.errors.ConfigError, match="friction_model"):
+        mf.simulate(robot, terrain, ctrl, friction_model="static")
+    with pytest.raises(mf.errors.ConfigError, match="method='euler'"):
+        mf.simulate(robot, terrain, ctrl, method="adjoint", **STICK)
