@@ -2,7 +2,7 @@
 angle, slides above it, drives and turns like the default law, creates no energy, and stays differentiable.
 
 The default regularized Coulomb law creeps on slopes (tests/test_physics_contact.py keeps that as a strict
-xfail); this option is its fix, on the torch engine."""
+xfail); this option is its fix, on both backends."""
 from __future__ import annotations
 
 import math
@@ -101,13 +101,62 @@ def test_gradients_match_finite_differences(what):
     assert gradcheck(run, (base.requires_grad_(True),), eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True)
 
 
-def test_runs_on_the_torch_engine_and_the_kernel_says_why_not():
+def test_kernel_equals_the_torch_engine_with_static_friction():
+    """The C kernel's forward and hand-derived reverse pass implement the same bristles (float64, 1e-9):
+    sub-steps, flippers, a batch of worlds, gradients to heights, friction and controls."""
+    dt64 = torch.float64
+    for name, nsub, flippers in (("husky", 3, None), ("marv", 2, [0.3, 0.3, -0.2, -0.2])):
+        robot = mf.Robot.preset(name).to(dt64)
+        g = torch.Generator().manual_seed(1)
+        base = torch.nn.functional.interpolate(torch.randn(2, 1, 8, 8, generator=g, dtype=dt64), size=(32, 32),
+                                               mode="bilinear")[:, 0]
+        h = (0.05 * base).requires_grad_(True)
+        mu = (0.5 + 0.3 * torch.rand(2, 32, 32, generator=g, dtype=dt64)).requires_grad_(True)
+        ctrl = torch.zeros(2, 100, 2, dtype=dt64)
+        ctrl[0, :, 0], ctrl[0, :, 1], ctrl[1, 50:, 0] = 0.6, 0.5, 0.4
+        ctrl.requires_grad_(True)
+        kw = {} if flippers is None else {"flippers": torch.tensor(flippers, dtype=dt64)}
+        st = place_on_terrain(robot, mf.Terrain(h.detach()), flippers=kw.get("flippers"))
+        # start 1 cm sunk: no point grazes the surface at phi ~ 0, where the two implementations' rounding could
+        # decide differently whether a bristle starts (the model is continuous there, but it has memory)
+        st = State(st.x - torch.tensor([0.0, 0.0, 0.01], dtype=dt64), st.R, st.v, st.omega)
+        out = {}
+        for backend in ("torch", "kernel"):
+            tr = mf.simulate(robot, mf.Terrain(h, friction=mu), ctrl, state=st, backend=backend, substeps=nsub,
+                             **STICK, **kw)
+            loss = tr.x[:, -1, :2].sum() + tr.x[..., 2].mean() + tr.R[:, -1].sum()
+            out[backend] = (tr.x.detach(),) + torch.autograd.grad(loss, (h, mu, ctrl))
+        for a, b in zip(out["torch"], out["kernel"]):
+            assert float((a - b).abs().max()) <= 1e-9 * (1.0 + float(a.abs().max()))
+
+
+def test_gradcheck_through_the_kernel():
+    dt64 = torch.float64
+    robot = mf.Robot.preset("husky").to(dt64)
+    g = torch.Generator().manual_seed(0)
+    bump = 0.03 * torch.randn(1, 24, 24, generator=g, dtype=dt64)
+    ctrl = torch.zeros(1, 30, 2, dtype=dt64)
+    ctrl[..., 0], ctrl[..., 1] = 0.5, 0.6
+    st = place_on_terrain(robot, mf.Terrain(bump))
+    st = State(st.x - torch.tensor([[0, 0, 0.01]], dtype=dt64), st.R, torch.tensor([[0.3, 0, 0]], dtype=dt64),
+               torch.zeros(1, 3, dtype=dt64))
+
+    def run(mu):
+        tr = mf.simulate(robot, mf.Terrain(bump, friction=mu), ctrl, state=st, backend="kernel", **STICK)
+        return torch.cat([tr.x[0, -1], tr.v[0, -1]])
+
+    mu = (0.7 + 0.05 * torch.rand(bump.shape, generator=g, dtype=dt64)).requires_grad_(True)
+    assert gradcheck(run, (mu,), eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True)
+
+
+def test_options_and_backends():
     robot, terrain = mf.Robot.preset("husky"), mf.Terrain(_slope(10.0, size=32))
     ctrl = torch.zeros(1, 20, 2)
-    auto = mf.simulate(robot, terrain, ctrl, **STICK)
+    auto = mf.simulate(robot, terrain, ctrl, **STICK)  # the kernel
     torch.testing.assert_close(auto.x, mf.simulate(robot, terrain, ctrl, backend="torch", **STICK).x)
-    with pytest.raises(mf.errors.ConfigError, match="friction_model='regularized' only"):
-        mf.simulate(robot, terrain, ctrl, backend="kernel", **STICK)
+    from monoforce.physics.fused import simulate_fused  # falls back to the engine for static friction
+
+    torch.testing.assert_close(auto.x, simulate_fused(robot, terrain, ctrl, **STICK).x)
     with pytest.raises(mf.errors.ConfigError, match="friction_model"):
         mf.simulate(robot, terrain, ctrl, friction_model="static")
     with pytest.raises(mf.errors.ConfigError, match="method='euler'"):

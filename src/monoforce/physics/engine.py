@@ -155,7 +155,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                                         friction_model=friction_model)
         if why is None:
             return _run_kernel(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
-                               return_contacts, lead, K)
+                               return_contacts, lead, K, friction_model == "stick")
         if backend == "kernel":
             raise ConfigError(f"backend='kernel' cannot run this call: {why}")
     if method == "adjoint":
@@ -189,7 +189,7 @@ def _check_options(method="euler", return_contacts=False, backend="auto", interp
 
 
 def _run_kernel(robot: Robot, terrain: Terrain, controls, dt: float, st0: State, fmode, fl, n_sub: int,
-                control_mode: str, return_contacts, lead: tuple, K: int) -> Trajectory:
+                control_mode: str, return_contacts, lead: tuple, K: int, stick: bool = False) -> Trajectory:
     """The C rollout kernel on ``controls [R, T, C]`` (the caller checked that it supports the call)."""
     from . import kernel
 
@@ -197,7 +197,7 @@ def _run_kernel(robot: Robot, terrain: Terrain, controls, dt: float, st0: State,
     pts, dirs = (None, None) if fmode is None else flipper_pose(robot, fl)  # [R, N, 3] or [R, T, N, 3]
     cog = robot.cog.to(terrain.dtype)
     xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls, dt, *cog_state(st0, cog, Rn), n_sub, control_mode, K,
-                                       points=pts, drive_dirs=dirs)
+                                       points=pts, drive_dirs=dirs, stick=stick)
     out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
     if return_contacts:
         out.contact_force_total = Ft.reshape(*lead, T, 3)

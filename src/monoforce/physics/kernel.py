@@ -62,7 +62,8 @@ class _Args(ctypes.Structure):
                                                    "g_ctrl", "g_xc0", "g_vc0", "g_R0", "g_w0", "g_pb", "g_m_pts",
                                                    "g_mass", "g_J", "g_Jinv", "Ft", "gFt")]
                 + [(n, ctypes.c_int64) for n in ("pb_rs", "pb_ts")]
-                + [(n, ctypes.c_void_p) for n in ("db", "g_db")])
+                + [(n, ctypes.c_void_p) for n in ("db", "g_db")]
+                + [("stick", ctypes.c_int64), ("Z", ctypes.c_void_p)])
 
 
 def _cpu_key() -> str:
@@ -272,8 +273,8 @@ def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=F
         return "the kernel implements normal_model='normal' only"
     if external_force is not None:
         return "the kernel has no external_force hook"
-    if friction_model != "regularized":
-        return "the kernel implements friction_model='regularized' only (static friction runs on the torch engine)"
+    if friction_model not in ("regularized", "stick"):
+        return f"unknown friction_model {friction_model!r}"
     if return_contacts and return_contacts != "total":
         return "the kernel returns the total contact force only (return_contacts='total'), not per point"
     if control_mode not in ("twist", "tracks"):
@@ -314,7 +315,7 @@ class _Rollout(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, mass, J, J_inv):
-        S, K, Bw, res, dt, vs, n_sub = cfg
+        S, K, Bw, res, dt, vs, n_sub, stick = cfg
         ins = [t.detach().contiguous() for t in (table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv)]
         table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
         R_, T, C = ctrl.shape
@@ -324,10 +325,13 @@ class _Rollout(torch.autograd.Function):
         Ft = torch.empty_like(X)
         args = _args(cfg, ins, float(mass), R_, T, C, pb.shape[-2])
         args.X, args.V, args.Rt, args.W, args.Ft = _ptr(X), _ptr(V), _ptr(Rt), _ptr(W), _ptr(Ft)
+        # static friction: the bristles at the start of every step, for the reverse pass (only if one follows)
+        Z = torch.empty(R_, T, pb.shape[-2], 3, dtype=table.dtype) if stick and any(ctx.needs_input_grad) else None
+        args.Z = _ptr(Z)
         _check(getattr(_load(), "mf_forward_" + _suffix(table.dtype))(ctypes.byref(args)))
         ctx.cfg = cfg
         ctx.mass = float(mass)
-        ctx.save_for_backward(*ins, X, V, Rt, W)
+        ctx.save_for_backward(*ins, X, V, Rt, W, *(() if Z is None else (Z,)))
         return X, V, Rt, W, Ft
 
     @staticmethod
@@ -335,7 +339,7 @@ class _Rollout(torch.autograd.Function):
     def backward(ctx, gX, gV, gR, gW, gFt):
         cfg = ctx.cfg
         saved = ctx.saved_tensors
-        ins, (X, V, Rt, W) = list(saved[:12]), saved[12:]
+        ins, (X, V, Rt, W), Z = list(saved[:12]), saved[12:16], (saved[16] if len(saved) > 16 else None)
         table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
         need = ctx.needs_input_grad  # (cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, mass, J, J_inv)
         R_, T, C = ctrl.shape
@@ -355,6 +359,7 @@ class _Rollout(torch.autograd.Function):
         args.want_table, args.want_ctrl, args.want_params = int(need[1]), int(need[2]), int(want_params)
         args.X, args.V, args.Rt, args.W = _ptr(X), _ptr(V), _ptr(Rt), _ptr(W)
         args.gX, args.gV, args.gR, args.gW = _ptr(gX), _ptr(gV), _ptr(gR), _ptr(gW)
+        args.Z = _ptr(Z)
         if gFt is not None:
             gFt = gFt.contiguous()
             args.gFt = _ptr(gFt)
@@ -379,13 +384,14 @@ def _suffix(dtype) -> str:
 
 
 def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
-    S, K, Bw, res, dt, vs, n_sub = cfg
+    S, K, Bw, res, dt, vs, n_sub, stick = cfg
     table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
     a = _Args()
     a.R, a.T, a.N, a.C, a.S, a.K, a.Bw = R_, T, N, C, S, K, Bw
     a.nthreads, a.substeps = max(1, torch.get_num_threads()), n_sub
     a.res, a.dt, a.vs, a.mass = res, dt, vs, mass
     a.gravity, a.slip_eps = GRAVITY, SLIP_EPS
+    a.stick = int(stick)
     if pb.dim() == 2:  # one [N, 3] for every rollout and step
         a.pb_rs, a.pb_ts = 0, 0
     elif pb.dim() == 3:  # [R, N, 3]: constant flippers
@@ -398,7 +404,7 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
 
 
 def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, control_mode: str, K: int, points=None,
-            drive_dirs=None):
+            drive_dirs=None, stick: bool = False):
     """Run the kernel. ``ctrl [R, T, C]``, CoG state ``xc0, vc0 [R, 3]`` m, m/s, ``R0 [R, 3, 3]``,
     ``w0 [R, 3]`` rad/s (R = B K rollouts, rollout ``r`` on world ``r // K``, or all on world 0 when the
     terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each. ``points``: body points
@@ -419,6 +425,7 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     pb = (robot.points if points is None else points).to(dtype) - cog
     db = (robot.drive_dir if drive_dirs is None else drive_dirs).to(dtype)
     J = robot.inertia.to(dtype)
-    cfg = (S, int(K), terrain.batch_size, float(terrain.resolution), float(dt), float(robot.slip_scale), int(n_sub))
+    cfg = (S, int(K), terrain.batch_size, float(terrain.resolution), float(dt), float(robot.slip_scale), int(n_sub),
+           bool(stick))
     return _Rollout.apply(cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, robot.point_masses.to(dtype),
                           robot.mass.to(dtype), J, torch.linalg.inv(J))

@@ -70,6 +70,8 @@ typedef struct {
     int64_t pb_rs, pb_ts;
     const void *db;     /* drive directions (body axes), same layout as pb */
     void *g_db;         /* their cotangents, same layout as g_pb */
+    int64_t stick;      /* static friction: a bristle deflection per contact point (friction_model='stick') */
+    void *Z;            /* [R, T, N, 3] bristles at the start of each step (forward writes, reverse reads), or NULL */
 } mf_args;
 
 typedef struct {
@@ -165,6 +167,9 @@ typedef struct {
     real *px, *py, *pz;    /* the body points, structure of arrays */
     real *dx, *dy, *dz;    /* their drive directions */
     real *g_db;            /* [N, 3] private */
+    real *z, *zn;          /* [N, 3] bristle deflections before / after the (sub-)step (stick friction) */
+    real *gz, *gz2;        /* [N, 3] cotangents of the bristles after / before the (sub-)step */
+    real *zsub;            /* [substeps, N, 3] sub-step start bristles (reverse) */
     real *u, *gu;          /* [N] track speeds of the step and their cotangents */
     int *base, *flags, *contact;
     state_t *sub;          /* [substeps] sub-step start states (backward) */
@@ -214,7 +219,9 @@ typedef struct {
     const real *v00, *v10, *v01, *v11; /* corner rows: h, k, d, mu */
     real a, b, sx, sy, dh, w00, w10, w01, w11, kk, dd, mu, hx, hy, kx, ky, L, nz, n[3], r[3], qd[3], vn, Nraw;
     real Nm, gk, en, tv[3], slip[3], smag, th, G, ft, f[3];
+    real zin[3], zn_dot, T[3], size, cap, fv[3], zn[3]; /* stick friction: bristle in, trial force, out */
     int push; /* Nraw > 0: the normal load (and the friction) act */
+    int slide; /* stick friction: the trial force left the friction circle */
 } contact_t;
 
 /* Lookup, normal, penetration and normal-force magnitude of point i (dh = phi > 0); returns whether it
@@ -252,9 +259,31 @@ static inline int contact_normal(const mf_args *p, const real *tab, const state_
     return q->push || q->kx != 0 || q->ky != 0;
 }
 
-/* Normal force, friction-circle traction and stiffness-gradient force of a point below the surface
- * (forward axis ex, track speed u). */
-static inline void contact_force(const mf_args *p, const real *ex, real u, real m, contact_t *q) {
+/* Static friction of a pushing point (physics/contact.py stick_friction): the bristle zin, projected on
+ * the tangent plane and stretched by the slip over dt, pulls with m (k z + d s) inside the friction
+ * circle mu N; beyond it the force is mu N along that and the bristle yields to match. */
+static inline void stick_force(real m, real dt, contact_t *q) {
+    const real *n = q->n, *s = q->slip;
+    q->zn_dot = q->zin[0] * n[0] + q->zin[1] * n[1] + q->zin[2] * n[2];
+    real z2[3], t2 = 0;
+    for (int l = 0; l < 3; l++) {
+        z2[l] = q->zin[l] - q->zn_dot * n[l] + dt * s[l];
+        q->T[l] = m * (q->kk * z2[l] + q->dd * s[l]);
+        t2 += q->T[l] * q->T[l];
+    }
+    q->size = sqrt(t2 + 1e-24);
+    q->cap = q->mu * q->Nm;
+    q->slide = q->size > q->cap;
+    for (int l = 0; l < 3; l++) {
+        q->fv[l] = q->slide ? q->cap / q->size * q->T[l] : q->T[l];
+        q->zn[l] = q->slide ? (q->fv[l] / m - q->dd * s[l]) / q->kk : z2[l];
+    }
+}
+
+/* Normal force, friction (regularized, or stick with the bristle zin over dt) and stiffness-gradient
+ * force of a point below the surface (drive direction ex, track speed u). */
+static inline void contact_force(const mf_args *p, const real *ex, real u, real m, const real *zin, real dt,
+                                 contact_t *q) {
     const real c = 0.5 / p->vs, eps2 = p->slip_eps * p->slip_eps;
     const real *n = q->n;
     q->Nm = q->push ? m * q->Nraw : 0;
@@ -266,11 +295,22 @@ static inline void contact_force(const mf_args *p, const real *ex, real u, real 
         q->slip[l] = u * q->tv[l] - q->qd[l] + q->vn * n[l];
         s2 += q->slip[l] * q->slip[l];
     }
-    q->smag = sqrt(s2 + eps2);
-    q->th = tanh(q->smag * c);
-    q->G = q->th / q->smag;
-    q->ft = q->mu * q->Nm * q->G;
-    for (int l = 0; l < 3; l++) q->f[l] = q->Nm * n[l] + q->ft * q->slip[l];
+    if (p->stick) {
+        q->smag = 1; q->th = q->G = q->ft = 0; /* the regularized law's intermediates, unused */
+        q->zin[0] = zin[0]; q->zin[1] = zin[1]; q->zin[2] = zin[2];
+        if (q->push) {
+            stick_force(m, dt, q);
+        } else {
+            for (int l = 0; l < 3; l++) q->fv[l] = q->zn[l] = 0;
+        }
+    } else {
+        q->smag = sqrt(s2 + eps2);
+        q->th = tanh(q->smag * c);
+        q->G = q->th / q->smag;
+        q->ft = q->mu * q->Nm * q->G;
+        for (int l = 0; l < 3; l++) q->fv[l] = q->ft * q->slip[l];
+    }
+    for (int l = 0; l < 3; l++) q->f[l] = q->Nm * n[l] + q->fv[l];
     q->f[0] += q->gk * q->kx;
     q->f[1] += q->gk * q->ky;
 }
@@ -283,7 +323,8 @@ static inline void drive_axis(const worker_t *wk, const real *R, int i, real *e)
 
 /* Phase 1 over all points: lever arms, grid coordinates and the penetration of the bilinear
  * height; phase 2 over the points below the surface: full contact force, summed into F, tau. */
-static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *u, forces_t *out) {
+static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *zin, real dt, const real *u,
+                         forces_t *out) {
     const mf_args *p = wk->p;
     const int N = (int)p->N, S = (int)p->S;
     const real *m_pts = (const real *)p->m_pts;
@@ -296,13 +337,15 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
         if (wk->dh[i] > 0) wk->contact[nc++] = i;
     real F[3] = {0, 0, 0}, tau[3] = {0, 0, 0};
     int kept = 0;
+    if (p->stick) memset(wk->zn, 0, sizeof(real) * 3 * N); /* points out of contact release their bristle */
     for (int t = 0; t < nc; t++) {
         contact_t q;
         if (!contact_normal(p, tab, s, wk, wk->contact[t], &q)) continue;
         wk->contact[kept++] = q.i; /* the reverse pass visits only the points with a force */
         real ex[3];
         drive_axis(wk, R, q.i, ex);
-        contact_force(p, ex, u[q.i], m_pts[q.i], &q);
+        contact_force(p, ex, u[q.i], m_pts[q.i], p->stick ? zin + 3 * q.i : NULL, dt, &q);
+        if (p->stick) memcpy(wk->zn + 3 * q.i, q.zn, sizeof(q.zn));
         real rf[3];
         cross(q.r, q.f, rf);
         for (int l = 0; l < 3; l++) {
@@ -403,15 +446,18 @@ static void *forward_worker(void *arg) {
         const real *tab = world_table(p, (const real *)p->table, r);
         state_t s, o;
         load_state(p, r, &s);
+        if (p->stick) memset(wk->z, 0, sizeof(real) * 3 * p->N); /* bristles start relaxed */
         for (int64_t k = 0; k < T; k++) {
             track_speeds(p, r, k, u);
             if (points_vary(p)) load_points(wk, r, k);
+            if (p->stick && p->Z) memcpy((real *)p->Z + 3 * p->N * (r * T + k), wk->z, sizeof(real) * 3 * p->N);
             forces_t fo;
             for (int64_t j = 0; j < p->substeps; j++) {
                 body_t bt;
-                point_forces(wk, tab, &s, u, &fo);
+                point_forces(wk, tab, &s, wk->z, dt, u, &fo);
                 body_step(p, &s, &fo, dt, &o, &bt);
                 s = o;
+                if (p->stick) { real *t = wk->z; wk->z = wk->zn; wk->zn = t; }
             }
             if (p->Ft) memcpy((real *)p->Ft + 3 * (r * T + k), fo.F, 3 * sizeof(real));
             memcpy((real *)p->X + 3 * (r * T + k), s.xc, 3 * sizeof(real));
@@ -427,8 +473,63 @@ static void *forward_worker(void *arg) {
 /* Reverse pass of one (sub-)step at the start state s: the cotangent g of its output state is
  * replaced by the cotangent of s; gu [N] receives the track-speed cotangents; the map, point and
  * parameter gradients are accumulated into the worker's buffers. */
-static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s, const real *u, real dt,
-                     const real *gFt, real *g_pb, real *g_db, state_t *g, real *gu) {
+/* Reverse pass of the stick friction of a pushing point: gf is the cotangent of its friction force,
+ * gzn that of its new bristle; adds to the slip, normal, load, mu, k, d and mass cotangents and writes the
+ * cotangent of its old bristle into gzin. */
+static void stick_vjp(const contact_t *q, real m, real dt, const real *gf, const real *gzn, real *gslip, real *gn,
+                      real *gNm, real *gmu, real *gkk, real *gdd, real *gm, real *gzin) {
+    const real *n = q->n, *s = q->slip, kk = q->kk, dd = q->dd;
+    real z2[3], gT[3], gz2[3], gcap = 0, gs[3] = {0, 0, 0};
+    for (int l = 0; l < 3; l++) z2[l] = q->zin[l] - q->zn_dot * n[l] + dt * s[l];
+    if (q->slide) {
+        real gfv[3], Th[3], d1 = 0, d2 = 0, d3 = 0, d4 = 0;
+        for (int l = 0; l < 3; l++) {
+            gfv[l] = gf[l] + gzn[l] / (m * kk); /* zn = (fv / m - d s) / k */
+            gs[l] = -dd / kk * gzn[l];
+            d1 += s[l] * gzn[l];
+            d2 += q->zn[l] * gzn[l];
+            d3 += q->fv[l] * gzn[l];
+            Th[l] = q->T[l] / q->size;
+        }
+        *gdd += -d1 / kk;
+        *gkk += -d2 / kk;
+        *gm += -d3 / (m * m * kk);
+        for (int l = 0; l < 3; l++) d4 += Th[l] * gfv[l]; /* fv = cap T / |T| */
+        gcap = d4;
+        for (int l = 0; l < 3; l++) {
+            gT[l] = q->cap / q->size * (gfv[l] - d4 * Th[l]);
+            gz2[l] = 0;
+        }
+    } else {
+        for (int l = 0; l < 3; l++) { gT[l] = gf[l]; gz2[l] = gzn[l]; }
+    }
+    /* T = m (k z2 + d s) */
+    real zT = 0, sT = 0, uT = 0;
+    for (int l = 0; l < 3; l++) {
+        gz2[l] += m * kk * gT[l];
+        gs[l] += m * dd * gT[l];
+        zT += z2[l] * gT[l];
+        sT += s[l] * gT[l];
+        uT += (kk * z2[l] + dd * s[l]) * gT[l];
+    }
+    *gkk += m * zT;
+    *gdd += m * sT;
+    *gm += uT;
+    /* z2 = zin - (zin.n) n + dt s */
+    real ng = gz2[0] * n[0] + gz2[1] * n[1] + gz2[2] * n[2];
+    for (int l = 0; l < 3; l++) {
+        gs[l] += dt * gz2[l];
+        gzin[l] = gz2[l] - ng * n[l];
+        gn[l] += -q->zn_dot * gz2[l] - ng * q->zin[l];
+        gslip[l] += gs[l];
+    }
+    /* cap = mu Nm */
+    *gmu += q->Nm * gcap;
+    *gNm += q->mu * gcap;
+}
+
+static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s, const real *zin, const real *u,
+                     real dt, const real *gFt, real *g_pb, real *g_db, state_t *g, real *gu) {
     const mf_args *p = wk->p;
     const int64_t S = p->S;
     const real M = p->mass;
@@ -437,9 +538,10 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
     forces_t fo;
     body_t bt;
     state_t o;
-    point_forces(wk, tab, s, u, &fo);
+    point_forces(wk, tab, s, zin, dt, u, &fo);
     body_step(p, s, &fo, dt, &o, &bt);
     const real *R = s->R;
+    if (p->stick) memset(wk->gz2, 0, sizeof(real) * 3 * p->N); /* bristles out of contact: no cotangent */
     state_t gi; /* cotangent of the start state */
     real gvp[3], gwp[3], gE[9], gphi[3];
     /* x' = x + dt v' */
@@ -494,7 +596,7 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         real ex[3], gex[3] = {0, 0, 0};
         contact_normal(p, tab, s, wk, wk->contact[t], &q);
         drive_axis(wk, R, q.i, ex);
-        contact_force(p, ex, u[q.i], m_pts[q.i], &q);
+        contact_force(p, ex, u[q.i], m_pts[q.i], p->stick ? zin + 3 * q.i : NULL, dt, &q);
         /* the forward's intermediates, by the names of the formulas */
         const int i = q.i;
         const real a = q.a, b = q.b, sx = q.sx, sy = q.sy, dh = q.dh, w00 = q.w00, w10 = q.w10, w01 = q.w01;
@@ -515,17 +617,24 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         real gkx = gk * gf[0], gky = gk * gf[1];
         wk->g_m_pts[i] += ggk * (-0.5 * dh * dh);
         real gdh = ggk * (-mi * dh);
-        /* f = Nm n + ft slip */
+        /* f = Nm n + fv */
         real gNm = gf[0] * n[0] + gf[1] * n[1] + gf[2] * n[2];
-        real gft = gf[0] * slip[0] + gf[1] * slip[1] + gf[2] * slip[2];
-        real gn[3], gslip[3], gqd[3];
-        for (int l = 0; l < 3; l++) { gn[l] = Nm * gf[l]; gslip[l] = ft * gf[l]; }
-        /* ft = mu Nm G, G = tanh(c smag) / smag */
-        real gmu = gft * Nm * G;
-        gNm += gft * mu * G;
-        real gG = gft * mu * Nm;
-        real gsmag = gG * (c * (1 - th * th) - G) / smag;
-        for (int l = 0; l < 3; l++) gslip[l] += gsmag * slip[l] / smag;
+        real gn[3], gslip[3], gqd[3], gmu = 0, gkk_f = 0, gdd_f = 0;
+        for (int l = 0; l < 3; l++) { gn[l] = Nm * gf[l]; gslip[l] = 0; }
+        if (p->stick) {
+            if (q.push)
+                stick_vjp(&q, mi, dt, gf, wk->gz + 3 * i, gslip, gn, &gNm, &gmu, &gkk_f, &gdd_f, &wk->g_m_pts[i],
+                          wk->gz2 + 3 * i);
+        } else {
+            /* fv = ft slip, ft = mu Nm G, G = tanh(c smag) / smag */
+            real gft = gf[0] * slip[0] + gf[1] * slip[1] + gf[2] * slip[2];
+            for (int l = 0; l < 3; l++) gslip[l] = ft * gf[l];
+            gmu = gft * Nm * G;
+            gNm += gft * mu * G;
+            real gG = gft * mu * Nm;
+            real gsmag = gG * (c * (1 - th * th) - G) / smag;
+            for (int l = 0; l < 3; l++) gslip[l] += gsmag * slip[l] / smag;
+        }
         /* slip = u tv - qd + vn n */
         gu[i] += gslip[0] * tv[0] + gslip[1] * tv[1] + gslip[2] * tv[2];
         real gvn = gslip[0] * n[0] + gslip[1] * n[1] + gslip[2] * n[2];
@@ -547,7 +656,7 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             wk->g_m_pts[i] += gNm * Nraw;
             gNraw = mi * gNm;
         }
-        real gkk = gNraw * dh * L, gL = gNraw * (kk * dh - dd * vn), gdd = -gNraw * L * vn;
+        real gkk = gNraw * dh * L + gkk_f, gL = gNraw * (kk * dh - dd * vn), gdd = -gNraw * L * vn + gdd_f;
         gdh += gNraw * kk * L;
         gvn += -gNraw * L * dd;
         /* vn = qd . n */
@@ -626,6 +735,7 @@ static void *backward_worker(void *arg) {
         real *gtab = wk->g_table ? (real *)world_table(p, wk->g_table, r) : NULL;
         state_t g, s;
         memset(&g, 0, sizeof(g));
+        if (p->stick) memset(wk->gz, 0, sizeof(real) * 3 * N); /* the final bristles feed no loss */
         for (int64_t k = T - 1; k >= 0; k--) {
             /* cotangent of the state after step k: from step k + 1 and from the loss */
             const real *ox = (const real *)p->gX + 3 * (r * T + k), *ov = (const real *)p->gV + 3 * (r * T + k);
@@ -640,17 +750,22 @@ static void *backward_worker(void *arg) {
             real *g_pb = points_vary(p) ? (real *)p->g_pb + pofs : wk->g_pb;
             real *g_db = points_vary(p) ? (real *)p->g_db + pofs : wk->g_db;
             memset(gu, 0, sizeof(real) * N);
-            /* sub-step start states, recomputed from the step's start */
+            /* sub-step start states (and bristles), recomputed from the step's start */
             wk->sub[0] = s;
+            if (p->stick) memcpy(wk->zsub, (const real *)p->Z + 3 * N * (r * T + k), sizeof(real) * 3 * N);
             for (int64_t j = 1; j < nsub; j++) {
                 forces_t fo;
                 body_t bt;
-                point_forces(wk, tab, &wk->sub[j - 1], u, &fo);
+                point_forces(wk, tab, &wk->sub[j - 1], wk->zsub + 3 * N * (j - 1), dt, u, &fo);
                 body_step(p, &wk->sub[j - 1], &fo, dt, &wk->sub[j], &bt);
+                if (p->stick) memcpy(wk->zsub + 3 * N * j, wk->zn, sizeof(real) * 3 * N);
             }
             const real *gFt = p->gFt ? (const real *)p->gFt + 3 * (r * T + k) : NULL;
-            for (int64_t j = nsub - 1; j >= 0; j--)
-                step_vjp(wk, tab, gtab, &wk->sub[j], u, dt, j == nsub - 1 ? gFt : NULL, g_pb, g_db, &g, gu);
+            for (int64_t j = nsub - 1; j >= 0; j--) {
+                step_vjp(wk, tab, gtab, &wk->sub[j], p->stick ? wk->zsub + 3 * N * j : NULL, u, dt,
+                         j == nsub - 1 ? gFt : NULL, g_pb, g_db, &g, gu);
+                if (p->stick) { real *t = wk->gz; wk->gz = wk->gz2; wk->gz2 = t; }
+            }
             if (p->want_ctrl) {
                 real *gc = (real *)p->g_ctrl + (r * T + k) * C;
                 for (int64_t cc = 0; cc < C; cc++) {
@@ -690,6 +805,13 @@ static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, i
     wk->u = wk->rx + 9 * N; wk->gu = wk->rx + 10 * N;
     wk->dx = wk->rx + 11 * N; wk->dy = wk->rx + 12 * N; wk->dz = wk->rx + 13 * N;
     wk->flags = wk->base + N; wk->contact = wk->base + 2 * N;
+    if (p->stick) { /* bristles: z, zn; reverse also gz, gz2 and the sub-step starts */
+        int64_t nsub = p->substeps > 0 ? p->substeps : 1;
+        wk->z = (real *)calloc(3 * N * (reverse ? 4 + nsub : 2), sizeof(real));
+        if (!wk->z) return -1;
+        wk->zn = wk->z + 3 * N;
+        if (reverse) { wk->gz = wk->z + 6 * N; wk->gz2 = wk->z + 9 * N; wk->zsub = wk->z + 12 * N; }
+    }
     load_points(wk, 0, 0);
     return 0;
 }
@@ -699,6 +821,11 @@ static void free_worker(worker_t *wk) {
     free(wk->base);
     free(wk->sub);
     free(wk->g_pb);
+    /* z, zn, gz, gz2 are swapped while running: free the block through whichever points at its start */
+    real *zs[4] = {wk->z, wk->zn, wk->gz, wk->gz2}, *lo = NULL;
+    for (int t = 0; t < 4; t++)
+        if (zs[t] && (!lo || zs[t] < lo)) lo = zs[t];
+    free(lo);
 }
 
 static int run(const mf_args *p, int reverse) {
