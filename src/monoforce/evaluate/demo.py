@@ -124,17 +124,17 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
 
 
 def fit_labels(cfg: DemoConfig, seqs: list, log):
-    from ..cli.fit_terrain import fit_terrain as fit_cmd
+    """Terrain labels H_t* of every sequence through :func:`monoforce.learn.label_dataset` (resumable:
+    labelled samples are skipped, failed ones retried)."""
+    from ..learn import FitConfig, label_dataset
 
-    args = ["--iterations", str(cfg.label_iterations), "--horizon", str(cfg.label_horizon),
-            # the physics is dispatch-bound: one batch of all samples costs about as much as one sample
-            "--batch-size", str(cfg.label_batch),
-            "--grid-size", str(cfg.grid_size), "--resolution", str(cfg.resolution)]
-    if "every" in {p.name for p in fit_cmd.params}:
-        args += ["--every", str(cfg.label_every)]
     for seq in seqs:
         log(f"fitting terrain labels H_t* for {seq.name}")
-        fit_cmd.main([str(seq)] + args, standalone_mode=False)
+        # the physics is dispatch-bound: one batch of all samples costs about as much as one sample
+        summary = label_dataset(seq, FitConfig(iterations=cfg.label_iterations), GridSpec(cfg.resolution, cfg.grid_size),
+                                horizon=cfg.label_horizon, batch_size=cfg.label_batch, every=cfg.label_every, log=log)
+        if summary.n_failed:
+            log(f"  {summary.n_failed} sample(s) of {seq.name} failed to fit (see fit_terrain_summary.json)")
 
 
 def train_completion_net(cfg: DemoConfig, seqs: list, path: Path, log):
