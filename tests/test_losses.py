@@ -141,10 +141,10 @@ def test_footprint_targets_are_the_track_bottoms_at_the_recorded_pose():
     # the loss: zero on target, gradient only in the contact cells
     hg = h.clone().requires_grad_(True)
     maps = {"height_geom": hg, "height_terrain": hg - 0.0}
-    assert float(footprint_loss(maps, h, m)) == 0.0
+    assert float(footprint_loss(maps, h, m).detach()) == 0.0
     off = {"height_geom": (h + 0.1).requires_grad_(True), "height_terrain": h + 0.0}
     loss = footprint_loss(off, h, m)
-    assert float(loss) == pytest.approx(0.01, rel=1e-5)
+    assert float(loss.detach()) == pytest.approx(0.01, rel=1e-5)
     loss.backward()
     g = off["height_geom"].grad
     assert bool((g[~m] == 0).all()) and bool((g[m] > 0).all())
