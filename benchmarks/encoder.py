@@ -23,7 +23,6 @@ import torch
 
 from monoforce.encoder import (
     EncoderConfig,
-    TerrainEncoder,
     augment_images,
     build_splat_index,
     splat,
@@ -31,6 +30,7 @@ from monoforce.encoder import (
     splat_geometry,
     splat_geometry_cumsum,
 )
+from monoforce.model import build_encoder  # fills in the physics' property ranges
 
 MARV = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "rough-sample" / "marv"
 CAMERAS = ("camera_front", "camera_left", "camera_rear", "camera_right")
@@ -114,7 +114,7 @@ def main(argv=None):
     torch.manual_seed(0)
 
     cfg = EncoderConfig(pretrained=not args.random_init)
-    model = TerrainEncoder(cfg).eval()
+    model = build_encoder(cfg).eval()
     K, dist, T, src_size, src_images, rig_name = load_rig(args.cams)
     if src_images is None:
         src_images = torch.rand(1, args.cams, 3, *src_size)

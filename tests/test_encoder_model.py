@@ -4,6 +4,8 @@ import math
 import pytest
 import torch
 
+from monoforce.model import build_encoder  # fills in the physics' property ranges
+
 from monoforce.encoder import (
     OUTPUT_KEYS,
     EfficientNetLite0Trunk,
@@ -51,7 +53,7 @@ def check_outputs(out, model, B, S):
 @pytest.mark.parametrize("n_cams", [1, 4])
 def test_any_number_of_cameras(n_cams):
     torch.manual_seed(0)
-    model = TerrainEncoder(tiny_config()).eval()
+    model = build_encoder(tiny_config()).eval()
     images, K, dist, T = inputs(n_cams)
     with torch.no_grad():
         out = model(images, K, dist, T, return_aux=True)
@@ -64,7 +66,7 @@ def test_any_number_of_cameras(n_cams):
 
 def test_cameras_see_their_own_side():
     """One forward camera fills cells ahead (+x) of the robot only; four cameras cover all sides."""
-    model = TerrainEncoder(tiny_config()).eval()
+    model = build_encoder(tiny_config()).eval()
     for n_cams in (1, 4):
         images, K, dist, T = inputs(n_cams, B=1)
         with torch.no_grad():
@@ -78,7 +80,7 @@ def test_cameras_see_their_own_side():
 
 
 def test_outputs_respect_bounds_even_when_saturated():
-    model = TerrainEncoder(tiny_config()).eval()
+    model = build_encoder(tiny_config()).eval()
     images, K, dist, T = inputs(2)
     for bias in (-80.0, 80.0):
         with torch.no_grad():
@@ -89,7 +91,7 @@ def test_outputs_respect_bounds_even_when_saturated():
 
 
 def test_property_ranges_come_from_physics_or_config():
-    model = TerrainEncoder(tiny_config())
+    model = build_encoder(tiny_config())
     try:
         from monoforce.physics.terrain import PROPERTY_RANGES
     except ImportError:
@@ -98,7 +100,7 @@ def test_property_ranges_come_from_physics_or_config():
         for k in ("stiffness", "damping", "friction"):
             assert model.property_ranges[k] == tuple(float(v) for v in PROPERTY_RANGES[k])
     custom = {"stiffness": (50.0, 500.0), "damping": (1.0, 9.0), "friction": (0.2, 0.9)}
-    model = TerrainEncoder(tiny_config(property_ranges=custom)).eval()
+    model = build_encoder(tiny_config(property_ranges=custom)).eval()
     assert model.property_ranges == custom
     images, K, dist, T = inputs(1, B=1)
     with torch.no_grad():
@@ -124,7 +126,7 @@ def test_pretrained_trunk_loads_offline_and_differs_from_random_init():
 
 def test_gradients_reach_the_backbone():
     torch.manual_seed(0)
-    model = TerrainEncoder(tiny_config()).train()
+    model = build_encoder(tiny_config()).train()
     images, K, dist, T = inputs(2)
     out = model(images, K, dist, T)
     loss = (out["height_terrain"] ** 2).mean() + out["stiffness"].mean() * 1e-3 + out["friction"].mean()
@@ -138,7 +140,7 @@ def test_gradients_reach_the_backbone():
 
 
 def test_freeze_backbone():
-    model = TerrainEncoder(tiny_config(freeze_backbone=True))
+    model = build_encoder(tiny_config(freeze_backbone=True))
     assert not any(p.requires_grad for p in model.cam_encoder.trunk.parameters())
     assert all(p.requires_grad for p in model.bev.parameters())
 
@@ -147,7 +149,7 @@ def test_float64_and_device_agnostic():
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for device in devices:
         torch.manual_seed(0)
-        model = TerrainEncoder(tiny_config()).to(device=device, dtype=torch.float64).eval()
+        model = build_encoder(tiny_config()).to(device=device, dtype=torch.float64).eval()
         images, K, dist, T = (t.to(device) for t in inputs(1, B=1, dtype=torch.float64))
         with torch.no_grad():
             out = model(images, K, dist, T)
@@ -158,7 +160,7 @@ def test_float64_and_device_agnostic():
 
 def test_augmented_inputs_end_to_end():
     """Full-size images through augment_images -> encoder (the training path)."""
-    model = TerrainEncoder(tiny_config()).eval()
+    model = build_encoder(tiny_config()).eval()
     _, K, dist, T = inputs(2, B=1)
     big = torch.rand(1, 2, 3, 120, 192)
     K = K.clone()
@@ -170,7 +172,7 @@ def test_augmented_inputs_end_to_end():
 
 
 def test_bad_inputs_raise_named_errors():
-    model = TerrainEncoder(tiny_config())
+    model = build_encoder(tiny_config())
     images, K, dist, T = inputs(2)
     with pytest.raises(ShapeError, match="images"):
         model(images[:, :, :, :32], K, dist, T)
@@ -186,7 +188,7 @@ def test_checkpoint_round_trip(tmp_path):
     from monoforce.utils.io import atomic_save_torch
 
     torch.manual_seed(0)
-    model = TerrainEncoder(tiny_config(z_bins=2)).eval()
+    model = build_encoder(tiny_config(z_bins=2)).eval()
     path = tmp_path / "enc.pt"
     atomic_save_torch(model.checkpoint(), path)
     again = TerrainEncoder.from_checkpoint(str(path)).eval()
@@ -205,7 +207,7 @@ def test_checkpoint_round_trip(tmp_path):
 
 def test_default_model_is_small():
     cfg = EncoderConfig(pretrained=False)
-    model = TerrainEncoder(cfg)
+    model = build_encoder(cfg)
     n = sum(p.numel() for p in model.parameters())
     assert n < 8e6  # ~4.7 M parameters, ~19 MB float32 checkpoint
     assert cfg.grid.resolution == 0.1 and cfg.grid.size == 128
@@ -213,8 +215,8 @@ def test_default_model_is_small():
 
 def test_channels_last_gives_the_same_result():
     torch.manual_seed(0)
-    a = TerrainEncoder(tiny_config(channels_last=True)).eval()
-    b = TerrainEncoder(tiny_config(channels_last=False)).eval()
+    a = build_encoder(tiny_config(channels_last=True)).eval()
+    b = build_encoder(tiny_config(channels_last=False)).eval()
     b.load_state_dict(a.state_dict())
     images, K, dist, T = inputs(2)
     with torch.no_grad():
@@ -225,7 +227,7 @@ def test_channels_last_gives_the_same_result():
 
 def test_fused_for_inference_equals_eval_model():
     torch.manual_seed(0)
-    model = TerrainEncoder(tiny_config()).train()
+    model = build_encoder(tiny_config()).train()
     images, K, dist, T = inputs(2)
     with torch.no_grad():
         model(images, K, dist, T)  # move the BN running statistics away from their init

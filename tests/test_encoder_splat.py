@@ -6,7 +6,6 @@ import torch
 
 from monoforce.encoder import (
     EncoderConfig,
-    TerrainEncoder,
     build_splat_index,
     frustum,
     frustum_to_map,
@@ -15,6 +14,7 @@ from monoforce.encoder import (
     splat_geometry,
     splat_geometry_cumsum,
 )
+from monoforce.model import build_encoder  # fills in the physics' property ranges
 from monoforce.encoder.augment import ImageAugmentation, post_transform
 from monoforce.geometry import GridSpec, invert_transform, project_points, transform_points, yaw_matrix
 
@@ -162,7 +162,7 @@ def test_model_splat_index_cache_and_methods_agree():
     cfg = EncoderConfig(image_size=(64, 96), pretrained=False, feature_channels=4, fuse_channels=8, depth_min=1.0,
                         depth_max=5.0, depth_step=1.0, grid_resolution=0.25, grid_size=32, bev_width=4, head_width=4,
                         z_bins=2)
-    model = TerrainEncoder(cfg).eval()
+    model = build_encoder(cfg).eval()
     K = torch.tensor([[60.0, 0, 47.5], [0, 60.0, 31.5], [0, 0, 1]]).expand(1, 4, 3, 3)
     T = rig(4, dtype=torch.float32, pitch_down=0.2)
     img = torch.rand(1, 4, 3, 64, 96, generator=torch.Generator().manual_seed(0))

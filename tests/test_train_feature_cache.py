@@ -5,6 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+from monoforce.model import build_encoder  # fills in the physics' property ranges
+
 from monoforce.data import MonoforceDataset, collate_samples
 from monoforce.data.testing import write_toy_sequence
 from monoforce.errors import ConfigError
@@ -134,9 +136,9 @@ def test_feature_cache_needs_a_frozen_trunk():
 
 
 def test_concatenated_per_sample_splat_indices_equal_the_batch_index():
-    from monoforce.encoder import EncoderConfig, TerrainEncoder, concat_splat_indices
+    from monoforce.encoder import EncoderConfig, concat_splat_indices
 
-    enc = TerrainEncoder(EncoderConfig(pretrained=False, image_size=(32, 64), grid_resolution=0.2, grid_size=32,
+    enc = build_encoder(EncoderConfig(pretrained=False, image_size=(32, 64), grid_resolution=0.2, grid_size=32,
                                        depth_step=1.0))
     g = torch.Generator().manual_seed(0)
     B, N = 3, 2

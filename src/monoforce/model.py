@@ -109,7 +109,25 @@ def build_encoder(encoder_config: dict) -> nn.Module:
     from .encoder import EncoderConfig, TerrainEncoder
 
     cfg = EncoderConfig.from_dict(dict(encoder_config)) if isinstance(encoder_config, dict) else encoder_config
-    return TerrainEncoder(cfg)
+    return TerrainEncoder(with_physics_properties(cfg))
+
+
+def with_physics_properties(cfg):
+    """``cfg`` (an ``EncoderConfig``) with the physics' property ranges and firm-ground defaults filled in
+    where it leaves them unset: the one table is ``monoforce.physics.PROPERTY_RANGES``, and the encoder,
+    which knows no physics, receives it here."""
+    import dataclasses
+
+    from .encoder.config import PROPERTY_NAMES
+    from .physics import terrain as pt
+
+    changes = {}
+    if cfg.property_ranges is None:
+        changes["property_ranges"] = {k: tuple(float(v) for v in pt.PROPERTY_RANGES[k]) for k in PROPERTY_NAMES}
+    if cfg.property_init is None:
+        changes["property_init"] = {"stiffness": float(pt.DEFAULT_STIFFNESS), "damping": float(pt.DEFAULT_DAMPING),
+                                    "friction": float(pt.DEFAULT_FRICTION)}
+    return dataclasses.replace(cfg, **changes) if changes else cfg
 
 
 class MonoForce(nn.Module):

@@ -3,7 +3,9 @@
 Public API::
 
     from monoforce.encoder import TerrainEncoder, EncoderConfig, augment_images
-    model = TerrainEncoder(EncoderConfig())            # pretrained EfficientNet-Lite0 trunk
+    from monoforce.model import build_encoder
+    model = build_encoder(EncoderConfig())             # pretrained EfficientNet-Lite0 trunk; the physics'
+                                                       # property ranges filled in (TerrainEncoder needs them)
     out = model(images, intrinsics, distortion, cam_to_map, post_rot, post_tran)
     out["height_terrain"]  # [B, H, W] m, map frame, GridSpec convention
 
@@ -19,7 +21,7 @@ from .augment import (
 )
 from .backbone import CamEncoder, EfficientNetLite0Trunk, efficientnet_lite0_weights_path
 from .bev import BEVNet, TerrainHeads
-from .config import DEFAULT_PROPERTY_RANGES, AugmentationConfig, EncoderConfig
+from .config import PROPERTY_NAMES, AugmentationConfig, EncoderConfig
 from .frustum import depth_bins, frustum, frustum_to_map
 from .model import OUTPUT_KEYS, TerrainEncoder
 from .splat import (
@@ -28,7 +30,7 @@ from .splat import (
 )
 
 __all__ = [
-    "TerrainEncoder", "EncoderConfig", "AugmentationConfig", "OUTPUT_KEYS", "DEFAULT_PROPERTY_RANGES",
+    "TerrainEncoder", "EncoderConfig", "AugmentationConfig", "OUTPUT_KEYS", "PROPERTY_NAMES",
     "CamEncoder", "EfficientNetLite0Trunk", "efficientnet_lite0_weights_path", "BEVNet", "TerrainHeads",
     "depth_bins", "frustum", "frustum_to_map",
     "SplatIndex", "build_splat_index", "concat_splat_indices", "splat", "splat_cumsum", "splat_geometry", "splat_geometry_cumsum",

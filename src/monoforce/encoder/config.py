@@ -13,45 +13,9 @@ from dataclasses import dataclass, field
 from ..errors import ConfigError
 from ..geometry import GridSpec
 
-# Fallback physical ranges (min, max) of the predicted terrain properties, used
-# only when ``monoforce.physics.terrain.PROPERTY_RANGES`` does not exist (the
-# physics layer is the single owner of these numbers, see docs/DESIGN.md).
-# stiffness s^-2 and damping s^-1 are per unit point mass; friction is mu.
-DEFAULT_PROPERTY_RANGES: dict[str, tuple[float, float]] = {
-    "stiffness": (100.0, 20000.0),
-    "damping": (10.0, 1000.0),
-    "friction": (0.05, 1.5),
-}
-
+#: The terrain properties the heads predict besides the heights (their physical ranges come from the model
+#: that builds the encoder: ``monoforce.model.build_encoder`` passes the physics' ``PROPERTY_RANGES``).
 PROPERTY_NAMES = ("stiffness", "damping", "friction")
-
-
-def physics_property_defaults() -> dict[str, float] | None:
-    """The physics defaults ``DEFAULT_STIFFNESS / DAMPING / FRICTION`` as a dict, or None if unavailable."""
-    try:
-        from ..physics import terrain as pt
-    except Exception:
-        return None
-    try:
-        return {"stiffness": float(pt.DEFAULT_STIFFNESS), "damping": float(pt.DEFAULT_DAMPING),
-                "friction": float(pt.DEFAULT_FRICTION)}
-    except AttributeError:
-        return None
-
-
-def physics_property_ranges() -> dict[str, tuple[float, float]] | None:
-    """``monoforce.physics.terrain.PROPERTY_RANGES`` as ``{name: (lo, hi)}``, or None if unavailable."""
-    try:
-        from ..physics.terrain import PROPERTY_RANGES  # noqa: WPS433 (optional dependency on a lower layer)
-    except Exception:  # physics not installed/written yet, or import error there
-        return None
-    out = {}
-    for name in PROPERTY_NAMES:
-        if name not in PROPERTY_RANGES:
-            return None
-        lo, hi = PROPERTY_RANGES[name]
-        out[name] = (float(lo), float(hi))
-    return out
 
 
 @dataclass
@@ -109,15 +73,15 @@ class EncoderConfig:
     BEV network and heads
         bev_width: channels of the BEV U-Net at full resolution (x2, x4 at 1/2, 1/4).
         head_width: hidden channels of each output head.
-        property_ranges: ``{"stiffness": (lo, hi), "damping": ..., "friction": ...}``;
-            None takes ``monoforce.physics.terrain.PROPERTY_RANGES`` (falling back to
-            :data:`DEFAULT_PROPERTY_RANGES`). Resolved once at model construction
-            and stored in the checkpoint.
+        property_ranges: ``{"stiffness": (lo, hi), "damping": ..., "friction": ...}``, the physical
+            range each property head maps into; required to build a :class:`TerrainEncoder`
+            (``monoforce.model.build_encoder`` fills it from ``monoforce.physics.PROPERTY_RANGES``;
+            the encoder itself knows no physics). Stored in the checkpoint.
         log_scale_properties: names of properties whose sigmoid squashing is done in log
             space (ranges spanning orders of magnitude); others are linear in [lo, hi].
         height_diff_init: initial H_d (m) the softplus head outputs at zero input.
-        property_init: ``{name: value}`` the property heads output at zero input; None takes the
-            physics defaults (``monoforce.physics.terrain.DEFAULT_*``) if present, else mid-range.
+        property_init: ``{name: value}`` the property heads output at zero input; None: mid-range
+            (``monoforce.model.build_encoder`` fills the physics' firm-ground defaults).
     """
 
     image_size: tuple[int, int] = (256, 416)
@@ -193,15 +157,19 @@ class EncoderConfig:
         return self.image_size[0] // self.feature_stride, self.image_size[1] // self.feature_stride
 
     def resolved_property_ranges(self) -> dict[str, tuple[float, float]]:
-        """The ranges actually used: config, else physics PROPERTY_RANGES, else defaults."""
-        if self.property_ranges is not None:
-            return dict(self.property_ranges)
-        return physics_property_ranges() or dict(DEFAULT_PROPERTY_RANGES)
+        """The ``property_ranges`` the heads map into; the encoder knows no physics, so whoever builds it
+        gives them (``monoforce.model.build_encoder`` passes ``monoforce.physics.PROPERTY_RANGES``)."""
+        if self.property_ranges is None:
+            raise ConfigError("EncoderConfig.property_ranges is not set: give the physical (min, max) of "
+                              f"{list(PROPERTY_NAMES)} (monoforce.model.build_encoder fills them from "
+                              "monoforce.physics.PROPERTY_RANGES)")
+        return dict(self.property_ranges)
 
     def resolved_property_init(self) -> dict[str, float] | None:
+        """Values the property heads start at (None: the middle of their ranges)."""
         if self.property_init is not None:
             return {k: float(v) for k, v in self.property_init.items()}
-        return physics_property_defaults()
+        return None
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
