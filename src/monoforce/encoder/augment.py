@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..geometry.camera import resize_matrix
 from ..errors import ShapeError
 from .config import AugmentationConfig
 
@@ -97,10 +98,8 @@ def _crop_flip_rotate_matrix(aug: ImageAugmentation, out_size, dtype=torch.float
 
 
 def _resize_matrix(src_size, resized, dtype=torch.float64) -> torch.Tensor:
-    """Pixel-centre map of a resize (``align_corners=False``): ``u' = (u + 0.5) sx - 0.5``."""
-    H, W = src_size
-    sy, sx = resized[0] / H, resized[1] / W
-    return torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype=dtype)
+    """Pixel-centre map of resizing ``src_size (H, W)`` to ``resized (H', W')`` (``align_corners=False``)."""
+    return resize_matrix(resized[1] / src_size[1], resized[0] / src_size[0], dtype)
 
 
 def augmentation_matrix(src_size: tuple[int, int], out_size: tuple[int, int], aug: ImageAugmentation,

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..geometry.grid import GridSpec
-from ..geometry.rotation import rotation_angle
+from ..geometry.rotation import rotation_error
 from ..utils.checks import check_shape
 
 FAR_OFF_M = 0.2
@@ -118,7 +118,7 @@ def trajectory_errors(
     # Non-finite predictions (a simulation that blew up) count as invalid poses
     # only if the ground truth is missing; otherwise they are an error of the method.
     dx = torch.linalg.vector_norm(x_pred - x_true, dim=-1)  # [B, T]
-    dR = rotation_angle(R_pred.transpose(-1, -2) @ R_true)  # [B, T]
+    dR = rotation_error(R_pred, R_true)  # [B, T]
     w = valid.to(dx.dtype)
     n = valid.sum(-1)
     denom = w.sum(-1)

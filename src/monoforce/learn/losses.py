@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..utils.batch import batch_field
 from ..errors import ShapeError
 from ..geometry import log_so3
 
@@ -185,8 +186,6 @@ def hold_controls(control_t: torch.Tensor, controls: torch.Tensor, times: torch.
     return torch.gather(controls, -2, idx[..., None].expand(*idx.shape, controls.shape[-1]))
 
 
-def _get(batch, name):
-    return batch.get(name) if isinstance(batch, dict) else getattr(batch, name, None)
 
 
 def _per_sample(value, b):
@@ -212,15 +211,15 @@ def make_trajectory_chunks(batch, chunk: float = 1.0, dt: float = 0.01, max_chun
     optional padding masks ``traj_valid [T]`` / ``control_valid [Tc]`` (``collate_samples``;
     ``traj_mask`` / ``control_mask`` also accepted) and flags ``has_trajectory`` / ``has_controls [B]``.
     """
-    traj_t, traj_x, traj_R = _get(batch, "traj_t"), _get(batch, "traj_x"), _get(batch, "traj_R")
-    controls, control_t = _get(batch, "controls"), _get(batch, "control_t")
+    traj_t, traj_x, traj_R = batch_field(batch, "traj_t"), batch_field(batch, "traj_x"), batch_field(batch, "traj_R")
+    controls, control_t = batch_field(batch, "controls"), batch_field(batch, "control_t")
     if traj_t is None or controls is None or control_t is None:
         return None
-    has_traj = _get(batch, "has_trajectory")
+    has_traj = batch_field(batch, "has_trajectory")
     # padding masks: collate_samples names them traj_valid / control_valid
-    traj_mask = _get(batch, "traj_valid") if _get(batch, "traj_mask") is None else _get(batch, "traj_mask")
-    control_mask = _get(batch, "control_valid") if _get(batch, "control_mask") is None else _get(batch, "control_mask")
-    has_controls = _get(batch, "has_controls")
+    traj_mask = batch_field(batch, "traj_valid") if batch_field(batch, "traj_mask") is None else batch_field(batch, "traj_mask")
+    control_mask = batch_field(batch, "control_valid") if batch_field(batch, "control_mask") is None else batch_field(batch, "control_mask")
+    has_controls = batch_field(batch, "has_controls")
     steps = int(round(chunk / dt))
     rows = []
     B = len(traj_t)

@@ -41,13 +41,14 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
+from ..utils.batch import batch_field
 from ..errors import ConfigError, DataFormatError
 from ..utils.io import atomic_save_torch, atomic_write_text
 from .config import TrainConfig, config_from_dict, dump_config, load_config
 from .losses import (footprint_loss, footprint_targets, geometric_loss, interpolate_rollout, make_trajectory_chunks,
                      model_selection_loss, terrain_loss, trajectory_loss_terms)
 
-_GET = lambda batch, name: batch.get(name) if isinstance(batch, dict) else getattr(batch, name, None)
+
 
 
 # --------------------------------------------------------------------------- helpers
@@ -109,7 +110,7 @@ def to_device(obj, device, dtype=None):
 
 
 def batch_size_of(batch) -> int:
-    images = _GET(batch, "images")
+    images = batch_field(batch, "images")
     return int(images.shape[0])
 
 
@@ -350,7 +351,7 @@ def prepare_images(model, batch, train: bool, generator: torch.Generator | None)
     Adds ``post_rot`` / ``post_tran`` (the matching pixel post-transforms) to the batch.
     A no-op (identity transforms) when the images already have the encoder size and ``train`` is False.
     """
-    images = _GET(batch, "images")
+    images = batch_field(batch, "images")
     out_size = tuple(model.image_size) if model.image_size else tuple(images.shape[-2:])
     if not train and tuple(images.shape[-2:]) == out_size:
         return batch
@@ -358,7 +359,7 @@ def prepare_images(model, batch, train: bool, generator: torch.Generator | None)
 
     images, post_rot, post_tran = augment_images(images, out_size, _augmentation_config(model), train=train,
                                                  generator=generator)
-    old_rot, old_tran = _GET(batch, "post_rot"), _GET(batch, "post_tran")
+    old_rot, old_tran = batch_field(batch, "post_rot"), batch_field(batch, "post_tran")
     if old_rot is not None:  # compose with transforms the loader already applied
         post_tran = (post_rot @ old_tran.unsqueeze(-1)).squeeze(-1) + post_tran
         post_rot = post_rot @ old_rot
@@ -414,7 +415,7 @@ def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool |
     dev = maps["height_geom"].device
 
     def field_on(name):
-        v = _GET(batch, name)
+        v = batch_field(batch, name)
         return v.to(dev) if isinstance(v, torch.Tensor) else v
 
     l_g = geometric_loss(maps["height_geom"], field_on("hm_geom"), field_on("hm_geom_mask"))
@@ -425,8 +426,8 @@ def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool |
     # every head takes part in the graph (DDP needs all parameters to receive a gradient)
     loss = loss_cfg.terrain_weight * l_t + loss_cfg.lambda_g * l_g + 0.0 * sum(m.sum() for m in maps.values())
     out = {"L": L, "L_t": l_t, "L_g": l_g}
-    if getattr(loss_cfg, "footprint_weight", 0.0) > 0 and _GET(batch, "traj_x") is not None:
-        valid = _GET(batch, "has_trajectory")
+    if getattr(loss_cfg, "footprint_weight", 0.0) > 0 and batch_field(batch, "traj_x") is not None:
+        valid = batch_field(batch, "has_trajectory")
         fh, fm = footprint_targets(model.robot, field_on("traj_x")[:, 0].to(maps["height_geom"].dtype),
                                    field_on("traj_R")[:, 0].to(maps["height_geom"].dtype), model.grid,
                                    valid=valid)

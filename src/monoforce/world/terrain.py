@@ -20,6 +20,7 @@ import torch.nn.functional as F
 
 from ..errors import ConfigError, DataFormatError
 from ..geometry import GridSpec
+from ..data.heightmap import interpolate_holes
 from .materials import (BUSH, GRASS, LOG, MATERIAL_NAMES, MUD, ROCK, SOIL, WALL, apply_property_ranges,
                         material_table)
 
@@ -263,25 +264,9 @@ def rasterize_mesh(path, grid: GridSpec) -> torch.Tensor:
     known = torch.isfinite(hm)
     if not bool(known.any()):
         raise DataFormatError(f"support_mesh: {path} does not overlap the {grid.length:.1f} m world")
-    hm = _fill_holes(hm, known)
+    hm = interpolate_holes(hm, known)
     c = S // 2
     return hm - hm[c - 1:c + 1, c - 1:c + 1].mean()
-
-
-def _fill_holes(hm: torch.Tensor, known: torch.Tensor) -> torch.Tensor:
-    """Fill unknown cells by repeated 3x3 averaging of known neighbours (grows inward from the edges)."""
-    h = torch.where(known, hm, torch.zeros_like(hm))[None, None]
-    k = known.float()[None, None]
-    w = torch.ones(1, 1, 3, 3)
-    for _ in range(4 * hm.shape[0]):
-        if bool(k.min() > 0):
-            break
-        s = F.conv2d(F.pad(h * k, (1, 1, 1, 1), mode="replicate"), w)
-        n = F.conv2d(F.pad(k, (1, 1, 1, 1), mode="replicate"), w)
-        new = (k == 0) & (n > 0)
-        h = torch.where(new, s / n.clamp_min(1), h)
-        k = torch.where(new, torch.ones_like(k), k)
-    return h[0, 0]
 
 
 # --------------------------------------------------------------------------------------------
