@@ -107,7 +107,7 @@ def flat_ground_verdict(agg: dict) -> list[str]:
             flips = f", flip rate {r.get('flip_rate', float('nan')):.2f} vs {flat.get('flip_rate', float('nan')):.2f}"
             lines.append(f"{split.capitalize()}, {names[key]} vs flat ground: Δx {r['dx_m']:.3f} vs "
                          f"{flat['dx_m']:.3f} m ({ratio:.2f}x), ΔR {r['dR_deg']:.2f} vs {flat['dR_deg']:.2f}°"
-                         f"{flips} — {word} flat ground (clearly: Δx ≤ {CLEAR_WIN:g}x).")
+                         f"{flips} — {word} flat ground (clearly better means Δx ≤ {CLEAR_WIN:g}x).")
     return lines
 
 
