@@ -84,6 +84,7 @@ def main():
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--traj", type=float, default=0.0, help="weight of L_tau (0: off, as in the demo)")
     ap.add_argument("--footprint", type=float, default=0.0, help="weight of L_f (H at the robot's ground contacts)")
+    ap.add_argument("--depth", type=float, default=0.0, help="weight of L_depth (lidar supervises the depth bins)")
     ap.add_argument("--encoder", default="", help="extra encoder settings, key=value,...")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
@@ -109,7 +110,8 @@ def main():
             "data": {"train": list(a.train), "image_size": [96, 160], "batch_size": a.batch, "horizon": 5.0,
                      "feature_cache": True},
             "model": {"robot": "marv", "encoder": enc},
-            "loss": {**LOSSES[a.losses], "traj_weight": a.traj, "traj_max_chunks": 1, "footprint_weight": a.footprint},
+            "loss": {**LOSSES[a.losses], "traj_weight": a.traj, "traj_max_chunks": 1, "footprint_weight": a.footprint,
+                     "depth_weight": a.depth},
             "optim": {"lr": a.lr}}
     cfg = config_from_dict(conf)
     model = build_model(cfg)
@@ -181,7 +183,8 @@ def main():
         w = csv.DictWriter(f, cols)
         w.writeheader()
         w.writerows(rows)
-    plot(rows, out / "diagnose.png", f"{a.losses}{' + L_f' if a.footprint else ''} ({output} height simulated); "
+    plot(rows, out / "diagnose.png", f"{a.losses}{' + L_f' if a.footprint else ''}{' + L_depth' if a.depth else ''} "
+         f"({output} height simulated); "
          f"true path relief {truth_relief:.2f} m",
          truth_relief)
     print(f"wrote {out / 'diagnose.csv'} and {out / 'diagnose.png'}")

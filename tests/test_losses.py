@@ -148,3 +148,32 @@ def test_footprint_targets_are_the_track_bottoms_at_the_recorded_pose():
     loss.backward()
     g = off["height_geom"].grad
     assert bool((g[~m] == 0).all()) and bool((g[m] > 0).all())
+
+
+def test_lidar_depth_targets_put_the_nearest_point_in_its_feature_cell_and_bin():
+    from monoforce.learn.losses import depth_loss, lidar_depth_targets
+
+    K = torch.tensor([[[[50.0, 0, 31.5], [0, 50.0, 15.5], [0, 0, 1]]]])  # [1, 1, 3, 3], 64 x 32 px image
+    cam_to_base = torch.eye(4)[None, None].clone()
+    cam_to_base[0, 0, :3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # optical z -> base x
+    eye3 = torch.eye(3)[None, None]
+    # three points straight ahead (image centre): 4.0 m and 6.1 m on one ray -> the nearer wins; one behind
+    cloud = [torch.tensor([[4.0, 0.0, 0.0], [6.1, 0.0, 0.0], [-3.0, 0.0, 0.0], [5.0, 2.0, 0.0]])]
+    t = lidar_depth_targets(cloud, K, None, cam_to_base, eye3, torch.zeros(1, 1, 3), (2, 4), 16, 1.0, 0.5, 18)
+    assert t.shape == (1, 1, 2, 4)
+    # u = 31.5 + 50 * 0 -> column floor(32 / 16) = 2; v = 15.5 -> row 1
+    assert int(t[0, 0, 1, 2]) == 6  # 4.0 m = 1.0 + 6 * 0.5
+    # the point 2 m to the left: u = 31.5 - 50 * 2 / 5 = 11.5 -> column 0, bin (5 - 1) / 0.5 = 8
+    assert int(t[0, 0, 1, 0]) == 8
+    assert int((t >= 0).sum()) == 2
+    # a shifted augmentation moves the target with the pixels
+    t2 = lidar_depth_targets(cloud, K, None, cam_to_base, eye3, torch.tensor([[[16.0, 0.0, 0.0]]]), (2, 4), 16, 1.0,
+                             0.5, 18)
+    assert int(t2[0, 0, 1, 3]) == 6 and int(t2[0, 0, 1, 1]) == 8
+    # the loss: low for distributions peaked at the targets, log(18) for uniform ones
+    uniform = torch.full((1, 1, 18, 2, 4), 1 / 18)
+    assert float(depth_loss(uniform, t)) == pytest.approx(math.log(18), rel=1e-5)
+    peaked = torch.full((1, 1, 18, 2, 4), 1e-4)
+    peaked[0, 0, 6, 1, 2] = peaked[0, 0, 8, 1, 0] = 1.0
+    assert float(depth_loss(peaked, t)) < 1e-3
+    assert float(depth_loss(uniform, torch.full_like(t, -1))) == 0.0

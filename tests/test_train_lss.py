@@ -1,6 +1,8 @@
 """Training with the real pieces: LSS encoder (tiny), MonoforceDataset on a toy sequence, the physics."""
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 import yaml
@@ -83,3 +85,22 @@ def test_footprint_loss_enters_the_optimised_loss(toy_seqs):
     assert float(out["L_f"]) > 0 and "L_f" not in base
     assert float(out["loss"] - base["loss"]) == pytest.approx(2.0 * float(out["L_f"]), rel=1e-5)
     assert float(out["L"]) == pytest.approx(float(base["L"]))  # model selection stays L_t + λ_g L_g
+
+
+def test_lidar_depth_loss_supervises_the_depth_distributions(toy_seqs):
+    torch.manual_seed(0)
+    cfg = _cfg(loss={"depth_weight": 1.0})
+    model = build_model(cfg).eval()
+    ds = MonoforceDataset([str(toy_seqs[0])], horizon=2.0, grid=cfg.grid.spec(), image_size=IMAGE)
+    batch = prepare_images(model, collate_samples([ds[0], ds[1]]), train=False, generator=None)
+    out = compute_losses(model, batch, cfg.loss)
+    base = compute_losses(model, batch, _cfg(loss={}).loss)
+    D = model.encoder.config.num_depth_bins
+    assert "L_depth" in out and "L_depth" not in base
+    assert 0.5 * math.log(D) < float(out["L_depth"].detach()) < 2 * math.log(D)  # untrained: about uniform
+    assert float((out["loss"] - base["loss"]).detach()) == pytest.approx(float(out["L_depth"].detach()), rel=1e-4)
+    model.zero_grad()
+    out["L_depth"].backward()
+    g = model.encoder.cam_encoder.depthnet.weight.grad
+    assert g is not None and float(g.abs().sum()) > 0
+    assert model.encoder.bev.parameters().__next__().grad is None  # only the camera side learns from it

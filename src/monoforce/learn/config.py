@@ -89,6 +89,7 @@ class LossConfig:
     traj_max_chunks: int = 2  # chunks per sample per step (from the start of the horizon)
     traj_rot_weight: float = 1.0  # weight of the rotation term (rad^2) against translation (m^2)
     footprint_weight: float = 0.0  # weight of L_f: H_g and H_t at the robot's ground contacts (0 = off)
+    depth_weight: float = 0.0  # weight of L_depth: lidar points supervise the depth distributions (0 = off)
 
 
 @dataclass
@@ -260,7 +261,8 @@ def _check_values(cfg: TrainConfig, source: str = "config") -> None:
         bad("data.train", "a non-empty list of sequence folders", cfg.data.train)
     if not (cfg.model.dt > 0):
         bad("model.dt", "> 0 s", cfg.model.dt)
-    for name in ("lambda_g", "lambda_d", "terrain_weight", "traj_weight", "traj_rot_weight", "footprint_weight"):
+    for name in ("lambda_g", "lambda_d", "terrain_weight", "traj_weight", "traj_rot_weight", "footprint_weight",
+                 "depth_weight"):
         if getattr(cfg.loss, name) < 0:
             bad(f"loss.{name}", ">= 0", getattr(cfg.loss, name))
     if not (cfg.loss.traj_chunk > 0):

@@ -26,7 +26,8 @@ import zlib
 import torch
 
 from ..errors import ConfigError
-from .train import _GET, _replace_fields, derived_seed, prepare_images
+from ..utils.batch import batch_field
+from .train import _replace_fields, derived_seed, prepare_images
 
 __all__ = ["TrunkFeatureCache", "shared_cache", "clear_shared_caches"]
 
@@ -59,12 +60,12 @@ def clear_shared_caches() -> None:
 
 def _sample_keys(batch) -> list[tuple]:
     """``(sequence, frame index, camera names)`` of every sample in the batch."""
-    seqs, frames = _GET(batch, "sequence"), _GET(batch, "frame_index")
+    seqs, frames = batch_field(batch, "sequence"), batch_field(batch, "frame_index")
     if seqs is None or frames is None:
         raise ConfigError("data.feature_cache needs batches with 'sequence' and 'frame_index' (MonoforceDataset "
                           "samples) to key the cache; switch it off for this dataset")
     frames = frames.tolist() if isinstance(frames, torch.Tensor) else list(frames)
-    cams = _GET(batch, "camera_names") or [()] * len(frames)
+    cams = batch_field(batch, "camera_names") or [()] * len(frames)
     return [(str(s), int(f), tuple(c)) for s, f, c in zip(seqs, frames, cams)]
 
 
@@ -114,7 +115,7 @@ class TrunkFeatureCache:
                                      self.variant_for(step, rank, b) if train else -1) for b, key in enumerate(keys)]
         out = {}
         for f in ("images", "post_rot", "post_tran"):
-            vals = [_GET(q, f) for q in parts]
+            vals = [batch_field(q, f) for q in parts]
             if all(isinstance(v, torch.Tensor) for v in vals):
                 out[f] = torch.cat(vals)
         return _replace_fields(batch, **out)
@@ -124,7 +125,7 @@ class TrunkFeatureCache:
 
     @classmethod
     def _sample(cls, batch, b: int) -> dict:
-        return {f: _GET(batch, f)[b:b + 1] for f in cls._FIELDS if isinstance(_GET(batch, f), torch.Tensor)}
+        return {f: batch_field(batch, f)[b:b + 1] for f in cls._FIELDS if isinstance(batch_field(batch, f), torch.Tensor)}
 
     def _entry(self, model, sample_batch: dict, key: tuple, variant: int):
         hit = self._store.get((key, variant))
@@ -162,7 +163,7 @@ class TrunkFeatureCache:
         if not getattr(getattr(enc, "config", None), "freeze_backbone", False):
             raise ConfigError("data.feature_cache needs a frozen trunk (model.encoder.freeze_backbone: true): "
                               "a trained trunk's features change every step")
-        images = _GET(batch, "images")
+        images = batch_field(batch, "images")
         keys = _sample_keys(batch)
         entries = []
         for b, key in enumerate(keys):

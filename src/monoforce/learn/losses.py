@@ -121,6 +121,63 @@ def footprint_loss(maps: dict, height: torch.Tensor, mask: torch.Tensor) -> torc
     return masked_mse(maps["height_geom"], height, mask) + masked_mse(maps["height_terrain"], height, mask)
 
 
+def lidar_depth_targets(clouds, intrinsics: torch.Tensor, distortion: torch.Tensor | None, cam_to_base: torch.Tensor,
+                        post_rot: torch.Tensor, post_tran: torch.Tensor, feature_size: tuple, stride: int,
+                        depth_min: float, depth_step: float, num_bins: int, max_slope: float = 1.5) -> torch.Tensor:
+    """Depth-bin targets for the encoder's depth distributions from lidar points (as BEVDepth does).
+
+    Every lidar point (``clouds``: B tensors ``[P_b, 3]`` m in base_link) is moved into each camera
+    (``cam_to_base [B, N, 4, 4]`` optical -> base_link), projected with the intrinsics and plumb_bob
+    distortion of the original image, mapped to network pixels by ``post_rot``/``post_tran`` (the
+    augmentation) and to its stride-``stride`` feature cell. A cell's target is the bin
+    (``depth_min + k depth_step``, k < ``num_bins``) of the *nearest* point in it (the visible
+    surface). Points further than ``max_slope`` off the optical axis (|x/z| or |y/z|) are skipped
+    (plumb_bob folds over far outside the image).
+
+    Returns:
+        ``[B, N, fh, fw]`` long bin index, -1 where no lidar point falls.
+    """
+    from ..geometry import project_points
+
+    B, N = intrinsics.shape[:2]
+    fh, fw = feature_size
+    out = torch.full((B, N, fh, fw), -1, dtype=torch.long, device=intrinsics.device)
+    for b in range(B):
+        pts = clouds[b] if b < len(clouds) else None
+        if pts is None or len(pts) == 0:
+            continue
+        pts = pts.to(device=intrinsics.device, dtype=intrinsics.dtype)[:, :3]
+        base_to_cam = torch.linalg.inv(cam_to_base[b].to(intrinsics.dtype))  # [N, 4, 4]
+        pc = torch.einsum("nij,pj->npi", base_to_cam[:, :3, :3], pts) + base_to_cam[:, None, :3, 3]  # [N, P, 3]
+        z = pc[..., 2]
+        ok = (z > 1e-3) & (pc[..., 0].abs() < max_slope * z) & (pc[..., 1].abs() < max_slope * z)
+        uv, depth, valid = project_points(pc, intrinsics[b], None if distortion is None else distortion[b])
+        uvn = torch.einsum("nij,npj->npi", post_rot[b][:, :2, :2].to(uv.dtype), uv) + post_tran[b][:, None, :2].to(uv.dtype)
+        c = torch.floor((uvn[..., 0] + 0.5) / stride).long()
+        r = torch.floor((uvn[..., 1] + 0.5) / stride).long()
+        k = torch.round((depth - depth_min) / depth_step).long()
+        ok = ok & valid & (c >= 0) & (c < fw) & (r >= 0) & (r < fh) & (k >= 0) & (k < num_bins)
+        cam = torch.arange(N, device=pts.device)[:, None].expand_as(c)
+        flat = (cam * fh + r.clamp(0, fh - 1)) * fw + c.clamp(0, fw - 1)
+        best = torch.full((N * fh * fw,), float("inf"), dtype=depth.dtype, device=pts.device)
+        best = best.scatter_reduce(0, flat[ok], depth[ok], reduce="amin")
+        has = torch.isfinite(best)
+        kb = torch.round((best - depth_min) / depth_step).long().clamp(0, num_bins - 1)
+        out[b] = torch.where(has, kb, torch.full_like(kb, -1)).view(N, fh, fw)
+    return out
+
+
+def depth_loss(depth: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``L_depth``: mean cross-entropy ``-log p[target]`` of the depth distributions ``depth [B, N, D,
+    fh, fw]`` (probabilities) at the feature cells with a lidar target (``target [B, N, fh, fw]``,
+    -1 = none; :func:`lidar_depth_targets`); 0 (attached) when no cell has one."""
+    has = target >= 0
+    if not bool(has.any()):
+        return depth.sum() * 0.0
+    p = depth.gather(2, target.clamp_min(0)[:, :, None]).squeeze(2)  # [B, N, fh, fw]
+    return -(torch.log(p.clamp_min(1e-6)) * has).sum() / has.sum()
+
+
 def model_selection_loss(l_t: torch.Tensor, l_g: torch.Tensor, lambda_g: float = 1.0) -> torch.Tensor:
     """``L = L_t + λ_g L_g`` (paper, "Data": the criterion for choosing the best model)."""
     return l_t + lambda_g * l_g

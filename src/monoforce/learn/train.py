@@ -45,8 +45,9 @@ from ..utils.batch import batch_field
 from ..errors import ConfigError, DataFormatError
 from ..utils.io import atomic_save_torch, atomic_write_text
 from .config import TrainConfig, config_from_dict, dump_config, load_config
-from .losses import (footprint_loss, footprint_targets, geometric_loss, interpolate_rollout, make_trajectory_chunks,
-                     model_selection_loss, terrain_loss, trajectory_loss_terms)
+from .losses import (depth_loss, footprint_loss, footprint_targets, geometric_loss, interpolate_rollout,
+                     lidar_depth_targets, make_trajectory_chunks, model_selection_loss, terrain_loss,
+                     trajectory_loss_terms)
 
 
 
@@ -188,11 +189,13 @@ def _tensorboard_writer(mode: str, out_dir: Path):
 
 
 def find_sequences(paths, base_dir=None) -> list[Path]:
-    """Sequence folders from a list of sequence folders or folders holding sequences (sorted).
+    """Sequence folders from a config's list of sequence folders or folders holding sequences.
 
-    A folder is a sequence when it holds ``meta.yaml`` or an ``images/`` folder.
-    Relative paths resolve against ``base_dir`` first, then the current directory.
+    Relative paths resolve against ``base_dir`` first, then the current directory; what counts as a
+    sequence is :func:`monoforce.data.sequence.is_sequence_dir` (found by :func:`monoforce.data.find_sequences`).
     """
+    from ..data.sequence import find_sequences as sequences_below
+
     out = []
     for p in paths:
         p = Path(p).expanduser()
@@ -203,19 +206,12 @@ def find_sequences(paths, base_dir=None) -> list[Path]:
                 f"data path {str(p)!r} does not exist. Generate a synthetic world with e.g. "
                 f"`monoforce world generate --out {p} --scene rigid --sequences 4` and label it with "
                 f"`monoforce fit-terrain {p}`, or point data.train / data.val at your sequences")
-        if _is_sequence(p):
-            out.append(p)
-        else:
-            subs = sorted(q for q in p.iterdir() if q.is_dir() and _is_sequence(q))
-            if not subs:
-                raise DataFormatError(f"data path {str(p)!r} is neither a sequence (meta.yaml or images/) "
-                                      f"nor a folder of sequences")
-            out.extend(subs)
+        subs = sequences_below(p)
+        if not subs:
+            raise DataFormatError(f"data path {str(p)!r} is neither a sequence (meta.yaml, or the ROUGH "
+                                  f"calibration/ + images/ layout) nor a folder of sequences")
+        out.extend(subs)
     return out
-
-
-def _is_sequence(p: Path) -> bool:
-    return (p / "meta.yaml").is_file() or (p / "images").is_dir()
 
 
 class _Subset(Dataset):
@@ -265,28 +261,14 @@ def build_datasets(cfg: TrainConfig):
             raise ConfigError(f"data.dataset_kwargs / data fields rejected by MonoforceDataset: {exc}") from None
 
     kwargs.setdefault("cache_dir", str(Path(cfg.out_dir) / "hm_cache"))  # lidar heightmaps, computed once
+    kwargs.setdefault("frames_with_images_only", True)  # the world generator may render every k-th frame
     train_ds, val_ds = make(train_seqs), make(val_seqs)
-    for ds in (train_ds, val_ds):
-        _drop_frames_without_images(ds)
     if train_ds is None or len(train_ds) == 0:
         raise DataFormatError(f"no training samples in {cfg.data.train}")
     train_ds = _cap(train_ds, cfg.data.max_samples, cfg.seed)
     if val_ds is not None:
         val_ds = _cap(val_ds, cfg.data.max_samples, cfg.seed + 1)
     return train_ds, val_ds
-
-
-def _drop_frames_without_images(ds) -> None:
-    """Keep only frames whose camera images exist (the world generator may render every k-th frame)."""
-    if ds is None or not hasattr(ds, "index") or not hasattr(ds, "sequences"):
-        return
-    keep = []
-    for s, k in ds.index:
-        seq = ds.sequences[s]
-        cams = ds.cameras or seq.camera_names
-        if all(seq.image_path(k, c).is_file() for c in cams):
-            keep.append((s, k))
-    ds.index = keep
 
 
 def _collate_for(dataset):
@@ -406,11 +388,15 @@ def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool |
     :class:`monoforce.learn.feature_cache.TrunkFeatureCache` (the trunk is then skipped).
     """
     call = encoder
-    if encoder_kwargs:
+    kwargs = dict(encoder_kwargs or {})
+    use_depth = getattr(loss_cfg, "depth_weight", 0.0) > 0 and batch_field(batch, "cloud") is not None
+    if use_depth:
+        kwargs["return_aux"] = True  # the depth distributions, for L_depth
+    if kwargs:
         base = encoder if encoder is not None else model.encoder
 
         def call(**inputs):
-            return base(**inputs, **encoder_kwargs)
+            return base(**inputs, **kwargs)
     maps = model.predict_terrain(batch, encoder=call)
     dev = maps["height_geom"].device
 
@@ -433,6 +419,17 @@ def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool |
                                    valid=valid)
         out["L_f"] = footprint_loss(maps, fh, fm)
         loss = loss + loss_cfg.footprint_weight * out["L_f"]
+    if use_depth and "depth" in maps:
+        from ..model import encoder_inputs
+
+        enc_cfg = getattr(model.encoder, "config", None)
+        inp = encoder_inputs(batch, device=dev, dtype=maps["height_geom"].dtype)
+        target = lidar_depth_targets(batch_field(batch, "cloud"), inp["intrinsics"], inp["distortion"],
+                                     field_on("cam_to_base").to(maps["height_geom"].dtype), inp["post_rot"],
+                                     inp["post_tran"], tuple(maps["depth"].shape[-2:]), enc_cfg.feature_stride,
+                                     enc_cfg.depth_min, enc_cfg.depth_step, maps["depth"].shape[2])
+        out["L_depth"] = depth_loss(maps["depth"], target)
+        loss = loss + loss_cfg.depth_weight * out["L_depth"]
     use_traj = loss_cfg.traj_weight > 0 if with_trajectory is None else with_trajectory
     if use_traj:
         l_tau, n = trajectory_loss(model, maps, batch, loss_cfg)
@@ -607,7 +604,8 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
         # after init_from / resume: the trunk's weights decide which cached features are valid
         cache = shared_cache(model, cfg.data.augment_variants, cfg.seed, cfg.data.augment)
 
-    train_cols = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "L_f", "lr", "samples_per_s", "time_s"]
+    train_cols = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "L_f", "L_depth", "lr", "samples_per_s",
+                  "time_s"]
     val_cols = ["epoch", "step", "L", "L_t", "L_g", "L_tau", "best"]
     if is_main:
         train_log = CsvLog(out_dir / "train.csv", train_cols, resume_step=step if resuming else -1)
