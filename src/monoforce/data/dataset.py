@@ -115,12 +115,14 @@ class MonoforceDataset(torch.utils.data.Dataset):
         num_threads: torch intra-op threads while building a sample (restored afterwards); None leaves
             them alone. Default 1: per-sample work is on ~1e5 elements, where threads only add overhead,
             and on an oversubscribed CPU they made it ~100x slower (measured: 170 ms vs 1.7 ms per op).
+        frames_with_images_only: keep only frames whose images exist for every used camera (the world
+            generator may render every k-th frame); the trainer sets it.
     """
 
     def __init__(self, sequence_paths, horizon: float = 10.0, grid: GridSpec = GridSpec(), image_size=None,
                  cameras=None, load_images: bool = True, robot: str | None = None,
                  heightmap: HeightmapConfig | None = HeightmapConfig(), cache_dir=None, dtype=torch.float32,
-                 num_threads: int | None = 1):
+                 num_threads: int | None = 1, frames_with_images_only: bool = False):
         if isinstance(sequence_paths, (str, Path, Sequence)):
             sequence_paths = [sequence_paths]
         if not horizon > 0:
@@ -146,6 +148,10 @@ class MonoforceDataset(torch.utils.data.Dataset):
                 if missing:
                     raise CalibrationError(f"{seq.path}: cameras {missing} not in this sequence (has {seq.camera_names})")
         self.index = [(s, k) for s, seq in enumerate(self.sequences) for k in range(len(seq))]
+        if frames_with_images_only:
+            self.index = [(s, k) for s, k in self.index
+                          if all(self.sequences[s].image_path(k, c).is_file()
+                                 for c in (self.cameras or self.sequences[s].camera_names))]
 
     def __len__(self) -> int:
         return len(self.index)
