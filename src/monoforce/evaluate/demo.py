@@ -67,7 +67,7 @@ class DemoConfig:
 
     @staticmethod
     def quick() -> "DemoConfig":
-        return DemoConfig(train_sequences=2, val_sequences=1, test_sequences=1, frames=8, drive_seconds=6.0,
+        return DemoConfig(train_sequences=1, val_sequences=1, test_sequences=1, frames=8, drive_seconds=6.0,
                           label_horizon=3.0, label_iterations=25, label_every=2, eval_horizon=3.0, pretrain_steps=15,
                           finetune_steps=15, batch_size=2, completion_steps=80, train_difficulties=(0.5,),
                           world_size=256)
