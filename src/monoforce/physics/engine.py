@@ -64,6 +64,8 @@ class _Model(ContactModel):
 
 
 # ----------------------------------------------------------------------------- simulate
+# simulate() is long because its docstring documents every argument of the public entry point; its body
+# (checks, then one dispatch per backend) is about 50 lines.
 def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: State | None = None,
              flippers=None, method: str = "euler", control_mode: str = "twist",
              external_force: Callable | None = None, return_contacts: bool | str = False, substeps="auto",
