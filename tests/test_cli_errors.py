@@ -12,12 +12,9 @@ from click.testing import CliRunner
 
 from monoforce.cli import main
 from monoforce.data.testing import write_toy_sequence
-from monoforce.learn.config import config_from_dict
-from monoforce.learn.train import build_model
-from monoforce.utils.io import atomic_save_torch
 
-TINY_ENCODER = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,
-                "depth_step": 1.0, "drop_connect_rate": 0.0}
+from tiny_model import tiny_checkpoint
+
 BINARY = bytes(range(256)) * 4  # not UTF-8 (0x80.. are continuation bytes without a lead)
 
 
@@ -25,12 +22,7 @@ BINARY = bytes(range(256)) * 4  # not UTF-8 (0x80.. are continuation bytes witho
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("clierr")
     seq = write_toy_sequence(root / "seq", frames=2, pose_frames=30)
-    cfg = config_from_dict({"seed": 0, "grid": {"resolution": 0.2, "size": 32},
-                            "data": {"train": [str(seq)], "image_size": [32, 64]}, "model": {"encoder": TINY_ENCODER}})
-    torch.manual_seed(0)
-    ckpt = root / "tiny.pt"
-    atomic_save_torch(build_model(cfg).checkpoint_payload(), ckpt)
-    return root, seq, ckpt
+    return root, seq, tiny_checkpoint(seq, root / "tiny.pt")
 
 
 def corrupt_copy(seq: Path, dst: Path, rel: str, how: str) -> Path:

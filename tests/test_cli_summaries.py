@@ -8,22 +8,17 @@ from click.testing import CliRunner
 
 from monoforce.cli import main
 from monoforce.data.testing import write_toy_sequence
-from monoforce.learn.config import config_from_dict, dump_config
+from monoforce.learn.config import dump_config
 
-ENCODER = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,
-           "depth_step": 1.0, "drop_connect_rate": 0.0}
-
-
-def _tiny_config(seq, out_dir):
-    return config_from_dict({"seed": 0, "out_dir": str(out_dir), "grid": {"resolution": 0.2, "size": 32},
-                             "data": {"train": [str(seq)], "val": [str(seq)], "image_size": [32, 64]},
-                             "model": {"encoder": ENCODER}})
+from tiny_model import tiny_config
 
 
 def test_train_and_evaluate_write_a_summary(tmp_path):
     seq = write_toy_sequence(tmp_path / "seq", frames=3, pose_frames=40)
     cfg_path = tmp_path / "tiny.yaml"
-    cfg_path.write_text(dump_config(_tiny_config(seq, tmp_path / "run")))
+    cfg = tiny_config(seq, out_dir=str(tmp_path / "run"))
+    cfg.data.val = [str(seq)]
+    cfg_path.write_text(dump_config(cfg))
     torch.manual_seed(0)
     res = CliRunner().invoke(main, ["train", str(cfg_path), "--set", "optim.max_steps=1", "--set", "optim.epochs=1"])
     assert res.exit_code == 0, res.output + res.stderr

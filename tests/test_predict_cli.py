@@ -2,23 +2,18 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from click.testing import CliRunner
 
 from monoforce.cli import main
 from monoforce.data.testing import real_marv_sample, write_toy_sequence
-from monoforce.learn.config import config_from_dict
-from monoforce.learn.train import build_model
-from monoforce.utils.io import atomic_save_torch
+
+from tiny_model import tiny_checkpoint
 
 
 REAL = real_marv_sample()
-TINY_ENCODER = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,
-                "depth_step": 1.0, "drop_connect_rate": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -26,12 +21,7 @@ def toy_and_ckpt(tmp_path_factory):
     root = tmp_path_factory.mktemp("pred")
     seq = write_toy_sequence(root / "seq", frames=2, pose_frames=30)
     # an untrained tiny model is enough to exercise prediction (training is tested in test_train_*)
-    cfg = config_from_dict({"seed": 0, "grid": {"resolution": 0.2, "size": 32},
-                            "data": {"train": [str(seq)], "image_size": [32, 64]}, "model": {"encoder": TINY_ENCODER}})
-    torch.manual_seed(0)
-    path = root / "tiny.pt"
-    atomic_save_torch(build_model(cfg).checkpoint_payload(), path)
-    return seq, path
+    return seq, tiny_checkpoint(seq, root / "tiny.pt")
 
 
 def test_predict_writes_terrain_trajectory_forces_and_figures(toy_and_ckpt, tmp_path):

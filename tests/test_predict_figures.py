@@ -13,24 +13,16 @@ from click.testing import CliRunner
 from monoforce.cli import main
 from monoforce.cli.predict import distribution_warnings
 from monoforce.data.testing import write_toy_sequence
-from monoforce.learn.config import config_from_dict
-from monoforce.learn.train import build_model
-from monoforce.utils.io import atomic_save_torch
 
-TINY_ENCODER = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,
-                "depth_step": 1.0, "drop_connect_rate": 0.0}
+from tiny_model import tiny_checkpoint
+
 
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
     root = tmp_path_factory.mktemp("pred_fig")
     seq = write_toy_sequence(root / "seq", frames=2, pose_frames=30)  # 64x40 px images
-    cfg = config_from_dict({"seed": 0, "grid": {"resolution": 0.2, "size": 32},
-                            "data": {"train": [str(seq)], "image_size": [96, 160]}, "model": {"encoder": TINY_ENCODER}})
-    torch.manual_seed(0)
-    path = root / "tiny.pt"
-    atomic_save_torch(build_model(cfg).checkpoint_payload(), path)
-    return seq, path
+    return seq, tiny_checkpoint(seq, root / "tiny.pt", image_size=(96, 160))
 
 
 def test_recorded_controls_draw_and_score_the_recorded_path_and_mask_unseen_cells(toy, tmp_path):

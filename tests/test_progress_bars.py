@@ -36,23 +36,14 @@ def test_training_bar_without_a_budget_counts_the_configured_epochs(tmp_path):
 
 
 def test_evaluate_shows_a_bar_over_the_samples(tmp_path):
-    import torch
     from click.testing import CliRunner
 
     from monoforce.cli import main
     from monoforce.data.testing import write_toy_sequence
-    from monoforce.learn.config import config_from_dict
-    from monoforce.learn.train import build_model
-    from monoforce.utils.io import atomic_save_torch
+    from tiny_model import tiny_checkpoint
 
     seq = write_toy_sequence(tmp_path / "seq", frames=3, pose_frames=40)
-    enc = {"pretrained": False, "fuse_channels": 16, "feature_channels": 8, "bev_width": 8, "head_width": 8,
-           "depth_step": 1.0, "drop_connect_rate": 0.0}
-    cfg = config_from_dict({"seed": 0, "grid": {"resolution": 0.2, "size": 32},
-                            "data": {"train": [str(seq)], "image_size": [32, 64]}, "model": {"encoder": enc}})
-    torch.manual_seed(0)
-    ckpt = tmp_path / "tiny.pt"
-    atomic_save_torch(build_model(cfg).checkpoint_payload(), ckpt)
+    ckpt = tiny_checkpoint(seq, tmp_path / "tiny.pt")
     res = CliRunner().invoke(main, ["evaluate", "--rigid", str(seq), "--model", str(ckpt), "--horizon", "1.0",
                                     "--no-figures", "--out", str(tmp_path / "ev")])
     assert res.exit_code == 0, res.output + res.stderr
