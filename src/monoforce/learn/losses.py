@@ -29,6 +29,7 @@ import torch
 from ..utils.batch import batch_field
 from ..errors import ShapeError
 from ..geometry import log_so3
+from .runtime import to_device
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -359,3 +360,93 @@ def trajectory_loss_terms(x_pred, R_pred, x_true, R_true, mask):
     trans = (((x_pred - x_true) ** 2).sum(-1) * w).sum() / denom
     rot = (rotation_distance_sq(R_pred, R_true) * w).sum() / denom
     return trans, rot
+
+
+# --------------------------------------------------------------------------- the losses of one batch
+def state_from_pose(model, terrain, x, R, v, omega):
+    """Physics state for rollouts starting at recorded base_link poses ``x [N,3]``, ``R [N,3,3]``
+    with base_link velocity ``v [N,3]`` m/s and world angular velocity ``omega [N,3]`` rad/s."""
+    from ..physics import State
+
+    return State(x=x, R=R, v=v, omega=omega)
+
+
+def trajectory_loss(model, maps: dict, batch, loss_cfg) -> tuple[torch.Tensor, int]:
+    """``L_τ`` on ``loss_cfg.traj_chunk``-second chunks of the recorded future trajectories.
+
+    Returns the loss (translation m² + ``traj_rot_weight`` × rotation ≈ rad²) and the number
+    of chunks simulated (0 -> the loss is an exact zero attached to the graph).
+    """
+    chunks = make_trajectory_chunks(batch, chunk=loss_cfg.traj_chunk, dt=model.dt,
+                                    max_chunks=loss_cfg.traj_max_chunks)
+    zero = sum(m.sum() for m in maps.values()) * 0.0
+    if chunks is None:
+        return zero, 0
+    dtype = maps["height_terrain"].dtype
+    chunks = to_device(chunks, maps["height_terrain"].device, dtype)
+    terrain = model.terrain({k: v.index_select(0, chunks.sample) for k, v in maps.items()})
+    state = state_from_pose(model, terrain, chunks.x0, chunks.R0, chunks.v0, chunks.omega0)
+    traj = model.simulate(terrain, chunks.controls, state=state)
+    xp, Rp = interpolate_rollout(chunks.x0, chunks.R0, traj.x, traj.R, model.dt, chunks.times)
+    trans, rot = trajectory_loss_terms(xp, Rp, chunks.x, chunks.R, chunks.mask)
+    return trans + loss_cfg.traj_rot_weight * rot + zero, len(chunks)
+
+
+def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool | None = None,
+                   encoder_kwargs: dict | None = None) -> dict:
+    """All losses of one batch: ``loss`` (optimised), ``L``, ``L_t``, ``L_g``, and ``L_tau`` when used.
+
+    ``encoder_kwargs``: extra encoder arguments, e.g. ``trunk_features`` / ``splat_index`` from
+    :class:`monoforce.learn.feature_cache.TrunkFeatureCache` (the trunk is then skipped).
+    """
+    call = encoder
+    kwargs = dict(encoder_kwargs or {})
+    use_depth = getattr(loss_cfg, "depth_weight", 0.0) > 0 and batch_field(batch, "cloud") is not None
+    if use_depth:
+        kwargs["return_aux"] = True  # the depth distributions, for L_depth
+    if kwargs:
+        base = encoder if encoder is not None else model.encoder
+
+        def call(**inputs):
+            return base(**inputs, **kwargs)
+    maps = model.predict_terrain(batch, encoder=call)
+    dev = maps["height_geom"].device
+
+    def field_on(name):
+        v = batch_field(batch, name)
+        return v.to(dev) if isinstance(v, torch.Tensor) else v
+
+    l_g = geometric_loss(maps["height_geom"], field_on("hm_geom"), field_on("hm_geom_mask"))
+    hm_t = field_on("hm_terrain")
+    l_t = terrain_loss(maps["height_terrain"], maps["height_diff"], hm_t,
+                       field_on("hm_terrain_mask") if hm_t is not None else None, loss_cfg.lambda_d)
+    L = model_selection_loss(l_t, l_g, loss_cfg.lambda_g)
+    # every head takes part in the graph (DDP needs all parameters to receive a gradient)
+    loss = loss_cfg.terrain_weight * l_t + loss_cfg.lambda_g * l_g + 0.0 * sum(m.sum() for m in maps.values())
+    out = {"L": L, "L_t": l_t, "L_g": l_g}
+    if getattr(loss_cfg, "footprint_weight", 0.0) > 0 and batch_field(batch, "traj_x") is not None:
+        valid = batch_field(batch, "has_trajectory")
+        fh, fm = footprint_targets(model.robot, field_on("traj_x")[:, 0].to(maps["height_geom"].dtype),
+                                   field_on("traj_R")[:, 0].to(maps["height_geom"].dtype), model.grid,
+                                   valid=valid)
+        out["L_f"] = footprint_loss(maps, fh, fm)
+        loss = loss + loss_cfg.footprint_weight * out["L_f"]
+    if use_depth and "depth" in maps:
+        from ..model import encoder_inputs
+
+        enc_cfg = getattr(model.encoder, "config", None)
+        inp = encoder_inputs(batch, device=dev, dtype=maps["height_geom"].dtype)
+        target = lidar_depth_targets(batch_field(batch, "cloud"), inp["intrinsics"], inp["distortion"],
+                                     field_on("cam_to_base").to(maps["height_geom"].dtype), inp["post_rot"],
+                                     inp["post_tran"], tuple(maps["depth"].shape[-2:]), enc_cfg.feature_stride,
+                                     enc_cfg.depth_min, enc_cfg.depth_step, maps["depth"].shape[2])
+        out["L_depth"] = depth_loss(maps["depth"], target)
+        loss = loss + loss_cfg.depth_weight * out["L_depth"]
+    use_traj = loss_cfg.traj_weight > 0 if with_trajectory is None else with_trajectory
+    if use_traj:
+        l_tau, n = trajectory_loss(model, maps, batch, loss_cfg)
+        out["L_tau"] = l_tau
+        out["traj_chunks"] = n
+        loss = loss + loss_cfg.traj_weight * l_tau
+    out["loss"] = loss
+    return out

@@ -24,166 +24,33 @@ nccl on CUDA) and only rank 0 writes files.
 """
 from __future__ import annotations
 
-import contextlib
-import csv
-import dataclasses
 import math
 import os
 import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from ..utils.batch import batch_field
 from ..errors import ConfigError, DataFormatError
 from ..utils.io import atomic_save_torch, atomic_write_text
 from .config import TrainConfig, config_from_dict, dump_config, load_config
-from .losses import (depth_loss, footprint_loss, footprint_targets, geometric_loss, interpolate_rollout,
-                     lidar_depth_targets, make_trajectory_chunks, model_selection_loss, terrain_loss,
-                     trajectory_loss_terms)
 
 
 
 
-# --------------------------------------------------------------------------- helpers
+from .runtime import (CsvLog, SkipSampler, batch_size_of, derived_seed, replace_fields, resolve_device,  # noqa: F401
+                      rng_state, seed_everything, set_rng_state, tensorboard_writer, to_device)
+from .losses import compute_losses, state_from_pose, trajectory_loss  # noqa: F401  (the losses of one batch)
 
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` -> cuda if available else cpu; ``cuda`` under torchrun -> ``cuda:LOCAL_RANK``."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError(f"device is {name!r} but CUDA is not available (use device: auto or cpu)")
-        if name == "cuda" and "LOCAL_RANK" in os.environ:
-            name = f"cuda:{int(os.environ['LOCAL_RANK'])}"
-    return torch.device(name)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def derived_seed(*parts: int) -> int:
-    """A well-mixed 63-bit seed from integers (same parts, same seed)."""
-    return int(np.random.SeedSequence([int(p) % 2**32 for p in parts]).generate_state(2, dtype=np.uint32)
-               .astype(np.uint64).dot(np.array([1, 2**31], dtype=np.uint64)) % np.uint64(2**63))
-
-
-def rng_state() -> dict:
-    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: dict) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"].cpu() if hasattr(state["torch"], "cpu") else state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def to_device(obj, device, dtype=None):
-    """Move every tensor inside a batch (dict / list / tuple / dataclass) to ``device``."""
-    if isinstance(obj, torch.Tensor):
-        if dtype is not None and obj.is_floating_point():
-            return obj.to(device=device, dtype=dtype)
-        return obj.to(device)
-    if isinstance(obj, dict):
-        return {k: to_device(v, device, dtype) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(to_device(v, device, dtype) for v in obj)
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.replace(obj, **{f.name: to_device(getattr(obj, f.name), device, dtype)
-                                           for f in dataclasses.fields(obj) if f.init})
-    return obj
-
-
-def batch_size_of(batch) -> int:
-    images = batch_field(batch, "images")
-    return int(images.shape[0])
-
-
-def _replace_fields(batch, **fields):
-    if isinstance(batch, dict):
-        out = dict(batch)
-        out.update(fields)
-        return out
-    if dataclasses.is_dataclass(batch):
-        known = {f.name for f in dataclasses.fields(batch)}
-        if set(fields) <= known:
-            return dataclasses.replace(batch, **fields)
-    # objects without those fields: fall back to a dict view
-    out = {k: getattr(batch, k) for k in dir(batch) if not k.startswith("_") and not callable(getattr(batch, k))}
-    out.update(fields)
-    return out
-
-
-class SkipSampler(Sampler):
-    """The indices of ``sampler`` after the first ``skip`` (resuming in the middle of an epoch)."""
-
-    def __init__(self, sampler: Sampler, skip: int):
-        self.sampler, self.skip = sampler, int(skip)
-
-    def __iter__(self):
-        it = iter(self.sampler)
-        for _ in range(self.skip):
-            next(it, None)
-        yield from it
-
-    def __len__(self):
-        return max(0, len(self.sampler) - self.skip)
-
-
-class CsvLog:
-    """Append-only CSV with a fixed header; on resume rows after ``step`` are dropped (atomically)."""
-
-    def __init__(self, path: Path, columns: list[str], resume_step: int | None = None):
-        self.path, self.columns = Path(path), list(columns)
-        rows = []
-        if resume_step is not None and self.path.exists():
-            with open(self.path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(float(r.get("step", 0))) <= resume_step]
-        text = ",".join(self.columns) + "\n" + "".join(
-            ",".join(str(r.get(c, "")) for c in self.columns) + "\n" for r in rows)
-        atomic_write_text(self.path, text)
-
-    def write(self, row: dict) -> None:
-        with open(self.path, "a", newline="") as f:
-            f.write(",".join(_fmt(row.get(c, "")) for c in self.columns) + "\n")
-
-
-def _fmt(v) -> str:
-    if isinstance(v, torch.Tensor):
-        v = v.item()
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return str(v)
-
-
-def _tensorboard_writer(mode: str, out_dir: Path):
-    if mode == "off":
-        return None
-    try:
-        from torch.utils.tensorboard import SummaryWriter  # needs the `tensorboard` package
-    except Exception:
-        if mode == "on":
-            raise ConfigError("log.tensorboard is 'on' but the tensorboard package is not installed "
-                              "(use 'auto' or 'off'; CSV logs are always written)") from None
-        return None
-    return SummaryWriter(str(out_dir / "tensorboard"))
-
+_replace_fields = replace_fields  # the name the feature cache imported before
 
 # --------------------------------------------------------------------------- data
 
@@ -346,98 +213,6 @@ def prepare_images(model, batch, train: bool, generator: torch.Generator | None)
         post_tran = (post_rot @ old_tran.unsqueeze(-1)).squeeze(-1) + post_tran
         post_rot = post_rot @ old_rot
     return _replace_fields(batch, images=images, post_rot=post_rot, post_tran=post_tran)
-
-
-# --------------------------------------------------------------------------- losses
-
-
-def state_from_pose(model, terrain, x, R, v, omega):
-    """Physics state for rollouts starting at recorded base_link poses ``x [N,3]``, ``R [N,3,3]``
-    with base_link velocity ``v [N,3]`` m/s and world angular velocity ``omega [N,3]`` rad/s."""
-    from ..physics import State
-
-    return State(x=x, R=R, v=v, omega=omega)
-
-
-def trajectory_loss(model, maps: dict, batch, loss_cfg) -> tuple[torch.Tensor, int]:
-    """``L_τ`` on ``loss_cfg.traj_chunk``-second chunks of the recorded future trajectories.
-
-    Returns the loss (translation m² + ``traj_rot_weight`` × rotation ≈ rad²) and the number
-    of chunks simulated (0 -> the loss is an exact zero attached to the graph).
-    """
-    chunks = make_trajectory_chunks(batch, chunk=loss_cfg.traj_chunk, dt=model.dt,
-                                    max_chunks=loss_cfg.traj_max_chunks)
-    zero = sum(m.sum() for m in maps.values()) * 0.0
-    if chunks is None:
-        return zero, 0
-    dtype = maps["height_terrain"].dtype
-    chunks = to_device(chunks, maps["height_terrain"].device, dtype)
-    terrain = model.terrain({k: v.index_select(0, chunks.sample) for k, v in maps.items()})
-    state = state_from_pose(model, terrain, chunks.x0, chunks.R0, chunks.v0, chunks.omega0)
-    traj = model.simulate(terrain, chunks.controls, state=state)
-    xp, Rp = interpolate_rollout(chunks.x0, chunks.R0, traj.x, traj.R, model.dt, chunks.times)
-    trans, rot = trajectory_loss_terms(xp, Rp, chunks.x, chunks.R, chunks.mask)
-    return trans + loss_cfg.traj_rot_weight * rot + zero, len(chunks)
-
-
-def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool | None = None,
-                   encoder_kwargs: dict | None = None) -> dict:
-    """All losses of one batch: ``loss`` (optimised), ``L``, ``L_t``, ``L_g``, and ``L_tau`` when used.
-
-    ``encoder_kwargs``: extra encoder arguments, e.g. ``trunk_features`` / ``splat_index`` from
-    :class:`monoforce.learn.feature_cache.TrunkFeatureCache` (the trunk is then skipped).
-    """
-    call = encoder
-    kwargs = dict(encoder_kwargs or {})
-    use_depth = getattr(loss_cfg, "depth_weight", 0.0) > 0 and batch_field(batch, "cloud") is not None
-    if use_depth:
-        kwargs["return_aux"] = True  # the depth distributions, for L_depth
-    if kwargs:
-        base = encoder if encoder is not None else model.encoder
-
-        def call(**inputs):
-            return base(**inputs, **kwargs)
-    maps = model.predict_terrain(batch, encoder=call)
-    dev = maps["height_geom"].device
-
-    def field_on(name):
-        v = batch_field(batch, name)
-        return v.to(dev) if isinstance(v, torch.Tensor) else v
-
-    l_g = geometric_loss(maps["height_geom"], field_on("hm_geom"), field_on("hm_geom_mask"))
-    hm_t = field_on("hm_terrain")
-    l_t = terrain_loss(maps["height_terrain"], maps["height_diff"], hm_t,
-                       field_on("hm_terrain_mask") if hm_t is not None else None, loss_cfg.lambda_d)
-    L = model_selection_loss(l_t, l_g, loss_cfg.lambda_g)
-    # every head takes part in the graph (DDP needs all parameters to receive a gradient)
-    loss = loss_cfg.terrain_weight * l_t + loss_cfg.lambda_g * l_g + 0.0 * sum(m.sum() for m in maps.values())
-    out = {"L": L, "L_t": l_t, "L_g": l_g}
-    if getattr(loss_cfg, "footprint_weight", 0.0) > 0 and batch_field(batch, "traj_x") is not None:
-        valid = batch_field(batch, "has_trajectory")
-        fh, fm = footprint_targets(model.robot, field_on("traj_x")[:, 0].to(maps["height_geom"].dtype),
-                                   field_on("traj_R")[:, 0].to(maps["height_geom"].dtype), model.grid,
-                                   valid=valid)
-        out["L_f"] = footprint_loss(maps, fh, fm)
-        loss = loss + loss_cfg.footprint_weight * out["L_f"]
-    if use_depth and "depth" in maps:
-        from ..model import encoder_inputs
-
-        enc_cfg = getattr(model.encoder, "config", None)
-        inp = encoder_inputs(batch, device=dev, dtype=maps["height_geom"].dtype)
-        target = lidar_depth_targets(batch_field(batch, "cloud"), inp["intrinsics"], inp["distortion"],
-                                     field_on("cam_to_base").to(maps["height_geom"].dtype), inp["post_rot"],
-                                     inp["post_tran"], tuple(maps["depth"].shape[-2:]), enc_cfg.feature_stride,
-                                     enc_cfg.depth_min, enc_cfg.depth_step, maps["depth"].shape[2])
-        out["L_depth"] = depth_loss(maps["depth"], target)
-        loss = loss + loss_cfg.depth_weight * out["L_depth"]
-    use_traj = loss_cfg.traj_weight > 0 if with_trajectory is None else with_trajectory
-    if use_traj:
-        l_tau, n = trajectory_loss(model, maps, batch, loss_cfg)
-        out["L_tau"] = l_tau
-        out["traj_chunks"] = n
-        loss = loss + loss_cfg.traj_weight * l_tau
-    out["loss"] = loss
-    return out
 
 
 # --------------------------------------------------------------------------- the trainer
@@ -611,7 +386,7 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
         train_log = CsvLog(out_dir / "train.csv", train_cols, resume_step=step if resuming else -1)
         val_log = CsvLog(out_dir / "val.csv", val_cols, resume_step=step if resuming else -1)
         atomic_write_text(out_dir / "config.yaml", dump_config(cfg))
-        tb = _tensorboard_writer(cfg.log.tensorboard, out_dir)
+        tb = tensorboard_writer(cfg.log.tensorboard, out_dir)
     else:
         train_log = val_log = tb = None
 
