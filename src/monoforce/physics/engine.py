@@ -25,7 +25,7 @@ from .stability import contact_mode_factor, max_stable_dt  # noqa: F401
 from .state import (State, Trajectory, assemble_trajectory, cog_state, interpolate_states,  # noqa: F401
                     trajectory_from_cog)
 from .terrain import Terrain
-from .validate import simulate_args
+from .validate import check_options, simulate_args
 
 
 class _Model(ContactModel):
@@ -119,13 +119,9 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         ShapeError, NonFiniteError, UnstableTimeStepError, ConfigError.
     """
     dt, substeps, safety = simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers)  # validate.py
-    if not isinstance(robot, Robot):
-        raise ConfigError(f"robot must be a monoforce.Robot, got {type(robot).__name__}")
-    if not isinstance(terrain, Terrain):
-        raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
+    check_options(method, return_contacts, backend, interpolation, normal_model, friction_model)
     dtype, device = terrain.dtype, terrain.device
     robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
-    _check_options(method, return_contacts, backend, friction_model=friction_model)
     if method == "fused":
         from .fused import simulate_fused
 
@@ -133,10 +129,6 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                               control_mode=control_mode, external_force=external_force,
                               return_contacts=return_contacts, substeps=substeps, interpolation=interpolation,
                               normal_model=normal_model, safety=safety, friction_model=friction_model)
-    _check_options(interpolation=interpolation, normal_model=normal_model)
-    dt = float(dt)
-    if not (dt > 0) or not math.isfinite(dt):
-        raise ConfigError(f"dt must be a positive number of seconds, got {dt}")
     controls, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     n_sub = _substeps(robot, terrain, dt, substeps, safety, normal_model, interpolation)
     # --- initial state
@@ -153,8 +145,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         why = kernel.unsupported_reason(robot, terrain, external_force=external_force, return_contacts=return_contacts,
                                         interpolation=interpolation, normal_model=normal_model,
                                         control_mode=control_mode,
-                                        point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0,
-                                        friction_model=friction_model)
+                                        point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0)
         if why is None:
             return _run_kernel(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
                                return_contacts, lead, K, friction_model == "stick")
@@ -173,21 +164,6 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     return _run_torch_engine(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
                              interpolation, normal_model, external_force, return_contacts, compile, lead, K,
                              friction_model == "stick")
-
-
-def _check_options(method="euler", return_contacts=False, backend="auto", interpolation="bilinear",
-                   normal_model="normal", friction_model="regularized") -> None:
-    """ConfigError naming the option when one of simulate's string options is not one it knows."""
-    allowed = {"method": ("euler", "adjoint", "fused"), "return_contacts": (False, True, "total"),
-               "backend": ("auto", "kernel", "torch"), "interpolation": ("bilinear", "nearest"),
-               "normal_model": ("normal", "vertical"), "friction_model": ("regularized", "stick")}
-    given = {"method": method, "return_contacts": return_contacts, "backend": backend,
-             "interpolation": interpolation, "normal_model": normal_model, "friction_model": friction_model}
-    for name, value in given.items():
-        if not any(value is a or (type(value) is type(a) and value == a) for a in allowed[name]):
-            raise ConfigError(f"{name} must be one of {list(allowed[name])}, got {value!r}")
-    if backend == "kernel" and method != "euler":
-        raise ConfigError(f"backend='kernel' computes method='euler', not {method!r}")
 
 
 def _run_kernel(robot: Robot, terrain: Terrain, controls, dt: float, st0: State, fmode, fl, n_sub: int,
@@ -212,10 +188,8 @@ def _substeps(robot: Robot, terrain: Terrain, dt: float, substeps, safety: float
     dt_max = max_stable_dt(robot, terrain, safety, normal_model=normal_model, interpolation=interpolation)
     if substeps == "auto":
         return max(1, int(math.ceil(dt / dt_max - 1e-9)))
-    else:
+    else:  # a positive int (validate.check_substeps)
         n_sub = int(substeps)
-        if n_sub < 1:
-            raise ConfigError(f"substeps must be a positive int or 'auto', got {substeps!r}")
         if dt / n_sub > dt_max:
             raise UnstableTimeStepError(
                 f"dt / substeps = {dt / n_sub:.4g} s is too large for the contact on this terrain (max stiffness "

@@ -259,8 +259,7 @@ MAX_POINT_ELEMENTS = 1 << 26
 
 
 def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=False, interpolation="bilinear",
-                       normal_model="normal", control_mode="twist", point_elements: int = 0,
-                       friction_model: str = "regularized") -> str | None:
+                       normal_model="normal", control_mode="twist", point_elements: int = 0) -> str | None:
     """None when :func:`rollout` can run these settings, else why not (one line). ``point_elements``:
     size of the per-step body points that time-varying flippers need (``R T N 3``)."""
     if terrain.device.type != "cpu":
@@ -273,8 +272,6 @@ def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=F
         return "the kernel implements normal_model='normal' only"
     if external_force is not None:
         return "the kernel has no external_force hook"
-    if friction_model not in ("regularized", "stick"):
-        return f"unknown friction_model {friction_model!r}"
     if return_contacts and return_contacts != "total":
         return "the kernel returns the total contact force only (return_contacts='total'), not per point"
     if control_mode not in ("twist", "tracks"):

@@ -250,3 +250,18 @@ def simulate_args(robot, terrain, controls, dt, state, substeps, safety, flipper
     if state is not None:
         check_state(state)
     return dt, substeps, safety
+
+
+def check_options(method="euler", return_contacts=False, backend="auto", interpolation="bilinear",
+                   normal_model="normal", friction_model="regularized") -> None:
+    """ConfigError naming the option when one of simulate's string options is not one it knows."""
+    allowed = {"method": ("euler", "adjoint", "fused"), "return_contacts": (False, True, "total"),
+               "backend": ("auto", "kernel", "torch"), "interpolation": ("bilinear", "nearest"),
+               "normal_model": ("normal", "vertical"), "friction_model": ("regularized", "stick")}
+    given = {"method": method, "return_contacts": return_contacts, "backend": backend,
+             "interpolation": interpolation, "normal_model": normal_model, "friction_model": friction_model}
+    for name, value in given.items():
+        if not any(value is a or (type(value) is type(a) and value == a) for a in allowed[name]):
+            raise ConfigError(f"{name} must be one of {list(allowed[name])}, got {value!r}")
+    if backend == "kernel" and method != "euler":
+        raise ConfigError(f"backend='kernel' computes method='euler', not {method!r}")
