@@ -298,109 +298,182 @@ def make_world(scene: str = "mixed", seed: int = 0, difficulty: float = 0.5, siz
         torch.set_num_threads(old)
 
 
+@dataclass(frozen=True)
+class _Recipe:
+    """What every step of the world recipe reads: the scene, the grid and the one random stream.
+
+    The steps draw from ``gen`` in recipe order, so the same seed gives the same world only while
+    the steps keep their order and their draws.
+    """
+
+    cfg: SceneConfig
+    grid: GridSpec
+    gen: torch.Generator
+    difficulty: float
+    clear_radius: float
+    X: torch.Tensor  # [S, S] m, cell-centre x
+    Y: torch.Tensor  # [S, S] m, cell-centre y
+
+    @property
+    def S(self) -> int:
+        return self.grid.size
+
+    @property
+    def L(self) -> float:
+        return self.grid.length
+
+    @property
+    def dscale(self) -> float:
+        """0.5 .. 1.5, 1 at the default difficulty: scales amplitudes, depths and densities."""
+        return 0.5 + self.difficulty
+
+    def feat(self, metres: float) -> int:
+        """Features per side for a length scale of ``metres``."""
+        return max(int(self.L / metres), 1)
+
+    def uniform(self, lo, hi) -> float:
+        return _uniform(self.gen, lo, hi)
+
+    def count(self, n_per_100: float) -> int:
+        """A Poisson number of features at ``n_per_100`` per 100 m^2 (scaled by the difficulty)."""
+        return int(torch.poisson(torch.tensor(n_per_100 * self.dscale * (self.L * self.L / 100.0)), generator=self.gen))
+
+    def place(self, n_per_100: float, min_r: float) -> list:
+        """Random centres ``(x, y)`` m of a Poisson number of features; those closer than
+        ``clear_radius + min_r`` to the origin are dropped (after drawing them)."""
+        L, out = self.L, []
+        for _ in range(self.count(n_per_100)):
+            x, y = self.uniform(-L / 2, L / 2), self.uniform(-L / 2, L / 2)
+            if math.hypot(x, y) >= self.clear_radius + min_r:
+                out.append((x, y))
+        return out
+
+    def local_frame(self, cx: float, cy: float, a: float):
+        """Cell coordinates ``u`` (along heading ``a``) and ``v`` (across) about ``(cx, cy)``, ``[S, S]`` m."""
+        X, Y = self.X, self.Y
+        return (X - cx) * math.cos(a) + (Y - cy) * math.sin(a), -(X - cx) * math.sin(a) + (Y - cy) * math.cos(a)
+
+
 def _make_world(scene, seed, difficulty, size, resolution, support_mesh, config, clear_radius) -> World:
+    """The world recipe, top to bottom (each step draws from the one generator, in this order)."""
     if scene not in SCENE_CONFIGS and config is None:
         raise ConfigError(f"scene must be one of {SCENES}, got {scene!r}")
     if not (0.0 <= difficulty <= 1.0):
         raise ConfigError(f"difficulty must be in [0, 1], got {difficulty}")
-    cfg = config or SCENE_CONFIGS[scene]
     grid = GridSpec(resolution, size)
-    gen = torch.Generator().manual_seed(int(seed))
-    S, L = size, grid.length
     X, Y = grid.meshgrid()
-    area100 = L * L / 100.0
-    dscale = 0.5 + difficulty  # 0.5 .. 1.5, 1 at the default difficulty
+    r = _Recipe(config or SCENE_CONFIGS[scene], grid, torch.Generator().manual_seed(int(seed)),
+                difficulty, clear_radius, X, Y)
+    obstacles = []  # dicts {"type", "x", "y", "size", ...}, appended by the steps
+    # rigid ground: hills and a slope (or a mesh), roughness, terraces, ditches; origin at z ~ 0
+    ground = _ground_shape(r, support_mesh)
+    ground = _add_terraces(r, ground, obstacles)
+    ground, ditch_mask = _add_ditches(r, ground, obstacles)
+    ground = ground - ground[size // 2 - 1:size // 2 + 1, size // 2 - 1:size // 2 + 1].mean()
+    # surface materials and vegetation
+    material = torch.full((size, size), SOIL, dtype=torch.long)
+    material[_mud(r, ground, ditch_mask)] = MUD
+    grass_h = _grass(r, material)
+    visible = _add_bushes(r, ground, ground + grass_h, material, obstacles)
+    # rigid obstacles, then the layers the contact and the sensors meet
+    obst_h, obst_m = _rigid_obstacles(r, obstacles)
+    support, visible, material, support_material = _stack_layers(r, ground, visible, material, grass_h,
+                                                                 obst_h, obst_m)
+    props = _properties(r, support_material, material)
+    return World(grid=grid, support_height=support.contiguous(), visible_height=visible.contiguous(),
+                 material=material.contiguous(), scene=scene, seed=int(seed), difficulty=float(difficulty),
+                 obstacles=obstacles, **props)
 
-    # ---- rigid ground: rolling hills, a slope, ditches, small roughness -----------------------
-    feat = lambda metres: max(int(L / metres), 1)  # noqa: E731 - features per side for a length scale
+
+def _ground_shape(r: _Recipe, support_mesh) -> torch.Tensor:
+    """Rolling hills and a planar slope (or the rasterised ``support_mesh``) plus small roughness ``[S, S]`` m."""
     if support_mesh is not None:
-        ground = rasterize_mesh(support_mesh, grid)
+        ground = rasterize_mesh(support_mesh, r.grid)
     else:
-        ground = cfg.hill_amplitude * dscale * fractal_noise(gen, S, feat(16.0), octaves=4, gain=0.45)
-        ang = _uniform(gen, 0, 2 * math.pi)
-        slope = _uniform(gen, 0.0, cfg.slope) * dscale
-        ground = ground + slope * (math.cos(ang) * X + math.sin(ang) * Y)
-    ground = ground + 0.015 * fractal_noise(gen, S, feat(0.8), octaves=2)
-    obstacles = []
-    # terraces: a raised plateau of firm ground whose edge is a step (about 10 cm wide transition)
-    n_steps = int(torch.poisson(torch.tensor(cfg.step_density * dscale * area100), generator=gen)) \
-        if cfg.step_density > 0 else 0
-    for _ in range(n_steps):
-        cx, cy = _uniform(gen, -L / 2, L / 2), _uniform(gen, -L / 2, L / 2)
-        a = _uniform(gen, 0, math.pi)
-        length, depth = _uniform(gen, 4.0, 12.0), _uniform(gen, 3.0, 8.0)
-        h = _uniform(gen, *cfg.step_height) * dscale
-        u = (X - cx) * math.cos(a) + (Y - cy) * math.sin(a)
-        v = -(X - cx) * math.sin(a) + (Y - cy) * math.cos(a)
+        ground = r.cfg.hill_amplitude * r.dscale * fractal_noise(r.gen, r.S, r.feat(16.0), octaves=4, gain=0.45)
+        ang = r.uniform(0, 2 * math.pi)
+        slope = r.uniform(0.0, r.cfg.slope) * r.dscale
+        ground = ground + slope * (math.cos(ang) * r.X + math.sin(ang) * r.Y)
+    return ground + 0.015 * fractal_noise(r.gen, r.S, r.feat(0.8), octaves=2)
+
+
+def _add_terraces(r: _Recipe, ground, obstacles) -> torch.Tensor:
+    """Raised plateaus of firm ground whose edge is a step (about 10 cm wide transition)."""
+    L = r.L
+    for _ in range(r.count(r.cfg.step_density) if r.cfg.step_density > 0 else 0):
+        cx, cy = r.uniform(-L / 2, L / 2), r.uniform(-L / 2, L / 2)
+        a = r.uniform(0, math.pi)
+        length, depth = r.uniform(4.0, 12.0), r.uniform(3.0, 8.0)
+        h = r.uniform(*r.cfg.step_height) * r.dscale
+        u, v = r.local_frame(cx, cy, a)
         ground = ground + h * torch.sigmoid((length / 2 - u.abs()) / 0.03) * torch.sigmoid((depth / 2 - v.abs()) / 0.03)
-        if math.hypot(cx, cy) >= clear_radius + depth / 2:
+        if math.hypot(cx, cy) >= r.clear_radius + depth / 2:
             obstacles.append({"type": "step", "x": cx, "y": cy, "size": depth / 2, "height": h, "angle": a})
-    ditch_mask = torch.zeros(S, S)
-    for _ in range(int(round(cfg.ditches * dscale))):
-        cx, cy = _uniform(gen, -L / 2.5, L / 2.5), _uniform(gen, -L / 2.5, L / 2.5)
-        a = _uniform(gen, 0, math.pi)
-        length, width = _uniform(gen, 8.0, 20.0), _uniform(gen, 0.6, 1.4)
-        depth = _uniform(gen, 0.25, 0.5) * dscale
-        u = (X - cx) * math.cos(a) + (Y - cy) * math.sin(a)
-        v = -(X - cx) * math.sin(a) + (Y - cy) * math.cos(a)
-        along = torch.sigmoid((length / 2 - u.abs()) / 0.8)
-        prof = torch.exp(-(v / width) ** 2) * along
+    return ground
+
+
+def _add_ditches(r: _Recipe, ground, obstacles):
+    """Long Gaussian-profile ditches; returns the ground and the ditch mask ``[S, S]`` 0..1."""
+    L = r.L
+    ditch_mask = torch.zeros(r.S, r.S)
+    for _ in range(int(round(r.cfg.ditches * r.dscale))):
+        cx, cy = r.uniform(-L / 2.5, L / 2.5), r.uniform(-L / 2.5, L / 2.5)
+        a = r.uniform(0, math.pi)
+        length, width = r.uniform(8.0, 20.0), r.uniform(0.6, 1.4)
+        depth = r.uniform(0.25, 0.5) * r.dscale
+        u, v = r.local_frame(cx, cy, a)
+        prof = torch.exp(-(v / width) ** 2) * torch.sigmoid((length / 2 - u.abs()) / 0.8)
         ground = ground - depth * prof
         ditch_mask = torch.maximum(ditch_mask, prof)
         obstacles.append({"type": "ditch", "x": cx, "y": cy, "size": width, "height": -depth, "angle": a})
-    ground = ground - ground[S // 2 - 1:S // 2 + 1, S // 2 - 1:S // 2 + 1].mean()  # origin at z ~ 0
+    return ground, ditch_mask
 
-    material = torch.full((S, S), SOIL, dtype=torch.long)
-    support = ground.clone()
-    visible = ground.clone()
 
-    # ---- mud: soft patches, preferably in ditches and hollows --------------------------------
+def _mud(r: _Recipe, ground, ditch_mask) -> torch.Tensor:
+    """Soft patches ``[S, S] bool``, preferably in ditches and hollows (below the 4 m local mean)."""
     local = F.avg_pool2d(F.pad(ground[None, None], (20, 20, 20, 20), mode="replicate"), 41, 1)[0, 0]
-    mud_score = smooth_noise(gen, S, feat(6.0)) + 1.5 * ditch_mask - 2.0 * (ground - local)
-    mud = mud_score > torch.quantile(mud_score.flatten()[::7], 1 - min(cfg.mud_cover * dscale, 0.5))
-    material[mud] = MUD
+    mud_score = smooth_noise(r.gen, r.S, r.feat(6.0)) + 1.5 * ditch_mask - 2.0 * (ground - local)
+    return mud_score > torch.quantile(mud_score.flatten()[::7], 1 - min(r.cfg.mud_cover * r.dscale, 0.5))
 
-    # ---- grass: large patches, height varies smoothly + per-cell blades ----------------------
-    g_lo, g_hi = cfg.grass_height
-    g_hi = g_lo + (g_hi - g_lo) * (0.6 + 0.8 * difficulty)
-    grass_score = fractal_noise(gen, S, feat(10.0), octaves=3)
-    thr = torch.quantile(grass_score.flatten()[::7], 1 - min(cfg.grass_cover, 0.95))
+
+def _grass(r: _Recipe, material) -> torch.Tensor:
+    """Large grass patches off the mud: height above the support ``[S, S]`` m (smooth variation times
+    per-cell blades); marks ``material`` GRASS where it is over 3 cm."""
+    g_lo, g_hi = r.cfg.grass_height
+    g_hi = g_lo + (g_hi - g_lo) * (0.6 + 0.8 * r.difficulty)
+    grass_score = fractal_noise(r.gen, r.S, r.feat(10.0), octaves=3)
+    thr = torch.quantile(grass_score.flatten()[::7], 1 - min(r.cfg.grass_cover, 0.95))
     edge = ((grass_score - thr) / 0.4).clamp(0, 1)  # ramps up from the patch border
-    grass = (edge > 0) & ~mud
-    hvar = torch.sigmoid(1.5 * smooth_noise(gen, S, feat(3.0)))
-    blades = torch.rand(S, S, generator=gen)
+    grass = (edge > 0) & (material != MUD)
+    hvar = torch.sigmoid(1.5 * smooth_noise(r.gen, r.S, r.feat(3.0)))
+    blades = torch.rand(r.S, r.S, generator=r.gen)
     grass_h = (g_lo + (g_hi - g_lo) * hvar) * (0.3 + 0.7 * edge) * (0.8 + 0.4 * blades)
     grass_h = torch.where(grass, grass_h, torch.zeros_like(grass_h))
     material[grass & (grass_h > 0.03)] = GRASS
-    visible = visible + grass_h
+    return grass_h
 
-    def place(n_per_100, min_r):
-        n = int(torch.poisson(torch.tensor(n_per_100 * dscale * area100), generator=gen))
-        out = []
-        for _ in range(n):
-            x, y = _uniform(gen, -L / 2, L / 2), _uniform(gen, -L / 2, L / 2)
-            if math.hypot(x, y) < clear_radius + min_r:
-                continue
-            out.append((x, y))
-        return out
 
-    # ---- bushes: lumpy domes of vegetation ---------------------------------------------------
-    lumps = smooth_noise(gen, S, feat(0.6))
-    for x, y in place(cfg.bush_density, 0.0):
-        R = _uniform(gen, 0.4, 1.4)
-        h = _uniform(gen, 0.5, 1.2) * (0.8 + 0.4 * difficulty)
-        r2 = ((X - x) ** 2 + (Y - y) ** 2) / R**2
+def _add_bushes(r: _Recipe, ground, visible, material, obstacles) -> torch.Tensor:
+    """Lumpy domes of vegetation over the ground: the new visible height; marks ``material`` BUSH."""
+    lumps = smooth_noise(r.gen, r.S, r.feat(0.6))
+    for x, y in r.place(r.cfg.bush_density, 0.0):
+        R = r.uniform(0.4, 1.4)
+        h = r.uniform(0.5, 1.2) * (0.8 + 0.4 * r.difficulty)
+        r2 = ((r.X - x) ** 2 + (r.Y - y) ** 2) / R**2
         dome = h * torch.sqrt((1 - r2).clamp_min(0)) * (1 + 0.15 * lumps)
         top = ground + dome
         m = (dome > 0.1) & (top > visible)
         visible = torch.where(m, top, visible)
-        material[m & (material != MUD)] = BUSH
-        material[m & (material == MUD)] = BUSH
+        material[m] = BUSH
         obstacles.append({"type": "bush", "x": x, "y": y, "size": R})
+    return visible
 
-    # ---- rigid obstacles: rocks, logs, walls (added to support AND visible) ------------------
-    obst_h = torch.zeros(S, S)
-    obst_m = torch.full((S, S), -1, dtype=torch.long)
+
+def _rigid_obstacles(r: _Recipe, obstacles):
+    """Rocks, logs and walls: their height above the ground ``[S, S]`` m (the tallest where they overlap)
+    and material ``[S, S] long`` (-1 = none), edges bevelled."""
+    obst_h = torch.zeros(r.S, r.S)
+    obst_m = torch.full((r.S, r.S), -1, dtype=torch.long)
 
     def add(prof, mat):
         nonlocal obst_h
@@ -408,46 +481,57 @@ def _make_world(scene, seed, difficulty, size, resolution, support_mesh, config,
         obst_h = torch.where(m, prof, obst_h)
         obst_m[m & (prof > 0.03)] = mat
 
-    rough = fractal_noise(gen, S, feat(0.5), octaves=2)
-    for x, y in place(cfg.rock_density, 1.0):
-        rx, ry = _uniform(gen, 0.25, 0.9), _uniform(gen, 0.25, 0.9)
-        h = _uniform(gen, 0.15, 0.7) * dscale
-        a = _uniform(gen, 0, math.pi)
-        u = (X - x) * math.cos(a) + (Y - y) * math.sin(a)
-        v = -(X - x) * math.sin(a) + (Y - y) * math.cos(a)
-        r2 = (u / rx) ** 2 + (v / ry) ** 2
-        prof = h * torch.sqrt((1 - r2).clamp_min(0)) ** 0.7 * (1 + 0.12 * rough)
-        add(prof.clamp_min(0), ROCK)
-        obstacles.append({"type": "rock", "x": x, "y": y, "size": max(rx, ry), "height": h})
-    for x, y in place(cfg.log_density, 2.0):
-        length, r = _uniform(gen, 2.0, 6.0), _uniform(gen, 0.12, 0.3) * (0.7 + 0.6 * difficulty)
-        a = _uniform(gen, 0, math.pi)
-        u = (X - x) * math.cos(a) + (Y - y) * math.sin(a)
-        v = -(X - x) * math.sin(a) + (Y - y) * math.cos(a)
-        inside = u.abs() < length / 2
-        prof = torch.where(inside, r + torch.sqrt((r * r - v * v).clamp_min(0)), torch.zeros_like(u))
-        prof = torch.where(v.abs() < r, prof, torch.zeros_like(prof))
-        add(prof, LOG)
-        obstacles.append({"type": "log", "x": x, "y": y, "size": length / 2, "height": 2 * r, "angle": a})
-    for x, y in place(cfg.wall_density, 3.0):
-        length, thick = _uniform(gen, 3.0, 10.0), _uniform(gen, 0.4, 0.6)
-        h = _uniform(gen, 0.8, 2.0)
-        a = _uniform(gen, 0, math.pi)
-        u = (X - x) * math.cos(a) + (Y - y) * math.sin(a)
-        v = -(X - x) * math.sin(a) + (Y - y) * math.cos(a)
-        prof = torch.where((u.abs() < length / 2) & (v.abs() < thick / 2), torch.full_like(u, h), torch.zeros_like(u))
-        add(prof, WALL)
-        obstacles.append({"type": "wall", "x": x, "y": y, "size": length / 2, "height": h, "angle": a})
-
+    rough = fractal_noise(r.gen, r.S, r.feat(0.5), octaves=2)
+    for x, y in r.place(r.cfg.rock_density, 1.0):
+        add(_rock(r, x, y, rough, obstacles), ROCK)
+    for x, y in r.place(r.cfg.log_density, 2.0):
+        add(_log(r, x, y, obstacles), LOG)
+    for x, y in r.place(r.cfg.wall_density, 3.0):
+        add(_wall(r, x, y, obstacles), WALL)
     # [choice] bevel obstacle edges over one cell (3x3 mean): a 1 m cliff within one 0.1 m bilinear
     # cell lets a point at 1 m/s pass the face before the contact stops it and get launched by the
     # top's full-depth penetration; with a 0.3 m ramp the robot rears up and stops as a real one does.
     obst_h = bevel(obst_h)
-    obst_m = torch.where((obst_m < 0) & (obst_h > 0.03), _dilate_labels(obst_m), obst_m)
+    return obst_h, torch.where((obst_m < 0) & (obst_h > 0.03), _dilate_labels(obst_m), obst_m)
+
+
+def _rock(r: _Recipe, x, y, rough, obstacles) -> torch.Tensor:
+    """A rough elliptic dome ``[S, S]`` m."""
+    rx, ry = r.uniform(0.25, 0.9), r.uniform(0.25, 0.9)
+    h = r.uniform(0.15, 0.7) * r.dscale
+    u, v = r.local_frame(x, y, r.uniform(0, math.pi))
+    r2 = (u / rx) ** 2 + (v / ry) ** 2
+    obstacles.append({"type": "rock", "x": x, "y": y, "size": max(rx, ry), "height": h})
+    return (h * torch.sqrt((1 - r2).clamp_min(0)) ** 0.7 * (1 + 0.12 * rough)).clamp_min(0)
+
+
+def _log(r: _Recipe, x, y, obstacles) -> torch.Tensor:
+    """A lying cylinder ``[S, S]`` m (top of the circle of radius r over the ground)."""
+    length, rad = r.uniform(2.0, 6.0), r.uniform(0.12, 0.3) * (0.7 + 0.6 * r.difficulty)
+    a = r.uniform(0, math.pi)
+    u, v = r.local_frame(x, y, a)
+    prof = torch.where(u.abs() < length / 2, rad + torch.sqrt((rad * rad - v * v).clamp_min(0)), torch.zeros_like(u))
+    obstacles.append({"type": "log", "x": x, "y": y, "size": length / 2, "height": 2 * rad, "angle": a})
+    return torch.where(v.abs() < rad, prof, torch.zeros_like(prof))
+
+
+def _wall(r: _Recipe, x, y, obstacles) -> torch.Tensor:
+    """A box wall ``[S, S]`` m."""
+    length, thick = r.uniform(3.0, 10.0), r.uniform(0.4, 0.6)
+    h = r.uniform(0.8, 2.0)
+    a = r.uniform(0, math.pi)
+    u, v = r.local_frame(x, y, a)
+    obstacles.append({"type": "wall", "x": x, "y": y, "size": length / 2, "height": h, "angle": a})
+    return torch.where((u.abs() < length / 2) & (v.abs() < thick / 2), torch.full_like(u, h), torch.zeros_like(u))
+
+
+def _stack_layers(r: _Recipe, ground, visible, material, grass_h, obst_h, obst_m):
+    """Put the obstacles on the ground: support height, visible height, visible material and the
+    material the support contact meets (``support_material``), all ``[S, S]``."""
     solid = obst_m >= 0
     support = ground + obst_h
     hidden = torch.zeros_like(solid)
-    if cfg.hidden_obstacles:
+    if r.cfg.hidden_obstacles:
         # a rock or log lower than the grass it stands in stays under it: the support is the obstacle
         # (rigid, its own properties), the grass grows over it thinner (the top bulges by half the
         # obstacle's height), so the camera sees a bump in the grass and the lidar partly reaches the
@@ -460,24 +544,25 @@ def _make_world(scene, seed, difficulty, size, resolution, support_mesh, config,
     material = torch.where(solid & ~hidden, obst_m, material)
     veg = (material == GRASS) | (material == BUSH)
     visible = torch.where(veg, visible, support)  # only vegetation is above the support
+    return support, visible, material, support_material
 
-    # ---- physical properties per cell, with mild spatial variation --------------------------
-    var = 1.0 + 0.1 * smooth_noise(gen, S, feat(4.0)).clamp(-2, 2)
+
+def _properties(r: _Recipe, support_material, material) -> dict:
+    """Physical properties per cell from the material tables, with mild spatial variation, clipped into
+    the physics ranges: the World's stiffness, damping, friction and vegetation fields."""
+    var = 1.0 + 0.1 * smooth_noise(r.gen, r.S, r.feat(4.0)).clamp(-2, 2)
     k = material_table("stiffness")[support_material] * var
     d = material_table("damping")[support_material] * var.sqrt()
-    mu = (material_table("friction")[support_material] + 0.04 * smooth_noise(gen, S, feat(5.0)).clamp(-2, 2))
+    mu = (material_table("friction")[support_material] + 0.04 * smooth_noise(r.gen, r.S, r.feat(5.0)).clamp(-2, 2))
     ranges = apply_property_ranges()
     for name, t in (("stiffness", k), ("damping", d), ("friction", mu)):
         if name in ranges:
             lo, hi = ranges[name]
             t.clamp_(float(lo), float(hi))
     mu.clamp_(0.05, 1.5)
-    vk = material_table("vegetation_stiffness")[material]
-    vd = material_table("vegetation_drag")[material]
-    return World(grid=grid, support_height=support.contiguous(), visible_height=visible.contiguous(),
-                 stiffness=k.contiguous(), damping=d.contiguous(), friction=mu.contiguous(),
-                 material=material.contiguous(), vegetation_stiffness=vk, vegetation_drag=vd,
-                 scene=scene, seed=int(seed), difficulty=float(difficulty), obstacles=obstacles)
+    return dict(stiffness=k.contiguous(), damping=d.contiguous(), friction=mu.contiguous(),
+                vegetation_stiffness=material_table("vegetation_stiffness")[material],
+                vegetation_drag=material_table("vegetation_drag")[material])
 
 
 def uniform_world(material: int = SOIL, size: int = 128, resolution: float = 0.1, vegetation_height: float = 0.5,
