@@ -87,14 +87,15 @@ def main():
     ap.add_argument("--depth", type=float, default=0.0, help="weight of L_depth (lidar supervises the depth bins)")
     ap.add_argument("--encoder", default="", help="extra encoder settings, key=value,...")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
 
     from monoforce.data import MonoforceDataset, collate_samples
     from monoforce.evaluate.metrics import trajectory_errors
-    from monoforce.evaluate.run import EvalConfig, flat_ground_height, geometric_terrain, replay
+    from monoforce.evaluate.run import EvalConfig, flat_ground_height, flat_ground_source, geometric_terrain, replay
     from monoforce.learn.config import config_from_dict
     from monoforce.learn.feature_cache import TrunkFeatureCache
     from monoforce.learn.train import build_model, compute_losses, find_sequences
@@ -127,6 +128,11 @@ def main():
     h_flat = flat_ground_height(model.robot, vbatch)[:, None, None]
     truth_relief = float(((truth - h_flat).abs()[sets["path"]]).mean())
     print(f"held-out batch: {len(vidx)} samples; true relief along the path (|support - flat|) {truth_relief:.3f} m")
+    # the baseline every row is compared with: the same replay on flat ground at the robot's level
+    fx, fR, fvalid = replay(model.robot, flat_ground_source(model.robot, grid)(vbatch), vbatch, EvalConfig(horizon=5.0))
+    flat_err = trajectory_errors(fx, fR, vbatch["traj_x"].float(), vbatch["traj_R"].float(), fvalid, grid)
+    flat_path_err = float((h_flat.expand_as(truth) - truth).abs()[sets["path"]].mean())
+    print(f"flat ground: replay dx {flat_err.dx_m:.3f} m, |H - true| on the path {flat_path_err:.3f} m")
     output = a.output if a.output != "auto" else ("geom" if a.losses == "lss" else "terrain")
     key = "height_geom" if output == "geom" else "height_terrain"
     params = [p for p in model.encoder.parameters() if p.requires_grad]

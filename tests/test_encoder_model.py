@@ -239,3 +239,50 @@ def test_fused_for_inference_equals_eval_model():
         a, b = model(images, K, dist, T), fused(images, K, dist, T)
     for k in OUTPUT_KEYS:
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-4)
+
+
+def test_flat_start_outputs_flat_ground_and_still_learns():
+    """zero_init_heads + height_init: an untrained encoder predicts exactly the flat-ground baseline
+    (H_g = height_init, H_d = height_diff_init, firm-ground properties everywhere), and one optimiser
+    step moves it off that start (the zeroed weights receive gradients)."""
+    model = build_encoder(tiny_config(height_init=-0.09, zero_init_heads=True, height_diff_init=0.02)).eval()
+    images, K, dist, T = inputs(2)
+    out = model(images, K, dist, T)
+    assert torch.allclose(out["height_geom"], torch.full_like(out["height_geom"], -0.09), atol=1e-7)
+    assert torch.allclose(out["height_diff"], torch.full_like(out["height_diff"], 0.02), atol=1e-6)
+    from monoforce.physics import terrain as pt
+    for name, value in (("stiffness", pt.DEFAULT_STIFFNESS), ("damping", pt.DEFAULT_DAMPING),
+                        ("friction", pt.DEFAULT_FRICTION)):
+        assert torch.allclose(out[name], torch.full_like(out[name], float(value)), rtol=2e-3), name
+    model.train()
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    target = torch.linspace(-0.5, 0.5, 32).view(1, 32, 1).expand(2, 32, 32)
+    losses = []
+    for _ in range(5):
+        loss = ((model(images, K, dist, T)["height_geom"] - target) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        assert model.heads.geom.out.weight.grad.abs().sum() > 0
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < losses[0]
+    after = model.eval()(images, K, dist, T)["height_geom"]
+    assert after.std() > 1e-6  # no longer a plane
+
+
+def test_trainer_starts_the_height_head_at_the_robots_ground_level():
+    from monoforce.learn.config import config_from_dict
+    from monoforce.learn.train import build_model
+    from monoforce.physics import Robot
+
+    enc = {"pretrained": False, "fuse_channels": 8, "feature_channels": 6, "bev_width": 4, "head_width": 4}
+    for robot in ("marv", "husky"):
+        cfg = config_from_dict({"model": {"robot": robot, "encoder": enc}, "data": {"image_size": [64, 96]},
+                                "grid": {"resolution": 0.2, "size": 32}})
+        model = build_model(cfg)
+        ground = float(Robot.preset(robot).points[:, 2].min())
+        assert model.encoder_config["height_init"] == pytest.approx(ground)
+        assert float(model.encoder.heads.geom.out.bias) == pytest.approx(ground)
+    cfg = config_from_dict({"model": {"encoder": {**enc, "height_init": 0.0}}, "data": {"image_size": [64, 96]},
+                            "grid": {"resolution": 0.2, "size": 32}})
+    assert float(build_model(cfg).encoder.heads.geom.out.bias) == 0.0  # an explicit value wins

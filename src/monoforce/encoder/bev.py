@@ -80,18 +80,25 @@ class TerrainHeads(nn.Module):
     * ``stiffness`` / ``damping`` / ``friction``: ``lo + sigmoid(x) (hi - lo)``, or the same in
       log space (``exp(log lo + sigmoid(x) (log hi - log lo))``) for properties in ``log_scale``;
       inside [lo, hi] and strictly positive (a range with lo = 0 is floored at 1e-3 hi). Zero hidden activation gives ``property_init`` (else the
-      (geometric) mid-range).
+      (geometric) mid-range). ``height_init``: the H_g bias (m); ``zero_init``: zero last-layer
+      weights, so an untrained head outputs its biases (flat ground) everywhere.
 
     The terrain head sees the BEV features and H_g (paper: H_t refines H_g).
     ``forward(feats [B, w, H, W]) -> dict of [B, H, W]``.
     """
 
     def __init__(self, cin: int, hidden: int, ranges: dict[str, tuple[float, float]], log_scale=("stiffness", "damping"),
-                 height_diff_init: float = 0.05, property_init: dict[str, float] | None = None):
+                 height_diff_init: float = 0.05, property_init: dict[str, float] | None = None,
+                 height_init: float = 0.0, zero_init: bool = False):
         super().__init__()
         self.geom = Head(cin, hidden, 1)
         self.terrain = Head(cin + 1, hidden, 4)  # H_d, stiffness, damping, friction
-        nn.init.zeros_(self.geom.out.bias)
+        nn.init.constant_(self.geom.out.bias, float(height_init))
+        if zero_init:
+            # the output starts at the biases everywhere; the weights still get gradients (the hidden
+            # activations are not zero), so the heads leave the flat start after the first step
+            nn.init.zeros_(self.geom.out.weight)
+            nn.init.zeros_(self.terrain.out.weight)
         with torch.no_grad():
             self.terrain.out.bias.zero_()
             self.terrain.out.bias[0] = softplus_inverse(max(height_diff_init, 1e-4))

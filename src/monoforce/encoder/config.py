@@ -79,6 +79,13 @@ class EncoderConfig:
             the encoder itself knows no physics). Stored in the checkpoint.
         log_scale_properties: names of properties whose sigmoid squashing is done in log
             space (ranges spanning orders of magnitude); others are linear in [lo, hi].
+        height_init: H_g (m, map frame: base_link at the origin) the height head outputs at zero
+            hidden activation. ``monoforce.learn.train.build_model`` sets the robot's ground level
+            (the lowest robot point's z) when the config leaves it out, so that an untrained
+            model starts from flat ground under the robot, not at the base_link's height.
+        zero_init_heads: zero the last layer's weights of every head, so that an untrained encoder
+            outputs exactly ``height_init``, ``height_diff_init`` and ``property_init`` everywhere
+            (the "flat ground" baseline) and training starts from it.
         height_diff_init: initial H_d (m) the softplus head outputs at zero input.
         property_init: ``{name: value}`` the property heads output at zero input; None: mid-range
             (``monoforce.model.build_encoder`` fills the physics' firm-ground defaults).
@@ -108,6 +115,8 @@ class EncoderConfig:
     head_width: int = 32
     property_ranges: dict | None = None
     log_scale_properties: tuple[str, ...] = ("stiffness", "damping")
+    height_init: float = 0.0
+    zero_init_heads: bool = False
     height_diff_init: float = 0.05
     property_init: dict | None = None
 

@@ -175,6 +175,11 @@ def build_model(cfg: TrainConfig, encoder_factory: Callable | None = None):
             raise ConfigError(f"model.encoder.{key} = {enc[key]!r} disagrees with {src} ({value!r}); "
                               f"set it through {src} only")
         enc[key] = value
+    if "height_init" not in enc:
+        # start H_g at the robot's ground level: base_link is the map origin, the ground is below it
+        from ..physics import Robot
+
+        enc["height_init"] = float(Robot.preset(cfg.model.robot).points[:, 2].min())
     try:
         encoder = (encoder_factory or build_encoder)(enc)
     except ConfigError as exc:
