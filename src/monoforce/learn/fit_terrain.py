@@ -56,9 +56,10 @@ import torch.nn.functional as F
 
 from ..data.heightmap import interpolate_holes
 from ..errors import ConfigError, ShapeError
-from ..geometry import GridSpec, exp_so3, log_so3, rotation_error
+from ..geometry import GridSpec, exp_so3, rotation_error
 from ..utils.batch import batch_field
 from .footprint import footprint_box, footprint_mask
+from .replay import chunk_starts, finite_difference_velocity, resample_controls, start_states  # noqa: F401
 
 STRATEGIES = ("single", "chunks", "multiple_shooting", "curriculum")
 
@@ -397,29 +398,6 @@ def fill_holes(hm: torch.Tensor, mask: torch.Tensor, fallback: torch.Tensor | fl
     return torch.where(empty[:, None, None], fb[:, None, None], out)
 
 
-def resample_controls(control_t, controls, control_valid, t_start, steps, dt):
-    """Zero-order hold of recorded commands on the physics grid.
-
-    Args:
-        control_t: ``[B, Tc]`` s; controls ``[B, Tc, 2]``; control_valid ``[B, Tc]``.
-        t_start: ``[B, K]`` s, start time of each rollout.
-        steps: physics steps per rollout.
-
-    Returns:
-        ``[B, K, steps, 2]``: the latest command at or before each step's start time
-        (the first command before the first stamp; zeros where a sample has none).
-    """
-    from .losses import hold_controls
-
-    B, K = t_start.shape
-    ts = t_start[..., None] + dt * torch.arange(steps, dtype=t_start.dtype, device=t_start.device)  # [B,K,S]
-    big = torch.finfo(control_t.dtype).max
-    ct = torch.where(control_valid, control_t, torch.full_like(control_t, big))  # padding never selected
-    out = hold_controls(ct, controls, ts.reshape(B, -1)).reshape(B, K, steps, controls.shape[-1])
-    has = control_valid.any(-1)
-    return torch.where(has[:, None, None, None], out, torch.zeros_like(out))
-
-
 def interpolate_poses(sim_x, sim_R, dt, query_t):
     """Simulated poses at arbitrary times by linear interpolation between physics steps.
 
@@ -440,22 +418,6 @@ def interpolate_poses(sim_x, sim_R, dt, query_t):
     from ..physics.engine import interpolate_states
 
     return interpolate_states(sim_x[..., 0, :], sim_R[..., 0, :, :], sim_x[..., 1:, :], sim_R[..., 1:, :, :], dt, query_t)
-
-
-def finite_difference_velocity(t, x, R, valid, index):
-    """Base_link velocity ``[B, K, 3]`` m/s and angular velocity ``[B, K, 3]`` rad/s (map frame)
-    at recorded pose ``index [B, K]``, by central differences (one-sided at the ends)."""
-    B, T = t.shape
-    n = valid.sum(-1, keepdim=True).clamp_min(1)  # [B, 1]
-    i0 = (index - 1).clamp_min(0)
-    i1 = torch.minimum(index + 1, n - 1)
-    g = lambda a, i: torch.gather(a, 1, i.reshape(B, -1, *([1] * (a.dim() - 2))).expand(B, i.shape[1], *a.shape[2:]))  # noqa: E731
-    dt = (g(t, i1) - g(t, i0)).clamp_min(1e-6)
-    v = (g(x, i1) - g(x, i0)) / dt[..., None]
-    Ra, Rb = g(R, i0), g(R, i1)
-    omega = log_so3(Rb @ Ra.transpose(-1, -2)) / dt[..., None]  # world-frame angular velocity
-    single = (i1 == i0)[..., None]
-    return torch.where(single, torch.zeros_like(v), v), torch.where(single, torch.zeros_like(omega), omega)
 
 
 def pose_errors(x, R, x_ref, R_ref, w):
@@ -574,22 +536,12 @@ class _Problem:
 
     # --- rollouts --------------------------------------------------------------------------
     def chunk_layout(self, duration):
-        """Chunk starts ``[B, K]`` (indices of recorded poses) and the compare stamps per chunk."""
-        B = self.B
-        starts = []
-        for b in range(B):
-            tb = self.t[b, : int(self.n_valid[b])].double().cpu()
-            s, k = [0], 0
-            while True:
-                nxt = int(torch.searchsorted(tb, tb[k] + duration - 1e-6))
-                if nxt >= len(tb) - 1:
-                    break
-                s.append(nxt)
-                k = nxt
-            starts.append(s)
+        """Chunk starts ``[B, K]`` (indices of recorded poses, :func:`.replay.chunk_starts`, chained) and
+        ``live [B, K]`` (real chunks; a shorter sample repeats its last start)."""
+        starts = [chunk_starts(self.t[b, : int(self.n_valid[b])].double().cpu(), duration) for b in range(self.B)]
         K = max(len(s) for s in starts)
-        idx = torch.zeros(B, K, dtype=torch.long)
-        live = torch.zeros(B, K, dtype=torch.bool)
+        idx = torch.zeros(self.B, K, dtype=torch.long)
+        live = torch.zeros(self.B, K, dtype=torch.bool)
         for b, s in enumerate(starts):
             idx[b, : len(s)] = torch.tensor(s)
             idx[b, len(s):] = s[-1]
@@ -597,10 +549,8 @@ class _Problem:
         return idx.to(self.device), live.to(self.device)
 
     def recorded_state(self, idx):
-        """Recorded base_link pose and finite-difference velocities at pose ``idx [B, K]``."""
-        g = lambda a: torch.gather(a, 1, idx.reshape(self.B, -1, *([1] * (a.dim() - 2))).expand(self.B, idx.shape[1], *a.shape[2:]))  # noqa: E731
-        v, w = finite_difference_velocity(self.t, self.x, self.R, self.valid, idx)
-        return g(self.x), g(self.R), v, w, g(self.t)
+        """Recorded base_link pose, finite-difference velocities and stamp at pose ``idx [B, K]``."""
+        return start_states(self.t, self.x, self.R, self.valid, idx)
 
     def targets(self, t0, duration, live):
         """Recorded poses in ``(t0, t0 + duration]`` for each rollout: weights ``[B, K, T]``."""

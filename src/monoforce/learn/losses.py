@@ -28,7 +28,7 @@ import torch
 
 from ..utils.batch import batch_field
 from ..errors import ShapeError
-from ..geometry import log_so3
+from .replay import HOLD_TOLERANCE, chunk_starts, hold_controls, start_states  # noqa: F401
 from .runtime import to_device
 
 
@@ -224,64 +224,41 @@ class TrajectoryChunks:
         return int(self.sample.shape[0])
 
 
-#: s, a step start time this close after a command stamp counts as at it (float rounding of k dt)
-HOLD_TOLERANCE = 5e-7
-
-
-def hold_controls(control_t: torch.Tensor, controls: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
-    """Zero-order hold of recorded commands: the last command at or before each time — the one
-    implementation that terrain fitting, the losses and the evaluation use.
-
-    ``control_t [..., Tc] s`` (ascending), ``controls [..., Tc, C]``, ``times [..., S] s`` -> ``[..., S, C]``
-    (the leading dims shared, or none). Times before the first command take the first; after the
-    last, the last (cmd_vel is a held set-point, so holding is what the robot did). A time within
-    :data:`HOLD_TOLERANCE` before a stamp takes that stamp's command.
-    """
-    idx = torch.searchsorted(control_t.contiguous(), (times + HOLD_TOLERANCE).contiguous(), right=True) - 1
-    idx = idx.clamp(0, controls.shape[-2] - 1)
-    if controls.dim() == 2:
-        return controls[idx]
-    return torch.gather(controls, -2, idx[..., None].expand(*idx.shape, controls.shape[-1]))
-
-
-
-
-def _per_sample(value, b):
-    """Sample b of a batched field that is either a padded tensor or a list of tensors."""
-    if value is None:
-        return None
-    return value[b]
-
-
 def make_trajectory_chunks(batch, chunk: float = 1.0, dt: float = 0.01, max_chunks: int = 2,
                            min_stamps: int = 2) -> TrajectoryChunks | None:
     """Cut every sample's recorded future trajectory into chunks of ``chunk`` s.
 
-    Chunk c starts at the first recorded stamp at or after ``c * chunk`` and
-    covers the stamps up to ``chunk`` s later. A chunk is kept only if it has
-    at least ``min_stamps`` stamps after its start, a pose before and after
-    its start for the finite-difference velocity, and a command at or before
-    its start (no fabricated controls). Samples without a trajectory or
-    controls are skipped. Returns None when no chunk qualifies.
+    Chunk c starts at the first recorded stamp at or after ``c * chunk``
+    (:func:`monoforce.learn.replay.chunk_starts` on the grid) and covers the stamps up to ``chunk`` s
+    later. A chunk is kept only if it has at least ``min_stamps`` stamps after its start, a pose before
+    and after its start for the finite-difference velocity, and a command at or before its start (no
+    fabricated controls). Samples without a trajectory or controls are skipped. Returns None when no
+    chunk qualifies.
 
     Batch fields used (per sample, padded tensors or lists): ``traj_t [T] s``,
     ``traj_x [T,3]``, ``traj_R [T,3,3]``, ``controls [Tc,2]``, ``control_t [Tc]``,
     optional padding masks ``traj_valid [T]`` / ``control_valid [Tc]`` (``collate_samples``;
     ``traj_mask`` / ``control_mask`` also accepted) and flags ``has_trajectory`` / ``has_controls [B]``.
     """
+    rows = []
+    for b, t, x, R, ct, cu in _recordings(batch):
+        rows += _sample_chunks(b, t, x, R, ct, cu, chunk, dt, max_chunks, min_stamps)
+    return _stack_chunks(rows) if rows else None
+
+
+def _recordings(batch):
+    """``(b, t, x, R, control_t, controls)`` of every sample with a trajectory (3 or more real poses) and
+    commands, padding removed."""
     traj_t, traj_x, traj_R = batch_field(batch, "traj_t"), batch_field(batch, "traj_x"), batch_field(batch, "traj_R")
     controls, control_t = batch_field(batch, "controls"), batch_field(batch, "control_t")
     if traj_t is None or controls is None or control_t is None:
-        return None
+        return
     has_traj = batch_field(batch, "has_trajectory")
     # padding masks: collate_samples names them traj_valid / control_valid
     traj_mask = batch_field(batch, "traj_valid") if batch_field(batch, "traj_mask") is None else batch_field(batch, "traj_mask")
     control_mask = batch_field(batch, "control_valid") if batch_field(batch, "control_mask") is None else batch_field(batch, "control_mask")
     has_controls = batch_field(batch, "has_controls")
-    steps = int(round(chunk / dt))
-    rows = []
-    B = len(traj_t)
-    for b in range(B):
+    for b in range(len(traj_t)):
         if has_traj is not None and not bool(has_traj[b]):
             continue
         if has_controls is not None and not bool(has_controls[b]):
@@ -298,27 +275,33 @@ def make_trajectory_chunks(batch, chunk: float = 1.0, dt: float = 0.01, max_chun
             ct, cu = ct[m], cu[m]
         if t.numel() < 3 or ct.numel() == 0:
             continue
-        for c in range(max_chunks):
-            k0 = int(torch.searchsorted(t, torch.tensor(c * chunk, dtype=t.dtype, device=t.device)))
-            if k0 >= t.numel() - 1:
-                break
-            t0 = t[k0]
-            sel = (t > t0) & (t <= t0 + chunk + 1e-6)
-            if int(sel.sum()) < min_stamps:
-                break
-            if float(ct[0]) > float(t0) + 1e-6:
-                continue  # the command at the chunk start is unknown
-            # finite-difference velocity at the start: central where possible
-            ka, kb = max(k0 - 1, 0), k0 + 1
-            span = (t[kb] - t[ka]).clamp_min(1e-6)
-            v0 = (x[kb] - x[ka]) / span
-            omega0 = log_so3(R[kb] @ R[ka].transpose(-1, -2)) / span  # world frame: R_b = exp(ω Δt) R_a
-            # control k is held during step k (physics convention): the command at the step's start
-            sim_t = t0 + dt * torch.arange(0, steps, dtype=t.dtype, device=t.device)
-            rows.append(dict(sample=b, x0=x[k0], R0=R[k0], v0=v0, omega0=omega0,
-                             controls=hold_controls(ct, cu, sim_t), times=t[sel] - t0, x=x[sel], R=R[sel]))
-    if not rows:
-        return None
+        yield b, t, x, R, ct, cu
+
+
+def _sample_chunks(b, t, x, R, ct, cu, chunk, dt, max_chunks, min_stamps) -> list[dict]:
+    """The chunks of one sample's recording (see :func:`make_trajectory_chunks`), one dict each."""
+    starts = chunk_starts(t, chunk, max_chunks, on_grid=True)
+    if not starts:
+        return []
+    idx = torch.tensor([starts], dtype=torch.long, device=t.device)
+    x0, R0, v0, omega0, t0 = start_states(t[None], x[None], R[None], torch.ones_like(t[None], dtype=torch.bool), idx)
+    steps = int(round(chunk / dt))
+    rows = []
+    for c in range(len(starts)):
+        sel = (t > t0[0, c]) & (t <= t0[0, c] + chunk + 1e-6)
+        if int(sel.sum()) < min_stamps:
+            break
+        if float(ct[0]) > float(t0[0, c]) + 1e-6:
+            continue  # the command at the chunk start is unknown
+        # control k is held during step k (physics convention): the command at the step's start
+        sim_t = t0[0, c] + dt * torch.arange(0, steps, dtype=t.dtype, device=t.device)
+        rows.append(dict(sample=b, x0=x0[0, c], R0=R0[0, c], v0=v0[0, c], omega0=omega0[0, c],
+                         controls=hold_controls(ct, cu, sim_t), times=t[sel] - t0[0, c], x=x[sel], R=R[sel]))
+    return rows
+
+
+def _stack_chunks(rows: list[dict]) -> TrajectoryChunks:
+    """One padded :class:`TrajectoryChunks` from the chunks of :func:`_sample_chunks`."""
     M = max(int(r["times"].numel()) for r in rows)
     N = len(rows)
     ref = rows[0]["x0"]
