@@ -30,7 +30,8 @@ from typing import Callable
 import torch
 
 from ..geometry import GridSpec
-from ..physics import State, Terrain, simulate
+from ..learn.replay import replay_commands, start_states
+from ..physics import State, Terrain
 from ..physics.terrain import PROPERTY_RANGES
 from .metrics import FAR_OFF_M, trajectory_errors
 
@@ -171,34 +172,28 @@ def oracle_source(grid: GridSpec) -> TerrainSource:
 # ----------------------------------------------------------------------------- replay
 def recorded_initial_state(batch) -> State:
     """Pose of the first recorded future pose (the sample stamp) and its finite-difference velocity."""
-    from ..learn.fit_terrain import finite_difference_velocity
-
     t, x, R, valid = batch["traj_t"], batch["traj_x"], batch["traj_R"], batch["traj_valid"]
-    B = t.shape[0]
-    idx = torch.zeros(B, 1, dtype=torch.long)
-    v, w = finite_difference_velocity(t.double(), x.double(), R.double(), valid, idx)
+    idx = torch.zeros(t.shape[0], 1, dtype=torch.long)
+    _, _, v, w, _ = start_states(t.double(), x.double(), R.double(), valid, idx)
     return State(x[:, 0].float(), R[:, 0].float(), v[:, 0].float(), w[:, 0].float())
 
 
 def replay(robot, terrain: Terrain, batch, config: EvalConfig = EvalConfig()):
-    """Replay the recorded controls on ``terrain`` from the recorded initial state.
+    """Replay the recorded controls on ``terrain`` from the recorded initial state
+    (:func:`monoforce.learn.replay.replay_commands`).
 
     Returns:
         ``x_pred [B,T,3]``, ``R_pred [B,T,3,3]`` at the recorded stamps ``batch["traj_t"]`` and the
         mask ``valid [B,T]`` of recorded poses inside the horizon.
     """
-    from ..learn.fit_terrain import resample_controls
-
     t, valid = batch["traj_t"].float(), batch["traj_valid"].bool()
     if config.horizon is not None:
         valid = valid & (t <= config.horizon + 1e-6)
     t_end = float(torch.where(valid, t, torch.zeros_like(t)).max())
     steps = max(1, int(math.ceil(t_end / config.dt - 1e-6)))
-    B = t.shape[0]
-    controls = resample_controls(batch["control_t"].float(), batch["controls"].float(), batch["control_valid"].bool(),
-                                 torch.zeros(B, 1), steps, config.dt)[:, 0]
-    state = recorded_initial_state(batch)
-    traj = simulate(robot, terrain, controls, dt=config.dt, state=state, substeps=config.substeps)
+    traj = replay_commands(robot, terrain, recorded_initial_state(batch), batch["control_t"].float(),
+                           batch["controls"].float(), batch["control_valid"].bool(), torch.zeros(t.shape[0]), steps,
+                           config.dt, substeps=config.substeps)
     x, R = traj.interpolate(t)  # per-sample recorded stamps
     return x, R, valid
 

@@ -59,7 +59,8 @@ from ..errors import ConfigError, ShapeError
 from ..geometry import GridSpec, exp_so3, rotation_error
 from ..utils.batch import batch_field
 from .footprint import footprint_box, footprint_mask
-from .replay import chunk_starts, finite_difference_velocity, resample_controls, start_states  # noqa: F401
+from .replay import (chunk_starts, finite_difference_velocity, replay_commands, resample_controls,  # noqa: F401
+                     start_states)
 
 STRATEGIES = ("single", "chunks", "multiple_shooting", "curriculum")
 
@@ -364,24 +365,6 @@ def _default_properties(height: torch.Tensor, grid: GridSpec) -> dict:
     return out
 
 
-def _make_state(robot, x, R, v, omega):
-    """Physics state (batch ``[...]``) from base_link pose ``x [..., 3]`` m, ``R [..., 3, 3]`` and
-    base_link velocity ``v [..., 3]`` m/s, ``omega [..., 3]`` rad/s (map frame)."""
-    return _physics().State(x=x, R=R, v=v, omega=omega)
-
-
-def _rollout(robot, height, props, controls, state, dt, grid):
-    """Simulate ``controls [B, K, S, 2]`` from ``state`` (batch ``[B, K]``) on per-sample maps
-    ``height [B, H, W]``; returns base_link ``x [B, K, S, 3]`` m, ``R [B, K, S, 3, 3]`` after each step."""
-    phys = _physics()
-    terrain = phys.Terrain(height, stiffness=props["stiffness"], damping=props["damping"],
-                           friction=props["friction"], resolution=grid.resolution)
-    traj = phys.simulate(robot, terrain, controls, dt=dt, state=state, substeps="auto")
-    return traj.x, traj.R
-
-
-
-
 # ----------------------------------------------------------------------------- helpers
 def fill_holes(hm: torch.Tensor, mask: torch.Tensor, fallback: torch.Tensor | float = 0.0,
                iterations: int = 100) -> torch.Tensor:
@@ -560,11 +543,13 @@ class _Problem:
 
     def simulate(self, height, props, x0, R0, v0, w0, t0, steps):
         """Rollouts from base_link states ``[B, K, ...]`` for ``steps`` steps: ``x [B,K,S+1,3]``, ``R``."""
-        ctl = resample_controls(self.control_t, self.controls, self.control_valid, t0, steps, self.cfg.dt)
-        state = _make_state(self.robot, x0, R0, v0, w0)
-        x, R = _rollout(self.robot, height, props, ctl, state, self.cfg.dt, self.grid)
-        x = torch.cat([x0[:, :, None], x], 2)
-        R = torch.cat([R0[:, :, None], R], 2)
+        phys = _physics()
+        terrain = phys.Terrain(height, stiffness=props["stiffness"], damping=props["damping"],
+                               friction=props["friction"], resolution=self.grid.resolution)
+        traj = replay_commands(self.robot, terrain, phys.State(x=x0, R=R0, v=v0, omega=w0), self.control_t,
+                               self.controls, self.control_valid, t0, steps, self.cfg.dt, substeps="auto")
+        x = torch.cat([x0[:, :, None], traj.x], 2)
+        R = torch.cat([R0[:, :, None], traj.R], 2)
         return x, R
 
 

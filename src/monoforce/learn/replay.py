@@ -6,8 +6,9 @@ rotations ``R [B, T, 3, 3]`` (map frame), ``valid [B, T]``; commands ``control_t
 ``controls [B, Tc, 2]`` (v m/s, ω rad/s), ``control_valid [B, Tc]``.
 
 A replay starts at a recorded stamp, from the recorded pose with finite-difference velocities
-(:func:`start_states`) and holds the recorded commands on the physics steps (:func:`hold_controls`,
-:func:`resample_controls`). Chunks are replays that start at later recorded stamps (:func:`chunk_starts`). Terrain fitting (:mod:`monoforce.learn.fit_terrain`), the
+(:func:`start_states`), holds the recorded commands on the physics steps (:func:`hold_controls`,
+:func:`resample_controls`) and simulates (:func:`replay_commands`). Chunks are replays that start at
+later recorded stamps (:func:`chunk_starts`). Terrain fitting (:mod:`monoforce.learn.fit_terrain`), the
 trajectory loss (:func:`monoforce.learn.losses.make_trajectory_chunks`) and the evaluation
 (:mod:`monoforce.evaluate.run`) all replay through these functions.
 """
@@ -111,3 +112,15 @@ def chunk_starts(t: torch.Tensor, duration: float, max_chunks: int | None = None
         starts.append(k)
     return starts
 
+
+
+def replay_commands(robot, terrain, state, control_t, controls, control_valid, t_start, steps: int, dt: float,
+                    **simulate_kwargs):
+    """Simulate the recorded commands from ``state``: each rollout starts at its recorded stamp
+    ``t_start`` (``[B]`` or ``[B, K]`` s, the batch of ``state``) and holds the commands on ``steps``
+    physics steps of ``dt`` s (:func:`resample_controls`). Returns the physics ``Trajectory``."""
+    from ..physics import simulate
+
+    single = t_start.dim() == 1
+    ctl = resample_controls(control_t, controls, control_valid, t_start[:, None] if single else t_start, steps, dt)
+    return simulate(robot, terrain, ctl[:, 0] if single else ctl, dt=dt, state=state, **simulate_kwargs)
