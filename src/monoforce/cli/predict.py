@@ -30,6 +30,8 @@ import numpy as np
 
 def _load_controls(controls, v, w, duration, dt, sample):
     """``[T, 2]`` commands per physics step and a description."""
+    import torch
+
     T = max(1, int(round(duration / dt)))
     times = dt * np.arange(T)  # control k is held during step k: [k dt, (k+1) dt)
     if controls is None:
@@ -54,8 +56,11 @@ def _load_controls(controls, v, w, duration, dt, sample):
             raise click.ClickException(f"--controls {path}: expected a CSV with header t,v,w ({exc})") from None
         ct = ct - ct[0]
         src = f"csv {path}"
-    idx = np.clip(np.searchsorted(ct, times + 1e-9, side="right") - 1, 0, len(ct) - 1)
-    return cu[idx].astype(np.float32), src
+    from ..learn.replay import hold_controls  # the zero-order hold of the evaluation and the trainer
+
+    f64 = dict(dtype=torch.float64)
+    held = hold_controls(torch.as_tensor(ct, **f64), torch.as_tensor(cu, **f64), torch.as_tensor(times, **f64))
+    return held.numpy().astype(np.float32), src
 
 
 def _pick_frame(ds, stamp, index):

@@ -192,6 +192,8 @@ def _load_controls(path, T, dt):
         t, v, w = (np.atleast_1d(arr[n]) for n in ("t", "v", "w"))
     except (ValueError, KeyError) as exc:
         raise ConfigError(f"{path}: controls CSV needs a header with columns t,v,w ({exc})") from exc
-    steps = np.arange(T) * dt
-    idx = np.clip(np.searchsorted(t, steps, side="right") - 1, 0, len(t) - 1)  # hold the last command
-    return torch.tensor(np.stack([v[idx], w[idx]], -1), dtype=torch.float32)[None]
+    from monoforce.learn.replay import hold_controls
+
+    held = hold_controls(torch.as_tensor(t, dtype=torch.float64), torch.as_tensor(np.stack([v, w], -1), dtype=torch.float64),
+                         torch.as_tensor(np.arange(T) * dt, dtype=torch.float64))  # after the last row, the last
+    return held.float()[None]
