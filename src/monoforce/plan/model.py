@@ -15,6 +15,7 @@ of points, and a planner rarely needs all of them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 
@@ -22,35 +23,27 @@ from ..errors import ConfigError, ShapeError
 from ..geometry.grid import GridSpec
 from ..geometry.rotation import matrix_to_rpy, yaw_matrix
 from ..physics.constants import GRAVITY
+from ..physics import Trajectory
 
 
 @dataclass
-class Rollout:
-    """``K`` simulated rollouts of ``T`` steps (map frame).
+class Rollout(Trajectory):
+    """The physics' :class:`~monoforce.physics.Trajectory` of ``K`` rollouts on one map (batch ``[K]``:
+    ``x [K, T, 3]``, ``initial`` a State ``[K]``, ...), plus the planners' contact-load measure.
 
     Attributes:
-        t: ``[T]`` s after the start (``t[k] = (k + 1) dt``).
-        x: ``[K, T, 3]`` m base_link positions; R ``[K, T, 3, 3]``; v ``[K, T, 3]`` m/s; omega ``[K, T, 3]`` rad/s.
-        left_map: ``[K, T]`` bool.
         force_ratio: ``[K, T]`` total contact force / robot weight, or None when not simulated.
-        dt: simulation step, s.
     """
 
-    t: torch.Tensor
-    x: torch.Tensor
-    R: torch.Tensor
-    v: torch.Tensor
-    omega: torch.Tensor
-    left_map: torch.Tensor
-    force_ratio: torch.Tensor | None
-    dt: float
+    force_ratio: Optional[torch.Tensor] = None
 
     def select(self, k) -> "Rollout":
         """Rollout(s) ``k`` (int keeps a leading dim of 1)."""
         if isinstance(k, int):
             k = slice(k, k + 1)
         fr = None if self.force_ratio is None else self.force_ratio[k]
-        return Rollout(self.t, self.x[k], self.R[k], self.v[k], self.omega[k], self.left_map[k], fr, self.dt)
+        return Rollout(t=self.t, x=self.x[k], R=self.R[k], v=self.v[k], omega=self.omega[k], left_map=self.left_map[k],
+                       initial=self.initial[k], dt=self.dt, force_ratio=fr)
 
 
 def reduced_robot(robot, n_points: int = 48):
@@ -180,9 +173,7 @@ class PhysicsModel:
     @staticmethod
     def final_states(rollout: Rollout):
         """State after the last step of each rollout, batch ``[K]``."""
-        from ..physics import State
-
-        return State(rollout.x[:, -1], rollout.R[:, -1], rollout.v[:, -1], rollout.omega[:, -1])
+        return rollout.final
 
     # ------------------------------------------------------------------ rollouts
     def expand_knots(self, knots: torch.Tensor, control_dt: float) -> torch.Tensor:
@@ -228,7 +219,9 @@ class PhysicsModel:
         if contact_forces and traj.contact_force_total is not None:
             total = traj.contact_force_total[0]  # [K, T, 3] N
             ratio = torch.linalg.vector_norm(total, dim=-1) / (self.robot.mass.to(total) * GRAVITY)
-        return Rollout(traj.t, traj.x[0], traj.R[0], traj.v[0], traj.omega[0], traj.left_map[0], ratio, self.sim_dt)
+        initial = st[0] if n == K and K > 1 else st.expand(K)
+        return Rollout(t=traj.t, x=traj.x[0], R=traj.R[0], v=traj.v[0], omega=traj.omega[0], left_map=traj.left_map[0],
+                       initial=initial, dt=self.sim_dt, force_ratio=ratio)
 
     def rpy(self, rollout: Rollout) -> torch.Tensor:
         """``[K, T, 3]`` roll, pitch, yaw (rad)."""
