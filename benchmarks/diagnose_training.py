@@ -88,6 +88,7 @@ def main():
     ap.add_argument("--encoder", default="", help="extra encoder settings, key=value,...")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--cosine", action="store_true", help="cosine learning-rate decay to 0 at the last step")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -137,6 +138,7 @@ def main():
     key = "height_geom" if output == "geom" else "height_terrain"
     params = [p for p in model.encoder.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(a.steps, 1)) if a.cosine else None
     cache = TrunkFeatureCache(4, a.seed, True)
     bins = model.encoder.depth_bins
     rows = []
@@ -184,6 +186,8 @@ def main():
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(params, 5.0)
         opt.step()
+        if sched is not None:
+            sched.step()
     cols = sorted({k for r in rows for k in r}, key=lambda c: (c != "step", c))
     with open(out / "diagnose.csv", "w", newline="") as f:
         w = csv.DictWriter(f, cols)

@@ -9,8 +9,8 @@ prints training samples/s (forward + backward + AdamW step) and the inference la
 ``predict_terrain`` and of ``predict`` (terrain + a 5 s rollout) for one sample, and writes JSON
 with ``--json``.
 
-Produce the shipped checkpoint (generates the rigid and vegetation worlds if absent, fits the
-terrain labels, pretrains on rigid, fine-tunes on vegetation, exports fp16)::
+Produce the shipped checkpoint (generates the worlds of ``SHIP_PLAN`` if absent, fits every frame's
+terrain label, trains ``configs/ship.yaml``, exports fp16)::
 
     .venv/bin/python benchmarks/train.py --produce-checkpoint --work runs/ship
 """
@@ -27,8 +27,7 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-SHIP_PRETRAIN = "ship_pretrain"
-SHIP_FINETUNE = "ship_finetune"
+SHIP_CONFIG = "ship"
 
 
 def fake_batch(B, N, image_size, T=21, horizon=2.0, grid=None, seed=0):
@@ -126,17 +125,41 @@ def _run(cmd):
     subprocess.run([str(c) for c in cmd], check=True, cwd=REPO)
 
 
-#: world generation of the shipped checkpoint (small: rendering costs seconds per frame on 2 CPU cores)
-WORLD_ARGS = ["--sequences", "6", "--frames", "24", "--image-size", "96x160", "--world-size", "256",
+#: the shipped checkpoint's synthetic dataset: many short drives, one world each (docs/training.md).
+#: (split, scene, difficulty, world seed, sequences); every split/scene/difficulty has its own seed.
+SHIP_SCENES = ("rigid", "vegetation", "mixed")
+SHIP_DIFFICULTIES = (0.3, 0.6, 0.9)
+SHIP_PLAN = [("train", scene, diff, 100 + 10 * si + di, 24)
+             for si, scene in enumerate(SHIP_SCENES) for di, diff in enumerate(SHIP_DIFFICULTIES)] + \
+            [("val", scene, 0.6, 200 + si, 4) for si, scene in enumerate(SHIP_SCENES)]
+#: held-out worlds (seeds no training or validation world has) for the evaluation in BENCHMARKS.md
+SHIP_TEST_PLAN = [("test", scene, 0.6, 300 + si, 8) for si, scene in enumerate(SHIP_SCENES[:2])]
+WORLD_ARGS = ["--frames", "10", "--duration", "7", "--image-size", "96x160", "--world-size", "256",
               "--lidar-azimuths", "512"]
-#: terrain labels H_t* for the vegetation world (the rigid world's support is its geometry: L_g suffices)
-FIT_ARGS = ["--iterations", "15", "--horizon", "2", "--batch-size", "8"]
+#: terrain labels H_t* for every sequence (chunks strategy, 4 s of trajectory, one batch per sequence)
+FIT_ARGS = ["--iterations", "30", "--horizon", "4", "--batch-size", "10"]
+
+
+def ship_data(work: Path, mf: list, plan=None, fit: bool = True) -> dict:
+    """Generate (and label) the dataset of ``plan``; returns ``{split: [folders]}``. Resumable."""
+    out = {}
+    for split, scene, diff, seed, n in plan or SHIP_PLAN:
+        root = work / split / f"{scene}-d{diff:g}"
+        done = root.is_dir() and sum(1 for q in root.iterdir() if (q / "meta.yaml").is_file()) >= n
+        if not done:
+            _run(mf + ["world", "generate", "--out", root, "--scene", scene, "--seed", seed, "--sequences", n,
+                       "--difficulty", diff] + WORLD_ARGS)
+        if fit:
+            _run(mf + ["fit-terrain", root] + FIT_ARGS)
+        out.setdefault(split, []).append(root)
+    return out
 
 
 def produce_checkpoint(args) -> None:
-    """World generation -> fit-terrain (vegetation) -> pretrain (rigid) -> fine-tune (vegetation) -> fp16 export.
+    """Worlds + labels (:data:`SHIP_PLAN`) -> ``monoforce train ship`` -> fp16 export.
 
-    Every stage is skipped when its output exists, so an interrupted run continues.
+    Every stage is skipped when its output exists (world folders, labels, ``last.pt`` resumes), so an
+    interrupted run continues where it stopped.
     """
     from monoforce.learn.train import export_checkpoint
     from monoforce.model import MonoForce, shipped_checkpoint_path
@@ -144,35 +167,32 @@ def produce_checkpoint(args) -> None:
     exe = Path(sys.executable).with_name("monoforce")
     mf = [str(exe)] if exe.exists() else [sys.executable, "-c", "from monoforce.cli import main; main()"]
     work = Path(args.work).resolve()
-    rigid, veg = work / "rigid", work / "vegetation"
-    pre_dir, fine_dir = work / "runs" / "pretrain", work / "runs" / "finetune"
-    for root, scene, seed in ((rigid, "rigid", 1), (veg, "vegetation", 2)):
-        if not root.exists():
-            _run(mf + ["world", "generate", "--out", root, "--scene", scene, "--seed", seed] + WORLD_ARGS)
-    if not args.skip_fit:
-        _run(mf + ["fit-terrain", veg] + FIT_ARGS + (["--limit", str(args.fit_limit)] if args.fit_limit else []))
+    data = ship_data(work, mf, fit=not args.skip_fit)
+    run_dir = work / "runs" / "ship"
     if not args.skip_train:
-        if not (pre_dir / "best.pt").exists() or args.retrain:
-            _run(mf + ["train", SHIP_PRETRAIN, "--set", f"data.train=[{rigid}]", "--out-dir", pre_dir])
-        _run(mf + ["train", SHIP_FINETUNE, "--set", f"data.train=[{veg}]", "--set",
-                   f"init_from={pre_dir / 'best.pt'}", "--out-dir", fine_dir])
-    best = fine_dir / "best.pt"
-    if args.stage == "pretrain":
-        best = pre_dir / "best.pt"
+        lst = lambda dirs: "[" + ",".join(str(d) for d in dirs) + "]"  # noqa: E731
+        _run(mf + ["train", SHIP_CONFIG, "--set", f"data.train={lst(data['train'])}",
+                   "--set", f"data.val={lst(data['val'])}", "--out-dir", run_dir]
+             + sum((["--set", o] for o in args.set or []), []))
+    best = run_dir / "best.pt"
     dst = Path(args.dst) if args.dst else shipped_checkpoint_path("synthetic")
     export_checkpoint(best, dst, torch.float16, extra={
-        "produced_by": "benchmarks/train.py --produce-checkpoint" + (" --stage pretrain" if args.stage == "pretrain" else ""),
-        "world_args": WORLD_ARGS, "fit_args": FIT_ARGS, "stage": args.stage,
-        "stages": [{"config": SHIP_PRETRAIN, "data": "rigid world, seed 1"},
-                   {"config": SHIP_FINETUNE, "data": "vegetation world, seed 2"}][: 1 if args.stage == "pretrain" else 2],
+        "produced_by": "benchmarks/train.py --produce-checkpoint",
+        "world_args": WORLD_ARGS, "fit_args": FIT_ARGS, "config": SHIP_CONFIG,
+        "plan": [list(p) for p in SHIP_PLAN], "test_plan": [list(p) for p in SHIP_TEST_PLAN],
     })
     MonoForce.from_checkpoint(dst)  # must load
     print(f"wrote {dst} ({dst.stat().st_size / 1e6:.1f} MB) from {best}")
+    if args.evaluate:
+        # held-out worlds: seeds that no training or validation world has
+        test = ship_data(work, mf, SHIP_TEST_PLAN, fit=False)["test"]
+        splits = sum(([f"--{d.name.split('-')[0]}", d] for d in test), [])
+        _run(mf + ["evaluate", "--model", dst, "--out", work / "eval"] + splits)
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=SHIP_PRETRAIN, help="training config (name or path) whose model to time")
+    p.add_argument("--config", default=SHIP_CONFIG, help="training config (name or path) whose model to time")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--cameras", type=int, default=4)
     p.add_argument("--batch", type=int, default=4)
@@ -183,11 +203,10 @@ def main(argv=None):
     p.add_argument("--produce-checkpoint", action="store_true")
     p.add_argument("--work", default="data/ship")
     p.add_argument("--skip-fit", action="store_true", help="do not run fit-terrain (labels already written)")
-    p.add_argument("--fit-limit", type=int, default=None, help="label at most N vegetation samples")
-    p.add_argument("--skip-train", action="store_true", help="only export WORK/runs/finetune/best.pt")
-    p.add_argument("--retrain", action="store_true", help="pretrain again even if WORK/runs/pretrain/best.pt exists")
-    p.add_argument("--stage", choices=["finetune", "pretrain"], default="finetune",
-                   help="which stage's best model to export")
+    p.add_argument("--skip-train", action="store_true", help="only export WORK/runs/ship/best.pt")
+    p.add_argument("--evaluate", action="store_true",
+                   help="also generate the held-out worlds (SHIP_TEST_PLAN) and run `monoforce evaluate` on them")
+    p.add_argument("--set", action="append", help="extra `monoforce train --set` overrides (repeatable)")
     p.add_argument("--dst", default=None, help="export path (default: the shipped checkpoint)")
     args = p.parse_args(argv)
     if args.produce_checkpoint:

@@ -286,3 +286,25 @@ def test_trainer_starts_the_height_head_at_the_robots_ground_level():
     cfg = config_from_dict({"model": {"encoder": {**enc, "height_init": 0.0}}, "data": {"image_size": [64, 96]},
                             "grid": {"resolution": 0.2, "size": 32}})
     assert float(build_model(cfg).encoder.heads.geom.out.bias) == 0.0  # an explicit value wins
+
+
+def test_lift_upsample_fills_more_bev_cells_and_keeps_paths_equal():
+    """lift_upsample = u: u x u more rays through the same distributions; the index and the LSS cumsum
+    splat agree, L_depth's depth stays at the feature cells, and a bad factor is a ConfigError."""
+    images, K, dist, T = inputs(2)
+    base = build_encoder(tiny_config()).eval()
+    up = build_encoder(tiny_config(lift_upsample=4)).eval()
+    up.load_state_dict(base.state_dict())
+    with torch.no_grad():
+        a = base(images, K, dist, T, return_aux=True)
+        b = up(images, K, dist, T, return_aux=True)
+        c = up(images, K, dist, T, return_aux=True, splat_method="cumsum")
+    covered = lambda out: int((out["bev_mass"].sum(1) > 1e-6).sum())  # noqa: E731
+    assert covered(b) > 2 * covered(a)
+    # same total depth mass per ray (interpolated distributions sum to 1), u^2 as many rays
+    assert b["bev_mass"].sum() > 8 * a["bev_mass"].sum()
+    assert b["depth"].shape == a["depth"].shape  # the feature cells' distributions
+    for k in OUTPUT_KEYS:
+        assert torch.allclose(b[k], c[k], atol=1e-5), k
+    with pytest.raises(ConfigError, match="lift_upsample"):
+        tiny_config(lift_upsample=3)

@@ -64,6 +64,11 @@ class EncoderConfig:
 
     Lift (depth bins, camera z-depth along the optical axis)
         depth_min, depth_max, depth_step: bin centres ``depth_min + k * depth_step < depth_max``, m.
+        lift_upsample: u, bilinear upsampling of the depth distributions and features before the
+            splat (1, 2, 4, 8 or 16): the frustum then has one ray per ``16 / u`` pixels instead of one
+            per stride-16 feature cell. A 96 x 160 image has 6 x 10 feature cells, far fewer rays than
+            0.1 m BEV cells they cover; upsampling fills the BEV grid (interpolated distributions
+            are still distributions).
 
     Splat / BEV grid (the physics grid: ``GridSpec(grid_resolution, grid_size)``)
         z_min, z_max: vertical extent of the splat volume in the map frame, m; points
@@ -104,6 +109,7 @@ class EncoderConfig:
     depth_min: float = 1.0
     depth_max: float = 10.0
     depth_step: float = 0.25
+    lift_upsample: int = 1
 
     grid_resolution: float = 0.1
     grid_size: int = 128
@@ -136,6 +142,10 @@ class EncoderConfig:
             raise ConfigError(f"EncoderConfig.image_size must be (h, w) positive multiples of 32, got {self.image_size}")
         if self.feature_stride != 16:
             raise ConfigError(f"EncoderConfig.feature_stride is fixed at 16 by the trunk, got {self.feature_stride}")
+        if int(self.lift_upsample) < 1 or self.feature_stride % int(self.lift_upsample):
+            raise ConfigError(f"EncoderConfig.lift_upsample must divide the feature stride {self.feature_stride} "
+                              f"(1, 2, 4, 8, 16), got {self.lift_upsample}")
+        self.lift_upsample = int(self.lift_upsample)
         if not (0 < self.depth_min < self.depth_max) or not self.depth_step > 0:
             raise ConfigError(
                 f"EncoderConfig depth bins need 0 < depth_min < depth_max and depth_step > 0, "
@@ -159,6 +169,11 @@ class EncoderConfig:
     def num_depth_bins(self) -> int:
         """D, the number of depth bins."""
         return len(depth_bin_centers(self.depth_min, self.depth_max, self.depth_step))
+
+    @property
+    def lift_stride(self) -> int:
+        """Pixels per frustum ray: ``feature_stride / lift_upsample``."""
+        return self.feature_stride // self.lift_upsample
 
     @property
     def feature_size(self) -> tuple[int, int]:

@@ -64,7 +64,7 @@ class TerrainEncoder(nn.Module):
     # ------------------------------------------------------------------ geometry
     def frustum_points(self, intrinsics, distortion=None, cam_to_map=None, post_rot=None, post_tran=None):
         """Map-frame frustum points ``[B, N, D, fh, fw, 3]`` m for a camera rig (see :func:`frustum_to_map`)."""
-        fr = frustum(self.config.image_size, self.config.feature_stride, self.depth_bins.to(intrinsics.dtype))
+        fr = frustum(self.config.image_size, self.config.lift_stride, self.depth_bins.to(intrinsics.dtype))
         return frustum_to_map(fr, intrinsics, distortion, cam_to_map, post_rot, post_tran)
 
     def build_splat_index(self, intrinsics, distortion=None, cam_to_map=None, post_rot=None,
@@ -201,6 +201,9 @@ class TerrainEncoder(nn.Module):
         check_shape("intrinsics", intrinsics, (B, N, 3, 3))
         depth, feats = self.encode_images(images, trunk_features)
         c = self.config
+        depth_cells = depth  # [B, N, D, fh, fw] at the feature cells (what L_depth supervises)
+        if c.lift_upsample > 1:
+            depth, feats = self.upsample_for_lift(depth, feats)
         if splat_method == "cumsum":
             pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
             vox = splat_cumsum(depth, feats, pts, self.grid, c.z_min, c.z_max, c.z_bins)
@@ -219,8 +222,19 @@ class TerrainEncoder(nn.Module):
             bev_in = bev_in.contiguous(memory_format=torch.channels_last)
         out = self.heads(self.bev(bev_in))
         if return_aux:
-            out.update(depth=depth, bev_mass=mass, bev_height=height)
+            out.update(depth=depth_cells, bev_mass=mass, bev_height=height)
         return out
+
+    def upsample_for_lift(self, depth: torch.Tensor, feats: torch.Tensor):
+        """``depth [B, N, D, fh, fw]``, ``feats [B, N, C, fh, fw]`` -> the same at ``u fh x u fw``
+        (``config.lift_upsample``), bilinear with pixel-centre alignment (the frustum's convention)."""
+        import torch.nn.functional as F
+
+        u = self.config.lift_upsample
+        B, N, D, fh, fw = depth.shape
+        up = lambda x: F.interpolate(x.reshape(B * N, x.shape[2], fh, fw), scale_factor=u, mode="bilinear",  # noqa: E731
+                                     align_corners=False).view(B, N, x.shape[2], u * fh, u * fw)
+        return up(depth), up(feats)
 
     @staticmethod
     def bev_input(vox: torch.Tensor, geo: torch.Tensor):

@@ -61,6 +61,9 @@ class DemoConfig:
     feature_cache: bool = True  # with the frozen trunk: compute its features once per image and augmentation
     augment_variants: int = 4
     footprint_weight: float = 1.0  # L_f: H_g and H_t at the robot's ground contacts (all image models)
+    depth_weight: float = 1.0  # L_depth: lidar points supervise the depth distributions (all image models)
+    zero_init_heads: bool = True  # every image model starts from flat ground at the robot's level
+    lift_upsample: int = 4  # one frustum ray per 4 px instead of per stride-16 feature cell
     difficulty: float = 0.5  # of the validation and test worlds
     train_difficulties: tuple = (0.3, 0.5, 0.7)  # cycled over the training sequences
     world_size: int = 384  # cells per side of each world (38.4 m at 0.1 m)
@@ -195,7 +198,8 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
     loss = dict(VARIANTS[name])
     # the shipped model's (small, CPU-friendly) architecture for every variant, so rows compare like with like
     encoder = {"pretrained": True, "fuse_channels": 64, "feature_channels": 32, "depth_min": 1.0, "depth_max": 10.0,
-               "depth_step": 0.5, "bev_width": 32, "head_width": 32, "freeze_backbone": cfg.freeze_backbone}
+               "depth_step": 0.5, "bev_width": 32, "head_width": 32, "freeze_backbone": cfg.freeze_backbone,
+               "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01}
     if init is not None:
         from ..model import load_checkpoint
 
@@ -221,7 +225,8 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
                      "augment_variants": cfg.augment_variants},
             "model": {"robot": cfg.robot, "encoder": encoder},
             # L_f for every image model: the support under the robot's contacts (docs/training.md, "Diagnosis")
-            "loss": {**loss, "traj_weight": 0.0, "footprint_weight": cfg.footprint_weight},
+            "loss": {**loss, "traj_weight": 0.0, "footprint_weight": cfg.footprint_weight,
+                     "depth_weight": cfg.depth_weight},
             "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": "constant"},
             "log": {"progress": True},
         }
