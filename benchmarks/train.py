@@ -120,9 +120,9 @@ def benchmark(args) -> dict:
 # --------------------------------------------------------------------------- shipped checkpoint
 
 
-def _run(cmd):
+def _run(cmd, check: bool = True) -> int:
     print("+", " ".join(str(c) for c in cmd), flush=True)
-    subprocess.run([str(c) for c in cmd], check=True, cwd=REPO)
+    return subprocess.run([str(c) for c in cmd], check=check, cwd=REPO).returncode
 
 
 #: the shipped checkpoint's synthetic dataset: many short drives, one world each (docs/training.md).
@@ -137,7 +137,7 @@ SHIP_TEST_PLAN = [("test", scene, 0.6, 300 + si, 8) for si, scene in enumerate(S
 WORLD_ARGS = ["--frames", "10", "--duration", "7", "--image-size", "96x160", "--world-size", "256",
               "--lidar-azimuths", "512"]
 #: terrain labels H_t* for every sequence (chunks strategy, 4 s of trajectory, one batch per sequence)
-FIT_ARGS = ["--iterations", "30", "--horizon", "4", "--batch-size", "10"]
+FIT_ARGS = ["--iterations", "30", "--horizon", "4", "--batch-size", "10", "--keep-failed"]
 
 
 def ship_data(work: Path, mf: list, plan=None, fit: bool = True) -> dict:
@@ -150,7 +150,10 @@ def ship_data(work: Path, mf: list, plan=None, fit: bool = True) -> dict:
             _run(mf + ["world", "generate", "--out", root, "--scene", scene, "--seed", seed, "--sequences", n,
                        "--difficulty", diff] + WORLD_ARGS)
         if fit:
-            _run(mf + ["fit-terrain", root] + FIT_ARGS)
+            # exit code 1 = some samples failed to fit (e.g. fit_worse: their label is the lidar map);
+            # the summary names them and the trainer skips failed labels, so the plan goes on
+            if _run(mf + ["fit-terrain", root] + FIT_ARGS, check=False) not in (0, 1):
+                raise RuntimeError(f"fit-terrain failed on {root}")
         out.setdefault(split, []).append(root)
     return out
 

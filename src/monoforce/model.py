@@ -156,6 +156,9 @@ class MonoForce(nn.Module):
         self.encoder_config = dict(encoder_config or {})
         self.image_size = None if image_size is None else tuple(int(s) for s in image_size)
         self.simulate_kwargs = dict(simulate_kwargs or {})
+        # {property: (lo, hi)} that terrain() clamps into: set by from_checkpoint for a checkpoint whose
+        # heads predict outside the physics' PROPERTY_RANGES (None: nothing to clamp)
+        self.clamp_properties = None
 
     @property
     def robot(self):
@@ -189,8 +192,10 @@ class MonoForce(nn.Module):
         """``monoforce.Terrain`` from predicted maps: support height H_t and the three properties."""
         from .physics import Terrain
 
-        return Terrain(maps["height_terrain"], stiffness=maps["stiffness"], damping=maps["damping"],
-                       friction=maps["friction"], resolution=self.grid.resolution)
+        props = {k: maps[k] for k in ("stiffness", "damping", "friction")}
+        for name, (lo, hi) in (self.clamp_properties or {}).items():
+            props[name] = props[name].clamp(lo, hi)
+        return Terrain(maps["height_terrain"], resolution=self.grid.resolution, **props)
 
     # ------------------------------------------------------------------ physics
     def simulate(self, terrain, controls: torch.Tensor, state=None, dt: float | None = None, **kwargs):
@@ -278,11 +283,39 @@ class MonoForce(nn.Module):
         encoder = factory(enc_cfg)
         state = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
         encoder.load_state_dict(state)
+        clamp = _ranges_outside_physics(encoder, path)
         grid = GridSpec(**ckpt["grid"])
         model = cls(encoder, ckpt["robot"], grid, dt=ckpt.get("dt", 0.01), encoder_config=ckpt["encoder_config"],
                     image_size=ckpt.get("image_size"), simulate_kwargs=ckpt.get("simulate_kwargs"))
         model.checkpoint_info = {k: ckpt.get(k) for k in ("epoch", "step", "best_val", "val_metrics", "trained_on")}
+        model.clamp_properties = clamp
         return model.to(device=device, dtype=dtype).eval()
+
+
+def _ranges_outside_physics(encoder, path) -> dict | None:
+    """The physics' ranges of the properties a loaded encoder can predict outside them, else None.
+
+    The heads' ranges travel in the checkpoint (buffers); a checkpoint trained before the physics'
+    ``PROPERTY_RANGES`` were narrowed predicts values that ``simulate`` refuses. Those are clamped
+    into the physics' ranges by :meth:`MonoForce.terrain`, with a warning here.
+    """
+    heads = getattr(encoder, "heads", None)
+    if heads is None or not hasattr(heads, "range_lo"):
+        return None
+    import warnings
+
+    from .physics import PROPERTY_RANGES
+
+    out = {}
+    for k, name in enumerate(heads.names):
+        lo, hi = (float(v) for v in PROPERTY_RANGES[name])
+        clo, chi = float(heads.range_lo[k]), float(heads.range_hi[k])
+        if clo < lo * (1 - 1e-6) or chi > hi * (1 + 1e-6):
+            out[name] = (lo, hi)
+            warnings.warn(f"checkpoint {str(path)!r} predicts {name} in [{clo:g}, {chi:g}], wider than the "
+                          f"physics' PROPERTY_RANGES [{lo:g}, {hi:g}]: its maps are clamped into the physics' "
+                          "range (retrain or fine-tune for the current physics)", stacklevel=3)
+    return out or None
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:
