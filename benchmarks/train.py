@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -120,9 +122,9 @@ def benchmark(args) -> dict:
 # --------------------------------------------------------------------------- shipped checkpoint
 
 
-def _run(cmd, check: bool = True) -> int:
+def _run(cmd, check: bool = True, env=None) -> int:
     print("+", " ".join(str(c) for c in cmd), flush=True)
-    return subprocess.run([str(c) for c in cmd], check=check, cwd=REPO).returncode
+    return subprocess.run([str(c) for c in cmd], check=check, cwd=REPO, env=env).returncode
 
 
 #: the shipped checkpoint's synthetic dataset: many short drives, one world each (docs/training.md).
@@ -140,20 +142,36 @@ WORLD_ARGS = ["--frames", "10", "--duration", "7", "--image-size", "96x160", "--
 FIT_ARGS = ["--iterations", "30", "--horizon", "4", "--batch-size", "10", "--keep-failed"]
 
 
-def ship_data(work: Path, mf: list, plan=None, fit: bool = True) -> dict:
-    """Generate (and label) the dataset of ``plan``; returns ``{split: [folders]}``. Resumable."""
+def _ship_entry(work: Path, mf: list, entry, fit: bool, env=None) -> Path:
+    """Generate (and label) one ``(split, scene, difficulty, seed, n)`` entry of a plan; resumable."""
+    split, scene, diff, seed, n = entry
+    root = work / split / f"{scene}-d{diff:g}"
+    done = root.is_dir() and sum(1 for q in root.iterdir() if (q / "meta.yaml").is_file()) >= n
+    if not done:
+        _run(mf + ["world", "generate", "--out", root, "--scene", scene, "--seed", seed, "--sequences", n,
+                   "--difficulty", diff] + WORLD_ARGS, env=env)
+    if fit:
+        # exit code 1 = some samples failed to fit (e.g. fit_worse: their label is the lidar map);
+        # the summary names them and the trainer skips failed labels, so the plan goes on
+        if _run(mf + ["fit-terrain", root] + FIT_ARGS, check=False, env=env) not in (0, 1):
+            raise RuntimeError(f"fit-terrain failed on {root}")
+    return root
+
+
+def ship_data(work: Path, mf: list, plan=None, fit: bool = True, jobs: int = 1) -> dict:
+    """Generate (and label) the dataset of ``plan``; returns ``{split: [folders]}``. Resumable.
+
+    ``jobs`` > 1 runs that many plan entries at once, each process with ``cores // jobs`` threads
+    (the entries are independent: own folders, own seeds).
+    """
+    plan = plan or SHIP_PLAN
+    env = None
+    if jobs > 1:
+        env = dict(os.environ, OMP_NUM_THREADS=str(max(1, (os.cpu_count() or 1) // jobs)))
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        roots = list(pool.map(lambda e: _ship_entry(work, mf, e, fit, env), plan))
     out = {}
-    for split, scene, diff, seed, n in plan or SHIP_PLAN:
-        root = work / split / f"{scene}-d{diff:g}"
-        done = root.is_dir() and sum(1 for q in root.iterdir() if (q / "meta.yaml").is_file()) >= n
-        if not done:
-            _run(mf + ["world", "generate", "--out", root, "--scene", scene, "--seed", seed, "--sequences", n,
-                       "--difficulty", diff] + WORLD_ARGS)
-        if fit:
-            # exit code 1 = some samples failed to fit (e.g. fit_worse: their label is the lidar map);
-            # the summary names them and the trainer skips failed labels, so the plan goes on
-            if _run(mf + ["fit-terrain", root] + FIT_ARGS, check=False) not in (0, 1):
-                raise RuntimeError(f"fit-terrain failed on {root}")
+    for (split, *_), root in zip(plan, roots):
         out.setdefault(split, []).append(root)
     return out
 
@@ -170,7 +188,9 @@ def produce_checkpoint(args) -> None:
     exe = Path(sys.executable).with_name("monoforce")
     mf = [str(exe)] if exe.exists() else [sys.executable, "-c", "from monoforce.cli import main; main()"]
     work = Path(args.work).resolve()
-    data = ship_data(work, mf, fit=not args.skip_fit)
+    data = ship_data(work, mf, fit=not args.skip_fit, jobs=args.jobs)
+    if args.evaluate:  # held-out worlds now, so a parallel pool generates them beside the training data
+        ship_data(work, mf, SHIP_TEST_PLAN, fit=False, jobs=args.jobs)
     run_dir = work / "runs" / "ship"
     if not args.skip_train:
         lst = lambda dirs: "[" + ",".join(str(d) for d in dirs) + "]"  # noqa: E731
@@ -205,6 +225,8 @@ def main(argv=None):
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--produce-checkpoint", action="store_true")
     p.add_argument("--work", default="data/ship")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="dataset entries generated and labelled at once (processes); threads split between them")
     p.add_argument("--skip-fit", action="store_true", help="do not run fit-terrain (labels already written)")
     p.add_argument("--skip-train", action="store_true", help="only export WORK/runs/ship/best.pt")
     p.add_argument("--evaluate", action="store_true",
