@@ -324,8 +324,50 @@ def train(config: TrainConfig | dict | str | os.PathLike = "default", *, train_d
             dist.destroy_process_group()
 
 
-def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds, encoder_factory,
-           stop_after_steps) -> TrainResult:
+@dataclass
+class _Progress:
+    """Where a run stands: what ``last.pt`` stores so a resumed run continues exactly."""
+
+    step: int = 0
+    epoch: int = 0  # the epoch to (re)start
+    batch_in_epoch: int = 0  # batches of ``epoch`` already done
+    best_val: float | None = None
+    history: list = field(default_factory=list)
+
+
+_TRAIN_COLS = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "L_f", "L_depth", "lr", "samples_per_s",
+               "time_s"]
+_VAL_COLS = ["epoch", "step", "L", "L_t", "L_g", "L_tau", "best"]
+
+
+class _RunLogs:
+    """``train.csv``, ``val.csv``, ``config.yaml`` and TensorBoard of the main process (no-ops elsewhere)."""
+
+    def __init__(self, out_dir: Path, cfg, is_main: bool, resume_step: int):
+        self.train_log = self.val_log = self.tb = None
+        if is_main:
+            self.train_log = CsvLog(out_dir / "train.csv", _TRAIN_COLS, resume_step=resume_step)
+            self.val_log = CsvLog(out_dir / "val.csv", _VAL_COLS, resume_step=resume_step)
+            atomic_write_text(out_dir / "config.yaml", dump_config(cfg))
+            self.tb = tensorboard_writer(cfg.log.tensorboard, out_dir)
+
+    def write(self, split: str, row: dict, step: int, keys) -> None:
+        log = self.train_log if split == "train" else self.val_log
+        if log is None:
+            return
+        log.write(row)
+        if self.tb is not None:
+            for k in keys:
+                if k in row:
+                    self.tb.add_scalar(f"{split}/{k}", row[k], step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _configure_process(cfg) -> None:
+    """Threads, deterministic algorithms and the global seeds of this process."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.deterministic:
@@ -333,188 +375,215 @@ def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds
         torch.use_deterministic_algorithms(True, warn_only=True)
         torch.backends.cudnn.benchmark = False
     seed_everything(cfg.seed)
-    out_dir = Path(cfg.out_dir)  # relative to the working directory (data paths may be config-relative)
-    if is_main:
-        out_dir.mkdir(parents=True, exist_ok=True)
 
-    if train_ds is None:
-        train_ds, val_ds = build_datasets(cfg)
+
+def _resume(path: Path, cfg, model, optimizer, scheduler, rank: int) -> _Progress:
+    """Restore model, optimizer, scheduler and this rank's RNG state from ``last.pt``."""
+    from ..utils.torchfile import load_torch_file  # weights_only: plain data, never code
+
+    ckpt = load_torch_file(path, "training checkpoint")
+    if ckpt.get("config", {}).get("model") != cfg.to_dict()["model"] or ckpt.get("grid") != {
+            "resolution": cfg.grid.resolution, "size": cfg.grid.size}:
+        raise ConfigError(f"{path} was written with a different model/grid config; "
+                          f"use another out_dir or set resume: false")
+    model.encoder.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    scheduler.load_state_dict(ckpt["scheduler"])
+    rng = ckpt["rng"]
+    if isinstance(rng, list):  # one state per rank of the run that wrote it
+        rng = rng[rank] if rank < len(rng) else rng[0]
+    set_rng_state(rng)
+    return _Progress(step=ckpt["step"], epoch=ckpt["epoch"], batch_in_epoch=ckpt["batch_in_epoch"],
+                     best_val=ckpt.get("best_val"), history=list(ckpt.get("history", [])))
+
+
+def _save_checkpoint(path: Path, model, optimizer, scheduler, cfg, progress: _Progress, epoch: int,
+                     batch_in_epoch: int, val_metrics=None, distributed=False, world_size=1,
+                     is_main=True) -> None:
+    """Write ``last.pt`` atomically (every rank must call it: the RNG states are gathered)."""
+    rng = rng_state()
+    if distributed:  # every rank's RNG state, so each continues exactly
+        gathered = [None] * world_size
+        dist.all_gather_object(gathered, rng)
+        rng = gathered
+    if not is_main:
+        return
+    payload = model.checkpoint_payload()
+    payload.update(
+        optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), rng=rng, epoch=epoch,
+        batch_in_epoch=batch_in_epoch, step=progress.step, config=cfg.to_dict(), best_val=progress.best_val,
+        history=progress.history, val_metrics=val_metrics, world_size=world_size,
+        trained_on={"train": [str(p) for p in cfg.data.train], "val": [str(p) for p in cfg.data.val],
+                    "init_from": cfg.init_from},
+    )
+    atomic_save_torch(payload, path)
+
+
+def _promote_best(out_dir: Path) -> None:
+    """``best.pt`` := ``last.pt`` (copied, then renamed: never a half-written best.pt)."""
+    import shutil
+
+    tmp = out_dir / ".best.pt.tmp"
+    shutil.copyfile(out_dir / "last.pt", tmp)
+    os.replace(tmp, out_dir / "best.pt")
+
+
+def _progress_bar(cfg, epoch, skip, steps_per_epoch, total_steps, step):
+    from tqdm import tqdm
+
+    # the epochs and steps this run will really do (a step budget can end it before cfg.optim.epochs)
+    n_epochs = min(cfg.optim.epochs, math.ceil(total_steps / max(1, steps_per_epoch)))
+    budget = f", step budget {total_steps}" if total_steps < cfg.optim.epochs * steps_per_epoch else ""
+    return tqdm(total=min(steps_per_epoch, skip + total_steps - step), initial=skip,
+                desc=f"epoch {epoch + 1}/{n_epochs}{budget}", leave=False, dynamic_ncols=True)
+
+
+def _train_step(model, encoder, batch, cfg, cache, optimizer, scheduler, step: int, rank: int) -> dict:
+    """One optimiser step on one batch; returns the batch's losses."""
+    extra = None
+    if cache is not None:
+        batch, extra = cache.prepare(model, batch, step=step, rank=rank, train=cfg.data.augment)
+    else:
+        gen = torch.Generator(device="cpu").manual_seed(derived_seed(cfg.seed, step, rank, 3))
+        batch = prepare_images(model, batch, train=cfg.data.augment, generator=gen)
+    losses = compute_losses(model, batch, cfg.loss, encoder=encoder, encoder_kwargs=extra)
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    if cfg.optim.grad_clip:
+        torch.nn.utils.clip_grad_norm_(model.encoder.parameters(), cfg.optim.grad_clip)
+    optimizer.step()
+    scheduler.step()
+    return losses
+
+
+def _loss_row(losses: dict) -> dict:
+    """The logged columns of one batch's losses, as floats."""
+    return {k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v)
+            for k, v in losses.items() if k in _TRAIN_COLS}
+
+
+def _record_validation(metrics: dict, run: _Progress, epoch: int, logs: _RunLogs):
+    """Append one validation row to the history and the logs; returns ``(row, improved)``."""
+    improved = run.best_val is None or metrics["L"] < run.best_val
+    if improved:
+        run.best_val = metrics["L"]
+    row = dict(metrics, epoch=epoch, step=run.step, best=improved)
+    run.history.append(row)
+    logs.write("val", row, run.step, ("L", "L_t", "L_g", "L_tau"))
+    return row, improved
+
+
+def _epoch_loader(cfg, dataset, sampler, epoch: int, rank: int) -> DataLoader:
+    """The training batches of one epoch; worker seeds depend only on ``(seed, epoch, rank)``."""
+    g = torch.Generator().manual_seed(derived_seed(cfg.seed, epoch, rank, 17))
+    return DataLoader(dataset, batch_size=cfg.data.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
+                      collate_fn=_collate_for(dataset), generator=g, worker_init_fn=_worker_init,
+                      persistent_workers=False, pin_memory=False)
+
+
+def _setup(cfg, device, distributed, rank, world_size, train_ds, encoder_factory, resume_path: Path):
+    """Model (+ DDP wrapper), optimiser and schedule over the step budget, restored from ``resume_path``
+    when resuming."""
     model = build_model(cfg, encoder_factory).to(device)
-    resume_path = out_dir / "last.pt"
     resuming = cfg.resume and resume_path.is_file()
     if cfg.init_from and not resuming:
         _load_init(model, cfg.init_from, cfg)
-
     encoder = model.encoder
     if distributed:
         encoder = nn.parallel.DistributedDataParallel(
             model.encoder, device_ids=[device.index] if device.type == "cuda" else None)
-
-    bs = cfg.data.batch_size
     train_sampler = DistributedSampler(train_ds, num_replicas=world_size, rank=rank, shuffle=True,
                                        seed=cfg.seed, drop_last=False)
-    steps_per_epoch = math.ceil(len(train_sampler) / bs)
+    steps_per_epoch = math.ceil(len(train_sampler) / cfg.data.batch_size)
     total_steps = cfg.optim.epochs * steps_per_epoch
     if cfg.optim.max_steps is not None:
         total_steps = min(total_steps, cfg.optim.max_steps)
     optimizer = _make_optimizer([p for p in model.encoder.parameters() if p.requires_grad], cfg.optim)
     scheduler = _make_scheduler(optimizer, cfg, total_steps, steps_per_epoch)
+    run = _resume(resume_path, cfg, model, optimizer, scheduler, rank) if resuming else _Progress()
+    return model, encoder, optimizer, scheduler, run, resuming, train_sampler, steps_per_epoch, total_steps
 
-    step, start_epoch, batch_in_epoch, best_val, history = 0, 0, 0, None, []
-    if resuming:
-        from ..utils.torchfile import load_torch_file  # weights_only: plain data, never code
 
-        ckpt = load_torch_file(resume_path, "training checkpoint")
-        if ckpt.get("config", {}).get("model") != cfg.to_dict()["model"] or ckpt.get("grid") != {
-                "resolution": cfg.grid.resolution, "size": cfg.grid.size}:
-            raise ConfigError(f"{resume_path} was written with a different model/grid config; "
-                              f"use another out_dir or set resume: false")
-        model.encoder.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        set_rng_state(ckpt["rng"][rank] if isinstance(ckpt["rng"], list) and rank < len(ckpt["rng"])
-                      else (ckpt["rng"][0] if isinstance(ckpt["rng"], list) else ckpt["rng"]))
-        step, start_epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
-        best_val, history = ckpt.get("best_val"), list(ckpt.get("history", []))
+def _train(cfg, device, distributed, rank, world_size, is_main, train_ds, val_ds, encoder_factory,
+           stop_after_steps) -> TrainResult:
+    _configure_process(cfg)
+    out_dir = Path(cfg.out_dir)  # relative to the working directory (data paths may be config-relative)
+    if is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    if train_ds is None:
+        train_ds, val_ds = build_datasets(cfg)
 
+    # ---- model, optimiser, schedule, resume -------------------------------------
+    model, encoder, optimizer, scheduler, run, resuming, train_sampler, steps_per_epoch, total_steps = _setup(
+        cfg, device, distributed, rank, world_size, train_ds, encoder_factory, out_dir / "last.pt")
+    bs = cfg.data.batch_size
     cache = None
     if cfg.data.feature_cache:
         from .feature_cache import shared_cache
 
         # after init_from / resume: the trunk's weights decide which cached features are valid
         cache = shared_cache(model, cfg.data.augment_variants, cfg.seed, cfg.data.augment)
+    logs = _RunLogs(out_dir, cfg, is_main, resume_step=run.step if resuming else -1)
 
-    train_cols = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "L_f", "L_depth", "lr", "samples_per_s",
-                  "time_s"]
-    val_cols = ["epoch", "step", "L", "L_t", "L_g", "L_tau", "best"]
-    if is_main:
-        train_log = CsvLog(out_dir / "train.csv", train_cols, resume_step=step if resuming else -1)
-        val_log = CsvLog(out_dir / "val.csv", val_cols, resume_step=step if resuming else -1)
-        atomic_write_text(out_dir / "config.yaml", dump_config(cfg))
-        tb = tensorboard_writer(cfg.log.tensorboard, out_dir)
-    else:
-        train_log = val_log = tb = None
+    def save(epoch, batch_in_epoch, val_metrics=None):
+        _save_checkpoint(out_dir / "last.pt", model, optimizer, scheduler, cfg, run, epoch, batch_in_epoch,
+                         val_metrics, distributed, world_size, is_main)
 
-    def make_loader(dataset, sampler, epoch):
-        g = torch.Generator().manual_seed(derived_seed(cfg.seed, epoch, rank, 17))
-        return DataLoader(dataset, batch_size=bs, sampler=sampler, num_workers=cfg.data.num_workers,
-                          collate_fn=_collate_for(dataset), generator=g, worker_init_fn=_worker_init,
-                          persistent_workers=False, pin_memory=False)
-
-    def save(path, epoch, batch_in_epoch, val_metrics=None):
-        rng = rng_state()
-        if distributed:  # every rank's RNG state, so each continues exactly
-            gathered = [None] * world_size
-            dist.all_gather_object(gathered, rng)
-            rng = gathered
-        if not is_main:
-            return
-        payload = model.checkpoint_payload()
-        payload.update(
-            optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), rng=rng, epoch=epoch,
-            batch_in_epoch=batch_in_epoch, step=step, config=cfg.to_dict(), best_val=best_val,
-            history=history, val_metrics=val_metrics, world_size=world_size,
-            trained_on={"train": [str(p) for p in cfg.data.train], "val": [str(p) for p in cfg.data.val],
-                        "init_from": cfg.init_from},
-        )
-        atomic_save_torch(payload, path)
-
+    # ---- epochs ------------------------------------------------------------------
     stopped = False
-    epoch = start_epoch
-    last_val = history[-1] if history else None
+    epoch = run.epoch
+    last_val = run.history[-1] if run.history else None
     t_start = time.perf_counter()
-    for epoch in range(start_epoch, cfg.optim.epochs):
-        if step >= total_steps:
+    for epoch in range(run.epoch, cfg.optim.epochs):
+        if run.step >= total_steps:
             break
         train_sampler.set_epoch(epoch)
-        skip = batch_in_epoch if epoch == start_epoch else 0
+        skip = run.batch_in_epoch if epoch == run.epoch else 0
         sampler = SkipSampler(train_sampler, skip * bs) if skip else train_sampler
-        loader = make_loader(train_ds, sampler, epoch)
         model.train()
-        pbar = None
-        if is_main and cfg.log.progress:
-            from tqdm import tqdm
-
-            # the epochs and steps this run will really do (a step budget can end it before cfg.optim.epochs)
-            n_epochs = min(cfg.optim.epochs, math.ceil(total_steps / max(1, steps_per_epoch)))
-            budget = f", step budget {total_steps}" if total_steps < cfg.optim.epochs * steps_per_epoch else ""
-            pbar = tqdm(total=min(steps_per_epoch, skip + total_steps - step), initial=skip,
-                        desc=f"epoch {epoch + 1}/{n_epochs}{budget}", leave=False, dynamic_ncols=True)
+        pbar = (_progress_bar(cfg, epoch, skip, steps_per_epoch, total_steps, run.step)
+                if is_main and cfg.log.progress else None)
         b_in_epoch = skip
         t_last, n_last = time.perf_counter(), 0
-        for batch in loader:
-            if step >= total_steps:
+        for batch in _epoch_loader(cfg, train_ds, sampler, epoch, rank):
+            if run.step >= total_steps:
                 break
             batch = to_device(batch, device)
-            extra = None
-            if cache is not None:
-                batch, extra = cache.prepare(model, batch, step=step, rank=rank, train=cfg.data.augment)
-            else:
-                gen = torch.Generator(device="cpu").manual_seed(derived_seed(cfg.seed, step, rank, 3))
-                batch = prepare_images(model, batch, train=cfg.data.augment, generator=gen)
-            losses = compute_losses(model, batch, cfg.loss, encoder=encoder, encoder_kwargs=extra)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            if cfg.optim.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.encoder.parameters(), cfg.optim.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            step += 1
+            losses = _train_step(model, encoder, batch, cfg, cache, optimizer, scheduler, run.step, rank)
+            run.step += 1
             b_in_epoch += 1
             n_last += batch_size_of(batch) * world_size
             if pbar is not None:
                 pbar.update(1)
                 pbar.set_postfix(loss=f"{float(losses['loss'].detach()):.4g}")
-            if is_main and (step % cfg.log.every_steps == 0 or step == total_steps):
+            if is_main and (run.step % cfg.log.every_steps == 0 or run.step == total_steps):
                 now = time.perf_counter()
-                row = {k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v)
-                       for k, v in losses.items() if k in train_cols}
-                row.update(epoch=epoch, step=step, lr=scheduler.get_last_lr()[0],
-                           samples_per_s=n_last / max(now - t_last, 1e-9), time_s=now - t_start)
-                train_log.write(row)
-                if tb is not None:
-                    for k in ("loss", "L", "L_t", "L_g", "L_tau"):
-                        if k in row:
-                            tb.add_scalar(f"train/{k}", row[k], step)
+                logs.write("train", dict(_loss_row(losses), epoch=epoch, step=run.step, lr=scheduler.get_last_lr()[0],
+                                         samples_per_s=n_last / max(now - t_last, 1e-9), time_s=now - t_start),
+                           run.step, ("loss", "L", "L_t", "L_g", "L_tau"))
                 t_last, n_last = now, 0
-            if cfg.log.checkpoint_every_steps and step % cfg.log.checkpoint_every_steps == 0:
-                save(out_dir / "last.pt", epoch, b_in_epoch)
-            if stop_after_steps is not None and step >= stop_after_steps:
+            if cfg.log.checkpoint_every_steps and run.step % cfg.log.checkpoint_every_steps == 0:
+                save(epoch, b_in_epoch)
+            if stop_after_steps is not None and run.step >= stop_after_steps:
                 stopped = True
                 break
         if pbar is not None:
             pbar.close()
         if stopped:
-            save(out_dir / "last.pt", epoch, b_in_epoch)
+            save(epoch, b_in_epoch)
             break
-        # ---- validation (the paper's model-selection criterion L) -------------------
-        last_val = validate(model, val_ds, cfg, device, distributed, rank, world_size, cache=cache) \
-            if val_ds is not None else None
-        improved = False
-        if last_val is not None:
-            improved = best_val is None or last_val["L"] < best_val
-            if improved:
-                best_val = last_val["L"]
-            last_val = dict(last_val, epoch=epoch, step=step, best=improved)
-            history.append(last_val)
-            if is_main:
-                val_log.write(last_val)
-                if tb is not None:
-                    for k in ("L", "L_t", "L_g", "L_tau"):
-                        if k in last_val:
-                            tb.add_scalar(f"val/{k}", last_val[k], step)
-        save(out_dir / "last.pt", epoch + 1, 0, last_val)
-        if improved or (val_ds is None and is_main):
-            if is_main:
-                import shutil
 
-                tmp = out_dir / ".best.pt.tmp"
-                shutil.copyfile(out_dir / "last.pt", tmp)
-                os.replace(tmp, out_dir / "best.pt")
-    if tb is not None:
-        tb.close()
-    return TrainResult(out_dir=out_dir, step=step, epoch=epoch, best_val=best_val,
-                       last_val=last_val, history=history, stopped_early=stopped)
+        # ---- validation (the paper's model-selection criterion L) -------------------
+        last_val, improved = None, False
+        if val_ds is not None:
+            last_val, improved = _record_validation(
+                validate(model, val_ds, cfg, device, distributed, rank, world_size, cache=cache), run, epoch, logs)
+        save(epoch + 1, 0, last_val)
+        if is_main and (improved or val_ds is None):
+            _promote_best(out_dir)
+    logs.close()
+    return TrainResult(out_dir=out_dir, step=run.step, epoch=epoch, best_val=run.best_val,
+                       last_val=last_val, history=run.history, stopped_early=stopped)
 
 
 @torch.no_grad()

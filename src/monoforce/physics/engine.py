@@ -118,6 +118,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     Raises:
         ShapeError, NonFiniteError, UnstableTimeStepError, ConfigError.
     """
+    # over 80 lines only by the docstring above: the one public entry point documents every option; the
+    # body validates, places the robot and dispatches to a backend
     dt, substeps, safety = simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers)  # validate.py
     check_options(method, return_contacts, backend, interpolation, normal_model, friction_model)
     dtype, device = terrain.dtype, terrain.device
@@ -131,14 +133,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                               normal_model=normal_model, safety=safety, friction_model=friction_model)
     controls, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     n_sub = _substeps(robot, terrain, dt, substeps, safety, normal_model, interpolation)
-    # --- initial state
     fmode, fl = flipper_schedule(robot, flippers, lead, T, dtype, device)
-    fl0 = None
-    if state is None and fmode is not None:  # place with the first step's flipper angles of each world's first sequence
-        F = robot.num_flippers
-        fl0 = (fl if fmode == "const" else fl[:, 0]).reshape(B, K, F)[:, 0]
-        fl0 = fl0[:1] if terrain.batch_size == 1 else fl0
-    st0 = start_state(robot, terrain, state, lead, flippers=fl0)
+    st0 = start_state(robot, terrain, state, lead, flippers=_placement_flippers(robot, terrain, state, fmode, fl, B, K))
     if method == "euler" and backend != "torch":
         from . import kernel
 
@@ -152,11 +148,6 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         if backend == "kernel":
             raise ConfigError(f"backend='kernel' cannot run this call: {why}")
     if method == "adjoint":
-        if return_contacts:
-            raise ConfigError("method='adjoint' does not return contact forces; use method='euler'")
-        if friction_model != "regularized":
-            raise ConfigError("method='adjoint' integrates an ODE; friction_model='stick' has per-point bristle "
-                              "state updated per step: use method='euler'")
         from .adjoint import simulate_adjoint
 
         return simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode, external_force,
@@ -164,6 +155,15 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     return _run_torch_engine(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
                              interpolation, normal_model, external_force, return_contacts, compile, lead, K,
                              friction_model == "stick")
+
+
+def _placement_flippers(robot: Robot, terrain: Terrain, state, fmode, fl, B: int, K: int):
+    """Flipper angles ``[B or 1, F]`` rad to place the robot with when ``state`` is None (each world's first
+    sequence, first step), else None."""
+    if state is not None or fmode is None:
+        return None
+    fl0 = (fl if fmode == "const" else fl[:, 0]).reshape(B, K, robot.num_flippers)[:, 0]
+    return fl0[:1] if terrain.batch_size == 1 else fl0
 
 
 def _run_kernel(robot: Robot, terrain: Terrain, controls, dt: float, st0: State, fmode, fl, n_sub: int,
