@@ -311,3 +311,31 @@ def test_argument_struct_matches_the_c_definition():
     mirror = [(n, ctypes_kind[t]) for n, t in kernel._Args._fields_]
     assert mirror == fields
     assert not re.search(r"#define\s+(GRAVITY|SLIP_EPS)|9\.81", src)
+
+
+def test_corner_order_matches_the_c_definition():
+    """One corner convention (``physics.constants.CORNERS``): the C kernel's corner rows ``v00, v10, v01,
+    v11`` and their bilinear weights, the torch engine's ``corner_rows`` and ``interpolate`` follow it."""
+    import re
+    from pathlib import Path
+
+    from monoforce.physics.constants import CORNERS
+    from monoforce.physics.contact import corner_rows, interpolate
+
+    src = (Path(kernel.__file__).parent / "csrc" / "rollout.c").read_text()
+    S, a, b = 7, 0.3, 0.8
+    offsets = {"00": 0}
+    offsets.update({i + j: eval(e, {"S": S}) for i, j, e in re.findall(r"\*v(\d)(\d) = q->v\1\2 = v00 \+ ([^,;]+)", src)})
+    assert [offsets[f"{di}{dj}"] for di, dj in CORNERS] == [4 * (di * S + dj) for di, dj in CORNERS]  # 4 channels a node
+    weights = dict(re.findall(r"\bw(\d\d) = q->w\1 = ([^,;]+)", src))
+    for di, dj in CORNERS:
+        assert eval(weights[f"{di}{dj}"], {"a": a, "b": b}) == pytest.approx((a if di else 1 - a) * (b if dj else 1 - b))
+
+    rows = corner_rows(torch.tensor([[2 * S + 3]]), torch.zeros(1, 1, dtype=torch.long), S)
+    assert rows.tolist() == [[[(2 + di) * S + 3 + dj for di, dj in CORNERS]]]
+    vals = torch.arange(16, dtype=torch.float64).reshape(1, 1, 4, 4)  # [R, N, 4 channels, 4 corners]
+    inside = torch.ones(1, 1, dtype=torch.bool)
+    for c, (di, dj) in enumerate(CORNERS):
+        at = [torch.full((1, 1), float(v), dtype=torch.float64) for v in (di, dj)]
+        h, k, d, mu = interpolate(vals, *at, inside, inside, 0.1, False, True)[:4]
+        assert [float(t) for t in (h, k, d, mu)] == vals[0, 0, :, c].tolist()

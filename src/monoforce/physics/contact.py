@@ -5,10 +5,16 @@ from __future__ import annotations
 
 import torch
 
-from .constants import SLIP_EPS
+from .constants import CORNERS, SLIP_EPS
 from .lookup import CornerTable, corner_table
 from .robot import Robot
 from .terrain import Terrain
+
+
+def corner_offsets(S: int) -> tuple:
+    """Node-row offsets ``di S + dj`` of a cell's four corners from its (0, 0) corner, in the order of
+    ``constants.CORNERS`` (on a map of ``S x S`` nodes: ``0, S, 1, S + 1``)."""
+    return tuple(di * S + dj for di, dj in CORNERS)
 
 
 def corner_rows(cell: torch.Tensor, world_off: torch.Tensor, S: int) -> torch.Tensor:
@@ -16,7 +22,7 @@ def corner_rows(cell: torch.Tensor, world_off: torch.Tensor, S: int) -> torch.Te
     (00, 10, 01, 11): ``cell [R, N]`` node index ``i S + j`` of the (i, j) corner, ``world_off [R, 1]`` the
     first row of each rollout's map in the stacked ``[B S S, 4]`` table."""
     n00 = world_off + cell
-    return torch.stack([n00, n00 + S, n00 + 1, n00 + S + 1], -1)
+    return torch.stack([n00 + o if o else n00 for o in corner_offsets(S)], -1)
 
 
 class ContactModel:

@@ -41,7 +41,7 @@ import torch
 
 from ..errors import ConfigError
 from .constants import DEFAULT_SAFETY
-from .contact import corner_rows
+from .contact import corner_offsets, corner_rows
 from .inputs import rollout_shape
 from .integrator import Body, StepConfig, dynamics, kinematics
 from .lookup import corner_table
@@ -169,7 +169,7 @@ class _Rollout(torch.autograd.Function):
         g_u = torch.empty_like(u) if need[3] else None
         par = [torch.zeros_like(t) for t in (pb, mass, J, J_inv)] if want_params else None
         C = table.shape[-1]
-        corner_off = torch.tensor([0, S, 1, S + 1], dtype=torch.long, device=table.device)  # as contact.corner_rows
+        corner_off = torch.tensor(corner_offsets(S), dtype=torch.long, device=table.device)  # as contact.corner_rows
         cx, cv, cR, cw = (torch.zeros_like(t) for t in (xc0, vc0, R0, w0))  # cotangent of the state after step k
         for k in range(T - 1, -1, -1):
             if k == 0:
