@@ -5,7 +5,7 @@ C kernel (:mod:`.kernel`), the torch engine, the fused rollout (:mod:`.fused`) o
 The model's pieces live in one module each: :mod:`.state` (State, Trajectory), :mod:`.contact` (lookup and
 contact forces), :mod:`.integrator` (the semi-implicit Euler step), :mod:`.stability` (the stable time
 step), :mod:`.inputs` and :mod:`.placement` (checked inputs, initial states); their public names are
-re-exported here.
+re-exported here. :func:`initial_state` lives here because settling the robot simulates.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from .constants import DEFAULT_SAFETY, GRAVITY, SLIP_EPS  # noqa: F401  (re-expo
 from .contact import ContactModel, grid_coords, interpolate, terrain_forces  # noqa: F401
 from .inputs import flipper_schedule, rollout_shape  # noqa: F401
 from .integrator import Body, StepConfig, compiled, dynamics, full_step, kinematics  # noqa: F401
-from .placement import initial_state, place_on_terrain, start_state  # noqa: F401
+from .placement import place_on_terrain, start_state  # noqa: F401
 from .robot import Robot, flipper_pose
 from .stability import contact_mode_factor, max_stable_dt  # noqa: F401
 from .state import (State, Trajectory, assemble_trajectory, cog_state, interpolate_states,  # noqa: F401
@@ -155,6 +155,27 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     return _run_torch_engine(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
                              interpolation, normal_model, external_force, return_contacts, compile, lead, K,
                              friction_model == "stick")
+
+
+def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle: bool = True,
+                  settle_time: float = 1.5, dt: float = 0.01, flippers=None) -> State:
+    """A state at rest on the terrain at ``(x, y)`` m with heading ``yaw`` rad (default: the map origin,
+    heading +x). ``x, y, yaw`` scalars or ``[B]``; returns batch ``[B]`` (B = terrain batch).
+
+    ``settle=False``: geometric placement (:func:`place_on_terrain`, zero penetration, so the robot
+    first sinks by its static sinkage). ``settle=True``: then simulate ``settle_time`` s with zero
+    controls and return the final pose with zero velocities (the robot rests at its static sinkage;
+    on a slope it may have crept a little, see docs/physics.md). Differentiable w.r.t. the terrain.
+    """
+    st = place_on_terrain(robot, terrain, x, y, yaw, flippers)
+    if not settle:
+        return st
+    T = max(1, int(round(settle_time / dt)))
+    B = terrain.batch_size
+    ctrl = torch.zeros(B, T, 2, dtype=terrain.dtype, device=terrain.device)
+    traj = simulate(robot, terrain, ctrl, dt=dt, state=st, flippers=flippers, substeps="auto")
+    fin = traj.final
+    return State(fin.x, fin.R, torch.zeros_like(fin.v), torch.zeros_like(fin.omega))
 
 
 def _placement_flippers(robot: Robot, terrain: Terrain, state, fmode, fl, B: int, K: int):

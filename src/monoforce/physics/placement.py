@@ -1,4 +1,5 @@
-"""Putting a robot on the terrain: geometric placement, settling, and the initial state of a rollout."""
+"""Putting a robot on the terrain: geometric placement and the initial state of a rollout (settling, which
+simulates, is :func:`.engine.initial_state`)."""
 from __future__ import annotations
 
 import torch
@@ -54,29 +55,6 @@ def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flip
     z = (h - pw[..., 2]).max(-1).values  # lift until no point penetrates
     pos = torch.stack([x, y, z], -1)
     return State(pos, R, torch.zeros_like(pos), torch.zeros_like(pos))
-
-
-def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle: bool = True,
-                  settle_time: float = 1.5, dt: float = 0.01, flippers=None) -> State:
-    """A state at rest on the terrain at ``(x, y)`` m with heading ``yaw`` rad (default: the map origin,
-    heading +x). ``x, y, yaw`` scalars or ``[B]``; returns batch ``[B]`` (B = terrain batch).
-
-    ``settle=False``: geometric placement (:func:`place_on_terrain`, zero penetration, so the robot
-    first sinks by its static sinkage). ``settle=True``: then simulate ``settle_time`` s with zero
-    controls and return the final pose with zero velocities (the robot rests at its static sinkage;
-    on a slope it may have crept a little, see docs/physics.md). Differentiable w.r.t. the terrain.
-    """
-    st = place_on_terrain(robot, terrain, x, y, yaw, flippers)
-    if not settle:
-        return st
-    T = max(1, int(round(settle_time / dt)))
-    B = terrain.batch_size
-    ctrl = torch.zeros(B, T, 2, dtype=terrain.dtype, device=terrain.device)
-    from . import engine  # the engine simulates; placement only builds states (no import cycle)
-
-    traj = engine.simulate(robot, terrain, ctrl, dt=dt, state=st, flippers=flippers, substeps="auto")
-    fin = traj.final
-    return State(fin.x, fin.R, torch.zeros_like(fin.v), torch.zeros_like(fin.omega))
 
 
 def start_state(robot: Robot, terrain: Terrain, state, lead: tuple, flippers=None) -> State:
