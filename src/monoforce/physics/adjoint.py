@@ -14,7 +14,7 @@ import torch
 
 from ..geometry import cross, orthonormalize
 from .contact import ContactModel
-from .integrator import Body, rigid_body_rates
+from .integrator import Body, point_motion, rigid_body_rates
 from .robot import flipper_pose
 from .state import Trajectory, assemble_trajectory, cog_state
 
@@ -38,9 +38,7 @@ class _Dynamics(torch.nn.Module):
         k = min(self.T - 1, max(0, int(float(t.detach()) / self.dt + 1e-6)))
         u = self.u_all[:, k]
         pb, db = self.pts_fn(k)
-        r = torch.matmul(pb, Rm.transpose(-1, -2))
-        q = xc.unsqueeze(-2) + r
-        qd = vc.unsqueeze(-2) + cross(w.unsqueeze(-2), r)
+        r, q, qd = point_motion(xc, vc, Rm, w, pb)
         f, _ = self.contact.point_forces(q, qd, u, torch.matmul(db, Rm.transpose(-1, -2)), self.world_off)
         if self.ext is not None:
             f = f + self.ext(q, qd, float(t))

@@ -51,13 +51,20 @@ class Points(NamedTuple):
     iny: torch.Tensor
 
 
-def kinematics(state, pb, S: int, res: float) -> Points:
-    """Points of the CoG ``state = (xc [R, 3], vc [R, 3], Rm [R, 3, 3], w [R, 3][, bristle])`` with body points
-    ``pb [N, 3]`` or ``[R, N, 3]`` m relative to the CoG (body axes)."""
-    xc, vc, Rm, w = state[:4]
+def point_motion(xc, vc, Rm, w, pb):
+    """Lever arms ``r``, positions ``q`` m and velocities ``qd`` m/s ``[R, N, 3]`` (map frame) of the body
+    points ``pb [N, 3]`` or ``[R, N, 3]`` m (relative to the CoG, body axes) of the CoG state ``xc, vc [R, 3]``,
+    ``Rm [R, 3, 3]``, ``w [R, 3]``."""
     r = torch.matmul(pb, Rm.transpose(-1, -2))  # [R, N, 3]
     q = xc.unsqueeze(-2) + r
     qd = vc.unsqueeze(-2) + cross(w.unsqueeze(-2), r)
+    return r, q, qd
+
+
+def kinematics(state, pb, S: int, res: float) -> Points:
+    """Points of the CoG ``state = (xc [R, 3], vc [R, 3], Rm [R, 3, 3], w [R, 3][, bristle])`` with body points
+    ``pb [N, 3]`` or ``[R, N, 3]`` m relative to the CoG (body axes)."""
+    r, q, qd = point_motion(*state[:4], pb)
     return Points(r, q, qd, *grid_coords(q[..., 0], q[..., 1], S, res))
 
 
