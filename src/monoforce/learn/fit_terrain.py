@@ -20,7 +20,7 @@ Method (see docs/terrain_fitting.md for the measurements behind each choice):
   the recorded poses;
 * the recorded ``cmd_vel`` controls are held (zero-order) on the physics
   time grid; simulated poses are compared with the recorded ones at the
-  recorded stamps by linear interpolation in time (LESSONS: never nearest
+  recorded stamps by linear interpolation in time (never nearest
   index);
 * free parameters: a height offset per cell inside the optimisation region
   (W_t dilated by the bilinear stencil); optionally stiffness, damping and
