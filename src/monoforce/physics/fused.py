@@ -15,13 +15,13 @@ stage functions :func:`~monoforce.physics.integrator.kinematics` and
   ``index_put_(accumulate=True)``-ed into ONE table-sized buffer for the whole rollout; nothing
   map-sized is allocated per step;
 * with ``compile=True`` the forward step (gather inside) and the backward VJP step are each one
-  ``torch.compile``d graph (cold compile 20-60 s on the shared 2-core CPU, warm about 10 s).
+  ``torch.compile``d graph (cold compile 20-60 s on a loaded 2-core CPU, warm about 10 s).
   Without ``compile`` the eager ``torch.func.vjp`` is slower than the engine's autograd: use it for
   tests and small cases only.
 
 Measured (``benchmarks/physics_fused.py --threads 1``, B = 64, marv, loaded 2-core machine,
 compile=True, side by side in one process): fwd+bwd 2.6-3.3x faster than the straightforward
-baseline and 2.6-4.8x faster than the eager engine (the issue's 10x is not reached: the two
+baseline and 2.6-4.8x faster than the eager engine (not the 10x once aimed at: the two
 Inductor graphs themselves, about 3 ms forward and 5 ms backward per step for 12 k points, dominate).
 Not twice differentiable (``once_differentiable``).
 

@@ -39,7 +39,7 @@ from .model import PhysicsModel, Rollout
 
 @dataclass
 class MPPIConfig:
-    """MPPI settings; defaults are the issue's K = 1,024 samples over a 3 s horizon.
+    """MPPI settings; defaults: K = 1,024 samples over a 3 s horizon.
 
     Attributes:
         num_samples: K rollouts per iteration.
