@@ -559,7 +559,7 @@ def _properties(r: _Recipe, support_material, material) -> dict:
         if name in ranges:
             lo, hi = ranges[name]
             t.clamp_(float(lo), float(hi))
-    mu.clamp_(0.05, 1.5)
+    mu.clamp_(min=0.05)  # a world's ground is never frictionless (the upper bound is the range's)
     return dict(stiffness=k.contiguous(), damping=d.contiguous(), friction=mu.contiguous(),
                 vegetation_stiffness=material_table("vegetation_stiffness")[material],
                 vegetation_drag=material_table("vegetation_drag")[material])
