@@ -13,7 +13,8 @@ This module does that, batched over samples::
 Method (see docs/terrain_fitting.md for the measurements behind each choice):
 
 * start map: the lidar heightmap ``hm_geom`` with its holes filled by
-  diffusion from measured neighbours (``start="lidar"``) or a flat plane at
+  harmonic interpolation of the measured cells (:func:`monoforce.data.interpolate_holes`,
+  ``start="lidar"``) or a flat plane at
   the robot's recorded bottom (``start="flat"``);
 * the initial state is the recorded one: pose at the sample time (the map
   origin, rotation = ``base_to_map``) and velocities by finite differences of
