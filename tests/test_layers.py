@@ -68,7 +68,7 @@ def test_physics_modules_import_only_those_above_them():
     order = [m.group(1) for m in re.finditer(r"^(\w+)\.py", block, re.M)]
     files = sorted(p.stem for p in (SRC / "physics").glob("*.py") if p.stem != "__init__")
     assert sorted(order) == files, "docs/DESIGN.md's physics module list names every module once"
-    exceptions = {("validate", "terrain"), ("fused", "engine")}  # call-time imports, named in DESIGN.md
+    exceptions = {("validate", "terrain")}  # a call-time import, named in DESIGN.md
     bad, upward = [], set()
     for m in order:
         for target, line in _imports(SRC / "physics" / f"{m}.py"):

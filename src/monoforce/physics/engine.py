@@ -1,5 +1,5 @@
 """The torch engine and :func:`simulate`, the entry point that checks the inputs and runs a rollout on the
-C kernel (:mod:`.kernel`), the torch engine, the fused rollout (:mod:`.fused`) or the adjoint
+C kernel (:mod:`.kernel`), the torch engine, the fused rollout (:mod:`.fused_rollout`) or the adjoint
 (:mod:`.adjoint`). Formulas: docs/physics.md.
 
 The model's pieces live in one module each: :mod:`.state` (State, Trajectory), :mod:`.contact` (lookup and
@@ -17,6 +17,7 @@ import torch
 from ..errors import ConfigError, UnstableTimeStepError
 from .constants import DEFAULT_SAFETY, GRAVITY, SLIP_EPS  # noqa: F401  (re-exported)
 from .contact import ContactModel, grid_coords, interpolate, terrain_forces  # noqa: F401
+from .fused_rollout import fused_rollout, fused_stable, fused_supported
 from .inputs import flipper_schedule, rollout_shape  # noqa: F401
 from .integrator import Body, StepConfig, compiled, dynamics, full_step, kinematics  # noqa: F401
 from .placement import place_on_terrain, start_state  # noqa: F401
@@ -88,7 +89,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         method: ``"euler"`` (semi-implicit, fixed step, default), ``"adjoint"`` (torchdiffeq
             ``odeint_adjoint`` with its fixed-step euler solver; memory constant in the horizon) or
             ``"fused"`` (the same Euler model as one autograd Function with a per-step VJP and one
-            accumulated map gradient, :mod:`monoforce.physics.fused`; with ``compile=True`` about 3x
+            accumulated map gradient, :mod:`monoforce.physics.fused_rollout`; with ``compile=True`` about 3x
             faster forward+backward; unsupported options fall back to ``"euler"``).
         external_force: ``f(points [R, N, 3] m, velocities [R, N, 3] m/s, t float s) -> [R, N, 3] N``
             added per point (R = all rollouts flattened).
@@ -125,12 +126,12 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     dtype, device = terrain.dtype, terrain.device
     robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot
     if method == "fused":
-        from .fused import simulate_fused
-
-        return simulate_fused(robot, terrain, controls, dt=dt, state=state, compile=compile, flippers=flippers,
-                              control_mode=control_mode, external_force=external_force,
-                              return_contacts=return_contacts, substeps=substeps, interpolation=interpolation,
-                              normal_model=normal_model, safety=safety, friction_model=friction_model)
+        if fused_supported(robot, terrain, flippers=flippers, control_mode=control_mode,
+                           external_force=external_force, return_contacts=return_contacts, substeps=substeps,
+                           interpolation=interpolation, normal_model=normal_model,
+                           friction_model=friction_model) and fused_stable(robot, terrain, dt, safety):
+            return fused_rollout(robot, terrain, controls, dt, state, control_mode, compile)
+        method, backend = "euler", "auto"  # what the fused rollout does not implement: the Euler engine, any backend
     controls, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     n_sub = _substeps(robot, terrain, dt, substeps, safety, normal_model, interpolation)
     fmode, fl = flipper_schedule(robot, flippers, lead, T, dtype, device)

@@ -1,7 +1,7 @@
 """One semi-implicit Euler step of the rigid body: point kinematics, the forces on the points summed into
 a force and torque about the CoG, Euler's equation and the update (docs/physics.md, "Dynamics").
 
-Stage functions shared by the torch engine (:mod:`.engine`), the fused rollout (:mod:`.fused`) and the
+Stage functions shared by the torch engine (:mod:`.engine`), the fused rollout (:mod:`.fused_rollout`) and the
 adjoint (:mod:`.adjoint`); the C kernel (:mod:`.kernel`) implements the same formulas.
 """
 from __future__ import annotations
