@@ -1,5 +1,5 @@
 """The import structure docs/DESIGN.md describes: packages depend downward only, and inside ``physics/``
-each module imports only those listed above it (two documented call-time exceptions). Read from the
+each module imports only those listed above it (no exception, not even at call time). Read from the
 source with ``ast`` (function-level imports included), so a new upward import or import cycle fails here."""
 import ast
 import re
@@ -68,16 +68,12 @@ def test_physics_modules_import_only_those_above_them():
     order = [m.group(1) for m in re.finditer(r"^(\w+)\.py", block, re.M)]
     files = sorted(p.stem for p in (SRC / "physics").glob("*.py") if p.stem != "__init__")
     assert sorted(order) == files, "docs/DESIGN.md's physics module list names every module once"
-    exceptions = {("validate", "terrain")}  # a call-time import, named in DESIGN.md
-    bad, upward = [], set()
+    bad = []
     for m in order:
         for target, line in _imports(SRC / "physics" / f"{m}.py"):
             parts = target.split("/")
             if parts[0] != "physics" or len(parts) < 2 or parts[1] == m:
                 continue
             if order.index(parts[1]) > order.index(m):
-                upward.add((m, parts[1]))
-                if (m, parts[1]) not in exceptions:
-                    bad.append(f"physics/{m}.py:{line} imports {parts[1]}, listed below it")
+                bad.append(f"physics/{m}.py:{line} imports {parts[1]}, listed below it")
     assert not bad, bad
-    assert upward == exceptions, "an exception DESIGN.md names is gone: update DESIGN.md and this test"

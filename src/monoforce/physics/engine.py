@@ -18,7 +18,7 @@ from ..errors import ConfigError, UnstableTimeStepError
 from .constants import DEFAULT_SAFETY, GRAVITY, SLIP_EPS  # noqa: F401  (re-exported)
 from .contact import ContactModel, grid_coords, interpolate, terrain_forces  # noqa: F401
 from .fused_rollout import fused_rollout, fused_stable, fused_supported
-from .inputs import flipper_schedule, rollout_shape  # noqa: F401
+from .inputs import flipper_schedule, rollout_shape, simulate_args  # noqa: F401
 from .integrator import Body, StepConfig, compiled, dynamics, full_step, kinematics  # noqa: F401
 from .placement import place_on_terrain, start_state  # noqa: F401
 from .robot import Robot, flipper_pose
@@ -26,7 +26,7 @@ from .stability import contact_mode_factor, max_stable_dt  # noqa: F401
 from .state import (State, Trajectory, assemble_trajectory, cog_state, interpolate_states,  # noqa: F401
                     trajectory_from_cog)
 from .terrain import Terrain
-from .validate import check_options, simulate_args
+from .validate import check_options
 
 
 class _Model(ContactModel):
@@ -121,7 +121,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     """
     # over 80 lines only by the docstring above: the one public entry point documents every option; the
     # body validates, places the robot and dispatches to a backend
-    dt, substeps, safety = simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers)  # validate.py
+    dt, substeps, safety = simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers)  # inputs.py
     check_options(method, return_contacts, backend, interpolation, normal_model, friction_model)
     dtype, device = terrain.dtype, terrain.device
     robot = robot.to(device=device, dtype=dtype) if (robot.dtype != dtype or robot.device != device) else robot

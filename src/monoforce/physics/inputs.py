@@ -1,5 +1,6 @@
-"""Checked, broadcast inputs of :func:`monoforce.simulate`: controls and the rollout layout, initial
-states, flipper schedules."""
+"""Checked, broadcast inputs of :func:`monoforce.simulate`: the argument checks (:func:`simulate_args`,
+with the value checks of :mod:`.validate` and the terrain's range check), controls and the rollout layout,
+initial states, flipper schedules."""
 from __future__ import annotations
 
 import torch
@@ -8,7 +9,29 @@ from ..errors import ConfigError, ShapeError
 from ..utils.checks import check_finite
 from .robot import Robot
 from .state import State
-from .terrain import Terrain
+from .terrain import Terrain, check_terrain_ranges
+from .validate import as_real_tensor, check_dt, check_safety, check_state, check_substeps
+
+
+def simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers=None):
+    """Check the inputs of :func:`~monoforce.physics.simulate` that its own shape logic does not:
+    types, dtypes, devices, finiteness, rotations and the scalar options. Returns ``dt, substeps, safety``
+    normalised (float, int or ``"auto"``, float)."""
+    if not isinstance(robot, Robot):
+        raise ConfigError(f"robot must be a monoforce.Robot, got {type(robot).__name__}")
+    if not isinstance(terrain, Terrain):
+        raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
+    dt = check_dt(dt)
+    substeps = check_substeps(substeps)
+    safety = check_safety(safety)
+    check_terrain_ranges(terrain)
+    c = as_real_tensor("controls", controls)
+    check_finite("controls", c.detach())
+    if flippers is not None:
+        check_finite("flippers", as_real_tensor("flippers", flippers).detach())
+    if state is not None:
+        check_state(state)
+    return dt, substeps, safety
 
 
 def as_tensor(x, dtype, device):

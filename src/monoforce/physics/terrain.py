@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..errors import ConfigError
 from ..geometry import GridSpec
 from .validate import terrain_fields
 
@@ -22,6 +23,9 @@ PROPERTY_RANGES = {
     "damping": (20.0, 80.0),      # s^-1: below 20 a robot dropped on stiff ground still rocks after 3 s
     "friction": (0.0, 1.5),       # μ, dimensionless
 }
+
+#: terrain properties :func:`simulate` checks against ``PROPERTY_RANGES`` (the height is not bounded)
+RANGED_PROPERTIES = ("stiffness", "damping", "friction")
 
 #: Defaults of :meth:`Terrain.flat` and of properties left out: firm ground (static sinkage of a
 #: preset robot on flat ground about 1-2 cm), moderately damped contact, dry soil friction.
@@ -113,3 +117,28 @@ class Terrain:
 
     def __repr__(self):
         return f"Terrain(B={self.batch_size}, size={self.size}, resolution={self.resolution} m, dtype={self.dtype})"
+
+
+# ----------------------------------------------------------------------------- the range check simulate applies
+def check_property_range(name: str, t: torch.Tensor, label: str | None = None) -> None:
+    """``t`` within ``PROPERTY_RANGES[name]`` (a float-rounding slack allowed); ConfigError naming the
+    property, the range and the offending value otherwise."""
+    if name not in PROPERTY_RANGES or t.numel() == 0:
+        return
+    lo, hi = (float(v) for v in PROPERTY_RANGES[name])
+    slack = 1e-5 * (hi - lo) + 1e-6 * max(abs(lo), abs(hi))
+    v = t.detach()
+    vmin, vmax = float(v.min()), float(v.max())
+    if vmin < lo - slack or vmax > hi + slack:
+        bad = vmin if vmin < lo - slack else vmax
+        first = [int(i) for i in torch.nonzero((v < lo - slack) | (v > hi + slack))[0]]
+        raise ConfigError(f"{label or name} must lie in PROPERTY_RANGES[{name!r}] = [{lo:g}, {hi:g}], got {bad:g} "
+                          f"(first at index {first}; clamp the map into the range)")
+
+
+def check_terrain_ranges(terrain: Terrain) -> None:
+    """Stiffness, damping and friction of a :class:`~monoforce.physics.Terrain` within ``PROPERTY_RANGES``
+    (what :func:`~monoforce.physics.simulate` requires); ConfigError naming the property, the range and the
+    offending value otherwise."""
+    for name in RANGED_PROPERTIES:
+        check_property_range(name, getattr(terrain, name), f"terrain {name}")

@@ -1,5 +1,7 @@
-"""Checks of the public physics inputs: :class:`~monoforce.physics.Terrain`, :func:`~monoforce.physics.simulate`
-and :func:`~monoforce.physics.max_stable_dt`.
+"""Checks of the public physics inputs' values, used by :class:`~monoforce.physics.Terrain`,
+:func:`~monoforce.physics.simulate` (through :func:`.inputs.simulate_args`, which adds the terrain's range
+check :func:`.terrain.check_terrain_ranges` beside the one table) and :func:`~monoforce.physics.max_stable_dt`.
+This module imports no other physics module.
 
 Every check raises a :mod:`monoforce.errors` exception whose message names the argument, what was expected
 and what was given, before any computation can fail deep inside (or, worse, return a wrong answer):
@@ -21,8 +23,8 @@ Conventions (documented in docs/physics.md):
   take the terrain's dtype and device;
 * a :class:`Terrain` is a container of maps: its construction checks shape, dtype, device, finiteness and
   non-negative properties (a lookup of arbitrary channels is legitimate); :func:`simulate` -- where the
-  physics runs -- also requires stiffness, damping and friction within ``PROPERTY_RANGES`` (read at call
-  time, so the ranges have one definition); the height is not bounded (any finite offset is valid physics);
+  physics runs -- also requires stiffness, damping and friction within ``PROPERTY_RANGES`` (checked in
+  ``terrain.py``, beside the table's one definition); the height is not bounded (any finite offset is valid physics);
 * a state rotation ``R`` must satisfy ``|RᵀR - I| <= ROTATION_TOL`` entry-wise and ``|det R - 1| <=
   ROTATION_TOL`` (loose enough for float32 states taken from a long rollout).
 """
@@ -37,8 +39,6 @@ from ..errors import ConfigError, NonFiniteError, ShapeError
 
 #: dtypes the physics computes in
 SUPPORTED_DTYPES = (torch.float32, torch.float64)
-#: terrain properties checked against ``PROPERTY_RANGES``
-RANGED_PROPERTIES = ("stiffness", "damping", "friction")
 #: entry-wise tolerance of ``RᵀR = I`` and ``det R = 1`` for a state rotation
 ROTATION_TOL = 1e-3
 
@@ -131,32 +131,6 @@ def check_resolution(resolution) -> float:
 
 
 # ----------------------------------------------------------------------------- terrain
-def check_property_range(name: str, t: torch.Tensor, label: str | None = None) -> None:
-    """``t`` within ``PROPERTY_RANGES[name]`` (a float-rounding slack allowed); ConfigError naming the
-    property, the range and the offending value otherwise."""
-    from .terrain import PROPERTY_RANGES  # read at call time: the ranges have one definition
-
-    if name not in PROPERTY_RANGES or t.numel() == 0:
-        return
-    lo, hi = (float(v) for v in PROPERTY_RANGES[name])
-    slack = 1e-5 * (hi - lo) + 1e-6 * max(abs(lo), abs(hi))
-    v = t.detach()
-    vmin, vmax = float(v.min()), float(v.max())
-    if vmin < lo - slack or vmax > hi + slack:
-        bad = vmin if vmin < lo - slack else vmax
-        first = [int(i) for i in torch.nonzero((v < lo - slack) | (v > hi + slack))[0]]
-        raise ConfigError(f"{label or name} must lie in PROPERTY_RANGES[{name!r}] = [{lo:g}, {hi:g}], got {bad:g} "
-                          f"(first at index {first}; clamp the map into the range)")
-
-
-def check_terrain_ranges(terrain) -> None:
-    """Stiffness, damping and friction of a :class:`~monoforce.physics.Terrain` within ``PROPERTY_RANGES``
-    (what :func:`~monoforce.physics.simulate` requires); ConfigError naming the property, the range and the
-    offending value otherwise."""
-    for name in RANGED_PROPERTIES:
-        check_property_range(name, getattr(terrain, name), f"terrain {name}")
-
-
 def terrain_fields(height, stiffness, damping, friction, resolution) -> dict:
     """Checked and normalised fields of a :class:`~monoforce.physics.Terrain` (see the module docstring):
     ``height [B, H, W]`` float32/float64, properties expanded to its shape, dtype and device, ``resolution``
@@ -226,30 +200,6 @@ def check_state(state) -> None:
         _finite(f"state.{n}", t)
         if n == "R":
             check_rotation("state.R", t)
-
-
-def simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers=None):
-    """Check the inputs of :func:`~monoforce.physics.simulate` that its own shape logic does not:
-    types, dtypes, devices, finiteness, rotations and the scalar options. Returns ``dt, substeps, safety``
-    normalised (float, int or ``"auto"``, float)."""
-    from .robot import Robot
-    from .terrain import Terrain
-
-    if not isinstance(robot, Robot):
-        raise ConfigError(f"robot must be a monoforce.Robot, got {type(robot).__name__}")
-    if not isinstance(terrain, Terrain):
-        raise ConfigError(f"terrain must be a monoforce.Terrain, got {type(terrain).__name__}")
-    dt = check_dt(dt)
-    substeps = check_substeps(substeps)
-    safety = check_safety(safety)
-    check_terrain_ranges(terrain)
-    c = as_real_tensor("controls", controls)
-    _finite("controls", c)
-    if flippers is not None:
-        _finite("flippers", as_real_tensor("flippers", flippers))
-    if state is not None:
-        check_state(state)
-    return dt, substeps, safety
 
 
 def check_options(method="euler", return_contacts=False, backend="auto", interpolation="bilinear",
