@@ -3,12 +3,29 @@ forces per point (the passive spring-damper normal force and the friction-circle
 docs/physics.md)."""
 from __future__ import annotations
 
+from typing import NamedTuple, Optional
+
 import torch
 
 from .constants import CORNERS, SLIP_EPS
 from .lookup import CornerTable, corner_table
 from .robot import Robot
 from .terrain import Terrain
+
+
+class Lookup(NamedTuple):
+    """Terrain properties at the points (each ``[R, N]``): height ``h`` m, stiffness ``k`` s^-2, damping ``d``
+    s^-1, friction ``mu``, and the slopes ``hx, hy`` of the bilinear height and ``kx, ky`` of the bilinear
+    stiffness (None with the nearest/vertical options)."""
+
+    h: torch.Tensor
+    k: torch.Tensor
+    d: torch.Tensor
+    mu: torch.Tensor
+    hx: Optional[torch.Tensor]
+    hy: Optional[torch.Tensor]
+    kx: Optional[torch.Tensor]
+    ky: Optional[torch.Tensor]
 
 
 def corner_offsets(S: int) -> tuple:
@@ -55,8 +72,8 @@ class ContactModel:
         return self.normal_model == "vertical"
 
     def lookup(self, qx, qy, world_off):
-        """Properties at points ``qx, qy [R, N]`` m -> h, k, d, mu, hx, hy, kx, ky (each ``[R, N]``; the
-        slopes are None for the nearest/vertical options)."""
+        """Properties at points ``qx, qy [R, N]`` m -> a :class:`Lookup` (h, k, d, mu, hx, hy, kx, ky, each
+        ``[R, N]``; the slopes are None for the nearest/vertical options)."""
         cell, a, b, inx, iny = grid_coords(qx, qy, self.S, self.res)
         vals = self.gather_corners(cell, world_off)
         return interpolate(vals, a, b, inx, iny, self.res, self.nearest, self.vertical)
@@ -70,7 +87,7 @@ class ContactModel:
         """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
         ``u [R, N]`` m/s, drive directions ``ex [R, N, 3]`` (map frame); also returns the penetration
         ``[R, N]`` m."""
-        return terrain_forces(*self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs)[:2]
+        return terrain_forces(self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs)[:2]
 
 
 def grid_coords(qx, qy, S: int, res: float):
@@ -94,7 +111,7 @@ def grid_coords(qx, qy, S: int, res: float):
 def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool):
     """Bilinear (or nearest-node) properties from gathered corners ``vals [R, N, 4 ch, 4 corners]``.
 
-    Returns ``h, k, d, mu, hx, hy, kx, ky`` (each ``[R, N]``): the properties, the slopes ``hx, hy`` of the
+    Returns a :class:`Lookup` ``h, k, d, mu, hx, hy, kx, ky`` (each ``[R, N]``): the properties, the slopes ``hx, hy`` of the
     bilinear height and ``kx, ky`` of the bilinear stiffness (s^-2 / m; all four zero outside the nodes,
     where the lookup is edge-replicated), or None for the slopes with the nearest/vertical options."""
     if nearest:
@@ -105,12 +122,12 @@ def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool)
     props = (vals * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
     h, k, d, mu = props.unbind(-1)
     if nearest or vertical:
-        return h, k, d, mu, None, None, None, None
+        return Lookup(h, k, d, mu, None, None, None, None)
     sx = inx.to(a.dtype) / res
     sy = iny.to(a.dtype) / res
     hx, hy = bilinear_slopes(vals[..., 0, :], a, b, a1, b1, sx, sy)
     kx, ky = bilinear_slopes(vals[..., 1, :], a, b, a1, b1, sx, sy)
-    return h, k, d, mu, hx, hy, kx, ky
+    return Lookup(h, k, d, mu, hx, hy, kx, ky)
 
 
 def bilinear_slopes(corners, a, b, a1, b1, sx, sy):
@@ -120,8 +137,10 @@ def bilinear_slopes(corners, a, b, a1, b1, sx, sy):
     return ((c10 - c00) * b1 + (c11 - c01) * b) * sx, ((c01 - c00) * a1 + (c11 - c10) * a) * sy
 
 
-def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float, bristle=None, dt: float = 0.0):
-    """Passive spring-damper contact + friction-circle traction per point (docs/physics.md).
+def terrain_forces(props: Lookup, q, qd, u, ex, m_pts, vs: float, bristle=None, dt: float = 0.0):
+    """Passive spring-damper contact + friction-circle traction per point (docs/physics.md): the terrain
+    ``props`` at the points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speeds ``u [R, N]`` m/s along the
+    drive directions ``ex [R, N, 3]`` (map frame), point masses ``m_pts [N]`` kg, slip scale ``vs`` m/s.
 
     The spring force is minus the gradient of the contact potential ``U_i = ½ m_i k φ_i²`` with
     ``φ = h(x, y) - q_z`` the vertical penetration of the bilinear surface (continuous, so the field is
@@ -133,6 +152,7 @@ def terrain_forces(h, k, d, mu, hx, hy, kx, ky, q, qd, u, ex, m_pts, vs: float, 
     (:func:`stick_friction`).
 
     Returns ``f [R, N, 3]`` N, the penetration ``φ [R, N]`` m and the new bristle deflections (or None)."""
+    h, k, d, mu, hx, hy, kx, ky = props
     phi = h - q[..., 2]
     inside = (phi > 0).to(q.dtype)
     if hx is None:  # vertical normal: the paper's simpler model (not passive on slopes, docs/physics.md)

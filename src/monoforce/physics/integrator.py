@@ -91,9 +91,9 @@ def dynamics(vals, pts: Points, u, db, ext, state, body: Body, cfg: StepConfig):
     terrain forces ``f [R, N, 3]``."""
     xc, vc, Rm, w = state[:4]
     bristle = state[4] if len(state) > 4 else None
-    f, _, bristle = terrain_forces(*interpolate(vals, pts.a, pts.b, pts.inx, pts.iny, cfg.res, cfg.nearest,
-                                                cfg.vertical), pts.q, pts.qd, u, torch.matmul(db, Rm.transpose(-1, -2)),
-                                   body.m_pts, cfg.vs, bristle, cfg.dt)
+    props = interpolate(vals, pts.a, pts.b, pts.inx, pts.iny, cfg.res, cfg.nearest, cfg.vertical)
+    f, _, bristle = terrain_forces(props, pts.q, pts.qd, u, torch.matmul(db, Rm.transpose(-1, -2)), body.m_pts, cfg.vs,
+                                   bristle, cfg.dt)
     ftot = f if ext is None else f + ext
     vdot, wdot = rigid_body_rates(ftot.sum(-2), cross(pts.r, ftot).sum(-2), Rm, w, body)
     dt = cfg.dt
