@@ -14,6 +14,7 @@ import torch
 
 from ..geometry import cross, orthonormalize
 from .contact import ContactModel
+from .inputs import Options, Rollout
 from .integrator import Body, point_motion, rigid_body_rates
 from .robot import flipper_pose
 from .state import Trajectory, assemble_trajectory, cog_state
@@ -47,24 +48,21 @@ class _Dynamics(torch.nn.Module):
         return vc, vdot, Rdot.reshape(Rn, 9), wdot
 
 
-def simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode, external_force, n_sub,
-                     interpolation, normal_model, lead) -> Trajectory:
+def simulate_adjoint(robot, terrain, ro: Rollout, opt: Options) -> Trajectory:
+    """The rollouts ``ro`` integrated by ``odeint_adjoint`` (``opt``: lookup, normal model, external force)."""
     from torchdiffeq import odeint_adjoint
 
-    contact = ContactModel(robot, terrain, interpolation, normal_model, accumulate=False)
+    dt, st0, fmode, fl, lead = ro.dt, ro.st0, ro.fmode, ro.fl, ro.lead
+    contact = ContactModel(robot, terrain, opt.interpolation, opt.normal_model, accumulate=False)
     dtype, device = terrain.dtype, terrain.device
     J = robot.inertia.to(dtype)
     body = Body(robot.mass.to(dtype), J, torch.linalg.inv(J), contact.m_pts)
-    T = int(controls.shape[-2])
-    C = controls.shape[-1]
-    Rn = int(torch.Size(lead).numel())
-    B = lead[0]
-    K = lead[1] if len(lead) == 2 else 1
+    Rn, T = ro.controls.shape[:2]
+    B, K = lead[0], ro.K
     S = contact.S
     world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
     world_off = (world * S * S)[:, None]
-    ctrl = controls.reshape(Rn, T, C)
-    u_all = ctrl @ robot.drive_matrix(control_mode).to(dtype)
+    u_all = ro.controls @ robot.drive_matrix(ro.control_mode).to(dtype)
     cog = robot.cog.to(dtype)
 
     def body_frame(pts, dirs):  # points relative to the CoG and drive directions (body axes)
@@ -80,11 +78,11 @@ def simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode,
         pts_fn = lambda k: body_frame(*flipper_pose(robot, fl[:, k]))  # noqa: E731
     xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     y0 = (xc0, vc0, R0.reshape(Rn, 9), w0)
-    func = _Dynamics(contact, body, u_all, pts_fn, world_off, dt, external_force, T)
+    func = _Dynamics(contact, body, u_all, pts_fn, world_off, dt, opt.external_force, T)
     params = [p for p in (contact.table.table, u_all, body.mass, body.J_inv, body.J, body.m_pts, cog, fl)
               if isinstance(p, torch.Tensor) and p.requires_grad]
     times = torch.arange(0, T + 1, dtype=dtype, device=device) * dt
-    ys = odeint_adjoint(func, y0, times, method="euler", options={"step_size": dt / n_sub},
+    ys = odeint_adjoint(func, y0, times, method="euler", options={"step_size": dt / ro.n_sub},
                         adjoint_params=tuple(params) if params else ())
     xc, vc, Rf, w = (y[1:] for y in ys)  # [T, R, ...]
     Rm = orthonormalize(Rf.view(T, Rn, 3, 3))

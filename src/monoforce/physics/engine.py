@@ -18,7 +18,7 @@ from ..errors import ConfigError, UnstableTimeStepError
 from .constants import DEFAULT_SAFETY, GRAVITY, SLIP_EPS  # noqa: F401  (re-exported)
 from .contact import ContactModel, grid_coords, interpolate, terrain_forces  # noqa: F401
 from .fused_rollout import fused_rollout, fused_stable, fused_supported
-from .inputs import flipper_schedule, rollout_shape, simulate_args  # noqa: F401
+from .inputs import Options, Rollout, flipper_schedule, rollout_shape, simulate_args  # noqa: F401
 from .integrator import Body, StepConfig, compiled, dynamics, full_step, kinematics  # noqa: F401
 from .placement import place_on_terrain, start_state  # noqa: F401
 from .robot import Robot, flipper_pose
@@ -136,6 +136,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     n_sub = _substeps(robot, terrain, dt, substeps, safety, normal_model, interpolation)
     fmode, fl = flipper_schedule(robot, flippers, lead, T, dtype, device)
     st0 = start_state(robot, terrain, state, lead, flippers=_placement_flippers(robot, terrain, state, fmode, fl, B, K))
+    ro = Rollout(controls.reshape(Rn, T, C), dt, n_sub, st0, fmode, fl, control_mode, lead, K)
+    opt = Options(interpolation, normal_model, friction_model, external_force, return_contacts, compile)
     if method == "euler" and backend != "torch":
         from . import kernel
 
@@ -144,18 +146,14 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                                         control_mode=control_mode,
                                         point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0)
         if why is None:
-            return _run_kernel(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
-                               return_contacts, lead, K, friction_model == "stick")
+            return _run_kernel(robot, terrain, ro, opt)
         if backend == "kernel":
             raise ConfigError(f"backend='kernel' cannot run this call: {why}")
     if method == "adjoint":
         from .adjoint import simulate_adjoint
 
-        return simulate_adjoint(robot, terrain, controls, dt, st0, fmode, fl, control_mode, external_force,
-                                n_sub, interpolation, normal_model, lead)
-    return _run_torch_engine(robot, terrain, controls.reshape(Rn, T, C), dt, st0, fmode, fl, n_sub, control_mode,
-                             interpolation, normal_model, external_force, return_contacts, compile, lead, K,
-                             friction_model == "stick")
+        return simulate_adjoint(robot, terrain, ro, opt)
+    return _run_torch_engine(robot, terrain, ro, opt)
 
 
 def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle: bool = True,
@@ -188,19 +186,18 @@ def _placement_flippers(robot: Robot, terrain: Terrain, state, fmode, fl, B: int
     return fl0[:1] if terrain.batch_size == 1 else fl0
 
 
-def _run_kernel(robot: Robot, terrain: Terrain, controls, dt: float, st0: State, fmode, fl, n_sub: int,
-                control_mode: str, return_contacts, lead: tuple, K: int, stick: bool = False) -> Trajectory:
-    """The C rollout kernel on ``controls [R, T, C]`` (the caller checked that it supports the call)."""
+def _run_kernel(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options) -> Trajectory:
+    """The C rollout kernel on the rollouts ``ro`` (the caller checked that it supports the call and ``opt``)."""
     from . import kernel
 
-    Rn, T = controls.shape[:2]
-    pts, dirs = (None, None) if fmode is None else flipper_pose(robot, fl)  # [R, N, 3] or [R, T, N, 3]
+    Rn, T = ro.controls.shape[:2]
+    pts, dirs = (None, None) if ro.fmode is None else flipper_pose(robot, ro.fl)  # [R, N, 3] or [R, T, N, 3]
     cog = robot.cog.to(terrain.dtype)
-    xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, controls, dt, *cog_state(st0, cog, Rn), n_sub, control_mode, K,
-                                       points=pts, drive_dirs=dirs, stick=stick)
-    out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, st0, lead, T, dt)
-    if return_contacts:
-        out.contact_force_total = Ft.reshape(*lead, T, 3)
+    xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, ro.controls, ro.dt, *cog_state(ro.st0, cog, Rn), ro.n_sub,
+                                       ro.control_mode, ro.K, points=pts, drive_dirs=dirs, stick=opt.stick)
+    out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, ro.st0, ro.lead, T, ro.dt)
+    if opt.return_contacts:
+        out.contact_force_total = Ft.reshape(*ro.lead, T, 3)
     return out
 
 
@@ -222,47 +219,47 @@ def _substeps(robot: Robot, terrain: Terrain, dt: float, substeps, safety: float
     return n_sub
 
 
-def _run_torch_engine(robot: Robot, terrain: Terrain, controls, dt: float, st0: State, fmode, fl, n_sub: int,
-                      control_mode: str, interpolation: str, normal_model: str, external_force, return_contacts,
-                      compile: bool, lead: tuple, K: int, stick: bool = False) -> Trajectory:
-    """The torch engine: the step as torch ops with autograd through every step (``backend="torch"``);
-    ``stick``: static friction (per-point bristle deflections carried in the step state)."""
+def _run_torch_engine(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options) -> Trajectory:
+    """The torch engine on the rollouts ``ro``: the step as torch ops with autograd through every step
+    (``backend="torch"``); ``opt.stick``: static friction (per-point bristle deflections carried in the step
+    state)."""
     dtype, device = terrain.dtype, terrain.device
-    Rn, T, C = controls.shape[0], controls.shape[1], controls.shape[2]
-    B = lead[0]
-    model = _Model(robot, terrain, control_mode, interpolation, normal_model)
+    Rn, T = ro.controls.shape[:2]
+    B = ro.lead[0]
+    model = _Model(robot, terrain, ro.control_mode, opt.interpolation, opt.normal_model)
     S = model.S
-    world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
+    world = (torch.arange(Rn, device=device) // ro.K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
     world_off = (world * S * S)[:, None]  # [R, 1] first node row of each rollout's map
-    u_all = controls @ model.A  # [R, T, N] per-point track speeds (cheap: one matmul for the whole horizon)
+    u_all = ro.controls @ model.A  # [R, T, N] per-point track speeds (cheap: one matmul for the whole horizon)
     cog = model.cog
     pts_const, dirs_const = robot.points, robot.drive_dir.to(dtype)
-    if fmode == "const":
-        pts_const, dirs_const = flipper_pose(robot, fl)  # [R, N, 3] each
+    if ro.fmode == "const":
+        pts_const, dirs_const = flipper_pose(robot, ro.fl)  # [R, N, 3] each
     # CoG state from the base_link state
-    state = cog_state(st0, cog, Rn)
-    if stick:
+    state = cog_state(ro.st0, cog, Rn)
+    if opt.stick:
         state = state + (torch.zeros(Rn, robot.num_points, 3, dtype=dtype, device=device),)
     step = model.step
     xs, Rs, vs, ws, fs, qs = [], [], [], [], [], []
-    hdt = dt / n_sub
+    hdt = ro.dt / ro.n_sub
     for k in range(T):
-        pts, db = (pts_const, dirs_const) if fmode != "time" else flipper_pose(robot, fl[:, k])
+        pts, db = (pts_const, dirs_const) if ro.fmode != "time" else flipper_pose(robot, ro.fl[:, k])
         pb = pts - cog
         u = u_all[:, k].contiguous()  # same strides for every horizon (no torch.compile recompiles)
-        for j in range(n_sub):
-            want = bool(return_contacts) and j == n_sub - 1
-            state, f, q = step(state, u, pb, db, world_off, hdt, (k * n_sub + j) * hdt, external_force, want,
-                               compile)
+        for j in range(ro.n_sub):
+            want = bool(opt.return_contacts) and j == ro.n_sub - 1
+            state, f, q = step(state, u, pb, db, world_off, hdt, (k * ro.n_sub + j) * hdt, opt.external_force, want,
+                               opt.compile)
         xc, vc, Rm, w = state[:4]
         xs.append(xc)
         Rs.append(Rm)
         vs.append(vc)
         ws.append(w)
-        if return_contacts == "total":
+        if opt.return_contacts == "total":
             fs.append(f.sum(-2))
-        elif return_contacts:
+        elif opt.return_contacts:
             fs.append(f)
             qs.append(q)
-    return assemble_trajectory(cog, model.half, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_contacts)
+    return assemble_trajectory(cog, model.half, xs, Rs, vs, ws, fs, qs, ro.st0, ro.lead, T, ro.dt,
+                               opt.return_contacts)
 

@@ -1,7 +1,10 @@
 """Checked, broadcast inputs of :func:`monoforce.simulate`: the argument checks (:func:`simulate_args`,
 with the value checks of :mod:`.validate` and the terrain's range check), controls and the rollout layout,
-initial states, flipper schedules."""
+initial states, flipper schedules, and the two bundles the kernel, the torch engine and the adjoint take
+(:class:`Rollout`, what is simulated, and :class:`Options`, how)."""
 from __future__ import annotations
+
+from typing import Callable, NamedTuple
 
 import torch
 
@@ -11,6 +14,44 @@ from .robot import Robot
 from .state import State
 from .terrain import Terrain, check_terrain_ranges
 from .validate import as_real_tensor, check_dt, check_safety, check_state, check_substeps
+
+
+class Rollout(NamedTuple):
+    """The checked rollouts of one :func:`~monoforce.physics.simulate` call, built once after validation:
+    ``controls [R, T, C]`` (terrain dtype; R = B K rollouts, rollout ``r`` on world ``r // K``, or all on
+    world 0 when the terrain batch is 1), output step ``dt`` s with ``n_sub`` sub-steps each, the start
+    state ``st0`` (base_link, batch ``lead``), the flipper schedule ``fmode`` (None, ``"const"`` or
+    ``"time"``) with its angles ``fl`` (None, ``[R, F]`` or ``[R, T, F]`` rad, :func:`flipper_schedule`),
+    ``control_mode`` (``"twist"`` or ``"tracks"``), the rollout shape ``lead`` (``(B,)`` or ``(B, K)``)
+    and ``K``."""
+
+    controls: torch.Tensor
+    dt: float
+    n_sub: int
+    st0: State
+    fmode: str | None
+    fl: torch.Tensor | None
+    control_mode: str
+    lead: tuple
+    K: int
+
+
+class Options(NamedTuple):
+    """How a backend computes the rollouts (the options of :func:`~monoforce.physics.simulate`, checked):
+    ``interpolation``, ``normal_model``, ``friction_model``, ``external_force`` (or None),
+    ``return_contacts`` and ``compile`` (the torch engine only)."""
+
+    interpolation: str = "bilinear"
+    normal_model: str = "normal"
+    friction_model: str = "regularized"
+    external_force: Callable | None = None
+    return_contacts: bool | str = False
+    compile: bool = False
+
+    @property
+    def stick(self) -> bool:
+        """Static friction (bristle deflections carried in the step state)."""
+        return self.friction_model == "stick"
 
 
 def simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers=None):
