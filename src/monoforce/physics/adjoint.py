@@ -14,7 +14,7 @@ import torch
 
 from ..geometry import cross, orthonormalize
 from .contact import ContactModel
-from .inputs import Options, Rollout
+from .inputs import Options, Rollout, world_row_offsets
 from .integrator import Body, point_motion, rigid_body_rates
 from .robot import flipper_pose
 from .state import Trajectory, assemble_trajectory, cog_state
@@ -59,9 +59,7 @@ def simulate_adjoint(robot, terrain, ro: Rollout, opt: Options) -> Trajectory:
     body = Body(robot.mass.to(dtype), J, torch.linalg.inv(J), contact.m_pts)
     Rn, T = ro.controls.shape[:2]
     B, K = lead[0], ro.K
-    S = contact.S
-    world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
-    world_off = (world * S * S)[:, None]
+    world_off = world_row_offsets(terrain, Rn, B, K)
     u_all = ro.controls @ robot.drive_matrix(ro.control_mode).to(dtype)
     cog = robot.cog.to(dtype)
 

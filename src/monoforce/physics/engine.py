@@ -18,7 +18,7 @@ from ..errors import ConfigError, UnstableTimeStepError
 from .constants import DEFAULT_SAFETY, GRAVITY, SLIP_EPS  # noqa: F401  (re-exported)
 from .contact import ContactModel, grid_coords, interpolate, terrain_forces  # noqa: F401
 from .fused_rollout import fused_rollout, fused_stable, fused_supported
-from .inputs import Options, Rollout, flipper_schedule, rollout_shape, simulate_args  # noqa: F401
+from .inputs import Options, Rollout, flipper_schedule, rollout_shape, simulate_args, world_row_offsets  # noqa: F401
 from .integrator import Body, StepConfig, compiled, dynamics, full_step, kinematics  # noqa: F401
 from .placement import place_on_terrain, start_state  # noqa: F401
 from .robot import Robot, flipper_pose
@@ -227,9 +227,7 @@ def _run_torch_engine(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options)
     Rn, T = ro.controls.shape[:2]
     B = ro.lead[0]
     model = _Model(robot, terrain, ro.control_mode, opt.interpolation, opt.normal_model)
-    S = model.S
-    world = (torch.arange(Rn, device=device) // ro.K) if terrain.batch_size == B else torch.zeros(Rn, dtype=torch.long, device=device)
-    world_off = (world * S * S)[:, None]  # [R, 1] first node row of each rollout's map
+    world_off = world_row_offsets(terrain, Rn, B, ro.K)  # [R, 1] first node row of each rollout's map
     u_all = ro.controls @ model.A  # [R, T, N] per-point track speeds (cheap: one matmul for the whole horizon)
     cog = model.cog
     pts_const, dirs_const = robot.points, robot.drive_dir.to(dtype)

@@ -42,7 +42,7 @@ from typing import NamedTuple
 import torch
 
 from .contact import corner_offsets, corner_rows
-from .inputs import rollout_shape
+from .inputs import rollout_shape, world_row_offsets
 from .integrator import Body, StepConfig, dynamics, kinematics
 from .lookup import corner_table
 from .placement import start_state
@@ -239,16 +239,14 @@ def fused_rollout(robot: Robot, terrain: Terrain, controls, dt: float, state: St
     ``controls [B, T, C]`` or ``[B, K, T, C]``, ``dt`` s (a float), ``state`` initial :class:`State` or None
     (placed on the terrain), ``robot`` in the terrain's dtype and device. Returns a :class:`Trajectory`
     with rollout shape ``[B]`` or ``[B, K]`` (no contact forces)."""
-    dtype, device = terrain.dtype, terrain.device
+    dtype = terrain.dtype
     ctrl_in, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     st0 = start_state(robot, terrain, state, lead)
 
     S = terrain.size
     res = float(terrain.resolution)
     table = corner_table(terrain.stacked())  # [B S S, 4], autograd to the terrain tensors outside the Function
-    world = (torch.arange(Rn, device=device) // K) if terrain.batch_size == B else torch.zeros(
-        Rn, dtype=torch.long, device=device)
-    world_off = (world * S * S)[:, None]
+    world_off = world_row_offsets(terrain, Rn, B, K)
     A = robot.drive_matrix(control_mode).to(dtype)
     u = (ctrl_in.reshape(Rn, T, C) @ A).transpose(0, 1).contiguous()  # [T, R, N] m/s, one contiguous slice a step
     mass, cog, J = robot.mass.to(dtype), robot.cog.to(dtype), robot.inertia.to(dtype)

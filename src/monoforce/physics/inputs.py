@@ -54,6 +54,17 @@ class Options(NamedTuple):
         return self.friction_model == "stick"
 
 
+def world_row_offsets(terrain: Terrain, n_rollouts: int, B: int, K: int) -> torch.Tensor:
+    """``[R, 1]`` long: the first row of each rollout's map in the stacked corner table (``S * S`` rows per
+    world; rollout ``r`` on world ``r // K``, or every rollout on world 0 when the terrain batch is 1)."""
+    S = terrain.size
+    if terrain.batch_size == B:
+        world = torch.arange(n_rollouts, device=terrain.device) // K
+    else:
+        world = torch.zeros(n_rollouts, dtype=torch.long, device=terrain.device)
+    return (world * S * S)[:, None]
+
+
 def simulate_args(robot, terrain, controls, dt, state, substeps, safety, flippers=None):
     """Check the inputs of :func:`~monoforce.physics.simulate` that its own shape logic does not:
     types, dtypes, devices, finiteness, rotations and the scalar options. Returns ``dt, substeps, safety``
