@@ -92,7 +92,9 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
             accumulated map gradient, :mod:`monoforce.physics.fused_rollout`; with ``compile=True`` about 3x
             faster forward+backward; unsupported options fall back to ``"euler"``).
         external_force: ``f(points [R, N, 3] m, velocities [R, N, 3] m/s, t float s) -> [R, N, 3] N``
-            added per point (R = all rollouts flattened).
+            added per point (R = all rollouts flattened); the torch engine calls it every sub-step. A
+            :class:`~monoforce.physics.layer.PenetrableLayer` (vegetation) is such a callable that the C
+            kernel also applies itself, when no gradient is required.
         return_contacts: ``True``: also return ``contact_forces [..., T, N, 3]`` N, world ``points`` and
             ``contact_force_total [..., T, 3]`` N; ``"total"``: only ``contact_force_total`` (what
             traversability costs need; the kernel computes it, differentiably).
@@ -145,6 +147,9 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                                         interpolation=interpolation, normal_model=normal_model,
                                         control_mode=control_mode,
                                         point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0)
+        if why is None and external_force is not None and _needs_grad(robot, terrain, controls, state, flippers,
+                                                                       external_force):
+            why = "the kernel applies a PenetrableLayer in the forward pass only, and a gradient is required"
         if why is None:
             return _run_kernel(robot, terrain, ro, opt)
         if backend == "kernel":
@@ -186,6 +191,20 @@ def _placement_flippers(robot: Robot, terrain: Terrain, state, fmode, fl, B: int
     return fl0[:1] if terrain.batch_size == 1 else fl0
 
 
+def _needs_grad(robot: Robot, terrain: Terrain, controls, state, flippers, layer) -> bool:
+    """Whether autograd would need a reverse pass through this call (some input requires a gradient)."""
+    if not torch.is_grad_enabled():
+        return False
+    ts = [terrain.height, terrain.stiffness, terrain.damping, terrain.friction, controls, robot.points,
+          robot.point_masses, robot.mass, robot.cog, robot.inertia, layer.top, layer.support, layer.stiffness,
+          layer.drag, layer.point_masses]
+    if state is not None:
+        ts += [state.x, state.R, state.v, state.omega]
+    if isinstance(flippers, torch.Tensor):
+        ts.append(flippers)
+    return any(isinstance(t, torch.Tensor) and t.requires_grad for t in ts)
+
+
 def _run_kernel(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options) -> Trajectory:
     """The C rollout kernel on the rollouts ``ro`` (the caller checked that it supports the call and ``opt``)."""
     from . import kernel
@@ -194,7 +213,8 @@ def _run_kernel(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options) -> Tr
     pts, dirs = (None, None) if ro.fmode is None else flipper_pose(robot, ro.fl)  # [R, N, 3] or [R, T, N, 3]
     cog = robot.cog.to(terrain.dtype)
     xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, ro.controls, ro.dt, *cog_state(ro.st0, cog, Rn), ro.n_sub,
-                                       ro.control_mode, ro.K, points=pts, drive_dirs=dirs, stick=opt.stick)
+                                       ro.control_mode, ro.K, points=pts, drive_dirs=dirs, stick=opt.stick,
+                                       layer=opt.external_force)
     out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, ro.st0, ro.lead, T, ro.dt)
     if opt.return_contacts:
         out.contact_force_total = Ft.reshape(*ro.lead, T, 3)

@@ -19,7 +19,9 @@ kernel was turned off on purpose).
 Supported (else ``backend="auto"`` uses the torch engine): CPU tensors in float32 or float64,
 ``interpolation="bilinear"``, ``normal_model="normal"``, ``twist`` or ``tracks`` controls,
 any ``substeps``, flippers (constant or per step: the engine rotates the points in torch and hands
-the kernel per-rollout or per-step points), no ``external_force``, ``return_contacts`` False or
+the kernel per-rollout or per-step points), no ``external_force`` except a
+:class:`~monoforce.physics.layer.PenetrableLayer` on the terrain's grid (forward only: with a gradient
+required the torch engine runs it), ``return_contacts`` False or
 ``"total"`` (the summed contact force per step, differentiable; per-point forces need the torch
 engine). Gradients reach the terrain tensors, the controls, the initial state, the flipper angles,
 the robot's ``points``, ``point_masses``, ``mass``, ``cog`` and ``inertia``. Not
@@ -42,6 +44,7 @@ from pathlib import Path
 import torch
 
 from .constants import GRAVITY, SLIP_EPS
+from ..errors import ConfigError
 
 __all__ = ["available", "unavailable_reason", "unsupported_reason", "rollout"]
 
@@ -63,7 +66,8 @@ class _Args(ctypes.Structure):
                                                    "g_mass", "g_J", "g_Jinv", "Ft", "gFt")]
                 + [(n, ctypes.c_int64) for n in ("pb_rs", "pb_ts")]
                 + [(n, ctypes.c_void_p) for n in ("db", "g_db")]
-                + [("stick", ctypes.c_int64), ("Z", ctypes.c_void_p)])
+                + [("stick", ctypes.c_int64), ("Z", ctypes.c_void_p), ("layer", ctypes.c_void_p), ("layer_Bw", ctypes.c_int64)]
+                + [(n, ctypes.c_double) for n in ("layer_max_lift", "layer_floor", "layer_min_thickness")])
 
 
 def _cpu_key() -> str:
@@ -271,7 +275,9 @@ def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=F
     if normal_model != "normal":
         return "the kernel implements normal_model='normal' only"
     if external_force is not None:
-        return "the kernel has no external_force hook"
+        why = layer_unsupported_reason(robot, terrain, external_force)
+        if why:
+            return why
     if return_contacts and return_contacts != "total":
         return "the kernel returns the total contact force only (return_contacts='total'), not per point"
     if control_mode not in ("twist", "tracks"):
@@ -284,6 +290,27 @@ def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=F
     if not available():
         _warn_unavailable()
         return unavailable_reason()
+    return None
+
+
+def layer_unsupported_reason(robot, terrain, external_force) -> str | None:
+    """None when the kernel applies ``external_force`` itself (a PenetrableLayer on the terrain's grid, with the
+    robot's point masses, batch 1 or the terrain's), else why not."""
+    from .layer import PenetrableLayer
+
+    if not isinstance(external_force, PenetrableLayer):
+        return "the kernel has no external_force hook for a Python callable (a PenetrableLayer it applies itself)"
+    lay = external_force
+    if lay.size != terrain.size or abs(lay.resolution - float(terrain.resolution)) > 1e-9 * lay.resolution:
+        return (f"the PenetrableLayer's grid ({lay.size} cells of {lay.resolution} m) is not the terrain's "
+                f"({terrain.size} of {float(terrain.resolution)} m)")
+    if lay.batch_size not in (1, terrain.batch_size):
+        return f"the PenetrableLayer has {lay.batch_size} maps for {terrain.batch_size} terrains"
+    m = robot.point_masses
+    if lay.point_masses.shape != m.shape or not torch.allclose(lay.point_masses.to(m), m):
+        return "the PenetrableLayer was built for other point masses than this robot's"
+    if lay.top.device.type != "cpu":
+        return f"the kernel runs on the CPU (the PenetrableLayer is on {lay.top.device})"
     return None
 
 
@@ -312,7 +339,10 @@ class _Rollout(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, mass, J, J_inv):
-        S, K, Bw, res, dt, vs, n_sub, stick = cfg
+        S, K, Bw, res, dt, vs, n_sub, stick, layer = cfg
+        if layer is not None and any(ctx.needs_input_grad):
+            raise ConfigError("the kernel applies a PenetrableLayer in the forward pass only; with gradients "
+                              "required, simulate runs the torch engine (backend='auto' or 'torch')")
         ins = [t.detach().contiguous() for t in (table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv)]
         table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
         R_, T, C = ctrl.shape
@@ -372,6 +402,8 @@ class _Rollout(torch.autograd.Function):
 def _check(code: int) -> None:
     if code == -1:
         raise MemoryError("the rollout kernel could not allocate its scratch memory")
+    if code == -3:
+        raise ValueError("the rollout kernel has no reverse pass through a PenetrableLayer (the torch engine has)")
     if code != 0:
         raise ValueError(f"the rollout kernel refused its arguments (code {code}: map or point count too large)")
 
@@ -381,9 +413,12 @@ def _suffix(dtype) -> str:
 
 
 def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
-    S, K, Bw, res, dt, vs, n_sub, stick = cfg
+    S, K, Bw, res, dt, vs, n_sub, stick, layer = cfg
     table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
     a = _Args()
+    if layer is not None:  # (node table [Bw S S, 4], its batch, max_lift, floor, min_thickness); kept alive by cfg
+        a.layer, a.layer_Bw = _ptr(layer[0]), layer[1]
+        a.layer_max_lift, a.layer_floor, a.layer_min_thickness = layer[2:]
     a.R, a.T, a.N, a.C, a.S, a.K, a.Bw = R_, T, N, C, S, K, Bw
     a.nthreads, a.substeps = max(1, torch.get_num_threads()), n_sub
     a.res, a.dt, a.vs, a.mass = res, dt, vs, mass
@@ -401,7 +436,7 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
 
 
 def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, control_mode: str, K: int, points=None,
-            drive_dirs=None, stick: bool = False):
+            drive_dirs=None, stick: bool = False, layer=None):
     """Run the kernel. ``ctrl [R, T, C]``, CoG state ``xc0, vc0 [R, 3]`` m, m/s, ``R0 [R, 3, 3]``,
     ``w0 [R, 3]`` rad/s (R = B K rollouts, rollout ``r`` on world ``r // K``, or all on world 0 when the
     terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each. ``points``: body points
@@ -422,7 +457,9 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     pb = (robot.points if points is None else points).to(dtype) - cog
     db = (robot.drive_dir if drive_dirs is None else drive_dirs).to(dtype)
     J = robot.inertia.to(dtype)
+    lay = None if layer is None else (layer.node_table(dtype).contiguous(), layer.batch_size, layer.max_lift,
+                                      layer.floor, layer.min_thickness)
     cfg = (S, int(K), terrain.batch_size, float(terrain.resolution), float(dt), float(robot.slip_scale), int(n_sub),
-           bool(stick))
+           bool(stick), lay)
     return _Rollout.apply(cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, robot.point_masses.to(dtype),
                           robot.mass.to(dtype), J, torch.linalg.inv(J))

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ..errors import ConfigError
 from ..geometry import rpy_to_matrix, yaw_matrix
@@ -87,32 +86,21 @@ class Drive:
 
 
 def vegetation_force(world: World, robot, dtype=torch.float32, device=None, max_lift: float = VEGETATION_MAX_LIFT):
-    """The ``external_force(points [R, N, 3] m, velocities [R, N, 3] m/s, t s) -> [R, N, 3] N`` of the vegetation.
+    """The vegetation as a :class:`monoforce.physics.layer.PenetrableLayer` for ``simulate(external_force=...)``
+    (a callable ``(points [R, N, 3] m, velocities [R, N, 3] m/s, t s) -> [R, N, 3] N`` that the C kernel also
+    applies itself, on the world's grid).
 
     Points inside the layer (support − 5 cm < z < visible) get
     ``m_i (−d v_x, −d v_y, min(k (h_vis − z), max_lift) − d v_z)`` with the layer's
     ``vegetation_stiffness`` k (s^-2), ``vegetation_drag`` d (s^-1) and ``max_lift`` m/s^2.
     """
-    L2 = world.grid.half_length
-    maps = torch.stack([world.visible_height, world.support_height, world.vegetation_stiffness,
-                        world.vegetation_drag])[None].to(device=device, dtype=dtype)
-    masses = robot.point_masses.to(device=device, dtype=dtype)
+    from ..physics.layer import PenetrableLayer
 
-    def force(q, qd, t):
-        R, N, _ = q.shape
-        g = torch.stack([q[..., 1], q[..., 0]], -1).reshape(1, 1, R * N, 2) / L2
-        hv, hs, k, d = F.grid_sample(maps.to(q.dtype), g, mode="bilinear", padding_mode="border",
-                                     align_corners=False)[0, :, 0].reshape(4, R, N)
-        z = q[..., 2]
-        inside = ((z < hv) & (z > hs - 0.05) & ((hv - hs) > 0.02)).to(q.dtype)
-        depth = (hv - z).clamp_min(0)
-        m = masses.to(q.dtype) * inside
-        f = -(d * m)[..., None] * qd
-        lift = m * (k * depth).clamp(max=max_lift)
-        f = f + torch.stack([torch.zeros_like(z), torch.zeros_like(z), lift], -1)
-        return f
-
-    return force
+    f = lambda t: t.to(device=device, dtype=dtype)[None]  # noqa: E731
+    return PenetrableLayer(top=f(world.visible_height), support=f(world.support_height),
+                           stiffness=f(world.vegetation_stiffness), drag=f(world.vegetation_drag),
+                           point_masses=robot.point_masses.to(device=device, dtype=dtype),
+                           resolution=world.resolution, max_lift=max_lift)
 
 
 def _smooth_controls(rng: np.random.Generator, n: int, rate: float, cfg: DriveConfig, v0: float | None = None):

@@ -72,6 +72,11 @@ typedef struct {
     void *g_db;         /* their cotangents, same layout as g_pb */
     int64_t stick;      /* static friction: a bristle deflection per contact point (friction_model='stick') */
     void *Z;            /* [R, T, N, 3] bristles at the start of each step (forward writes, reverse reads), or NULL */
+    /* penetrable layer (physics/layer.py; forward pass only): [layer_Bw S S, 4] node rows top, support,
+     * stiffness, drag on the terrain's grid, or NULL */
+    const void *layer;
+    int64_t layer_Bw;
+    double layer_max_lift, layer_floor, layer_min_thickness;
 } mf_args;
 
 typedef struct {
@@ -171,12 +176,13 @@ typedef struct {
     real *gz, *gz2;        /* [N, 3] cotangents of the bristles after / before the (sub-)step */
     real *zsub;            /* [substeps, N, 3] sub-step start bristles (reverse) */
     real *u, *gu;          /* [N] track speeds of the step and their cotangents */
+    const real *layer;     /* this rollout's penetrable-layer node rows, or NULL */
     int *base, *flags, *contact;
     state_t *sub;          /* [substeps] sub-step start states (backward) */
 } worker_t;
 
 typedef struct {
-    real F[3], tau[3];
+    real F[3], Ftot[3], tau[3]; /* terrain force; terrain + layer force; their torque about the CoG */
     int ncontact;
 } forces_t;
 
@@ -321,6 +327,38 @@ static inline void drive_axis(const worker_t *wk, const real *R, int i, real *e)
     matvec(R, d, e);
 }
 
+/* Penetrable layer (physics/layer.py PenetrableLayer): every point between the support - floor and the
+ * layer's top (where it is thicker than min_thickness) feels m (-d v + (0, 0, min(k (top - z), max_lift))),
+ * bilinear in the cell locate_points found; added to F, tau (not to the terrain force Ft). */
+static void layer_forces(const worker_t *wk, const state_t *s, real *F, real *tau) {
+    const mf_args *p = wk->p;
+    const int N = (int)p->N;
+    const int64_t S = p->S;
+    const real *m_pts = (const real *)p->m_pts;
+    const real max_lift = p->layer_max_lift, floor_ = p->layer_floor, thin = p->layer_min_thickness;
+    for (int i = 0; i < N; i++) {
+        const real a = wk->fa[i], b = wk->fb[i];
+        const real *c00 = wk->layer + wk->base[i], *c10 = c00 + 4 * S, *c01 = c00 + 4, *c11 = c00 + 4 * S + 4;
+        const real w00 = (1 - a) * (1 - b), w10 = a * (1 - b), w01 = (1 - a) * b, w11 = a * b;
+        real v[4];
+        for (int c = 0; c < 4; c++) v[c] = w00 * c00[c] + w10 * c10[c] + w01 * c01[c] + w11 * c11[c];
+        const real top = v[0], sup = v[1], z = s->xc[2] + wk->rz[i];
+        if (!(z < top && z > sup - floor_ && top - sup > thin)) continue;
+        const real r[3] = {wk->rx[i], wk->ry[i], wk->rz[i]};
+        real qd[3], f[3], rf[3];
+        cross(s->w, r, qd);
+        real lift = v[2] * (top - z);
+        lift = lift > max_lift ? max_lift : lift;
+        for (int l = 0; l < 3; l++) f[l] = -m_pts[i] * v[3] * (qd[l] + s->vc[l]);
+        f[2] += m_pts[i] * lift;
+        cross(r, f, rf);
+        for (int l = 0; l < 3; l++) {
+            F[l] += f[l];
+            tau[l] += rf[l];
+        }
+    }
+}
+
 /* Phase 1 over all points: lever arms, grid coordinates and the penetration of the bilinear
  * height; phase 2 over the points below the surface: full contact force, summed into F, tau. */
 static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *zin, real dt, const real *u,
@@ -353,7 +391,9 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
             tau[l] += rf[l];
         }
     }
-    memcpy(out->F, F, sizeof(F));
+    memcpy(out->F, F, sizeof(F));  /* the terrain force alone (Ft) */
+    if (wk->layer) layer_forces(wk, s, F, tau);
+    memcpy(out->Ftot, F, sizeof(F));
     memcpy(out->tau, tau, sizeof(tau));
     out->ncontact = kept;
 }
@@ -368,7 +408,7 @@ typedef struct {
 static void body_step(const mf_args *p, const state_t *s, const forces_t *fo, real dt, state_t *o, body_t *bt) {
     const real *J = (const real *)p->J, *Ji = (const real *)p->Jinv;
     const real M = p->mass;
-    memcpy(bt->F, fo->F, sizeof(bt->F));
+    memcpy(bt->F, fo->Ftot, sizeof(bt->F));
     bt->F[2] -= M * p->gravity;
     memcpy(bt->tau, fo->tau, sizeof(bt->tau));
     real taub[3], c[3];
@@ -444,6 +484,7 @@ static void *forward_worker(void *arg) {
     real *u = wk->u;
     for (int64_t r = wk->r0; r < wk->r1; r++) {
         const real *tab = world_table(p, (const real *)p->table, r);
+        wk->layer = p->layer ? (const real *)p->layer + (p->layer_Bw == 1 ? 0 : r / p->K) * p->S * p->S * 4 : NULL;
         state_t s, o;
         load_state(p, r, &s);
         if (p->stick) memset(wk->z, 0, sizeof(real) * 3 * p->N); /* bristles start relaxed */
@@ -833,6 +874,7 @@ static int run(const mf_args *p, int reverse) {
     int64_t nt = p->nthreads < 1 ? 1 : p->nthreads;
     if (nt > p->R) nt = p->R;
     if (p->N >= (1 << 29) || 4 * p->S * p->S >= ((int64_t)1 << 31)) return -2; /* int indices */
+    if (reverse && p->layer) return -3; /* the penetrable layer has no reverse pass */
     /* partition: whole worlds per thread when there are enough worlds (no shared map rows in the
      * reverse pass), else rollouts, each thread then accumulating the map gradient privately */
     int by_world = reverse && p->Bw > 1 && p->Bw >= nt;
