@@ -85,6 +85,7 @@ def main():
     ap.add_argument("--traj", type=float, default=0.0, help="weight of L_tau (0: off, as in the demo)")
     ap.add_argument("--footprint", type=float, default=0.0, help="weight of L_f (H at the robot's ground contacts)")
     ap.add_argument("--depth", type=float, default=0.0, help="weight of L_depth (lidar supervises the depth bins)")
+    ap.add_argument("--smooth", type=float, default=0.0, help="weight of L_s (total variation of H_g and H_t)")
     ap.add_argument("--encoder", default="", help="extra encoder settings, key=value,...")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
@@ -113,7 +114,7 @@ def main():
                      "feature_cache": True},
             "model": {"robot": "marv", "encoder": enc},
             "loss": {**LOSSES[a.losses], "traj_weight": a.traj, "traj_max_chunks": 1, "footprint_weight": a.footprint,
-                     "depth_weight": a.depth},
+                     "depth_weight": a.depth, "smooth_weight": a.smooth},
             "optim": {"lr": a.lr}}
     cfg = config_from_dict(conf)
     model = build_model(cfg)
@@ -193,7 +194,7 @@ def main():
         w = csv.DictWriter(f, cols)
         w.writeheader()
         w.writerows(rows)
-    plot(rows, out / "diagnose.png", f"{a.losses}{' + L_f' if a.footprint else ''}{' + L_depth' if a.depth else ''} "
+    plot(rows, out / "diagnose.png", f"{a.losses}{' + L_f' if a.footprint else ''}{' + L_depth' if a.depth else ''}{' + L_s' if a.smooth else ''} "
          f"({output} height simulated); "
          f"true path relief {truth_relief:.2f} m",
          truth_relief)

@@ -177,3 +177,25 @@ def test_lidar_depth_targets_put_the_nearest_point_in_its_feature_cell_and_bin()
     peaked[0, 0, 6, 1, 2] = peaked[0, 0, 8, 1, 0] = 1.0
     assert float(depth_loss(peaked, t)) < 1e-3
     assert float(depth_loss(uniform, torch.full_like(t, -1))) == 0.0
+
+
+def test_smoothness_loss_is_total_variation_so_a_wall_costs_its_height_not_its_steepness():
+    from monoforce.learn.losses import smoothness_loss
+
+    S = 32
+    flat = torch.zeros(1, S, S)
+    assert float(smoothness_loss({"height_geom": flat, "height_terrain": flat})) == 0.0
+    step = torch.zeros(1, S, S)
+    step[:, S // 2:] = 1.0  # a 1 m wall face across the map, one cell wide
+    ramp = torch.zeros(1, S, S)
+    ramp[:, S // 2:] = 1.0
+    ramp[:, S // 2 - 5:S // 2] = torch.linspace(0.2, 1.0, 5)[None, :, None] - 0.2  # the same rise over 5 cells
+    one = lambda h: float(smoothness_loss({"height_geom": h, "height_terrain": torch.zeros_like(h)}))  # noqa: E731
+    # the row differences sum to the rise (1 m) in every one of the S columns: mean 1 / (S - 1)
+    assert math.isclose(one(step), 1.0 / (S - 1), rel_tol=1e-5)
+    assert math.isclose(one(ramp), one(step), rel_tol=1e-5)  # edge-preserving: a ramp is not cheaper
+    noise = torch.randn(1, S, S, generator=torch.Generator().manual_seed(0)) * 0.05
+    assert one(step + noise) > one(step) + 0.02  # cell-to-cell noise is what it charges
+    h = step.clone().requires_grad_(True)
+    smoothness_loss({"height_geom": h, "height_terrain": h}).backward()
+    assert torch.isfinite(h.grad).all() and float(h.grad.abs().sum()) > 0

@@ -87,6 +87,20 @@ def test_footprint_loss_enters_the_optimised_loss(toy_seqs):
     assert float(out["L"]) == pytest.approx(float(base["L"]))  # model selection stays L_t + λ_g L_g
 
 
+def test_smoothness_prior_enters_the_optimised_loss_but_not_model_selection(toy_seqs):
+    torch.manual_seed(0)
+    cfg = _cfg(loss={"smooth_weight": 0.5})
+    model = build_model(cfg).eval()
+    ds = MonoforceDataset([str(toy_seqs[0])], horizon=2.0, grid=cfg.grid.spec(), image_size=IMAGE)
+    batch = prepare_images(model, collate_samples([ds[0], ds[1]]), train=False, generator=None)
+    with torch.no_grad():
+        out = compute_losses(model, batch, cfg.loss)
+        base = compute_losses(model, batch, _cfg(loss={}).loss)
+    assert float(out["L_s"]) > 0 and "L_s" not in base
+    assert float(out["loss"] - base["loss"]) == pytest.approx(0.5 * float(out["L_s"]), rel=1e-4)
+    assert float(out["L"]) == pytest.approx(float(base["L"]))
+
+
 def test_lidar_depth_loss_supervises_the_depth_distributions(toy_seqs):
     torch.manual_seed(0)
     cfg = _cfg(loss={"depth_weight": 1.0})

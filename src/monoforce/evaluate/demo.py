@@ -37,11 +37,11 @@ class DemoConfig:
 
     seeds: list = field(default_factory=lambda: [0])
     robot: str = "marv"
-    train_sequences: int = 8  # per scene, one world each
-    val_sequences: int = 2  # per scene: held-out worlds for checkpoint selection
-    test_sequences: int = 4  # per scene
-    frames: int = 10  # camera/lidar frames per sequence (10 Hz)
-    drive_seconds: float = 7.0  # length of each drive (>= frames / 10 + eval_horizon)
+    train_sequences: int = 20  # per scene, one world each
+    val_sequences: int = 4  # per scene: held-out worlds for checkpoint selection
+    test_sequences: int = 10  # per scene
+    frames: int = 4  # camera/lidar frames per sequence (10 Hz): frames 0.1 s apart are near-copies, worlds are not
+    drive_seconds: float = 6.0  # length of each drive (>= frames / 10 + eval_horizon)
     image_size: tuple = (96, 160)  # (h, w) rendered and fed to the encoder (the shipped checkpoint's)
     grid_size: int = 128
     resolution: float = 0.1
@@ -53,7 +53,7 @@ class DemoConfig:
     pretrain_steps: int = 60  # optimizer steps on the rigid world
     finetune_steps: int = 80  # optimizer steps on the vegetation world
     batch_size: int = 4
-    completion_steps: int = 300
+    completion_steps: int = 150
     # False: all three image models start from the ImageNet trunk with the same budget (a fair
     # comparison); True: MonoForce and LSS fine-tune the shipped checkpoint (which has seen L_t)
     init_from_shipped: bool = False
@@ -66,13 +66,14 @@ class DemoConfig:
     lift_upsample: int = 4  # one frustum ray per 4 px instead of per stride-16 feature cell
     difficulty: float = 0.5  # of the validation and test worlds
     train_difficulties: tuple = (0.3, 0.5, 0.7)  # cycled over the training sequences
-    world_size: int = 384  # cells per side of each world (38.4 m at 0.1 m)
+    world_size: int = 256  # cells per side of each world (25.6 m at 0.1 m; a 6 s drive covers at most 6 m)
+    lidar_azimuths: int = 512  # columns of the 32-beam scan (the shipped recipe's; H_g* at 0.1 m cells needs no more)
 
     @staticmethod
     def quick() -> "DemoConfig":
         return DemoConfig(train_sequences=1, val_sequences=1, test_sequences=1, frames=8, drive_seconds=6.0,
                           label_horizon=3.0, label_iterations=25, label_every=2, eval_horizon=3.0, pretrain_steps=15,
-                          finetune_steps=15, batch_size=2, completion_steps=80, train_difficulties=(0.5,),
+                          finetune_steps=15, batch_size=2, completion_steps=30, train_difficulties=(0.5,),
                           world_size=256)
 
     @property
@@ -100,7 +101,7 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
     Training sequences cycle through ``cfg.train_difficulties`` (one ``generate_dataset`` call, and
     world seed, per difficulty); every split and difficulty has its own seeds.
     """
-    from ..world import generate_dataset
+    from ..world import LidarConfig, generate_dataset
 
     out = {}
     for scene_k, scene in enumerate(("rigid", "vegetation")):
@@ -121,7 +122,8 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
                         f"(seed {world_seed})")
                     generate_dataset(d, sequences=count, scene=scene, seed=world_seed, frames=cfg.frames,
                                      robot=cfg.robot, image_size=tuple(cfg.image_size), progress=True, difficulty=diff,
-                                     duration=cfg.drive_seconds, world_size=cfg.world_size)
+                                     duration=cfg.drive_seconds, world_size=cfg.world_size,
+                                     lidar=LidarConfig(azimuths=cfg.lidar_azimuths))
             out[(scene, split)] = sorted(p for p in d.iterdir() if (p / "meta.yaml").is_file())
     return out
 

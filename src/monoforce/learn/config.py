@@ -90,6 +90,7 @@ class LossConfig:
     traj_rot_weight: float = 1.0  # weight of the rotation term (rad^2) against translation (m^2)
     footprint_weight: float = 0.0  # weight of L_f: H_g and H_t at the robot's ground contacts (0 = off)
     depth_weight: float = 0.0  # weight of L_depth: lidar points supervise the depth distributions (0 = off)
+    smooth_weight: float = 0.0  # weight of L_s: total variation of H_g and H_t (0 = off; losses.smoothness_loss)
 
 
 @dataclass

@@ -122,6 +122,21 @@ def footprint_loss(maps: dict, height: torch.Tensor, mask: torch.Tensor) -> torc
     return masked_mse(maps["height_geom"], height, mask) + masked_mse(maps["height_terrain"], height, mask)
 
 
+def smoothness_loss(maps: dict) -> torch.Tensor:
+    """``L_s``: total variation of H_g and H_t, m per cell: the mean ``|Δh|`` between 4-neighbours of each map,
+    summed over the two.
+
+    **[choice]** L1 (total variation), not the squared gradient: it charges a step by its height once,
+    whatever its steepness, so it removes cell-to-cell noise without rounding walls into ramps (a squared
+    gradient prefers a 1 m step spread over ten cells, 10 x 0.1² = 0.1, to one cell, 1²).
+    """
+    total = 0.0
+    for name in ("height_geom", "height_terrain"):
+        h = maps[name]
+        total = total + (h[..., 1:, :] - h[..., :-1, :]).abs().mean() + (h[..., :, 1:] - h[..., :, :-1]).abs().mean()
+    return total
+
+
 def lidar_depth_targets(clouds, intrinsics: torch.Tensor, distortion: torch.Tensor | None, cam_to_base: torch.Tensor,
                         post_rot: torch.Tensor, post_tran: torch.Tensor, feature_size: tuple, stride: int,
                         depth_min: float, depth_step: float, num_bins: int, max_slope: float = 1.5) -> torch.Tensor:
@@ -414,6 +429,9 @@ def compute_losses(model, batch, loss_cfg, encoder=None, with_trajectory: bool |
                                    valid=valid)
         out["L_f"] = footprint_loss(maps, fh, fm)
         loss = loss + loss_cfg.footprint_weight * out["L_f"]
+    if getattr(loss_cfg, "smooth_weight", 0.0) > 0:
+        out["L_s"] = smoothness_loss(maps)
+        loss = loss + loss_cfg.smooth_weight * out["L_s"]
     if use_depth and "depth" in maps:
         from ..model import encoder_inputs
 

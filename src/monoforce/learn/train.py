@@ -335,7 +335,7 @@ class _Progress:
     history: list = field(default_factory=list)
 
 
-_TRAIN_COLS = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "L_f", "L_depth", "lr", "samples_per_s",
+_TRAIN_COLS = ["epoch", "step", "loss", "L", "L_t", "L_g", "L_tau", "L_f", "L_depth", "L_s", "lr", "samples_per_s",
                "time_s"]
 _VAL_COLS = ["epoch", "step", "L", "L_t", "L_g", "L_tau", "best"]
 
