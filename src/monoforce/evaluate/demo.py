@@ -66,7 +66,7 @@ class DemoConfig:
     lift_upsample: int = 4  # one frustum ray per 4 px instead of per stride-16 feature cell
     difficulty: float = 0.5  # of the validation and test worlds
     train_difficulties: tuple = (0.3, 0.5, 0.7)  # cycled over the training sequences
-    world_size: int = 256  # cells per side of each world (25.6 m at 0.1 m; a 6 s drive covers at most 6 m)
+    world_size: int = 384  # cells per side of each world (38.4 m at 0.1 m; 25.6 m worlds hold a third of the obstacles)
     lidar_azimuths: int = 512  # columns of the 32-beam scan (the shipped recipe's; H_g* at 0.1 m cells needs no more)
 
     @staticmethod
