@@ -73,29 +73,26 @@ def test_monoforce_train_cli_on_sequences_from_disk(toy_seqs, tmp_path):
     assert res.exit_code != 0 and "optim.epochz" in res.output
 
 
-def test_footprint_loss_enters_the_optimised_loss(toy_seqs):
+def _losses_with(toy_seqs, loss: dict):
+    """compute_losses of an untrained model on two toy samples with ``loss`` settings and with the defaults."""
     torch.manual_seed(0)
-    cfg = _cfg(loss={"footprint_weight": 2.0})
+    cfg = _cfg(loss=loss)
     model = build_model(cfg).eval()
     ds = MonoforceDataset([str(toy_seqs[0])], horizon=2.0, grid=cfg.grid.spec(), image_size=IMAGE)
     batch = prepare_images(model, collate_samples([ds[0], ds[1]]), train=False, generator=None)
     with torch.no_grad():
-        out = compute_losses(model, batch, cfg.loss)
-        base = compute_losses(model, batch, _cfg(loss={}).loss)
+        return compute_losses(model, batch, cfg.loss), compute_losses(model, batch, _cfg(loss={}).loss)
+
+
+def test_footprint_loss_enters_the_optimised_loss(toy_seqs):
+    out, base = _losses_with(toy_seqs, {"footprint_weight": 2.0})
     assert float(out["L_f"]) > 0 and "L_f" not in base
     assert float(out["loss"] - base["loss"]) == pytest.approx(2.0 * float(out["L_f"]), rel=1e-5)
     assert float(out["L"]) == pytest.approx(float(base["L"]))  # model selection stays L_t + λ_g L_g
 
 
 def test_smoothness_prior_enters_the_optimised_loss_but_not_model_selection(toy_seqs):
-    torch.manual_seed(0)
-    cfg = _cfg(loss={"smooth_weight": 0.5})
-    model = build_model(cfg).eval()
-    ds = MonoforceDataset([str(toy_seqs[0])], horizon=2.0, grid=cfg.grid.spec(), image_size=IMAGE)
-    batch = prepare_images(model, collate_samples([ds[0], ds[1]]), train=False, generator=None)
-    with torch.no_grad():
-        out = compute_losses(model, batch, cfg.loss)
-        base = compute_losses(model, batch, _cfg(loss={}).loss)
+    out, base = _losses_with(toy_seqs, {"smooth_weight": 0.5})
     assert float(out["L_s"]) > 0 and "L_s" not in base
     assert float(out["loss"] - base["loss"]) == pytest.approx(0.5 * float(out["L_s"]), rel=1e-4)
     assert float(out["L"]) == pytest.approx(float(base["L"]))
