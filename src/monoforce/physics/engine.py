@@ -146,10 +146,9 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         why = kernel.unsupported_reason(robot, terrain, external_force=external_force, return_contacts=return_contacts,
                                         interpolation=interpolation, normal_model=normal_model,
                                         control_mode=control_mode,
-                                        point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0)
-        if why is None and external_force is not None and _needs_grad(robot, terrain, controls, state, flippers,
-                                                                       external_force):
-            why = "the kernel applies a PenetrableLayer in the forward pass only, and a gradient is required"
+                                        point_elements=Rn * T * robot.num_points * 3 if fmode == "time" else 0,
+                                        needs_grad=external_force is not None
+                                        and _needs_grad(robot, terrain, controls, state, flippers, external_force))
         if why is None:
             return _run_kernel(robot, terrain, ro, opt)
         if backend == "kernel":
@@ -191,13 +190,13 @@ def _placement_flippers(robot: Robot, terrain: Terrain, state, fmode, fl, B: int
     return fl0[:1] if terrain.batch_size == 1 else fl0
 
 
-def _needs_grad(robot: Robot, terrain: Terrain, controls, state, flippers, layer) -> bool:
+def _needs_grad(robot: Robot, terrain: Terrain, controls, state, flippers, external_force) -> bool:
     """Whether autograd would need a reverse pass through this call (some input requires a gradient)."""
     if not torch.is_grad_enabled():
         return False
     ts = [terrain.height, terrain.stiffness, terrain.damping, terrain.friction, controls, robot.points,
-          robot.point_masses, robot.mass, robot.cog, robot.inertia, layer.top, layer.support, layer.stiffness,
-          layer.drag, layer.point_masses]
+          robot.point_masses, robot.mass, robot.cog, robot.inertia,
+          *(getattr(external_force, n, None) for n in ("top", "support", "stiffness", "drag", "point_masses"))]
     if state is not None:
         ts += [state.x, state.R, state.v, state.omega]
     if isinstance(flippers, torch.Tensor):

@@ -263,9 +263,11 @@ MAX_POINT_ELEMENTS = 1 << 26
 
 
 def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=False, interpolation="bilinear",
-                       normal_model="normal", control_mode="twist", point_elements: int = 0) -> str | None:
+                       normal_model="normal", control_mode="twist", point_elements: int = 0,
+                       needs_grad: bool = False) -> str | None:
     """None when :func:`rollout` can run these settings, else why not (one line). ``point_elements``:
-    size of the per-step body points that time-varying flippers need (``R T N 3``)."""
+    size of the per-step body points that time-varying flippers need (``R T N 3``); ``needs_grad``: a reverse
+    pass will follow (the kernel has none through a PenetrableLayer)."""
     if terrain.device.type != "cpu":
         return f"the kernel runs on the CPU (terrain is on {terrain.device})"
     if terrain.dtype not in (torch.float32, torch.float64):
@@ -278,6 +280,8 @@ def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=F
         why = layer_unsupported_reason(robot, terrain, external_force)
         if why:
             return why
+        if needs_grad:
+            return "the kernel applies a PenetrableLayer in the forward pass only, and a gradient is required"
     if return_contacts and return_contacts != "total":
         return "the kernel returns the total contact force only (return_contacts='total'), not per point"
     if control_mode not in ("twist", "tracks"):
@@ -402,8 +406,6 @@ class _Rollout(torch.autograd.Function):
 def _check(code: int) -> None:
     if code == -1:
         raise MemoryError("the rollout kernel could not allocate its scratch memory")
-    if code == -3:
-        raise ValueError("the rollout kernel has no reverse pass through a PenetrableLayer (the torch engine has)")
     if code != 0:
         raise ValueError(f"the rollout kernel refused its arguments (code {code}: map or point count too large)")
 

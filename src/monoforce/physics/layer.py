@@ -70,6 +70,9 @@ class PenetrableLayer:
             raise ShapeError(f"PenetrableLayer maps differ in shape: { {k: tuple(v.shape) for k, v in maps.items()} }")
         for name, t in maps.items():
             object.__setattr__(self, name, t)
+        # [B, 4, S, S] top, support, stiffness, drag: stacked once, not at every sub-step of a rollout
+        object.__setattr__(self, "_stacked", torch.stack([maps["top"], maps["support"], maps["stiffness"],
+                                                          maps["drag"]], 1))
         m = as_real_tensor("PenetrableLayer.point_masses", self.point_masses)
         if m.dim() != 1:
             raise ShapeError(f"PenetrableLayer.point_masses must be [N], got {tuple(m.shape)}")
@@ -90,7 +93,7 @@ class PenetrableLayer:
 
     def node_table(self, dtype) -> torch.Tensor:
         """``[B S S, 4]`` node rows ``(top, support, stiffness, drag)`` (the kernel's layout, lookup.py)."""
-        return corner_table(torch.stack([self.top, self.support, self.stiffness, self.drag], 1).to(dtype))
+        return corner_table(self._stacked.to(dtype))
 
     def __call__(self, q: torch.Tensor, qd: torch.Tensor, t: float = 0.0) -> torch.Tensor:
         """Force ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd [R, N, 3]`` m/s."""
@@ -101,8 +104,7 @@ class PenetrableLayer:
         half = 0.5 * self.size * self.resolution
         # grid_sample's (x, y) = (column, row) = (map y, map x); align_corners=False puts nodes at cell centres
         g = torch.stack([q[..., 1], q[..., 0]], -1).reshape(B, 1, (R // B) * N, 2) / half
-        maps = torch.stack([self.top, self.support, self.stiffness, self.drag], 1).to(q.dtype)
-        top, sup, k, d = F.grid_sample(maps, g, mode="bilinear", padding_mode="border",
+        top, sup, k, d = F.grid_sample(self._stacked.to(q.dtype), g, mode="bilinear", padding_mode="border",
                                        align_corners=False)[:, :, 0].permute(1, 0, 2).reshape(4, R, N)
         z = q[..., 2]
         inside = ((z < top) & (z > sup - self.floor) & ((top - sup) > self.min_thickness)).to(q.dtype)

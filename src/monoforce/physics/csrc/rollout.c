@@ -874,7 +874,6 @@ static int run(const mf_args *p, int reverse) {
     int64_t nt = p->nthreads < 1 ? 1 : p->nthreads;
     if (nt > p->R) nt = p->R;
     if (p->N >= (1 << 29) || 4 * p->S * p->S >= ((int64_t)1 << 31)) return -2; /* int indices */
-    if (reverse && p->layer) return -3; /* the penetrable layer has no reverse pass */
     /* partition: whole worlds per thread when there are enough worlds (no shared map rows in the
      * reverse pass), else rollouts, each thread then accumulating the map gradient privately */
     int by_world = reverse && p->Bw > 1 && p->Bw >= nt;
