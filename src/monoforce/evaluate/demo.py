@@ -50,8 +50,9 @@ class DemoConfig:
     label_every: int = 1  # fit every k-th frame's sample
     label_batch: int = 32  # samples fitted together
     eval_horizon: float = 5.0  # s of trajectory predicted in the evaluation
-    pretrain_steps: int = 60  # optimizer steps on the rigid world
-    finetune_steps: int = 80  # optimizer steps on the vegetation world
+    pretrain_steps: int = 140  # optimizer steps on the rigid world
+    finetune_steps: int = 140  # optimizer steps on the vegetation world
+    scheduler: str = "cosine"  # learning rate per stage: cosine decay to 0 at its last step, or "constant"
     batch_size: int = 4
     completion_steps: int = 150
     # False: all three image models start from the ImageNet trunk with the same budget (a fair
@@ -64,6 +65,10 @@ class DemoConfig:
     depth_weight: float = 1.0  # L_depth: lidar points supervise the depth distributions (all image models)
     zero_init_heads: bool = True  # every image model starts from flat ground at the robot's level
     lift_upsample: int = 4  # one frustum ray per 4 px instead of per stride-16 feature cell
+    # [choice] the BEV U-Net and heads at width 16 (the shipped model's 32 costs twice the step time for the
+    # same held-out error at 300 steps, BENCHMARKS.md): the time goes into more optimizer steps
+    bev_width: int = 16
+    head_width: int = 16
     difficulty: float = 0.5  # of the validation and test worlds
     train_difficulties: tuple = (0.3, 0.5, 0.7)  # cycled over the training sequences
     world_size: int = 384  # cells per side of each world (38.4 m at 0.1 m; 25.6 m worlds hold a third of the obstacles)
@@ -200,7 +205,8 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
     loss = dict(VARIANTS[name])
     # the shipped model's (small, CPU-friendly) architecture for every variant, so rows compare like with like
     encoder = {"pretrained": True, "fuse_channels": 64, "feature_channels": 32, "depth_min": 1.0, "depth_max": 10.0,
-               "depth_step": 0.5, "bev_width": 32, "head_width": 32, "freeze_backbone": cfg.freeze_backbone,
+               "depth_step": 0.5, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
+               "freeze_backbone": cfg.freeze_backbone,
                "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01}
     if init is not None:
         from ..model import load_checkpoint
@@ -229,7 +235,7 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
             # L_f for every image model: the support under the robot's contacts (docs/training.md, "Diagnosis")
             "loss": {**loss, "traj_weight": 0.0, "footprint_weight": cfg.footprint_weight,
                      "depth_weight": cfg.depth_weight},
-            "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": "constant"},
+            "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": cfg.scheduler},
             "log": {"progress": True},
         }
         res = train(conf)
