@@ -53,6 +53,9 @@ class DemoConfig:
     pretrain_steps: int = 140  # optimizer steps on the rigid world
     finetune_steps: int = 140  # optimizer steps on the vegetation world
     scheduler: str = "cosine"  # learning rate per stage: cosine decay to 0 at its last step, or "constant"
+    # True: one stage of pretrain_steps + finetune_steps on the rigid and vegetation worlds together, model
+    # selection on both scenes' validation worlds (the shipped recipe); False: the paper's two stages
+    joint_stage: bool = False
     batch_size: int = 4
     completion_steps: int = 150
     # False: all three image models start from the ImageNet trunk with the same budget (a fair
@@ -140,7 +143,8 @@ def fit_labels(cfg: DemoConfig, seqs: list, log):
 
     for seq in seqs:
         log(f"fitting terrain labels H_t* for {seq.name}")
-        # the physics is dispatch-bound: one batch of all samples costs about as much as one sample
+        # one batch of a sequence's samples (in the kernel a batch costs in proportion to its size: 16
+        # samples of 4 sequences in one batch took as long as 4 batches of 4, BENCHMARKS.md)
         summary = label_dataset(seq, FitConfig(iterations=cfg.label_iterations), GridSpec(cfg.resolution, cfg.grid_size),
                                 horizon=cfg.label_horizon, batch_size=cfg.label_batch, every=cfg.label_every, log=log)
         if summary.n_failed:
@@ -216,13 +220,16 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
         encoder["freeze_backbone"] = cfg.freeze_backbone
     stages = [("pretrain", data[("rigid", "train")], cfg.pretrain_steps),
               ("finetune", data[("vegetation", "train")], cfg.finetune_steps)]
-    scene_of = {"pretrain": "rigid", "finetune": "vegetation"}
+    scene_of = {"pretrain": ("rigid",), "finetune": ("vegetation",), "joint": ("rigid", "vegetation")}
     if init is not None:
         stages = stages[1:]  # the shipped checkpoint already saw the rigid world
+    elif cfg.joint_stage:
+        stages = [("joint", data[("rigid", "train")] + data[("vegetation", "train")],
+                   cfg.pretrain_steps + cfg.finetune_steps)]
     for stage, seqs, steps in stages:
         out = run_root / f"{name}-{stage}"
         log(f"training {name}: {stage} for {steps} steps" + (f" from {init}" if init else ""))
-        val = data.get((scene_of[stage], "val")) or []
+        val = [q for scene in scene_of[stage] for q in data.get((scene, "val")) or []]
         conf = {
             "seed": seed, "out_dir": str(out), "init_from": init, "device": "auto",
             "grid": {"resolution": cfg.resolution, "size": cfg.grid_size},
@@ -259,7 +266,7 @@ def training_curves_figure(run_root: Path, path: Path):
     fig, axes = plt.subplots(1, len(VARIANTS), figsize=(4.6 * len(VARIANTS), 3.4), squeeze=False)
     for ax, name in zip(axes[0], VARIANTS):
         offset = 0
-        for stage in ("pretrain", "finetune"):
+        for stage in ("joint", "pretrain", "finetune"):
             d = Path(run_root) / f"{name}-{stage}"
             if not (d / "train.csv").is_file():
                 continue
@@ -375,11 +382,14 @@ def _write_demo_report(out_dir: Path, cfg: DemoConfig, agg: dict, figures: list,
 
     tables = "\n".join([table_markdown(agg, s) for s in ("rigid", "vegetation") if s in agg] +
                        ([ablation_markdown(agg)] if "vegetation" in agg else []))
+    steps_text = (f"{cfg.pretrain_steps + cfg.finetune_steps} training steps per image model on both scenes at once"
+                  if cfg.joint_stage else
+                  f"{cfg.pretrain_steps} + {cfg.finetune_steps} training steps per image model (rigid, then vegetation)")
     sections = [
         ("What was run", f"Seeds {cfg.seeds}; robot {cfg.robot}; per scene {cfg.train_sequences} train "
                          f"(difficulties {', '.join(str(d) for d in cfg.train_difficulties)}), {cfg.val_sequences} "
                          f"validation and {cfg.test_sequences} test sequence(s), one world each, of {cfg.frames} frames; "
-                         f"{cfg.pretrain_steps} + {cfg.finetune_steps} training steps per image model; "
+                         f"{steps_text}; "
                          f"images {cfg.image_size[0]}x{cfg.image_size[1]}; "
                          f"grid {cfg.grid_size} x {cfg.resolution} m; labels fitted over {cfg.label_horizon} s; "
                          f"evaluation horizon {cfg.eval_horizon} s. Spread (±) is the standard deviation over seeds."),
