@@ -39,3 +39,39 @@ def test_demo_runs_end_to_end_and_writes_metrics(tmp_path):
     assert "training_curves.png" in report
     # resuming does not redo finished steps
     run_demo(tmp_path, cfg)
+
+
+@pytest.mark.parametrize("joint", [False, True])
+def test_training_stages_paper_two_or_one_joint(tmp_path, monkeypatch, joint):
+    """The paper's two stages (rigid, then vegetation from the rigid stage's best checkpoint, each selected
+    on its own scene's validation worlds) or one joint stage on both scenes with both validation sets."""
+    import monoforce.learn.train as train_mod
+    from monoforce.evaluate.demo import DemoConfig, train_variant
+
+    seen = []
+
+    class Result:
+        def __init__(self, out_dir):
+            self.out_dir = out_dir
+
+    def fake_train(conf):
+        seen.append(conf)
+        return Result(conf["out_dir"])
+
+    monkeypatch.setattr(train_mod, "train", fake_train)
+    data = {(scene, split): [tmp_path / f"{scene}-{split}" / "s0"] for scene in ("rigid", "vegetation")
+            for split in ("train", "val")}
+    cfg = DemoConfig(pretrain_steps=7, finetune_steps=5, joint_stage=joint)
+    train_variant(cfg, "monoforce", data, tmp_path / "runs", 0, lambda m: None)
+    names = lambda confs, key: [[p.split("/")[-2] for p in c["data"][key]] for c in confs]  # noqa: E731
+    if joint:
+        assert len(seen) == 1 and seen[0]["optim"]["max_steps"] == 12
+        assert names(seen, "train") == [["rigid-train", "vegetation-train"]]
+        assert names(seen, "val") == [["rigid-val", "vegetation-val"]]
+        assert seen[0]["init_from"] is None
+    else:
+        assert [c["optim"]["max_steps"] for c in seen] == [7, 5]
+        assert names(seen, "train") == [["rigid-train"], ["vegetation-train"]]
+        assert names(seen, "val") == [["rigid-val"], ["vegetation-val"]]
+        assert seen[1]["init_from"].startswith(seen[0]["out_dir"])  # fine-tuned from the rigid stage
+    assert all(c["optim"]["scheduler"] == "cosine" and c["model"]["encoder"]["bev_width"] == 16 for c in seen)
