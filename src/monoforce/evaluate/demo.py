@@ -207,7 +207,8 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
         log(f"note: {name} fine-tunes the shipped checkpoint, which was trained with L_t + L_g + L_tau; "
             "rows are then not an independent comparison")
     loss = dict(VARIANTS[name])
-    # the shipped model's (small, CPU-friendly) architecture for every variant, so rows compare like with like
+    # one small, CPU-friendly architecture for every variant (the shipped model's, with the BEV net and heads at
+    # cfg.bev_width / head_width), so rows compare like with like
     encoder = {"pretrained": True, "fuse_channels": 64, "feature_channels": 32, "depth_min": 1.0, "depth_max": 10.0,
                "depth_step": 0.5, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
                "freeze_backbone": cfg.freeze_backbone,
