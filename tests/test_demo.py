@@ -1,5 +1,6 @@
 """The one-command demo, end to end on a tiny world (about a minute)."""
 import json
+from pathlib import Path
 
 import pytest
 
@@ -30,9 +31,10 @@ def test_demo_runs_end_to_end_and_writes_metrics(tmp_path):
     # checkpoints are selected on held-out worlds; train vs validation curves are in the report
     import yaml
 
-    run = tmp_path / "seed0" / "runs" / "monoforce-finetune"
+    run = tmp_path / "seed0" / "runs" / "monoforce-joint"  # the default: one stage on both scenes
     conf = yaml.safe_load((run / "config.yaml").read_text())
-    assert conf["data"]["val"] and all("vegetation-val" in v for v in conf["data"]["val"])
+    assert {Path(v).parent.name for v in conf["data"]["val"]} == {"rigid-val", "vegetation-val"}
+    assert {Path(v).parent.name for v in conf["data"]["train"]} == {"rigid-train", "vegetation-train"}
     assert conf["data"]["feature_cache"] is True
     assert len((run / "val.csv").read_text().splitlines()) >= 2
     assert (tmp_path / "seed0" / "figures" / "training_curves.png").stat().st_size > 5_000

@@ -6,7 +6,8 @@ Steps (each is skipped when its output already exists, so an interrupted demo re
 2. fit the terrain labels H_t*, W_t through the physics on the training sequences;
 3. train the lidar completion baseline (self-supervised on the lidar heightmaps);
 4. train the image models: MonoForce (L_t + λ_g L_g), LSS (L_g only) and the ablation without L_g
-   — each pretrained on the rigid world and fine-tuned on the vegetation world, as in the paper;
+   — each trained on the rigid and vegetation worlds together (``joint_stage``; or, as in the paper,
+   pretrained on the rigid world and fine-tuned on the vegetation world);
 5. evaluate every terrain source on the rigid and vegetation test splits (Tables I-III);
 6. write figures, ``report.md``/``report.html`` and ``metrics.json``.
 """
@@ -53,9 +54,10 @@ class DemoConfig:
     pretrain_steps: int = 140  # optimizer steps on the rigid world
     finetune_steps: int = 140  # optimizer steps on the vegetation world
     scheduler: str = "cosine"  # learning rate per stage: cosine decay to 0 at its last step, or "constant"
-    # True: one stage of pretrain_steps + finetune_steps on the rigid and vegetation worlds together, model
-    # selection on both scenes' validation worlds (the shipped recipe); False: the paper's two stages
-    joint_stage: bool = False
+    # [choice] True: one stage of pretrain_steps + finetune_steps on the rigid and vegetation worlds together,
+    # model selection on both scenes' validation worlds (the shipped recipe): better than the paper's two
+    # stages (False) on every seed and split over 3 seeds (BENCHMARKS.md), at the same cost
+    joint_stage: bool = True
     batch_size: int = 4
     completion_steps: int = 150
     # False: all three image models start from the ImageNet trunk with the same budget (a fair
@@ -198,7 +200,8 @@ def _shipped_compatible(cfg: DemoConfig) -> str | None:
 
 
 def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: int, log):
-    """Pretrain on the rigid world, fine-tune on the vegetation world; returns the best checkpoint."""
+    """Train one image model: one stage on both scenes (``joint_stage``), or pretrain on the rigid world and
+    fine-tune on the vegetation world; returns the best checkpoint."""
     from ..learn.train import train
 
     # the ablation without L_g never starts from the shipped checkpoint: that one has seen L_g
