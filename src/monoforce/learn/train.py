@@ -316,8 +316,13 @@ def train(config: TrainConfig | dict | str | os.PathLike = "default", *, train_d
     is_main = rank == 0
     threads_before = torch.get_num_threads()
     try:
-        return _train(cfg, device, distributed, rank, world_size, is_main, train_dataset, val_dataset,
-                      encoder_factory, stop_after_steps)
+        result = _train(cfg, device, distributed, rank, world_size, is_main, train_dataset, val_dataset,
+                        encoder_factory, stop_after_steps)
+        if created_group:
+            # every rank reaches the end before any tears the group down: rank 0 still writes its last
+            # checkpoint, and a gloo rank whose peer closes the group mid-exchange aborts (SIGABRT)
+            dist.barrier()
+        return result
     finally:
         torch.set_num_threads(threads_before)
         if created_group:
