@@ -118,3 +118,41 @@ def test_drives_aim_at_a_close_obstacle():
         assert cfg.aim_distance[0] <= dist <= far + 1e-6, (o, dist)
         assert abs(np.angle(np.exp(1j * (np.arctan2(o["y"] - y, o["x"] - x) - yaw)))) < 0.3  # heading at it
         assert _is_free(w, x, y)  # the start itself is clear
+
+
+def test_drives_that_meet_relief_are_redrawn_until_the_base_rises():
+    """``min_rise``: the start and controls are drawn again until the true base height changes by at
+    least ``min_rise`` within ``rise_within`` s (else the largest change is kept); 0 keeps the first draw,
+    so the same seed gives the same drive as without the option."""
+    from monoforce.world import make_world
+
+    w = make_world("rigid", seed=3, size=256)
+    cfg = DriveConfig(duration=4.0, start_margin=4.0)
+    plain = drive(w, "marv", seed=0, config=cfg)
+    assert plain.info["draw"] == 0 and plain.info["draws"] == 1
+
+    def rise(d):  # from the 10 Hz true poses, within the first 3 s
+        z = d.T_world_base_true[:31, 2, 3]
+        return float(np.abs(z - z[0]).max())
+
+    assert rise(plain) == pytest.approx(plain.info["rise_m"], abs=0.03)
+    # met at once: the first draw is kept, the same drive as without the option
+    met = drive(w, "marv", seed=0, config=DriveConfig(**{**cfg.__dict__, "min_rise": 0.5 * plain.info["rise_m"]}))
+    assert met.info["draws"] == 1 and np.array_equal(plain.T_world_base, met.T_world_base)
+    # out of reach: every draw is tried and the one that rises most is kept
+    d = drive(w, "marv", seed=0, config=DriveConfig(**{**cfg.__dict__, "min_rise": 5.0, "redraws": 6}))
+    assert d.info["draws"] == 7 and d.info["draw"] > 0
+    assert rise(d) == pytest.approx(d.info["rise_m"], abs=0.03) and rise(d) > rise(plain) + 0.05
+    assert np.isfinite(d.T_world_base_true).all()
+    # reachable: redrawn until a draw rises by min_rise
+    need = 0.5 * (plain.info["rise_m"] + d.info["rise_m"])
+    r = drive(w, "marv", seed=0, config=DriveConfig(**{**cfg.__dict__, "min_rise": need, "redraws": 6}))
+    assert 1 < r.info["draws"] <= 7 and r.info["draw"] == r.info["draws"] - 1 and r.info["rise_m"] >= need
+
+
+@pytest.mark.parametrize("bad", [{"min_rise": -0.1}, {"rise_within": 0.0}, {"redraws": -1}, {"min_rise": float("nan")}])
+def test_drive_rejects_bad_relief_settings(bad):
+    from monoforce.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="min_rise"):
+        drive(uniform_world(SOIL, size=64), "marv", seed=0, config=DriveConfig(duration=1.0, start_margin=1.0, **bad))

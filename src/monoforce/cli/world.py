@@ -38,17 +38,21 @@ def world():
               help="OBJ mesh used as the rigid ground shape (e.g. terrain-mesh/terrain.obj of the data sample).")
 @click.option("--lidar-beams", default=32, show_default=True, type=click.IntRange(1))
 @click.option("--lidar-azimuths", default=1024, show_default=True, type=click.IntRange(8))
+@click.option("--min-rise", default=0.0, show_default=True, type=click.FloatRange(0.0),
+              help="Drives that meet relief: redraw each drive until its base height changes by this many m "
+                   "within 3 s (DriveConfig.min_rise; 0 = off).")
 def generate(out, sequences, scene, seed, frames, robot, image_size, difficulty, duration, image_every, world_size,
-             support_mesh, lidar_beams, lidar_azimuths):
+             support_mesh, lidar_beams, lidar_azimuths, min_rise):
     """Generate sequences in the ROUGH layout with true terrain maps."""
-    from ..world import LidarConfig, generate_dataset
+    from ..world import DriveConfig, LidarConfig, generate_dataset
 
     hw = _parse_size(image_size)
     t0 = time.perf_counter()
     paths = generate_dataset(out, sequences=sequences, scene=scene, seed=seed, frames=frames, robot=robot,
                              image_size=hw, progress=True, difficulty=difficulty, duration=duration,
                              image_every=image_every, world_size=world_size, support_mesh=support_mesh,
-                             lidar=LidarConfig(beams=lidar_beams, azimuths=lidar_azimuths))
+                             lidar=LidarConfig(beams=lidar_beams, azimuths=lidar_azimuths),
+                             drive_config=DriveConfig(min_rise=min_rise))
     dt = time.perf_counter() - t0
     for p in paths:
         click.echo(str(p))
@@ -56,7 +60,8 @@ def generate(out, sequences, scene, seed, frames, robot, image_size, difficulty,
 
     write_summary(out, {
         "sequences": [Path(p).name for p in paths], "scene": scene, "seed": seed, "frames": frames, "robot": robot,
-        "image_size": list(hw), "difficulty": difficulty, "world_size": world_size, "seconds": dt})
+        "image_size": list(hw), "difficulty": difficulty, "world_size": world_size, "min_rise": min_rise,
+        "seconds": dt})
     click.echo(f"{len(paths)} sequence(s) x {frames} frames in {dt:.1f} s ({dt / (len(paths) * frames):.2f} s/frame); "
                f"summary in {Path(out) / 'summary.json'}")
 

@@ -77,6 +77,10 @@ class DemoConfig:
     difficulty: float = 0.5  # of the validation and test worlds
     train_difficulties: tuple = (0.3, 0.5, 0.7)  # cycled over the training sequences
     world_size: int = 384  # cells per side of each world (38.4 m at 0.1 m; 25.6 m worlds hold a third of the obstacles)
+    # [choice] validation and test drives that meet relief: each is redrawn (up to 8 times) until the true base
+    # height changes by this many m within 3 s (DriveConfig.min_rise), so that on most test samples "the
+    # ground is flat" is wrong (BENCHMARKS.md); training drives are left as drawn (cheaper, and more varied)
+    eval_min_rise: float = 0.3
     lidar_azimuths: int = 512  # columns of the 32-beam scan (the shipped recipe's; H_g* at 0.1 m cells needs no more)
 
     @staticmethod
@@ -112,6 +116,7 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
     world seed, per difficulty); every split and difficulty has its own seeds.
     """
     from ..world import LidarConfig, generate_dataset
+    from ..world.driving import DriveConfig
 
     out = {}
     for scene_k, scene in enumerate(("rigid", "vegetation")):
@@ -133,7 +138,8 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
                     generate_dataset(d, sequences=count, scene=scene, seed=world_seed, frames=cfg.frames,
                                      robot=cfg.robot, image_size=tuple(cfg.image_size), progress=True, difficulty=diff,
                                      duration=cfg.drive_seconds, world_size=cfg.world_size,
-                                     lidar=LidarConfig(azimuths=cfg.lidar_azimuths))
+                                     lidar=LidarConfig(azimuths=cfg.lidar_azimuths),
+                                     drive_config=DriveConfig(min_rise=0.0 if split == "train" else cfg.eval_min_rise))
             out[(scene, split)] = sorted(p for p in d.iterdir() if (p / "meta.yaml").is_file())
     return out
 

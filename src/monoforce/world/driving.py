@@ -45,6 +45,14 @@ class DriveConfig:
         drift_rate: m/s^0.5, random-walk strength of the SLAM position drift (yaw: /10 rad).
         jitter: (m, rad) std of white pose noise.
         start_margin: m kept between the start and the world edge.
+        min_rise: m. **Drives that meet relief**: with a random start and random controls, the start and
+            controls are drawn again (up to ``redraws`` more times) until the true base height changes by
+            at least this much within the first ``rise_within`` s; when no draw does, the draw with the
+            largest change is kept. 0 (default): the first draw. The base height is what a flat-ground
+            prediction holds constant, so this selects drives on which "the ground is flat" is wrong
+            (by the world and drive alone, not by any model's error).
+        rise_within: s from the start over which ``min_rise`` is checked.
+        redraws: extra draws at most (each costs one simulated drive).
     """
 
     duration: float = 15.0
@@ -60,6 +68,9 @@ class DriveConfig:
     drift_rate: float = 0.004
     jitter: tuple = (0.01, 0.002)
     start_margin: float = 10.0
+    min_rise: float = 0.0
+    rise_within: float = 3.0
+    redraws: int = 8
 
 
 @dataclass
@@ -204,19 +215,59 @@ def drive(world: World, robot="marv", seed: int = 0, duration: float | None = No
 
 
 def _drive(world, robot, seed, duration, config, start, controls, dtype):
-    from ..physics import Robot, initial_state, simulate
+    from ..physics import Robot
 
     cfg = config or DriveConfig()
     if duration is not None:
         cfg = DriveConfig(**{**cfg.__dict__, "duration": float(duration)})
     if cfg.duration <= 0 or cfg.dt <= 0 or cfg.rate <= 0:
         raise ConfigError(f"drive: duration, dt and rate must be > 0, got {cfg.duration}, {cfg.dt}, {cfg.rate}")
+    if not (cfg.min_rise >= 0 and cfg.rise_within > 0 and int(cfg.redraws) >= 0):
+        raise ConfigError(f"drive: min_rise must be >= 0 m, rise_within > 0 s and redraws >= 0, got {cfg.min_rise}, "
+                          f"{cfg.rise_within}, {cfg.redraws}")
     per = int(round(1.0 / (cfg.rate * cfg.dt)))
     if abs(per * cfg.dt * cfg.rate - 1.0) > 1e-6:
         raise ConfigError(f"drive: 1/rate ({1 / cfg.rate} s) must be a multiple of dt ({cfg.dt} s)")
     rob = Robot.preset(robot, dtype=dtype) if isinstance(robot, str) else robot.to(dtype=dtype)
     rng = np.random.default_rng(int(seed))
     n = int(round(cfg.duration * cfg.rate))
+
+    terrain = world.to_terrain(dtype=dtype)
+    ext = vegetation_force(world, rob, dtype) if cfg.vegetation_forces else None
+    redraw = start is None and controls is None and cfg.min_rise > 0
+    best, tried = None, 0
+    # a redrawn drive is simulated for its first rise_within s only; the kept one is then simulated whole
+    prefix = int(round(cfg.rise_within * cfg.rate)) if redraw else None
+    for draw in range(1 + (int(cfg.redraws) if redraw else 0)):
+        run = _draw_and_simulate(world, rob, rng, cfg, n, per, start, controls, terrain, ext, dtype, prefix)
+        tried += 1
+        rise = _rise(run[5], run[4], cfg.rise_within, cfg.dt)
+        if best is None or rise > best[0]:
+            best = (rise, draw) + run
+        if not redraw or rise >= cfg.min_rise:
+            break
+    rise, draw, x, y, yaw, aimed, st, traj, ctrl = best
+    if redraw:
+        traj = _simulate_drive(rob, terrain, st, ctrl, per, ext, dtype, cfg.dt)
+    n = ctrl.shape[0]
+    # records at k / rate: k = 0 is the initial state, k > 0 the state after step k * per - 1
+    xs = torch.cat([st.x.reshape(1, 3), traj.x[0, per - 1::per][: n - 1]])
+    Rs = torch.cat([st.R.reshape(1, 3, 3), traj.R[0, per - 1::per][: n - 1]])
+    T_true = np.tile(np.eye(4), (n, 1, 1))
+    T_true[:, :3, :3] = Rs.double().numpy()
+    T_true[:, :3, 3] = xs.double().numpy()
+    stamps = np.arange(n) / cfg.rate
+    T_rec = slam_noise(T_true, stamps, rng, cfg.drift_rate, cfg.jitter)
+    info = {"start": [x, y, yaw], "aimed_at": aimed["type"] if aimed else None, "dt": cfg.dt,
+            "vegetation_forces": cfg.vegetation_forces, "left_map": bool(traj.left_map.any()),
+            "rise_m": round(float(rise), 4), "draw": int(draw), "draws": int(tried)}
+    return Drive(stamps, T_true, T_rec, ctrl.astype(np.float64), (x, y, yaw), aimed, traj, info)
+
+
+def _draw_and_simulate(world, rob, rng, cfg, n, per, start, controls, terrain, ext, dtype, prefix=None):
+    """One draw of start and controls (unless given), simulated (its first ``prefix`` records only, when
+    given): ``(x, y, yaw, aimed, state, traj, ctrl)``."""
+    from ..physics import initial_state
 
     aimed = None
     if start is None:
@@ -235,24 +286,24 @@ def _drive(world, robot, seed, duration, config, start, controls, dtype):
             ctrl[:reach, 1] *= 0.1
     else:
         ctrl = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
-        n = ctrl.shape[0]
-
-    terrain = world.to_terrain(dtype=dtype)
     st = initial_state(rob, terrain, x=x, y=y, yaw=yaw)
+    traj = _simulate_drive(rob, terrain, st, ctrl if prefix is None else ctrl[:prefix], per, ext, dtype, cfg.dt)
+    return x, y, yaw, aimed, st, traj, ctrl
+
+
+def _simulate_drive(rob, terrain, st, ctrl, per, ext, dtype, dt):
+    """The fine-step trajectory of the 10 Hz commands ``ctrl [n, 2]`` held ``per`` steps each."""
+    from ..physics import simulate
+
     fine = torch.as_tensor(np.repeat(ctrl, per, axis=0), dtype=dtype)[None]  # zero-order hold
-    ext = vegetation_force(world, rob, dtype) if cfg.vegetation_forces else None
-    traj = simulate(rob, terrain, fine, dt=cfg.dt, state=st, external_force=ext)
-    # records at k / rate: k = 0 is the initial state, k > 0 the state after step k * per - 1
-    xs = torch.cat([st.x.reshape(1, 3), traj.x[0, per - 1::per][: n - 1]])
-    Rs = torch.cat([st.R.reshape(1, 3, 3), traj.R[0, per - 1::per][: n - 1]])
-    T_true = np.tile(np.eye(4), (n, 1, 1))
-    T_true[:, :3, :3] = Rs.double().numpy()
-    T_true[:, :3, 3] = xs.double().numpy()
-    stamps = np.arange(n) / cfg.rate
-    T_rec = slam_noise(T_true, stamps, rng, cfg.drift_rate, cfg.jitter)
-    info = {"start": [x, y, yaw], "aimed_at": aimed["type"] if aimed else None, "dt": cfg.dt,
-            "vegetation_forces": cfg.vegetation_forces, "left_map": bool(traj.left_map.any())}
-    return Drive(stamps, T_true, T_rec, ctrl.astype(np.float64), (x, y, yaw), aimed, traj, info)
+    return simulate(rob, terrain, fine, dt=dt, state=st, external_force=ext)
+
+
+def _rise(traj, st, within: float, dt: float) -> float:
+    """m: the largest change of the base height from the start within the first ``within`` s."""
+    k = max(1, int(round(within / dt)))
+    z = traj.x[0, :k, 2]
+    return float((z - st.x.reshape(-1)[2]).abs().max()) if z.numel() else 0.0
 
 
 def slam_noise(T_true: np.ndarray, stamps: np.ndarray, rng: np.random.Generator, drift_rate: float = 0.01,
