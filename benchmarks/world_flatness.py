@@ -8,6 +8,7 @@ each source::
 
     .venv/bin/python benchmarks/world_flatness.py --sequences 4 --frames 10 --seeds 0,1
     .venv/bin/python benchmarks/world_flatness.py --preset previous   # the worlds and drives before the change
+    .venv/bin/python benchmarks/world_flatness.py --min-rise 0.3        # drives that meet relief (DriveConfig.min_rise)
 
 ``--preset previous`` rebuilds the earlier scene settings (no terraces, 6 % slopes, fewer rocks/logs/ditches,
 obstacles always replace the grass) and drives (aimed at an obstacle 3-10 m away with probability 0.5).
@@ -37,6 +38,7 @@ def main():
     ap.add_argument("--horizon", type=float, default=5.0)
     ap.add_argument("--work", default="runs/world_flatness")
     ap.add_argument("--scenes", default="rigid,vegetation")
+    ap.add_argument("--min-rise", type=float, default=0.0, help="DriveConfig.min_rise, m (current preset)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
 
@@ -58,8 +60,8 @@ def main():
         for k, scene in enumerate(("rigid", "vegetation")):
             if scene not in a.scenes.split(","):
                 continue
-            d = Path(a.work) / a.preset / f"seed{seed}" / scene
-            scfg, dcfg = None, None
+            d = Path(a.work) / f"{a.preset}-rise{a.min_rise:g}" / f"seed{seed}" / scene
+            scfg, dcfg = None, DriveConfig(min_rise=a.min_rise)
             if a.preset == "previous":
                 scfg = dataclasses.replace(SCENE_CONFIGS[scene], **PREVIOUS_SCENES[scene])
                 dcfg = DriveConfig(aim_probability=0.5, aim_distance=(3.0, 10.0), aim_weights=())
@@ -69,7 +71,7 @@ def main():
                                  scene_config=scfg, drive_config=dcfg)
             splits[scene] = sorted(p for p in d.iterdir() if (p / "meta.yaml").is_file())
         t_gen = time.perf_counter() - t0
-        res = evaluate_splits(splits, Models(robot=robot), Path(a.work) / a.preset / f"seed{seed}" / "eval",
+        res = evaluate_splits(splits, Models(robot=robot), Path(a.work) / f"{a.preset}-rise{a.min_rise:g}" / f"seed{seed}" / "eval",
                               config=EvalConfig(horizon=a.horizon), figures=False)
         out[seed] = res
         for split, rows in res.items():

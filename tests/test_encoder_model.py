@@ -270,6 +270,34 @@ def test_flat_start_outputs_flat_ground_and_still_learns():
     assert after.std() > 1e-6  # no longer a plane
 
 
+
+@pytest.mark.parametrize("beta", [1.0, 50.0])
+def test_height_diff_starts_at_its_init_with_the_slope_its_sharpness_gives(beta):
+    """H_d = softplus(beta x) / beta: an untrained zero-init head outputs height_diff_init for any beta,
+    and the slope of H_d in its logit there is 1 - exp(-beta height_diff_init) (the plain softplus: about
+    height_diff_init itself, so a small H_d barely learns)."""
+    v = 0.01
+    model = build_encoder(tiny_config(zero_init_heads=True, height_diff_init=v, height_diff_beta=beta)).eval()
+    images, K, dist, T = inputs(1)
+    out = model(images, K, dist, T)
+    assert torch.allclose(out["height_diff"], torch.full_like(out["height_diff"], v), atol=1e-6)
+    out["height_diff"].mean().backward()
+    slope = float(model.heads.terrain.out.bias.grad[0])  # d mean(H_d) / d logit bias
+    assert slope == pytest.approx(1.0 - math.exp(-beta * v), rel=1e-3)
+
+
+def test_height_diff_beta_one_is_the_plain_softplus_and_bad_values_are_refused():
+    torch.manual_seed(0)
+    a = build_encoder(tiny_config()).eval()
+    torch.manual_seed(0)
+    b = build_encoder(tiny_config(height_diff_beta=1.0)).eval()
+    images, K, dist, T = inputs(1)
+    ha, hb = a(images, K, dist, T)["height_diff"], b(images, K, dist, T)["height_diff"]
+    assert torch.equal(ha, hb)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="height_diff_beta"):
+            tiny_config(height_diff_beta=bad)
+
 def test_trainer_starts_the_height_head_at_the_robots_ground_level():
     from monoforce.learn.config import config_from_dict
     from monoforce.learn.train import build_model

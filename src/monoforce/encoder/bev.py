@@ -75,7 +75,8 @@ class TerrainHeads(nn.Module):
     """Heads on the BEV features: H_g, H_d, H_t = H_g - H_d, stiffness, damping, friction.
 
     * ``height_geom`` H_g (m): linear output (unbounded; the lidar target fixes its scale).
-    * ``height_diff`` H_d >= 0 (m): softplus, initialised to ``height_diff_init``.
+    * ``height_diff`` H_d >= 0 (m): ``softplus(β x) / β`` (β = ``height_diff_beta``), initialised to
+      ``height_diff_init``.
     * ``height_terrain`` H_t = H_g - H_d (m), never above H_g.
     * ``stiffness`` / ``damping`` / ``friction``: ``lo + sigmoid(x) (hi - lo)``, or the same in
       log space (``exp(log lo + sigmoid(x) (log hi - log lo))``) for properties in ``log_scale``;
@@ -89,8 +90,9 @@ class TerrainHeads(nn.Module):
 
     def __init__(self, cin: int, hidden: int, ranges: dict[str, tuple[float, float]], log_scale=("stiffness", "damping"),
                  height_diff_init: float = 0.05, property_init: dict[str, float] | None = None,
-                 height_init: float = 0.0, zero_init: bool = False):
+                 height_init: float = 0.0, zero_init: bool = False, height_diff_beta: float = 1.0):
         super().__init__()
+        self.height_diff_beta = float(height_diff_beta)
         self.geom = Head(cin, hidden, 1)
         self.terrain = Head(cin + 1, hidden, 4)  # H_d, stiffness, damping, friction
         nn.init.constant_(self.geom.out.bias, float(height_init))
@@ -101,7 +103,8 @@ class TerrainHeads(nn.Module):
             nn.init.zeros_(self.terrain.out.weight)
         with torch.no_grad():
             self.terrain.out.bias.zero_()
-            self.terrain.out.bias[0] = softplus_inverse(max(height_diff_init, 1e-4))
+            beta = self.height_diff_beta
+            self.terrain.out.bias[0] = softplus_inverse(beta * max(height_diff_init, 1e-4)) / beta
         self.names = ("stiffness", "damping", "friction")
         hi = torch.tensor([ranges[n][1] for n in self.names], dtype=torch.float64)
         # A range starting at 0 gets the floor 1e-3 * hi so every property stays strictly positive
@@ -140,7 +143,7 @@ class TerrainHeads(nn.Module):
     def forward(self, feats: torch.Tensor) -> dict[str, torch.Tensor]:
         h_g = self.geom(feats)  # [B, 1, H, W]
         t = self.terrain(torch.cat([feats, h_g], 1))
-        h_d = F.softplus(t[:, :1])
+        h_d = F.softplus(t[:, :1], beta=self.height_diff_beta)
         props = self.squash(t[:, 1:])
         return {
             "height_geom": h_g[:, 0],

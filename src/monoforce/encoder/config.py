@@ -92,6 +92,10 @@ class EncoderConfig:
             outputs exactly ``height_init``, ``height_diff_init`` and ``property_init`` everywhere
             (the "flat ground" baseline) and training starts from it.
         height_diff_init: initial H_d (m) the softplus head outputs at zero input.
+        height_diff_beta: sharpness β of ``H_d = softplus(β x) / β`` (1: the plain softplus). At a small
+            ``height_diff_init`` the plain softplus sits in its flat tail, where its slope equals H_d
+            (0.01 at 0.01 m), so H_d barely learns from L_t and H_t stays at H_g (docs/training.md,
+            Diagnosis item 7); the slope at the start is ``1 - exp(-β height_diff_init)``.
         property_init: ``{name: value}`` the property heads output at zero input; None: mid-range
             (``monoforce.model.build_encoder`` fills the physics' firm-ground defaults).
     """
@@ -124,6 +128,7 @@ class EncoderConfig:
     height_init: float = 0.0
     zero_init_heads: bool = False
     height_diff_init: float = 0.05
+    height_diff_beta: float = 1.0
     property_init: dict | None = None
 
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
@@ -137,6 +142,8 @@ class EncoderConfig:
         self.image_mean = tuple(float(s) for s in self.image_mean)
         self.image_std = tuple(float(s) for s in self.image_std)
         self.log_scale_properties = tuple(self.log_scale_properties)
+        if not (math.isfinite(float(self.height_diff_beta)) and float(self.height_diff_beta) > 0):
+            raise ConfigError(f"EncoderConfig.height_diff_beta must be a finite number > 0, got {self.height_diff_beta}")
         h, w = self.image_size
         if len(self.image_size) != 2 or h % 32 or w % 32 or h <= 0 or w <= 0:
             raise ConfigError(f"EncoderConfig.image_size must be (h, w) positive multiples of 32, got {self.image_size}")

@@ -53,7 +53,8 @@ class TerrainEncoder(nn.Module):
         self.property_ranges = config.resolved_property_ranges()
         self.heads = TerrainHeads(config.bev_width, config.head_width, self.property_ranges,
                                   config.log_scale_properties, config.height_diff_init,
-                                  config.resolved_property_init(), config.height_init, config.zero_init_heads)
+                                  config.resolved_property_init(), config.height_init, config.zero_init_heads,
+                                  config.height_diff_beta)
         self.register_buffer("image_mean", torch.tensor(config.image_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(config.image_std).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("depth_bins", depth_bins(config.depth_min, config.depth_max, config.depth_step),

@@ -74,13 +74,15 @@ class DemoConfig:
     # same held-out error at 300 steps, BENCHMARKS.md): the time goes into more optimizer steps
     bev_width: int = 16
     head_width: int = 16
+    height_diff_beta: float = 1.0  # sharpness of the H_d softplus (EncoderConfig.height_diff_beta)
     difficulty: float = 0.5  # of the validation and test worlds
     train_difficulties: tuple = (0.3, 0.5, 0.7)  # cycled over the training sequences
     world_size: int = 384  # cells per side of each world (38.4 m at 0.1 m; 25.6 m worlds hold a third of the obstacles)
     # [choice] validation and test drives that meet relief: each is redrawn (up to 8 times) until the true base
     # height changes by this many m within 3 s (DriveConfig.min_rise), so that on most test samples "the
-    # ground is flat" is wrong (BENCHMARKS.md); training drives are left as drawn (cheaper, and more varied)
+    # ground is flat" is wrong (BENCHMARKS.md)
     eval_min_rise: float = 0.3
+    train_min_rise: float = 0.0  # the same for the training drives (0: as drawn)
     lidar_azimuths: int = 512  # columns of the 32-beam scan (the shipped recipe's; H_g* at 0.1 m cells needs no more)
 
     @staticmethod
@@ -127,6 +129,7 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
                 out[(scene, split)] = []
                 continue
             diffs = list(cfg.train_difficulties) if split == "train" else [cfg.difficulty]
+            drives = DriveConfig(min_rise=cfg.train_min_rise if split == "train" else cfg.eval_min_rise)
             groups = [(diff, sum(1 for k in range(n) if k % len(diffs) == g)) for g, diff in enumerate(diffs)]
             if not _complete(d, n):
                 for g, (diff, count) in enumerate(groups):
@@ -139,7 +142,7 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
                                      robot=cfg.robot, image_size=tuple(cfg.image_size), progress=True, difficulty=diff,
                                      duration=cfg.drive_seconds, world_size=cfg.world_size,
                                      lidar=LidarConfig(azimuths=cfg.lidar_azimuths),
-                                     drive_config=DriveConfig(min_rise=0.0 if split == "train" else cfg.eval_min_rise))
+                                     drive_config=drives)
             out[(scene, split)] = sorted(p for p in d.iterdir() if (p / "meta.yaml").is_file())
     return out
 
@@ -222,6 +225,8 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
                "depth_step": 0.5, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
                "freeze_backbone": cfg.freeze_backbone,
                "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01}
+    if cfg.height_diff_beta != 1.0:  # only when set, so demo runs written before the option still resume
+        encoder["height_diff_beta"] = cfg.height_diff_beta
     if init is not None:
         from ..model import load_checkpoint
 
