@@ -294,7 +294,7 @@ def test_height_diff_beta_one_is_the_plain_softplus_and_bad_values_are_refused()
     images, K, dist, T = inputs(1)
     ha, hb = a(images, K, dist, T)["height_diff"], b(images, K, dist, T)["height_diff"]
     assert torch.equal(ha, hb)
-    for bad in (0.0, -1.0, float("nan"), float("inf")):
+    for bad in (0.0, -1.0, float("nan"), float("inf"), "steep"):
         with pytest.raises(ConfigError, match="height_diff_beta"):
             tiny_config(height_diff_beta=bad)
 

@@ -142,8 +142,13 @@ class EncoderConfig:
         self.image_mean = tuple(float(s) for s in self.image_mean)
         self.image_std = tuple(float(s) for s in self.image_std)
         self.log_scale_properties = tuple(self.log_scale_properties)
-        if not (math.isfinite(float(self.height_diff_beta)) and float(self.height_diff_beta) > 0):
-            raise ConfigError(f"EncoderConfig.height_diff_beta must be a finite number > 0, got {self.height_diff_beta}")
+        try:
+            beta = float(self.height_diff_beta)
+        except (TypeError, ValueError):
+            beta = float("nan")
+        if not (math.isfinite(beta) and beta > 0):
+            raise ConfigError(f"EncoderConfig.height_diff_beta must be a finite number > 0, got {self.height_diff_beta!r}")
+        self.height_diff_beta = beta
         h, w = self.image_size
         if len(self.image_size) != 2 or h % 32 or w % 32 or h <= 0 or w <= 0:
             raise ConfigError(f"EncoderConfig.image_size must be (h, w) positive multiples of 32, got {self.image_size}")
