@@ -38,7 +38,7 @@ def main():
     ap.add_argument("--horizon", type=float, default=5.0)
     ap.add_argument("--work", default="runs/world_flatness")
     ap.add_argument("--scenes", default="rigid,vegetation")
-    ap.add_argument("--min-rise", type=float, default=0.0, help="DriveConfig.min_rise, m (current preset)")
+    ap.add_argument("--min-rise", type=float, default=0.0, help="DriveConfig.min_rise, m")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
 
@@ -57,21 +57,22 @@ def main():
     for seed in [int(s) for s in a.seeds.split(",")]:
         splits = {}
         t0 = time.perf_counter()
+        run_dir = Path(a.work) / f"{a.preset}-rise{a.min_rise:g}" / f"seed{seed}"
         for k, scene in enumerate(("rigid", "vegetation")):
             if scene not in a.scenes.split(","):
                 continue
-            d = Path(a.work) / f"{a.preset}-rise{a.min_rise:g}" / f"seed{seed}" / scene
+            d = run_dir / scene
             scfg, dcfg = None, DriveConfig(min_rise=a.min_rise)
             if a.preset == "previous":
                 scfg = dataclasses.replace(SCENE_CONFIGS[scene], **PREVIOUS_SCENES[scene])
-                dcfg = DriveConfig(aim_probability=0.5, aim_distance=(3.0, 10.0), aim_weights=())
+                dcfg = DriveConfig(aim_probability=0.5, aim_distance=(3.0, 10.0), aim_weights=(), min_rise=a.min_rise)
             if not d.exists():
                 generate_dataset(d, sequences=a.sequences, scene=scene, seed=1000 * seed + 100 * k + 10, frames=a.frames,
                                  image_size=(96, 160), duration=a.frames / 10 + a.horizon + 1.0, progress=False,
                                  scene_config=scfg, drive_config=dcfg)
             splits[scene] = sorted(p for p in d.iterdir() if (p / "meta.yaml").is_file())
         t_gen = time.perf_counter() - t0
-        res = evaluate_splits(splits, Models(robot=robot), Path(a.work) / f"{a.preset}-rise{a.min_rise:g}" / f"seed{seed}" / "eval",
+        res = evaluate_splits(splits, Models(robot=robot), run_dir / "eval",
                               config=EvalConfig(horizon=a.horizon), figures=False)
         out[seed] = res
         for split, rows in res.items():

@@ -158,3 +158,16 @@ def test_resuming_a_finished_run_is_a_no_op(tmp_path):
     # a different model config in the same out_dir is refused instead of silently mixing runs
     with pytest.raises(ConfigError, match="different model"):
         train(tiny_config(tmp_path, optim={"epochs": 1}, model={"robot": "husky"}), **kw)
+
+
+def test_resume_reads_an_encoder_key_the_run_left_out_as_its_default():
+    """A run written before an encoder option existed (the key absent from its saved config) matches a config
+    that sets the option to its default, and not one that sets another value."""
+    from monoforce.learn.train import _with_encoder_defaults
+
+    saved = {"robot": "marv", "encoder": {"bev_width": 16}}
+    assert _with_encoder_defaults(saved) == _with_encoder_defaults(
+        {"robot": "marv", "encoder": {"bev_width": 16, "height_diff_beta": 1.0}})
+    assert _with_encoder_defaults(saved) != _with_encoder_defaults(
+        {"robot": "marv", "encoder": {"bev_width": 16, "height_diff_beta": 50.0}})
+    assert _with_encoder_defaults(saved) != _with_encoder_defaults({"robot": "husky", "encoder": {"bev_width": 16}})

@@ -117,8 +117,7 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
     Training sequences cycle through ``cfg.train_difficulties`` (one ``generate_dataset`` call, and
     world seed, per difficulty); every split and difficulty has its own seeds.
     """
-    from ..world import LidarConfig, generate_dataset
-    from ..world.driving import DriveConfig
+    from ..world import DriveConfig, LidarConfig, generate_dataset
 
     out = {}
     for scene_k, scene in enumerate(("rigid", "vegetation")):
@@ -224,9 +223,8 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
     encoder = {"pretrained": True, "fuse_channels": 64, "feature_channels": 32, "depth_min": 1.0, "depth_max": 10.0,
                "depth_step": 0.5, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
                "freeze_backbone": cfg.freeze_backbone,
-               "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01}
-    if cfg.height_diff_beta != 1.0:  # only when set, so demo runs written before the option still resume
-        encoder["height_diff_beta"] = cfg.height_diff_beta
+               "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01,
+               "height_diff_beta": cfg.height_diff_beta}
     if init is not None:
         from ..model import load_checkpoint
 

@@ -382,12 +382,27 @@ def _configure_process(cfg) -> None:
     seed_everything(cfg.seed)
 
 
+def _with_encoder_defaults(model: dict | None) -> dict | None:
+    """The ``model`` section of a config with every encoder key it leaves out set to its
+    :class:`~monoforce.encoder.config.EncoderConfig` default: a key a run did not set means its default, so a
+    run written before a new encoder option existed resumes with that option at its default."""
+    import dataclasses
+
+    from ..encoder.config import EncoderConfig
+
+    if not isinstance(model, dict) or not isinstance(model.get("encoder"), dict):
+        return model
+    defaults = {f.name: f.default for f in dataclasses.fields(EncoderConfig) if f.default is not dataclasses.MISSING}
+    return {**model, "encoder": {**defaults, **model["encoder"]}}
+
+
 def _resume(path: Path, cfg, model, optimizer, scheduler, rank: int) -> _Progress:
     """Restore model, optimizer, scheduler and this rank's RNG state from ``last.pt``."""
     from ..utils.torchfile import load_torch_file  # weights_only: plain data, never code
 
     ckpt = load_torch_file(path, "training checkpoint")
-    if ckpt.get("config", {}).get("model") != cfg.to_dict()["model"] or ckpt.get("grid") != {
+    if _with_encoder_defaults(ckpt.get("config", {}).get("model")) != _with_encoder_defaults(cfg.to_dict()["model"]) \
+            or ckpt.get("grid") != {
             "resolution": cfg.grid.resolution, "size": cfg.grid.size}:
         raise ConfigError(f"{path} was written with a different model/grid config; "
                           f"use another out_dir or set resume: false")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -237,18 +238,18 @@ def _drive(world, robot, seed, duration, config, start, controls, dtype):
     redraw = start is None and controls is None and cfg.min_rise > 0
     best, tried = None, 0
     # a redrawn drive is simulated for its first rise_within s only; the kept one is then simulated whole
+    # (from its start, so that it is the same drive as without redraws, bit for bit)
     prefix = int(round(cfg.rise_within * cfg.rate)) if redraw else None
-    for draw in range(1 + (int(cfg.redraws) if redraw else 0)):
-        run = _draw_and_simulate(world, rob, rng, cfg, n, per, start, controls, terrain, ext, dtype, prefix)
+    for k in range(1 + (int(cfg.redraws) if redraw else 0)):
+        d = _draw_and_simulate(world, rob, rng, cfg, n, per, start, controls, terrain, ext, dtype, prefix)
         tried += 1
-        rise = _rise(run[5], run[4], cfg.rise_within, cfg.dt)
-        if best is None or rise > best[0]:
-            best = (rise, draw) + run
-        if not redraw or rise >= cfg.min_rise:
+        if best is None or d.rise > best[1].rise:
+            best = (k, d)
+        if not redraw or d.rise >= cfg.min_rise:
             break
-    rise, draw, x, y, yaw, aimed, st, traj, ctrl = best
-    if redraw:
-        traj = _simulate_drive(rob, terrain, st, ctrl, per, ext, dtype, cfg.dt)
+    draw, d = best
+    x, y, yaw, aimed, st, ctrl, rise = d.x, d.y, d.yaw, d.aimed, d.state, d.controls, d.rise
+    traj = _simulate_drive(rob, terrain, st, ctrl, per, ext, dtype, cfg.dt) if redraw else d.trajectory
     n = ctrl.shape[0]
     # records at k / rate: k = 0 is the initial state, k > 0 the state after step k * per - 1
     xs = torch.cat([st.x.reshape(1, 3), traj.x[0, per - 1::per][: n - 1]])
@@ -264,9 +265,22 @@ def _drive(world, robot, seed, duration, config, start, controls, dtype):
     return Drive(stamps, T_true, T_rec, ctrl.astype(np.float64), (x, y, yaw), aimed, traj, info)
 
 
-def _draw_and_simulate(world, rob, rng, cfg, n, per, start, controls, terrain, ext, dtype, prefix=None):
+class _Draw(NamedTuple):
+    """One drawn start and command sequence, simulated (perhaps only its first seconds)."""
+
+    x: float
+    y: float
+    yaw: float
+    aimed: dict | None
+    state: object  # physics State at the start
+    trajectory: object  # physics Trajectory
+    controls: np.ndarray  # [n, 2] (v m/s, w rad/s) at the record rate
+    rise: float  # m: largest base height change from the start within rise_within s
+
+
+def _draw_and_simulate(world, rob, rng, cfg, n, per, start, controls, terrain, ext, dtype, prefix=None) -> _Draw:
     """One draw of start and controls (unless given), simulated (its first ``prefix`` records only, when
-    given): ``(x, y, yaw, aimed, state, traj, ctrl)``."""
+    given)."""
     from ..physics import initial_state
 
     aimed = None
@@ -288,7 +302,7 @@ def _draw_and_simulate(world, rob, rng, cfg, n, per, start, controls, terrain, e
         ctrl = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
     st = initial_state(rob, terrain, x=x, y=y, yaw=yaw)
     traj = _simulate_drive(rob, terrain, st, ctrl if prefix is None else ctrl[:prefix], per, ext, dtype, cfg.dt)
-    return x, y, yaw, aimed, st, traj, ctrl
+    return _Draw(x, y, yaw, aimed, st, traj, ctrl, _rise(traj, st, cfg.rise_within, cfg.dt))
 
 
 def _simulate_drive(rob, terrain, st, ctrl, per, ext, dtype, dt):
