@@ -77,3 +77,54 @@ def test_training_stages_paper_two_or_one_joint(tmp_path, monkeypatch, joint):
         assert names(seen, "val") == [["rigid-val"], ["vegetation-val"]]
         assert seen[1]["init_from"].startswith(seen[0]["out_dir"])  # fine-tuned from the rigid stage
     assert all(c["optim"]["scheduler"] == "cosine" and c["model"]["encoder"]["bev_width"] == 16 for c in seen)
+
+
+def test_training_worlds_can_have_fewer_frames_than_the_test_worlds(tmp_path, monkeypatch):
+    """``train_frames`` sets the frames of the training sequences only (more worlds for the same labelled
+    frames); validation and test keep ``frames``; every split's drives are generated once."""
+    import monoforce.world as world_mod
+    from monoforce.evaluate.demo import DemoConfig, generate_worlds
+
+    calls = []
+
+    def fake_generate(out_dir, sequences, frames, **kw):
+        calls.append((Path(out_dir).name, sequences, frames))
+        for k in range(sequences):
+            seq = Path(out_dir) / f"s{len(calls)}_{k}"
+            seq.mkdir(parents=True)
+            (seq / "meta.yaml").write_text("{}")
+
+    monkeypatch.setattr(world_mod, "generate_dataset", fake_generate)
+    cfg = DemoConfig(train_sequences=6, val_sequences=2, test_sequences=3, frames=4, train_frames=1,
+                     train_difficulties=(0.3, 0.7))
+    out = generate_worlds(cfg, tmp_path, 0, lambda m: None)
+    frames = {}
+    for name, n, f in calls:
+        frames.setdefault(name, set()).add(f)
+    assert frames == {f"{s}-{p}": {1 if p == "train" else 4} for s in ("rigid", "vegetation")
+                      for p in ("train", "val", "test")}
+    assert sum(n for name, n, _ in calls if name == "rigid-train") == 6
+    assert [len(out[("rigid", p)]) for p in ("train", "val", "test")] == [6, 2, 3]
+    assert DemoConfig().frames_of("train") == DemoConfig().frames == 4  # None: the same as the others
+    calls.clear()
+    generate_worlds(cfg, tmp_path, 0, lambda m: None)  # complete: nothing is generated again
+    assert calls == []
+
+
+def test_the_depth_stride_reaches_every_image_model(tmp_path, monkeypatch):
+    import monoforce.learn.train as train_mod
+    from monoforce.evaluate.demo import DemoConfig, train_variant
+
+    seen = []
+
+    class Result:
+        def __init__(self, out_dir):
+            self.out_dir = out_dir
+
+    monkeypatch.setattr(train_mod, "train", lambda conf: seen.append(conf) or Result(conf["out_dir"]))
+    data = {(scene, split): [tmp_path / f"{scene}-{split}" / "s0"] for scene in ("rigid", "vegetation")
+            for split in ("train", "val")}
+    cfg = DemoConfig(feature_stride=8, lift_upsample=2)
+    for name in ("monoforce", "lss_geom", "monoforce_no_geom"):
+        train_variant(cfg, name, data, tmp_path / "runs", 0, lambda m: None)
+    assert [(c["model"]["encoder"]["feature_stride"], c["model"]["encoder"]["lift_upsample"]) for c in seen] == [(8, 2)] * 3

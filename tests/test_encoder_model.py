@@ -336,3 +336,40 @@ def test_lift_upsample_fills_more_bev_cells_and_keeps_paths_equal():
         assert torch.allclose(b[k], c[k], atol=1e-5), k
     with pytest.raises(ConfigError, match="lift_upsample"):
         tiny_config(lift_upsample=3)
+
+
+def test_stride_8_predicts_a_depth_distribution_per_8_pixels():
+    """feature_stride = 8: the trunk's stride-8 map is fused in, so there are 4x the depth distributions
+    (and rays) of stride 16 over the same image; the cached-trunk path equals the image path, a
+    checkpoint rebuilds the extra fusion block, and bad strides or mismatched features are named errors."""
+    images, K, dist, T = inputs(2)
+    s16 = build_encoder(tiny_config(freeze_backbone=True)).eval()
+    s8 = build_encoder(tiny_config(feature_stride=8, freeze_backbone=True)).eval()
+    with torch.no_grad():
+        a = s16(images, K, dist, T, return_aux=True)
+        b = s8(images, K, dist, T, return_aux=True)
+        maps = s8.trunk_features(images)
+        c = s8(None, K, dist, T, trunk_features=maps, return_aux=True)
+    assert a["depth"].shape[-2:] == (4, 6) and b["depth"].shape[-2:] == (8, 12)
+    assert [tuple(f.shape[2:]) for f in maps] == [(40, 8, 12), (112, 4, 6), (320, 2, 3)]
+    # the stride-16 and stride-32 maps are the same trunk's: stride 8 only adds a map
+    for f, g in zip(maps[1:], s16.trunk_features(images)):
+        assert f.shape == g.shape
+    assert s8.frustum_points(K, dist, T).shape[3:5] == (8, 12)
+    assert b["bev_mass"].sum() > 3.5 * a["bev_mass"].sum()  # one unit of depth mass per ray, 4x the rays
+    for k in OUTPUT_KEYS:
+        assert torch.equal(b[k], c[k]), k
+    check_outputs(b, s8, 2, 32)
+    again = TerrainEncoder.from_checkpoint(s8.checkpoint()).eval()
+    with torch.no_grad():
+        d = again(images, K, dist, T)
+    for k in OUTPUT_KEYS:
+        assert torch.equal(b[k], d[k]), k
+    with pytest.raises(ConfigError, match="feature_stride"):
+        tiny_config(feature_stride=4)
+    with pytest.raises(ConfigError, match="lift_upsample"):
+        tiny_config(feature_stride=8, lift_upsample=16)
+    with pytest.raises(ShapeError, match="feature_stride 8"):
+        s8(None, K, dist, T, trunk_features=s16.trunk_features(images))
+    with pytest.raises(ShapeError, match=r"trunk_features\[0\]"):
+        s8(None, K, dist, T, trunk_features=(maps[1], maps[1], maps[2]))

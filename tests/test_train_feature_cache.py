@@ -34,10 +34,10 @@ def toy_seqs(tmp_path_factory):
     return [write_toy_sequence(root / f"seq{i}", frames=4, pose_frames=30, seed=i) for i in range(2)]
 
 
-def _cfg(**data):
+def _cfg(encoder=None, **data):
     return config_from_dict({"seed": 0, "device": "cpu", "grid": GRID,
                              "data": {"train": ["unused"], "image_size": IMAGE, "horizon": 2.0, **data},
-                             "model": {"encoder": FROZEN}})
+                             "model": {"encoder": {**FROZEN, **(encoder or {})}}})
 
 
 def _batch(seqs, cfg, n=3):
@@ -49,9 +49,10 @@ def _grads(model):
     return {n: p.grad.clone() for n, p in model.encoder.named_parameters() if p.grad is not None}
 
 
-def test_cached_and_uncached_forward_give_the_same_loss_and_gradients(toy_seqs):
+@pytest.mark.parametrize("feature_stride", [16, 8])
+def test_cached_and_uncached_forward_give_the_same_loss_and_gradients(toy_seqs, feature_stride):
     torch.manual_seed(0)
-    cfg = _cfg()
+    cfg = _cfg(encoder={"feature_stride": feature_stride})
     model = build_model(cfg).train()
     assert not model.encoder.cam_encoder.trunk.training  # a frozen trunk stays in eval mode (BN stats, no drop)
     batch = _batch(toy_seqs, cfg)

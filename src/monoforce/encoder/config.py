@@ -64,9 +64,12 @@ class EncoderConfig:
 
     Lift (depth bins, camera z-depth along the optical axis)
         depth_min, depth_max, depth_step: bin centres ``depth_min + k * depth_step < depth_max``, m.
+        feature_stride: s, pixels per depth distribution (16: the trunk's stride-16 map with stride 32
+            fused in, as LSS; 8: that result fused once more with the trunk's stride-8 map, 4x the
+            depth distributions, a ray per 8 x 8 pixels).
         lift_upsample: u, bilinear upsampling of the depth distributions and features before the
-            splat (1, 2, 4, 8 or 16): the frustum then has one ray per ``16 / u`` pixels instead of one
-            per stride-16 feature cell. A 96 x 160 image has 6 x 10 feature cells, far fewer rays than
+            splat (a divisor of ``feature_stride``): the frustum then has one ray per ``s / u`` pixels
+            instead of one per feature cell. A 96 x 160 image has 6 x 10 feature cells, far fewer rays than
             0.1 m BEV cells they cover; upsampling fills the BEV grid (interpolated distributions
             are still distributions).
 
@@ -133,7 +136,7 @@ class EncoderConfig:
 
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
 
-    feature_stride: int = 16  # fixed by the trunk (stride-16 output); not configurable
+    feature_stride: int = 16
 
     def __post_init__(self):
         if isinstance(self.augmentation, dict):
@@ -152,11 +155,13 @@ class EncoderConfig:
         h, w = self.image_size
         if len(self.image_size) != 2 or h % 32 or w % 32 or h <= 0 or w <= 0:
             raise ConfigError(f"EncoderConfig.image_size must be (h, w) positive multiples of 32, got {self.image_size}")
-        if self.feature_stride != 16:
-            raise ConfigError(f"EncoderConfig.feature_stride is fixed at 16 by the trunk, got {self.feature_stride}")
+        if self.feature_stride not in (8, 16):
+            raise ConfigError(f"EncoderConfig.feature_stride must be 8 or 16 (the trunk's endpoints the depth "
+                              f"head reads), got {self.feature_stride}")
         if int(self.lift_upsample) < 1 or self.feature_stride % int(self.lift_upsample):
             raise ConfigError(f"EncoderConfig.lift_upsample must divide the feature stride {self.feature_stride} "
-                              f"(1, 2, 4, 8, 16), got {self.lift_upsample}")
+                              f"({[u for u in (1, 2, 4, 8, 16) if self.feature_stride % u == 0]}), "
+                              f"got {self.lift_upsample}")
         self.lift_upsample = int(self.lift_upsample)
         if not (0 < self.depth_min < self.depth_max) or not self.depth_step > 0:
             raise ConfigError(
@@ -189,7 +194,7 @@ class EncoderConfig:
 
     @property
     def feature_size(self) -> tuple[int, int]:
-        """(fh, fw) of the stride-16 feature map."""
+        """(fh, fw) of the feature map the depth distributions are predicted on (``feature_stride``)."""
         return self.image_size[0] // self.feature_stride, self.image_size[1] // self.feature_stride
 
     def resolved_property_ranges(self) -> dict[str, tuple[float, float]]:

@@ -8,7 +8,7 @@ import torch.nn as nn
 
 from ..errors import ShapeError
 from ..utils.checks import check_shape
-from .backbone import CamEncoder
+from .backbone import TRUNK_CHANNELS, CamEncoder
 from .bev import BEVNet, ResBlock, TerrainHeads
 from .config import EncoderConfig
 from .frustum import check_camera_inputs, depth_bins, frustum, frustum_to_map
@@ -44,7 +44,7 @@ class TerrainEncoder(nn.Module):
         self.grid = config.grid
         D, C = config.num_depth_bins, config.feature_channels
         self.cam_encoder = CamEncoder(D, C, config.fuse_channels, pretrained=config.pretrained,
-                                      drop_connect_rate=config.drop_connect_rate)
+                                      drop_connect_rate=config.drop_connect_rate, stride=config.feature_stride)
         if config.freeze_backbone:
             for p in self.cam_encoder.trunk.parameters():
                 p.requires_grad_(False)
@@ -115,16 +115,21 @@ class TerrainEncoder(nn.Module):
         return self
 
     def trunk_features(self, images: torch.Tensor):
-        """``images [B, N, 3, h, w]`` 0..1 -> the trunk's ``f16 [B, N, 112, h/16, w/16]`` and
-        ``f32 [B, N, 320, h/32, w/32]`` (contiguous). With a frozen trunk these depend on the image
-        only: compute them once and pass them to :meth:`forward` as ``trunk_features``."""
+        """``images [B, N, 3, h, w]`` 0..1 -> the trunk's maps, contiguous: ``(f16 [B, N, 112, h/16,
+        w/16], f32 [B, N, 320, h/32, w/32])``, preceded by ``f8 [B, N, 40, h/8, w/8]`` when
+        ``config.feature_stride`` is 8. With a frozen trunk these depend on the image only: compute
+        them once and pass them to :meth:`forward` as ``trunk_features``."""
         B, N = images.shape[:2]
         x = images.reshape(B * N, *images.shape[2:])
         x = (x - self.image_mean.to(x.dtype)) / self.image_std.to(x.dtype)
         if self.config.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        f16, f32 = self.cam_encoder.trunk(x)
-        return (f16.contiguous().view(B, N, *f16.shape[1:]), f32.contiguous().view(B, N, *f32.shape[1:]))
+        return tuple(f.contiguous().view(B, N, *f.shape[1:]) for f in self.cam_encoder.trunk(x))
+
+    def trunk_feature_shapes(self, batch: int, cams: int) -> list[tuple]:
+        """The shapes :meth:`trunk_features` returns for ``batch`` x ``cams`` images."""
+        h, w = self.config.image_size
+        return [(batch, cams, TRUNK_CHANNELS[s], h // s, w // s) for s in self.cam_encoder.trunk.endpoints]
 
     def encode_images(self, images: torch.Tensor | None = None, trunk_features=None):
         """``images [B, N, 3, h, w]`` 0..1 (or precomputed ``trunk_features``, see :meth:`trunk_features`)
@@ -133,14 +138,11 @@ class TerrainEncoder(nn.Module):
             if images is None:
                 raise ShapeError("encode_images needs images [B, N, 3, h, w] or trunk_features")
             trunk_features = self.trunk_features(images)
-        f16, f32 = trunk_features
-        B, N = f16.shape[:2]
-        f16 = f16.reshape(B * N, *f16.shape[2:])
-        f32 = f32.reshape(B * N, *f32.shape[2:])
+        B, N = trunk_features[0].shape[:2]
+        maps = [f.reshape(B * N, *f.shape[2:]) for f in trunk_features]
         if self.config.channels_last:
-            f16 = f16.contiguous(memory_format=torch.channels_last)
-            f32 = f32.contiguous(memory_format=torch.channels_last)
-        logits, feats = self.cam_encoder.head(f16, f32)
+            maps = [f.contiguous(memory_format=torch.channels_last) for f in maps]
+        logits, feats = self.cam_encoder.head(*maps)
         depth = logits.softmax(1)
         fh, fw = depth.shape[-2:]
         return depth.view(B, N, -1, fh, fw), feats.view(B, N, -1, fh, fw)
@@ -165,8 +167,9 @@ class TerrainEncoder(nn.Module):
             splat_method: ``"index"`` (fast, default) or ``"cumsum"`` (LSS reference, for checks).
             return_aux: also return ``depth [B, N, D, fh, fw]`` (probabilities), ``bev_mass
                 [B, Z, S, S]`` (depth mass per voxel) and ``bev_height [B, Z, S, S]`` m (expected height).
-            trunk_features: ``(f16 [B, N, 112, h/16, w/16], f32 [B, N, 320, h/32, w/32])`` from
-                :meth:`trunk_features` of these (augmented) images: the trunk is skipped and
+            trunk_features: the maps :meth:`trunk_features` returns for these (augmented) images
+                (``(f16 [B, N, 112, h/16, w/16], f32 [B, N, 320, h/32, w/32])``, ``f8`` first at
+                feature stride 8): the trunk is skipped and
                 ``images`` may be None (its shape is still checked when given). Only valid for a
                 frozen trunk (``config.freeze_backbone``), whose features do not change in training.
 
@@ -181,12 +184,14 @@ class TerrainEncoder(nn.Module):
             if not self.config.freeze_backbone:
                 raise ShapeError("trunk_features are only valid with a frozen trunk (config.freeze_backbone): "
                                  "a trained trunk's features change every step")
-            if len(trunk_features) != 2 or trunk_features[0].dim() != 5:
-                raise ShapeError("trunk_features must be (f16 [B, N, 112, h/16, w/16], f32 [B, N, 320, h/32, w/32])")
+            strides = self.cam_encoder.trunk.endpoints
+            names = ", ".join(f"f{s} [B, N, {TRUNK_CHANNELS[s]}, h/{s}, w/{s}]" for s in strides)
+            if len(trunk_features) != len(strides) or trunk_features[0].dim() != 5:
+                raise ShapeError(f"trunk_features must be ({names}) for feature_stride "
+                                 f"{self.config.feature_stride}, got {len(trunk_features)} tensors")
             B, N = trunk_features[0].shape[:2]
-            s16, s32 = self.config.feature_stride, 2 * self.config.feature_stride
-            check_shape("trunk_features[0]", trunk_features[0], (B, N, None, h // s16, w // s16))
-            check_shape("trunk_features[1]", trunk_features[1], (B, N, None, h // s32, w // s32))
+            for k, (f, want) in enumerate(zip(trunk_features, self.trunk_feature_shapes(B, N))):
+                check_shape(f"trunk_features[{k}]", f, want)
             if images is not None:
                 check_shape("images", images, (B, N, 3, h, w))
         else:

@@ -31,7 +31,7 @@ class DemoConfig:
     """Sizes of the demo. The defaults are sized for about 15 minutes on 2 CPU cores; ``quick()`` about 2.
 
     **[choice] many worlds, not many epochs.** Each scene's training data is many short sequences
-    (``train_sequences`` x ``frames``), one world each, at the ``train_difficulties`` in turn; the
+    (``train_sequences`` x ``train_frames``, default ``frames``), one world each, at the ``train_difficulties`` in turn; the
     image models select their checkpoint on ``val_sequences`` held-out worlds per scene and are
     tested on ``test_sequences`` further worlds (all seeds differ). Every training frame is labelled.
     """
@@ -42,6 +42,7 @@ class DemoConfig:
     val_sequences: int = 4  # per scene: held-out worlds for checkpoint selection
     test_sequences: int = 10  # per scene
     frames: int = 4  # camera/lidar frames per sequence (10 Hz): frames 0.1 s apart are near-copies, worlds are not
+    train_frames: int | None = None  # frames per training sequence (None: ``frames``); validation and test keep ``frames``
     drive_seconds: float = 6.0  # length of each drive (>= frames / 10 + eval_horizon)
     image_size: tuple = (96, 160)  # (h, w) rendered and fed to the encoder (the shipped checkpoint's)
     grid_size: int = 128
@@ -69,7 +70,8 @@ class DemoConfig:
     footprint_weight: float = 1.0  # L_f: H_g and H_t at the robot's ground contacts (all image models)
     depth_weight: float = 1.0  # L_depth: lidar points supervise the depth distributions (all image models)
     zero_init_heads: bool = True  # every image model starts from flat ground at the robot's level
-    lift_upsample: int = 4  # one frustum ray per 4 px instead of per stride-16 feature cell
+    feature_stride: int = 16  # pixels per depth distribution: 16, or 8 with the trunk's stride-8 map fused in
+    lift_upsample: int = 4  # one frustum ray per feature_stride / lift_upsample px (4 px) instead of per feature cell
     # [choice] the BEV U-Net and heads at width 16 (the shipped model's 32 costs twice the step time for the
     # same held-out error at 300 steps, BENCHMARKS.md): the time goes into more optimizer steps
     bev_width: int = 16
@@ -91,6 +93,10 @@ class DemoConfig:
                           label_horizon=3.0, label_iterations=25, label_every=2, eval_horizon=3.0, pretrain_steps=15,
                           finetune_steps=15, batch_size=2, completion_steps=30, train_difficulties=(0.5,),
                           world_size=256)
+
+    def frames_of(self, split: str) -> int:
+        """Frames per sequence of ``split`` (train / val / test)."""
+        return int(self.train_frames) if split == "train" and self.train_frames is not None else int(self.frames)
 
     @property
     def grid(self) -> GridSpec:
@@ -135,9 +141,10 @@ def generate_worlds(cfg: DemoConfig, root: Path, seed: int, log) -> dict:
                     if count == 0:
                         continue
                     world_seed = 1000 * seed + 100 * scene_k + 10 * split_k + g
-                    log(f"generating {scene} {split}: {count} sequence(s) x {cfg.frames} frames, difficulty {diff} "
+                    frames = cfg.frames_of(split)
+                    log(f"generating {scene} {split}: {count} sequence(s) x {frames} frames, difficulty {diff} "
                         f"(seed {world_seed})")
-                    generate_dataset(d, sequences=count, scene=scene, seed=world_seed, frames=cfg.frames,
+                    generate_dataset(d, sequences=count, scene=scene, seed=world_seed, frames=frames,
                                      robot=cfg.robot, image_size=tuple(cfg.image_size), progress=True, difficulty=diff,
                                      duration=cfg.drive_seconds, world_size=cfg.world_size,
                                      lidar=LidarConfig(azimuths=cfg.lidar_azimuths),
@@ -224,6 +231,7 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
                "depth_step": 0.5, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
                "freeze_backbone": cfg.freeze_backbone,
                "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01,
+               "feature_stride": cfg.feature_stride,
                "height_diff_beta": cfg.height_diff_beta}
     if init is not None:
         from ..model import load_checkpoint
@@ -401,7 +409,8 @@ def _write_demo_report(out_dir: Path, cfg: DemoConfig, agg: dict, figures: list,
     sections = [
         ("What was run", f"Seeds {cfg.seeds}; robot {cfg.robot}; per scene {cfg.train_sequences} train "
                          f"(difficulties {', '.join(str(d) for d in cfg.train_difficulties)}), {cfg.val_sequences} "
-                         f"validation and {cfg.test_sequences} test sequence(s), one world each, of {cfg.frames} frames; "
+                         f"validation and {cfg.test_sequences} test sequence(s), one world each, of "
+                         f"{cfg.frames_of('train')} (train) / {cfg.frames} frames; "
                          f"{steps_text}; "
                          f"images {cfg.image_size[0]}x{cfg.image_size[1]}; "
                          f"grid {cfg.grid_size} x {cfg.resolution} m; labels fitted over {cfg.label_horizon} s; "

@@ -5,7 +5,7 @@ never change during training (the trunk also stays in eval mode, see
 :meth:`monoforce.encoder.TerrainEncoder.train`), yet the trunk is most of a training step's forward
 pass. :class:`TrunkFeatureCache` keeps, per sample (sequence, frame) and *augmentation variant*:
 
-* the trunk features ``f16 [N, 112, h/16, w/16]``, ``f32 [N, 320, h/32, w/32]`` of the augmented images;
+* the trunk features (``f16 [N, 112, h/16, w/16]``, ``f32 [N, 320, h/32, w/32]``, and ``f8`` at feature stride 8) of the augmented images;
 * the composed pixel post-transforms ``post_rot [N, 3, 3]``, ``post_tran [N, 3]`` of that augmentation;
 * the sample's :class:`monoforce.encoder.SplatIndex` (the point -> voxel assignment, also fixed).
 
@@ -140,11 +140,11 @@ class TrunkFeatureCache:
         p = next(enc.parameters())
         inputs = encoder_inputs(aug, device=p.device, dtype=p.dtype)
         with torch.no_grad():
-            f16, f32 = enc.trunk_features(inputs["images"])
+            maps = enc.trunk_features(inputs["images"])
             index = enc.build_splat_index(inputs["intrinsics"], inputs["distortion"], inputs["cam_to_map"],
                                           inputs["post_rot"], inputs["post_tran"])
-        entry = (f16[0], f32[0], inputs["post_rot"][0], inputs["post_tran"][0], index)
-        size = (f16.numel() + f32.numel()) * f16.element_size()
+        entry = (tuple(f[0] for f in maps), inputs["post_rot"][0], inputs["post_tran"][0], index)
+        size = sum(f.numel() * f.element_size() for f in maps)
         if self.bytes + size <= self.max_bytes:
             self._store[(key, variant)] = entry
             self.bytes += size
@@ -152,7 +152,7 @@ class TrunkFeatureCache:
 
     def prepare(self, model, batch, step: int = 0, rank: int = 0, train: bool = True):
         """The batch with the cached augmentation's ``post_rot``/``post_tran`` and the encoder's extra
-        arguments ``{"trunk_features": (f16 [B, N, ...], f32 [B, N, ...]), "splat_index": SplatIndex}``.
+        arguments ``{"trunk_features": (the trunk's maps [B, N, ...]), "splat_index": SplatIndex}``.
 
         ``batch``: a collated batch whose images have the encoder input size (MonoforceDataset with
         ``image_size``). ``train=False``: the eval transform (validation).
@@ -169,10 +169,9 @@ class TrunkFeatureCache:
         for b, key in enumerate(keys):
             variant = self.variant_for(step, rank, b) if train else -1
             entries.append(self._entry(model, self._sample(batch, b), key, variant))
-        f16 = torch.stack([e[0] for e in entries])
-        f32 = torch.stack([e[1] for e in entries])
-        post_rot = torch.stack([e[2] for e in entries]).to(images.dtype)
-        post_tran = torch.stack([e[3] for e in entries]).to(images.dtype)
-        index = concat_splat_indices([e[4] for e in entries])
+        maps = tuple(torch.stack([e[0][k] for e in entries]) for k in range(len(entries[0][0])))
+        post_rot = torch.stack([e[1] for e in entries]).to(images.dtype)
+        post_tran = torch.stack([e[2] for e in entries]).to(images.dtype)
+        index = concat_splat_indices([e[3] for e in entries])
         batch = _replace_fields(batch, post_rot=post_rot, post_tran=post_tran)
-        return batch, {"trunk_features": (f16, f32), "splat_index": index}
+        return batch, {"trunk_features": maps, "splat_index": index}
