@@ -111,7 +111,7 @@ def test_training_worlds_can_have_fewer_frames_than_the_test_worlds(tmp_path, mo
     assert calls == []
 
 
-def test_the_depth_stride_reaches_every_image_model(tmp_path, monkeypatch):
+def test_the_depth_stride_and_bins_reach_every_image_model(tmp_path, monkeypatch):
     import monoforce.learn.train as train_mod
     from monoforce.evaluate.demo import DemoConfig, train_variant
 
@@ -124,7 +124,8 @@ def test_the_depth_stride_reaches_every_image_model(tmp_path, monkeypatch):
     monkeypatch.setattr(train_mod, "train", lambda conf: seen.append(conf) or Result(conf["out_dir"]))
     data = {(scene, split): [tmp_path / f"{scene}-{split}" / "s0"] for scene in ("rigid", "vegetation")
             for split in ("train", "val")}
-    cfg = DemoConfig(feature_stride=8, lift_upsample=2)
+    cfg = DemoConfig(feature_stride=8, lift_upsample=2, depth_step=0.25)
     for name in ("monoforce", "lss_geom", "monoforce_no_geom"):
         train_variant(cfg, name, data, tmp_path / "runs", 0, lambda m: None)
-    assert [(c["model"]["encoder"]["feature_stride"], c["model"]["encoder"]["lift_upsample"]) for c in seen] == [(8, 2)] * 3
+    enc = [c["model"]["encoder"] for c in seen]
+    assert [(e["feature_stride"], e["lift_upsample"], e["depth_step"]) for e in enc] == [(8, 2, 0.25)] * 3

@@ -71,6 +71,7 @@ class DemoConfig:
     depth_weight: float = 1.0  # L_depth: lidar points supervise the depth distributions (all image models)
     zero_init_heads: bool = True  # every image model starts from flat ground at the robot's level
     feature_stride: int = 16  # pixels per depth distribution: 16, or 8 with the trunk's stride-8 map fused in
+    depth_step: float = 0.5  # m between depth bins (1 to 10 m of camera z-depth; the shipped model's 0.5)
     lift_upsample: int = 4  # one frustum ray per feature_stride / lift_upsample px (4 px) instead of per feature cell
     # [choice] the BEV U-Net and heads at width 16 (the shipped model's 32 costs twice the step time for the
     # same held-out error at 300 steps, BENCHMARKS.md): the time goes into more optimizer steps
@@ -228,7 +229,7 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
     # one small, CPU-friendly architecture for every variant (the shipped model's, with the BEV net and heads at
     # cfg.bev_width / head_width), so rows compare like with like
     encoder = {"pretrained": True, "fuse_channels": 64, "feature_channels": 32, "depth_min": 1.0, "depth_max": 10.0,
-               "depth_step": 0.5, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
+               "depth_step": cfg.depth_step, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
                "freeze_backbone": cfg.freeze_backbone,
                "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01,
                "feature_stride": cfg.feature_stride,
@@ -390,12 +391,17 @@ def _claim(agg: dict, margin: float = 0.1) -> str:
 def _ood_markdown(ood_results: list) -> str:
     if not ood_results:
         return "Not run."
-    lines = ["| seed | source | blocked by the wall | flipped | max x [m] |", "|---|---|---|---|---|"]
+    from .ood import WALL_SEEN_M
+
+    lines = ["| seed | source | blocked by the wall | flipped | max x [m] | height over the wall's cells [m] |",
+             "|---|---|---|---|---|---|"]
     for seed, res in enumerate(ood_results):
         for name, r in res.items():
-            lines.append(f"| {seed} | {name} | {r['blocked']} | {r['flipped']} | {r['max_x_m']:.2f} |")
-    return "The robot drives straight at 0.6 m/s toward a 1.2 m wall 3 m ahead (truth = the world's physics).\n\n" + \
-        "\n".join(lines)
+            wall = r.get("wall_height_m", float("nan"))
+            lines.append(f"| {seed} | {name} | {r['blocked']} | {r['flipped']} | {r['max_x_m']:.2f} | {wall:.2f} |")
+    return ("The robot drives straight at 0.6 m/s toward a 1.2 m wall 3 m ahead (truth = the world's physics). "
+            "The last column is the median height of the simulated map (H_t; LSS: H_g) over the wall's cells above "
+            f"the true ground; a model predicts the wall when it is at least {WALL_SEEN_M} m.\n\n" + "\n".join(lines))
 
 
 def _write_demo_report(out_dir: Path, cfg: DemoConfig, agg: dict, figures: list, log, ood_results=()):

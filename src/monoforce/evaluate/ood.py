@@ -8,10 +8,7 @@ robot drives through. The true outcome comes from the world's own physics.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
-from pathlib import Path
 
-import numpy as np
 import torch
 
 from ..geometry import GridSpec
@@ -25,6 +22,36 @@ def add_wall(world, x: float, y: float, length: float = 5.0, thickness: float = 
     from ..world.terrain import add_box
 
     return add_box(world, x - thickness / 2, x + thickness / 2, y - length / 2, y + length / 2, height)
+
+
+#: A model "predicts the wall" when its height over the wall's cells stands at least this far above the ground
+#: (issue 14's criterion; the wall is 1.2 m, the robots' running gear at most 0.3 m).
+WALL_SEEN_M = 0.6
+
+
+def wall_height_above_ground(height: torch.Tensor, grid: GridSpec, map_to_world: torch.Tensor, ground: torch.Tensor,
+                             ground_grid: GridSpec, x: float, y: float, length: float, thickness: float) -> float:
+    """Median height of a predicted map over the wall's cells, above the true ground there (m).
+
+    Args:
+        height: ``[S, S]`` m, the map frame (base_link at the origin, yaw-aligned).
+        grid: the map's :class:`GridSpec`.
+        map_to_world: ``[4, 4]`` map frame -> world frame.
+        ground: ``[W, W]`` m, the world's support height *without* the wall, on ``ground_grid``.
+        x, y, length, thickness: the wall as given to :func:`add_wall` (world frame, m).
+    Cells within one map cell of the wall's edges (bevelled) are left out; NaN when none is in the map.
+    """
+    X, Y = grid.meshgrid(dtype=torch.float64)
+    pts = torch.stack([X, Y, torch.zeros_like(X), torch.ones_like(X)], -1) @ map_to_world.double().T
+    wx, wy = pts[..., 0], pts[..., 1]
+    inside = ((wx - x).abs() < thickness / 2 - grid.resolution) & ((wy - y).abs() < length / 2 - grid.resolution)
+    i, j = ground_grid.xy_to_cell(wx[inside], wy[inside])
+    ok = (i >= 0) & (i < ground_grid.size) & (j >= 0) & (j < ground_grid.size)
+    if not bool(ok.any()):
+        return float("nan")
+    # a map-frame height h is at world z = h + the map origin's z (the map frame has no roll or pitch)
+    world_z = height.double()[inside][ok] + float(map_to_world[2, 3])
+    return float((world_z - ground.double()[i[ok], j[ok]]).median())
 
 
 def _outcome(x: torch.Tensor, R: torch.Tensor, wall_distance: float, thickness: float = 0.5) -> dict:
@@ -70,7 +97,10 @@ def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec =
         models: ``{name: MonoForce}``.
         geometry_only: names whose H_g (with default properties) is simulated, as in the evaluation.
     Returns:
-        ``{name: {"final_x_m", "max_x_m", "blocked", "flipped"}}`` including ``"truth"``; also writes a figure.
+        ``{name: {"final_x_m", "max_x_m", "blocked", "flipped", "wall_height_m", "wall_seen"}}`` including
+        ``"truth"``; ``wall_height_m`` is the median height of the simulated map (H_t, or H_g for
+        ``geometry_only``) over the wall's cells above the true ground (:func:`wall_height_above_ground`),
+        ``wall_seen`` whether it is at least ``WALL_SEEN_M``. Also writes a figure.
     """
     import matplotlib.pyplot as plt
 
@@ -79,7 +109,9 @@ def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec =
     from ..world.sensors import default_rig, render_cameras
 
     world = make_world(scene, seed=seed, size=256, clear_radius=2.0, config=gentle_scene(scene))
-    world = add_wall(world, wall_distance, 0.0)
+    ground = world.support_height
+    wall = dict(x=wall_distance, y=0.0, length=5.0, thickness=0.5)
+    world = add_wall(world, wall["x"], wall["y"], wall["length"], wall["thickness"])
     true_terrain = world.to_terrain()
     st = initial_state(robot, true_terrain, x=0.0, y=0.0, yaw=0.0)
     T_world_base = torch.eye(4)
@@ -101,6 +133,20 @@ def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec =
     origin = T_world_base[:3, 3]
     paths = {"recorded": (truth.x[0] - origin) @ Rz}
     results = {"truth": _outcome(paths["recorded"], truth.R[0], wall_distance)}
+    map_to_world = torch.eye(4)
+    map_to_world[:3, :3] = Rz
+    map_to_world[:3, 3] = origin
+
+    def wall_height(height_map):
+        h = wall_height_above_ground(height_map, grid, map_to_world, ground, world.grid, **wall)
+        return {"wall_height_m": h, "wall_seen": bool(h >= WALL_SEEN_M)}
+
+    # the truth's map: the world's support in the map frame, sampled at the map's cells
+    X, Y = grid.meshgrid()
+    wxy = torch.stack([X, Y, torch.zeros_like(X)], -1) @ Rz.T + origin
+    ti, tj = world.grid.xy_to_cell(wxy[..., 0], wxy[..., 1])
+    truth_map = world.support_height[ti.clamp(0, world.grid.size - 1), tj.clamp(0, world.grid.size - 1)] - origin[2]
+    results["truth"].update(wall_height(truth_map))
     maps = {}
     st_map = State(torch.zeros(1, 3), base_to_map[:3, :3][None], torch.zeros(1, 3), torch.zeros(1, 3))
     for name, model in models.items():
@@ -115,7 +161,7 @@ def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec =
         traj = simulate(robot, terrain, controls, dt=dt, state=st_map, substeps="auto")
         paths[name] = traj.x[0]
         maps[name] = terrain.height[0]
-        results[name] = _outcome(traj.x[0], traj.R[0], wall_distance)
+        results[name] = {**_outcome(traj.x[0], traj.R[0], wall_distance), **wall_height(terrain.height[0])}
     fig = plt.figure(figsize=(4.2 * (len(maps) + 1), 3.8))
     ax = fig.add_subplot(1, len(maps) + 1, 1)
     names = batch["camera_names"][0]
