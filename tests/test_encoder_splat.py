@@ -16,6 +16,7 @@ from monoforce.encoder import (
 )
 from monoforce.model import build_encoder  # fills in the physics' property ranges
 from monoforce.encoder.augment import ImageAugmentation, post_transform
+from monoforce.errors import ShapeError
 from monoforce.geometry import GridSpec, invert_transform, project_points, transform_points, yaw_matrix
 
 # optical frame (z fwd, x right, y down) -> base (x fwd, y left, z up) for a forward-looking camera
@@ -214,3 +215,79 @@ def test_real_marv_rig_lifts_each_camera_to_its_side():
     assert bool((cos > 0.95).all()), cos
     index = build_splat_index(pts, GridSpec(), -2.0, 2.0, 1)
     assert index.num_points > 0
+
+
+def test_expected_points_lie_at_the_expected_depth_between_the_bins():
+    """A ray's frustum points are affine in the depth, so the probability-weighted point is the point at
+    sum_k p_k d_k, with plumb_bob distortion and an augmentation (checked against a frustum built at it)."""
+    from monoforce.encoder.frustum import frustum, frustum_to_map
+    from monoforce.encoder.splat import expected_points
+
+    B, N = 1, 2
+    K = torch.tensor([[60.0, 0, 47.5], [0, 60.0, 31.5], [0, 0, 1]], dtype=torch.float64).expand(B, N, 3, 3)
+    dist = torch.tensor([-0.23, 0.05, 0.001, -0.001, 0.0], dtype=torch.float64).expand(B, N, 5)
+    T = rig(N, pitch_down=0.2).expand(B, N, 4, 4)
+    post_rot = torch.tensor([[0.9, 0.05, 0], [-0.05, 0.9, 0], [0, 0, 1]], dtype=torch.float64).expand(B, N, 3, 3)
+    post_tran = torch.tensor([3.0, -2.0, 0.0], dtype=torch.float64).expand(B, N, 3)
+    bins = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)
+    pts = frustum_to_map(frustum((64, 96), 16, bins), K, dist, T, post_rot, post_tran)  # [B, N, 4, 4, 6, 3]
+    p = torch.rand(B, N, 4, 4, 6, dtype=torch.float64)
+    p = p / p.sum(2, keepdim=True)
+    got = expected_points(p, pts)
+    dbar = (p * bins[:, None, None]).sum(2)  # [B, N, 4, 6]
+    for n in range(N):
+        for r in range(4):
+            for c in range(6):
+                one = frustum_to_map(frustum((64, 96), 16, dbar[0, n, r, c].reshape(1)), K, dist, T, post_rot, post_tran)
+                torch.testing.assert_close(got[0, n, r, c], one[0, n, 0, r, c], atol=1e-9, rtol=0)
+    with pytest.raises(ShapeError, match="points_map"):
+        expected_points(p, pts[..., :2])
+
+
+def test_points_splat_bilinearly_with_their_mean_height():
+    from monoforce.encoder.splat import splat_points_bilinear
+
+    grid = GridSpec(0.5, 8)  # cell centres at -1.75, -1.25, ..., 1.75 m
+    pts = torch.tensor([[[0.25, 0.25, 0.4],     # a cell centre: all weight in one cell
+                         [0.5, 0.25, 1.0],      # halfway between two centres along x: 0.5 / 0.5
+                         [9.0, 0.0, 0.3],       # outside the map: dropped
+                         [0.25, 0.25, 5.0]]],   # above z_max: dropped
+                       dtype=torch.float64)
+    count, height = splat_points_bilinear(pts, grid, z_min=-2.0, z_max=2.0)
+    i, j = grid.xy_to_cell(torch.tensor(0.25), torch.tensor(0.25))
+    assert float(count.sum()) == pytest.approx(2.0)
+    assert float(count[0, i, j]) == pytest.approx(1.5) and float(count[0, i + 1, j]) == pytest.approx(0.5)
+    assert float(height[0, i, j]) == pytest.approx((0.4 + 0.5 * 1.0) / 1.5)
+    assert float(height[0, i + 1, j]) == pytest.approx(1.0)
+    assert float(height.abs().sum() - height[0, i, j].abs() - height[0, i + 1, j].abs()) == 0.0
+    # differentiable in x, y (through the weights) and z
+    from torch.autograd import gradcheck
+
+    q = torch.tensor([[[0.1, -0.3, 0.2], [0.6, 0.45, -0.7]]], dtype=torch.float64, requires_grad=True)
+    assert gradcheck(lambda x: splat_points_bilinear(x, grid), (q,), atol=1e-7)
+
+
+def test_depth_point_channels_feed_the_bev_net_on_every_splat_path():
+    """depth_point_channels: two more BEV inputs; index, cumsum and cached-trunk paths agree; a checkpoint
+    rebuilds the wider BEV input."""
+    from monoforce.encoder import OUTPUT_KEYS, EncoderConfig, TerrainEncoder
+
+    cfg = dict(image_size=(64, 96), pretrained=False, feature_channels=6, fuse_channels=8, depth_min=1.0,
+               depth_max=6.0, depth_step=0.5, grid_resolution=0.2, grid_size=32, bev_width=4, head_width=4,
+               drop_connect_rate=0.0, freeze_backbone=True, lift_upsample=2)
+    enc = build_encoder(EncoderConfig(depth_point_channels=True, **cfg)).eval()
+    plain = build_encoder(EncoderConfig(**cfg))
+    assert enc.bev_in_channels == plain.bev_in_channels + 2
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(2, 2, 3, 64, 96, generator=g)
+    K = torch.tensor([[60.0, 0, 47.5], [0, 60.0, 31.5], [0, 0, 1]]).expand(2, 2, 3, 3)
+    T = rig(2, pitch_down=0.25, dtype=torch.float32).expand(2, 2, 4, 4)
+    with torch.no_grad():
+        a = enc(images, K, None, T, return_aux=True)
+        b = enc(images, K, None, T, splat_method="cumsum")
+        c = enc(None, K, None, T, trunk_features=enc.trunk_features(images))
+        d = TerrainEncoder.from_checkpoint(enc.checkpoint()).eval()(images, K, None, T)
+    assert float(a["bev_point_count"].sum()) > 0 and a["bev_point_height"].shape == (2, 32, 32)
+    for k in OUTPUT_KEYS:
+        assert torch.allclose(a[k], b[k], atol=1e-5), k
+        assert torch.equal(a[k], c[k]) and torch.equal(a[k], d[k]), k

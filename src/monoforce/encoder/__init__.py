@@ -26,6 +26,7 @@ from .frustum import depth_bins, frustum, frustum_to_map
 from .model import OUTPUT_KEYS, TerrainEncoder
 from .splat import (
     QuickCumsum, SplatIndex, build_splat_index, concat_splat_indices, splat, splat_cumsum, splat_geometry, splat_geometry_cumsum,
+    expected_points, splat_points_bilinear,
     voxel_coordinates, voxel_pool_cumsum,
 )
 
@@ -34,6 +35,7 @@ __all__ = [
     "CamEncoder", "EfficientNetLite0Trunk", "efficientnet_lite0_weights_path", "BEVNet", "TerrainHeads",
     "depth_bins", "frustum", "frustum_to_map",
     "SplatIndex", "build_splat_index", "concat_splat_indices", "splat", "splat_cumsum", "splat_geometry", "splat_geometry_cumsum",
+    "expected_points", "splat_points_bilinear",
     "voxel_coordinates", "voxel_pool_cumsum", "QuickCumsum",
     "ImageAugmentation", "sample_augmentation", "augmentation_matrix", "post_transform", "apply_augmentation",
     "augment_images",

@@ -73,6 +73,11 @@ class EncoderConfig:
             0.1 m BEV cells they cover; upsampling fills the BEV grid (interpolated distributions
             are still distributions).
 
+        depth_point_channels: two more BEV input channels from one point per ray at its *expected*
+            depth (``sum_k p_k d_k``, between the bin centres): ``log1p`` of the bilinear point count and
+            the points' mean height per cell. The splat puts a ray's mass on its bins' rings only
+            (``depth_step`` apart), so the geometric channels it gives are rings with empty cells
+            between them; these are a pseudo-lidar heightmap of the predicted depths.
     Splat / BEV grid (the physics grid: ``GridSpec(grid_resolution, grid_size)``)
         z_min, z_max: vertical extent of the splat volume in the map frame, m; points
             outside are dropped.
@@ -117,6 +122,7 @@ class EncoderConfig:
     depth_max: float = 10.0
     depth_step: float = 0.25
     lift_upsample: int = 1
+    depth_point_channels: bool = False
 
     grid_resolution: float = 0.1
     grid_size: int = 128

@@ -12,7 +12,8 @@ from .backbone import TRUNK_CHANNELS, CamEncoder
 from .bev import BEVNet, ResBlock, TerrainHeads
 from .config import EncoderConfig
 from .frustum import check_camera_inputs, depth_bins, frustum, frustum_to_map
-from .splat import SplatIndex, build_splat_index, splat, splat_cumsum, splat_geometry, splat_geometry_cumsum
+from .splat import (SplatIndex, build_splat_index, expected_points, splat, splat_cumsum, splat_geometry,
+                    splat_geometry_cumsum, splat_points_bilinear)
 
 OUTPUT_KEYS = ("height_geom", "height_diff", "height_terrain", "stiffness", "damping", "friction")
 
@@ -48,7 +49,7 @@ class TerrainEncoder(nn.Module):
         if config.freeze_backbone:
             for p in self.cam_encoder.trunk.parameters():
                 p.requires_grad_(False)
-        self.bev_in_channels = config.z_bins * (C + 2)
+        self.bev_in_channels = config.z_bins * (C + 2) + (2 if config.depth_point_channels else 0)
         self.bev = BEVNet(self.bev_in_channels, config.bev_width)
         self.property_ranges = config.resolved_property_ranges()
         self.heads = TerrainHeads(config.bev_width, config.head_width, self.property_ranges,
@@ -224,11 +225,18 @@ class TerrainEncoder(nn.Module):
         else:
             raise ShapeError(f"splat_method must be 'index' or 'cumsum', got {splat_method!r}")
         bev_in, mass, height = self.bev_input(vox, geo)
+        if c.depth_point_channels:
+            if splat_method != "cumsum":
+                pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
+            point_count, point_height = splat_points_bilinear(expected_points(depth, pts), self.grid, c.z_min, c.z_max)
+            bev_in = torch.cat([bev_in, torch.log1p(point_count)[:, None], point_height[:, None]], 1)
         if c.channels_last:
             bev_in = bev_in.contiguous(memory_format=torch.channels_last)
         out = self.heads(self.bev(bev_in))
         if return_aux:
             out.update(depth=depth_cells, bev_mass=mass, bev_height=height)
+            if c.depth_point_channels:
+                out.update(bev_point_count=point_count, bev_point_height=point_height)
         return out
 
     def upsample_for_lift(self, depth: torch.Tensor, feats: torch.Tensor):

@@ -260,3 +260,44 @@ def splat_geometry_cumsum(depth: torch.Tensor, points_map: torch.Tensor, grid: G
     """Reference version of :func:`splat_geometry` (``[B, z_bins, 2, H, W]``) by cumsum."""
     z = points_map[..., 2].detach().to(depth.dtype)
     return voxel_pool_cumsum(torch.stack([depth, depth * z], -1), points_map, grid, z_min, z_max, z_bins)
+
+
+def expected_points(depth: torch.Tensor, points_map: torch.Tensor) -> torch.Tensor:
+    """One point per ray at its expected depth: ``depth [B, N, D, fh, fw]`` (probabilities) and the frustum
+    ``points_map [B, N, D, fh, fw, 3]`` m -> ``[B, N, fh, fw, 3]`` m.
+
+    A ray's frustum points are collinear and affine in the bin depth, so the probability-weighted mean of
+    its points is the point at the expected depth ``sum_k p_k d_k`` — between bin centres, not on them.
+    """
+    if points_map.shape[:-1] != depth.shape or points_map.shape[-1] != 3:
+        raise ShapeError(f"points_map must be depth's shape {list(depth.shape)} + [3], got {list(points_map.shape)}")
+    return (depth[..., None] * points_map.to(depth.dtype)).sum(2)
+
+
+def splat_points_bilinear(points: torch.Tensor, grid: GridSpec, z_min: float = -2.0, z_max: float = 2.0):
+    """Scatter points into the BEV grid with bilinear weights: ``points [B, ..., 3]`` m (map frame) ->
+    ``count [B, S, S]`` (sum of weights: about one per point) and ``height [B, S, S]`` m (the weighted
+    mean z; 0 where ``count < 1e-3``). Points outside the grid or outside ``[z_min, z_max)`` are dropped.
+    Differentiable in the points' x, y (through the weights) and z."""
+    B = points.shape[0]
+    S = grid.size
+    p = points.reshape(B, -1, 3)
+    fi, fj = grid.xy_to_ij(p[..., 0], p[..., 1])
+    i0, j0 = torch.floor(fi.detach()), torch.floor(fj.detach())
+    ti, tj = fi - i0, fj - j0
+    z = p[..., 2]
+    keep_z = (z >= z_min) & (z < z_max)
+    b = torch.arange(B, device=p.device)[:, None].expand_as(z)
+    count = p.new_zeros(B * S * S)
+    zsum = p.new_zeros(B * S * S)
+    for di, wi in ((0, 1 - ti), (1, ti)):
+        for dj, wj in ((0, 1 - tj), (1, tj)):
+            ii, jj = i0.long() + di, j0.long() + dj
+            ok = keep_z & (ii >= 0) & (ii < S) & (jj >= 0) & (jj < S)
+            w = (wi * wj) * ok.to(p.dtype)
+            flat = (b * S + ii.clamp(0, S - 1)) * S + jj.clamp(0, S - 1)
+            count = count.index_add(0, flat.reshape(-1), w.reshape(-1))
+            zsum = zsum.index_add(0, flat.reshape(-1), (w * torch.where(ok, z, torch.zeros_like(z))).reshape(-1))
+    count, zsum = count.view(B, S, S), zsum.view(B, S, S)
+    height = zsum / count.clamp_min(1e-3) * (count > 1e-3).to(p.dtype)
+    return count, height

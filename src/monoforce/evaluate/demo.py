@@ -72,6 +72,7 @@ class DemoConfig:
     zero_init_heads: bool = True  # every image model starts from flat ground at the robot's level
     feature_stride: int = 16  # pixels per depth distribution: 16, or 8 with the trunk's stride-8 map fused in
     depth_step: float = 0.5  # m between depth bins (1 to 10 m of camera z-depth; the shipped model's 0.5)
+    depth_point_channels: bool = False  # BEV channels from one point per ray at its expected depth (EncoderConfig)
     lift_upsample: int = 4  # one frustum ray per feature_stride / lift_upsample px (4 px) instead of per feature cell
     # [choice] the BEV U-Net and heads at width 16 (the shipped model's 32 costs twice the step time for the
     # same held-out error at 300 steps, BENCHMARKS.md): the time goes into more optimizer steps
@@ -232,7 +233,7 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
                "depth_step": cfg.depth_step, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
                "freeze_backbone": cfg.freeze_backbone,
                "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01,
-               "feature_stride": cfg.feature_stride,
+               "feature_stride": cfg.feature_stride, "depth_point_channels": cfg.depth_point_channels,
                "height_diff_beta": cfg.height_diff_beta}
     if init is not None:
         from ..model import load_checkpoint
