@@ -353,6 +353,10 @@ def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
                         f"seed{seed}/figures/ood_wall.png"))
         figures += [(f"Qualitative comparison, {s} test split, seed {seed} (cf. paper Fig. 5)",
                      f"seed{seed}/figures/qualitative_{s}.png") for s in ("rigid", "vegetation")]
+        # the next seed trains on other worlds: its trunk features would never hit this seed's entries
+        from ..learn.feature_cache import clear_shared_caches
+
+        clear_shared_caches()
     agg = aggregate_seeds(per_seed)
     write_tables(agg, out_dir)
     metrics = metrics_json(agg)
