@@ -316,6 +316,7 @@ def training_curves_figure(run_root: Path, path: Path):
 
 def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
     """Run the whole demo into ``out_dir``; returns ``metrics.json`` content."""
+    from ..learn.feature_cache import clear_shared_caches
     from ..model import MonoForce
     from ..physics import Robot
     from .pipeline import Models, evaluate_splits
@@ -353,10 +354,7 @@ def run_demo(out_dir, cfg: DemoConfig = DemoConfig()) -> dict:
                         f"seed{seed}/figures/ood_wall.png"))
         figures += [(f"Qualitative comparison, {s} test split, seed {seed} (cf. paper Fig. 5)",
                      f"seed{seed}/figures/qualitative_{s}.png") for s in ("rigid", "vegetation")]
-        # the next seed trains on other worlds: its trunk features would never hit this seed's entries
-        from ..learn.feature_cache import clear_shared_caches
-
-        clear_shared_caches()
+        clear_shared_caches()  # the next seed trains on other worlds: they would never hit this seed's entries
     agg = aggregate_seeds(per_seed)
     write_tables(agg, out_dir)
     metrics = metrics_json(agg)
@@ -402,8 +400,8 @@ def _ood_markdown(ood_results: list) -> str:
              "|---|---|---|---|---|---|"]
     for seed, res in enumerate(ood_results):
         for name, r in res.items():
-            wall = r.get("wall_height_m", float("nan"))
-            lines.append(f"| {seed} | {name} | {r['blocked']} | {r['flipped']} | {r['max_x_m']:.2f} | {wall:.2f} |")
+            lines.append(f"| {seed} | {name} | {r['blocked']} | {r['flipped']} | {r['max_x_m']:.2f} "
+                         f"| {r['wall_height_m']:.2f} |")
     return ("The robot drives straight at 0.6 m/s toward a 1.2 m wall 3 m ahead (truth = the world's physics). "
             "The last column is the median height of the simulated map (H_t; LSS: H_g) over the wall's cells above "
             f"the true ground; a model predicts the wall when it is at least {WALL_SEEN_M} m.\n\n" + "\n".join(lines))

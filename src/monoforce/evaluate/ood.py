@@ -29,6 +29,13 @@ def add_wall(world, x: float, y: float, length: float = 5.0, thickness: float = 
 WALL_SEEN_M = 0.6
 
 
+def _cells_in_world(grid: GridSpec, map_to_world: torch.Tensor):
+    """World-frame ``x, y`` ``[S, S]`` m of the map's cell centres."""
+    X, Y = grid.meshgrid(dtype=torch.float64)
+    pts = torch.stack([X, Y, torch.zeros_like(X), torch.ones_like(X)], -1) @ map_to_world.double().T
+    return pts[..., 0], pts[..., 1]
+
+
 def wall_height_above_ground(height: torch.Tensor, grid: GridSpec, map_to_world: torch.Tensor, ground: torch.Tensor,
                              ground_grid: GridSpec, x: float, y: float, length: float, thickness: float) -> float:
     """Median height of a predicted map over the wall's cells, above the true ground there (m).
@@ -41,9 +48,7 @@ def wall_height_above_ground(height: torch.Tensor, grid: GridSpec, map_to_world:
         x, y, length, thickness: the wall as given to :func:`add_wall` (world frame, m).
     Cells within one map cell of the wall's edges (bevelled) are left out; NaN when none is in the map.
     """
-    X, Y = grid.meshgrid(dtype=torch.float64)
-    pts = torch.stack([X, Y, torch.zeros_like(X), torch.ones_like(X)], -1) @ map_to_world.double().T
-    wx, wy = pts[..., 0], pts[..., 1]
+    wx, wy = _cells_in_world(grid, map_to_world)
     inside = ((wx - x).abs() < thickness / 2 - grid.resolution) & ((wy - y).abs() < length / 2 - grid.resolution)
     i, j = ground_grid.xy_to_cell(wx[inside], wy[inside])
     ok = (i >= 0) & (i < ground_grid.size) & (j >= 0) & (j < ground_grid.size)
@@ -142,9 +147,7 @@ def wall_case(models: dict, robot: Robot, out_path, image_size, grid: GridSpec =
         return {"wall_height_m": h, "wall_seen": bool(h >= WALL_SEEN_M)}
 
     # the truth's map: the world's support in the map frame, sampled at the map's cells
-    X, Y = grid.meshgrid()
-    wxy = torch.stack([X, Y, torch.zeros_like(X)], -1) @ Rz.T + origin
-    ti, tj = world.grid.xy_to_cell(wxy[..., 0], wxy[..., 1])
+    ti, tj = world.grid.xy_to_cell(*_cells_in_world(grid, map_to_world))
     truth_map = world.support_height[ti.clamp(0, world.grid.size - 1), tj.clamp(0, world.grid.size - 1)] - origin[2]
     results["truth"].update(wall_height(truth_map))
     maps = {}
