@@ -124,9 +124,10 @@ def test_the_depth_stride_and_bins_reach_every_image_model(tmp_path, monkeypatch
     monkeypatch.setattr(train_mod, "train", lambda conf: seen.append(conf) or Result(conf["out_dir"]))
     data = {(scene, split): [tmp_path / f"{scene}-{split}" / "s0"] for scene in ("rigid", "vegetation")
             for split in ("train", "val")}
-    cfg = DemoConfig(feature_stride=8, lift_upsample=2, depth_step=0.25, depth_point_channels=True)
+    cfg = DemoConfig(feature_stride=8, lift_upsample=2, depth_step=0.25, depth_point_channels=True,
+                     ground_depth_prior=True)
     for name in ("monoforce", "lss_geom", "monoforce_no_geom"):
         train_variant(cfg, name, data, tmp_path / "runs", 0, lambda m: None)
     enc = [c["model"]["encoder"] for c in seen]
-    assert [(e["feature_stride"], e["lift_upsample"], e["depth_step"], e["depth_point_channels"]) for e in enc] \
-        == [(8, 2, 0.25, True)] * 3
+    assert [(e["feature_stride"], e["lift_upsample"], e["depth_step"], e["depth_point_channels"],
+             e["ground_depth_prior"]) for e in enc] == [(8, 2, 0.25, True, True)] * 3

@@ -171,3 +171,27 @@ def test_resume_reads_an_encoder_key_the_run_left_out_as_its_default():
     assert _with_encoder_defaults(saved) != _with_encoder_defaults(
         {"robot": "marv", "encoder": {"bev_width": 16, "height_diff_beta": 50.0}})
     assert _with_encoder_defaults(saved) != _with_encoder_defaults({"robot": "husky", "encoder": {"bev_width": 16}})
+
+
+def test_a_trained_trunk_learns_at_its_own_rate_and_a_frozen_one_not_at_all(tmp_path):
+    """optim.trunk_lr_scale: the ImageNet trunk's parameters in a group of their own at lr x scale; a frozen
+    trunk contributes none; at scale 1 (the default) one plain list, as before the option."""
+    from monoforce.learn.config import OptimConfig
+    from monoforce.learn.train import _make_optimizer, _param_groups
+    from monoforce.model import build_encoder
+    from test_encoder_model import tiny_config as tiny_encoder_config
+
+    enc = build_encoder(tiny_encoder_config())
+    trunk = {id(p) for p in enc.cam_encoder.trunk.parameters()}
+    opt = _make_optimizer(_param_groups(enc, OptimConfig(lr=1e-3, trunk_lr_scale=0.1)), OptimConfig())
+    assert [g["lr"] for g in opt.param_groups] == [1e-3, pytest.approx(1e-4)]
+    assert {id(p) for p in opt.param_groups[1]["params"]} == trunk
+    assert not trunk & {id(p) for p in opt.param_groups[0]["params"]}
+    frozen = build_encoder(tiny_encoder_config(freeze_backbone=True))
+    groups = _param_groups(frozen, OptimConfig(trunk_lr_scale=0.1))
+    assert len(groups) == 1 and len(groups[0]["params"]) == sum(p.requires_grad for p in frozen.parameters())
+    assert isinstance(_param_groups(enc, OptimConfig()), list) and len(_make_optimizer(
+        _param_groups(enc, OptimConfig()), OptimConfig()).param_groups) == 1
+    with pytest.raises(ConfigError, match="trunk_lr_scale"):
+        train(tiny_config(tmp_path / "x", optim={"trunk_lr_scale": 0.0}), train_dataset=FakeDataset(2),
+              encoder_factory=tiny_encoder_factory)

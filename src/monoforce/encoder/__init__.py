@@ -22,7 +22,7 @@ from .augment import (
 from .backbone import CamEncoder, EfficientNetLite0Trunk, efficientnet_lite0_weights_path
 from .bev import BEVNet, TerrainHeads
 from .config import PROPERTY_NAMES, AugmentationConfig, EncoderConfig
-from .frustum import depth_bins, frustum, frustum_to_map
+from .frustum import depth_bins, frustum, frustum_to_map, ground_depth_log_prior, ground_plane_depth
 from .model import OUTPUT_KEYS, TerrainEncoder
 from .splat import (
     QuickCumsum, SplatIndex, build_splat_index, concat_splat_indices, splat, splat_cumsum, splat_geometry, splat_geometry_cumsum,
@@ -33,7 +33,7 @@ from .splat import (
 __all__ = [
     "TerrainEncoder", "EncoderConfig", "AugmentationConfig", "OUTPUT_KEYS", "PROPERTY_NAMES",
     "CamEncoder", "EfficientNetLite0Trunk", "efficientnet_lite0_weights_path", "BEVNet", "TerrainHeads",
-    "depth_bins", "frustum", "frustum_to_map",
+    "depth_bins", "frustum", "frustum_to_map", "ground_plane_depth", "ground_depth_log_prior",
     "SplatIndex", "build_splat_index", "concat_splat_indices", "splat", "splat_cumsum", "splat_geometry", "splat_geometry_cumsum",
     "expected_points", "splat_points_bilinear",
     "voxel_coordinates", "voxel_pool_cumsum", "QuickCumsum",

@@ -78,6 +78,19 @@ class EncoderConfig:
             the points' mean height per cell. The splat puts a ray's mass on its bins' rings only
             (``depth_step`` apart), so the geometric channels it gives are rings with empty cells
             between them; these are a pseudo-lidar heightmap of the predicted depths.
+        ground_depth_prior: add to every ray's depth logits the log of a Gaussian over the bins centred
+            on the z-depth where the ray meets the plane ``z = height_init`` (the robot's ground level,
+            map frame): ``-1/2 ((d_k - d_g) / sigma)^2``, scaled by a learned weight that starts at 1
+            (:func:`monoforce.encoder.frustum.ground_plane_depth`). The depth head itself sees
+            only image features, not where its ray points, so without it every pixel starts with the
+            same (uniform) depth distribution and the splat's geometry is rings (docs/training.md,
+            Diagnosis item 8); with it an untrained model lifts ground pixels onto flat ground and
+            learns the departures (camera-aware depth, as BEVDepth feeds the depth net its camera).
+            Rays that miss the plane, or meet it beyond ``depth_max``, are centred on ``depth_max``
+            (most such bins lie outside the map); rays meeting it before ``depth_min`` on ``depth_min``.
+        ground_depth_sigma: ``(sigma_0 m, sigma_1)``, the prior's width ``sigma = sigma_0 + sigma_1 d_g``:
+            a ground that rises by dz moves a ray's crossing by about ``dz d_g / h_cam`` (h_cam the camera's
+            height above the plane), so the spread grows with depth.
     Splat / BEV grid (the physics grid: ``GridSpec(grid_resolution, grid_size)``)
         z_min, z_max: vertical extent of the splat volume in the map frame, m; points
             outside are dropped.
@@ -123,6 +136,8 @@ class EncoderConfig:
     depth_step: float = 0.25
     lift_upsample: int = 1
     depth_point_channels: bool = False
+    ground_depth_prior: bool = False
+    ground_depth_sigma: tuple[float, float] = (0.25, 0.15)
 
     grid_resolution: float = 0.1
     grid_size: int = 128
@@ -169,6 +184,14 @@ class EncoderConfig:
                               f"({[u for u in (1, 2, 4, 8, 16) if self.feature_stride % u == 0]}), "
                               f"got {self.lift_upsample}")
         self.lift_upsample = int(self.lift_upsample)
+        try:
+            sig = tuple(float(v) for v in self.ground_depth_sigma)
+        except (TypeError, ValueError):
+            sig = ()
+        if len(sig) != 2 or not all(math.isfinite(v) for v in sig) or sig[0] <= 0 or sig[1] < 0:
+            raise ConfigError(f"EncoderConfig.ground_depth_sigma must be (sigma_0 > 0 m, sigma_1 >= 0), "
+                              f"got {self.ground_depth_sigma!r}")
+        self.ground_depth_sigma = sig
         if not (0 < self.depth_min < self.depth_max) or not self.depth_step > 0:
             raise ConfigError(
                 f"EncoderConfig depth bins need 0 < depth_min < depth_max and depth_step > 0, "

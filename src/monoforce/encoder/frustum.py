@@ -113,3 +113,42 @@ def frustum_to_map(frustum: torch.Tensor, intrinsics: torch.Tensor, distortion: 
     t = cam_to_map[:, :, None, None, :3, 3]
     pts_map = pts_cam @ R.transpose(-1, -2) + t
     return pts_map.reshape(B, N, D, fh, fw, 3)
+
+
+def ground_plane_depth(image_size: tuple[int, int], stride: int, intrinsics: torch.Tensor,
+                       distortion: torch.Tensor | None, cam_to_map: torch.Tensor, plane_z: float,
+                       post_rot: torch.Tensor | None = None, post_tran: torch.Tensor | None = None) -> torch.Tensor:
+    """Camera z-depth ``[B, N, fh, fw]`` m at which each frustum ray (one per ``stride`` pixels, the
+    :func:`frustum` convention) meets the horizontal plane ``z = plane_z`` m of the map frame; ``inf``
+    where the ray never meets it in front of the camera (at or above the horizon, or a camera below
+    the plane looking up).
+
+    A ray's map-frame points are affine in the z-depth d, ``p(d) = o + d r``, so two frustum depths give
+    ``o`` and ``r`` exactly (lens distortion and the augmentation included) and the crossing is
+    ``d = (plane_z - o_z) / r_z`` for ``r_z < 0``. Same camera tensors as :func:`frustum_to_map`."""
+    two = torch.tensor([1.0, 2.0], dtype=intrinsics.dtype, device=intrinsics.device)
+    pts = frustum_to_map(frustum(image_size, stride, two), intrinsics, distortion, cam_to_map, post_rot, post_tran)
+    z1, z2 = pts[:, :, 0, ..., 2], pts[:, :, 1, ..., 2]
+    rz = z2 - z1
+    oz = z1 - rz
+    down = rz < -1e-9
+    d = (plane_z - oz) / torch.where(down, rz, -torch.ones_like(rz))
+    return torch.where(down & (d > 0), d, torch.full_like(d, float("inf")))
+
+
+def ground_depth_log_prior(bins: torch.Tensor, ground_depth: torch.Tensor, sigma: tuple[float, float]) -> torch.Tensor:
+    """Log of a Gaussian over the depth bins centred on where each ray meets the ground plane.
+
+    Args:
+        bins: ``[D]`` m depth-bin centres.
+        ground_depth: ``[B, N, fh, fw]`` m from :func:`ground_plane_depth` (``inf`` = no crossing).
+        sigma: ``(sigma_0 m, sigma_1)``: the width ``sigma_0 + sigma_1 d_g`` m.
+
+    Returns:
+        ``[B, N, D, fh, fw]``: ``-1/2 ((d_k - d_g) / sigma)^2`` (unnormalised; a softmax over the bins
+        ignores a per-ray constant), with ``d_g`` clamped into ``[bins[0], bins[-1]]``, so a ray that
+        misses the plane or meets it beyond the last bin favours the last bin."""
+    dg = ground_depth.clamp(float(bins[0]), float(bins[-1]))
+    s = sigma[0] + sigma[1] * dg
+    z = (bins.view(1, 1, -1, 1, 1).to(dg.dtype) - dg[:, :, None]) / s[:, :, None]
+    return -0.5 * z * z

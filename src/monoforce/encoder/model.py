@@ -11,7 +11,8 @@ from ..utils.checks import check_shape
 from .backbone import TRUNK_CHANNELS, CamEncoder
 from .bev import BEVNet, ResBlock, TerrainHeads
 from .config import EncoderConfig
-from .frustum import check_camera_inputs, depth_bins, frustum, frustum_to_map
+from .frustum import (check_camera_inputs, depth_bins, frustum, frustum_to_map, ground_depth_log_prior,
+                      ground_plane_depth)
 from .splat import (SplatIndex, build_splat_index, expected_points, splat, splat_cumsum, splat_geometry,
                     splat_geometry_cumsum, splat_points_bilinear)
 
@@ -56,6 +57,9 @@ class TerrainEncoder(nn.Module):
                                   config.log_scale_properties, config.height_diff_init,
                                   config.resolved_property_init(), config.height_init, config.zero_init_heads,
                                   config.height_diff_beta)
+        if config.ground_depth_prior:
+            # how much the ground-plane prior counts against the image's own depth logits (learned)
+            self.ground_prior_weight = nn.Parameter(torch.ones(()))
         self.register_buffer("image_mean", torch.tensor(config.image_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(config.image_std).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("depth_bins", depth_bins(config.depth_min, config.depth_max, config.depth_step),
@@ -134,7 +138,16 @@ class TerrainEncoder(nn.Module):
 
     def encode_images(self, images: torch.Tensor | None = None, trunk_features=None):
         """``images [B, N, 3, h, w]`` 0..1 (or precomputed ``trunk_features``, see :meth:`trunk_features`)
-        -> depth probabilities ``[B, N, D, fh, fw]``, features ``[B, N, C, fh, fw]``."""
+        -> depth probabilities ``[B, N, D, fh, fw]``, features ``[B, N, C, fh, fw]``.
+
+        The image alone: :meth:`forward` also adds the ground-plane depth prior
+        (``config.ground_depth_prior``), which needs the camera geometry."""
+        logits, feats = self.depth_logits(images, trunk_features)
+        return logits.softmax(2), feats
+
+    def depth_logits(self, images: torch.Tensor | None = None, trunk_features=None):
+        """As :meth:`encode_images`, but the depth head's logits ``[B, N, D, fh, fw]`` (before the softmax
+        and before any ground-plane prior)."""
         if trunk_features is None:
             if images is None:
                 raise ShapeError("encode_images needs images [B, N, 3, h, w] or trunk_features")
@@ -144,9 +157,8 @@ class TerrainEncoder(nn.Module):
         if self.config.channels_last:
             maps = [f.contiguous(memory_format=torch.channels_last) for f in maps]
         logits, feats = self.cam_encoder.head(*maps)
-        depth = logits.softmax(1)
-        fh, fw = depth.shape[-2:]
-        return depth.view(B, N, -1, fh, fw), feats.view(B, N, -1, fh, fw)
+        fh, fw = logits.shape[-2:]
+        return logits.view(B, N, -1, fh, fw), feats.view(B, N, -1, fh, fw)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, distortion: torch.Tensor | None = None,
                 cam_to_map: torch.Tensor | None = None, post_rot: torch.Tensor | None = None,
@@ -206,11 +218,15 @@ class TerrainEncoder(nn.Module):
         intrinsics, distortion, cam_to_map, post_rot, post_tran = check_camera_inputs(
             intrinsics, distortion, cam_to_map, post_rot, post_tran)
         check_shape("intrinsics", intrinsics, (B, N, 3, 3))
-        depth, feats = self.encode_images(images, trunk_features)
         c = self.config
-        depth_cells = depth  # [B, N, D, fh, fw] at the feature cells (what L_depth supervises)
-        if c.lift_upsample > 1:
-            depth, feats = self.upsample_for_lift(depth, feats)
+        if c.ground_depth_prior:
+            depth_cells, depth, feats = self._lift_with_ground_prior(
+                images, trunk_features, intrinsics, distortion, cam_to_map, post_rot, post_tran)
+        else:
+            depth, feats = self.encode_images(images, trunk_features)
+            depth_cells = depth  # [B, N, D, fh, fw] at the feature cells (what L_depth supervises)
+            if c.lift_upsample > 1:
+                depth, feats = self.upsample_for_lift(depth, feats)
         if splat_method == "cumsum":
             pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
             vox = splat_cumsum(depth, feats, pts, self.grid, c.z_min, c.z_max, c.z_bins)
@@ -239,8 +255,31 @@ class TerrainEncoder(nn.Module):
                 out.update(bev_point_count=point_count, bev_point_height=point_height)
         return out
 
+    def _lift_with_ground_prior(self, images, trunk_features, intrinsics, distortion, cam_to_map, post_rot,
+                                post_tran):
+        """Depth probabilities at the feature cells (what L_depth supervises) and at the lift's rays, and
+        the lift's features, with the ground-plane prior (``config.ground_depth_prior``) added to the
+        logits at each resolution. The logits, not the probabilities, are upsampled, so that each
+        upsampled ray gets the prior of its own crossing, not a blend of its neighbours'."""
+        c = self.config
+        bins = self.depth_bins.to(intrinsics.dtype)
+
+        def prior(stride):
+            with torch.no_grad():
+                dg = ground_plane_depth(c.image_size, stride, intrinsics, distortion, cam_to_map, c.height_init,
+                                        post_rot, post_tran)
+                return ground_depth_log_prior(bins, dg, c.ground_depth_sigma)
+
+        logits, feats = self.depth_logits(images, trunk_features)
+        w = self.ground_prior_weight.to(logits.dtype)
+        depth_cells = (logits + w * prior(c.feature_stride).to(logits.dtype)).softmax(2)
+        if c.lift_upsample == 1:
+            return depth_cells, depth_cells, feats
+        logits, feats = self.upsample_for_lift(logits, feats)
+        return depth_cells, (logits + w * prior(c.lift_stride).to(logits.dtype)).softmax(2), feats
+
     def upsample_for_lift(self, depth: torch.Tensor, feats: torch.Tensor):
-        """``depth [B, N, D, fh, fw]``, ``feats [B, N, C, fh, fw]`` -> the same at ``u fh x u fw``
+        """``depth [B, N, D, fh, fw]`` (probabilities or logits), ``feats [B, N, C, fh, fw]`` -> the same at ``u fh x u fw``
         (``config.lift_upsample``), bilinear with pixel-centre alignment (the frustum's convention)."""
         import torch.nn.functional as F
 

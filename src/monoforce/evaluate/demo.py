@@ -65,6 +65,7 @@ class DemoConfig:
     # comparison); True: MonoForce and LSS fine-tune the shipped checkpoint (which has seen L_t)
     init_from_shipped: bool = False
     freeze_backbone: bool = True  # train depth/feature head, BEV net and heads on the frozen ImageNet trunk
+    trunk_lr_scale: float = 0.1  # with freeze_backbone False: the trunk is fine-tuned at this fraction of the lr
     feature_cache: bool = True  # with the frozen trunk: compute its features once per image and augmentation
     augment_variants: int = 4
     footprint_weight: float = 1.0  # L_f: H_g and H_t at the robot's ground contacts (all image models)
@@ -73,6 +74,7 @@ class DemoConfig:
     feature_stride: int = 16  # pixels per depth distribution: 16, or 8 with the trunk's stride-8 map fused in
     depth_step: float = 0.5  # m between depth bins (1 to 10 m of camera z-depth; the shipped model's 0.5)
     depth_point_channels: bool = False  # BEV channels from one point per ray at its expected depth (EncoderConfig)
+    ground_depth_prior: bool = False  # depth logits start from where each ray meets the robot's ground plane (EncoderConfig)
     lift_upsample: int = 4  # one frustum ray per feature_stride / lift_upsample px (4 px) instead of per feature cell
     # [choice] the BEV U-Net and heads at width 16 (the shipped model's 32 costs twice the step time for the
     # same held-out error at 300 steps, BENCHMARKS.md): the time goes into more optimizer steps
@@ -234,6 +236,7 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
                "freeze_backbone": cfg.freeze_backbone,
                "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01,
                "feature_stride": cfg.feature_stride, "depth_point_channels": cfg.depth_point_channels,
+               "ground_depth_prior": cfg.ground_depth_prior,
                "height_diff_beta": cfg.height_diff_beta}
     if init is not None:
         from ..model import load_checkpoint
@@ -265,7 +268,8 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
             # L_f for every image model: the support under the robot's contacts (docs/training.md, "Diagnosis")
             "loss": {**loss, "traj_weight": 0.0, "footprint_weight": cfg.footprint_weight,
                      "depth_weight": cfg.depth_weight},
-            "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": cfg.scheduler},
+            "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": cfg.scheduler,
+                      "trunk_lr_scale": cfg.trunk_lr_scale},
             "log": {"progress": True},
         }
         res = train(conf)

@@ -97,6 +97,7 @@ class LossConfig:
 class OptimConfig:
     name: str = "adamw"  # adamw | adam | sgd
     lr: float = 1e-3
+    trunk_lr_scale: float = 1.0  # a trained (unfrozen) ImageNet trunk learns at lr x this (fine-tuning: ~0.1)
     weight_decay: float = 1e-4
     momentum: float = 0.9  # sgd only
     grad_clip: Optional[float] = 5.0  # max global grad norm; null = off
@@ -272,6 +273,8 @@ def _check_values(cfg: TrainConfig, source: str = "config") -> None:
         bad("loss.traj_max_chunks", "an integer >= 1", cfg.loss.traj_max_chunks)
     if not (cfg.optim.lr > 0):
         bad("optim.lr", "> 0", cfg.optim.lr)
+    if not (cfg.optim.trunk_lr_scale > 0):
+        bad("optim.trunk_lr_scale", "> 0", cfg.optim.trunk_lr_scale)
     if cfg.optim.epochs < 1:
         bad("optim.epochs", "an integer >= 1", cfg.optim.epochs)
     if cfg.optim.max_steps is not None and cfg.optim.max_steps < 1:

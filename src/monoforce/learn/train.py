@@ -238,6 +238,20 @@ def _make_scheduler(optimizer, cfg: TrainConfig, total_steps: int, steps_per_epo
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
+def _param_groups(encoder, o) -> list[dict]:
+    """The trainable parameters: the image trunk's at ``lr * trunk_lr_scale`` (a pretrained trunk is
+    fine-tuned more gently than the randomly initialised layers after it), the rest at ``lr``. A frozen
+    trunk has none; at scale 1 they are a single list (the optimizer state of older checkpoints)."""
+    params = [p for p in encoder.parameters() if p.requires_grad]
+    trunk_module = getattr(getattr(encoder, "cam_encoder", None), "trunk", None)  # custom encoders may have none
+    if o.trunk_lr_scale == 1.0 or trunk_module is None:  # one group, as checkpoints written before the option have
+        return params
+    trunk = {id(p) for p in trunk_module.parameters()}
+    groups = [{"params": [p for p in params if id(p) not in trunk], "lr": o.lr},
+              {"params": [p for p in params if id(p) in trunk], "lr": o.lr * o.trunk_lr_scale}]
+    return [g for g in groups if g["params"]]
+
+
 def _make_optimizer(params, o):
     if o.name == "adamw":
         return torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay)
@@ -518,7 +532,7 @@ def _setup(cfg, device, distributed, rank, world_size, train_ds, encoder_factory
     total_steps = cfg.optim.epochs * steps_per_epoch
     if cfg.optim.max_steps is not None:
         total_steps = min(total_steps, cfg.optim.max_steps)
-    optimizer = _make_optimizer([p for p in model.encoder.parameters() if p.requires_grad], cfg.optim)
+    optimizer = _make_optimizer(_param_groups(model.encoder, cfg.optim), cfg.optim)
     scheduler = _make_scheduler(optimizer, cfg, total_steps, steps_per_epoch)
     run = _resume(resume_path, cfg, model, optimizer, scheduler, rank) if resuming else _Progress()
     return model, encoder, optimizer, scheduler, run, resuming, train_sampler, steps_per_epoch, total_steps
