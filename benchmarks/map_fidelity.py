@@ -8,11 +8,12 @@ next to flat ground (the evaluation's baseline) and the truth itself:
   ~2σ and blind below them gives);
 * ``shrink α``: ``flat + α (truth − flat)``, the true relief at a fraction α of its amplitude (a map that
   is right in shape but too timid, which is what an image model trained with squared losses drifts to);
-* vegetation splits also ``seen − grass``: the *visible* surface (grass tops, what cameras and lidar see)
-  minus each sample's median grass height on the vegetated cells, raw and smoothed by 1 m: an estimate
-  of the support from the seen surface that is given the true grass mask and the median height, so an
-  upper bound of what a sensor that sees only the top of the vegetation can infer with a constant
-  grass height.
+* vegetation splits also ``seen − grass``: the *visible* surface (grass and bush tops, what cameras and
+  lidar see) minus, on each vegetated cell, the sample's median vegetation height of that cell's class
+  (grass or bush), raw and smoothed by 1 m: an estimate of the support from the seen surface that is
+  given the true vegetation mask, the classes and their median heights, so an upper bound of what a
+  sensor that sees only the top of the vegetation can infer with one height per class (the world's
+  grass height varies smoothly within a patch and is not visible from above).
 
 The truth's stiffness, damping and friction are used throughout, so only the geometry differs.
 
@@ -74,16 +75,20 @@ def degraded_truth(robot, grid, sigma: float = 0.0, alpha: float = 1.0):
 
 
 def seen_minus_grass(grid, sigma: float = 0.0):
-    """Terrain source: the visible surface minus each sample's median grass height on vegetated cells."""
+    """Terrain source: the visible surface minus, on vegetated cells, each sample's median vegetation
+    height of that cell's material class (grass, bush: the truth's class map; one median per class)."""
     def source(batch):
         truth = batch["truth"]
         vis, sup = truth["visible_height"].float(), truth["support_height"].float()
         grass = vis - sup
         veg = grass > VEGETATED_M
-        med = torch.stack([grass[b][veg[b]].median() if bool(veg[b].any()) else grass.new_zeros(())
-                           for b in range(vis.shape[0])])
-        h = torch.where(veg, vis - med[:, None, None], vis)
-        return _truth_terrain(batch, gaussian_blur(h, sigma, grid.resolution), grid)
+        cls = truth["material"].long() if "material" in truth else torch.zeros_like(veg, dtype=torch.long)
+        drop = torch.zeros_like(vis)
+        for b in range(vis.shape[0]):
+            for c in torch.unique(cls[b][veg[b]]).tolist():
+                cells = veg[b] & (cls[b] == c)
+                drop[b][cells] = grass[b][cells].median()
+        return _truth_terrain(batch, gaussian_blur(vis - drop, sigma, grid.resolution), grid)
     return source
 
 
