@@ -133,15 +133,16 @@ def main():
             summ, _ = evaluate_sources(ds, robot, sources_for(split, robot, grid, sigmas, alphas),
                                        EvalConfig(horizon=a.horizon), grid)
             for name, s in summ.items():
-                per_folder.setdefault(name, []).append(s["dx_m"])
+                per_folder.setdefault(name, []).append((s["dx_m"], s["flip_rate"]))
         if per_folder:
-            table[split] = {name: sum(v) / len(v) for name, v in per_folder.items()}
+            table[split] = {name: {"dx_m": sum(d for d, _ in v) / len(v), "flip_rate": sum(f for _, f in v) / len(v)}
+                            for name, v in per_folder.items()}
     for split, rows in table.items():
-        flat = rows["flat_ground"]
+        flat = rows["flat_ground"]["dx_m"]
         print(f"\n{split} ({len(a.rigid if split == 'rigid' else a.vegetation)} folder(s))\n")
-        print("| map | Δx [m] | / flat ground |\n|---|---|---|")
-        for name, dx in rows.items():
-            print(f"| {name} | {dx:.3f} | {dx / flat:.2f}x |")
+        print("| map | Δx [m] | / flat ground | flip rate |\n|---|---|---|---|")
+        for name, r in rows.items():
+            print(f"| {name} | {r['dx_m']:.3f} | {r['dx_m'] / flat:.2f}x | {r['flip_rate']:.2f} |")
     if a.out is not None:
         atomic_write_text(a.out, json.dumps(table, indent=1))
 
