@@ -26,7 +26,8 @@ def _batch(support, visible, material):
 
 def test_blur_keeps_planes_and_mass_and_spreads_a_step_over_its_width():
     plane = torch.linspace(-1, 1, 32)[None, :, None].expand(2, 32, 32).contiguous()
-    torch.testing.assert_close(mf_bench.gaussian_blur(plane, 0.3, 0.1)[:, 10:-10, 10:-10], plane[:, 10:-10, 10:-10])  # beyond the 3-sigma edge
+    inner = (slice(None), slice(10, -10), slice(10, -10))  # beyond the kernel's 3-sigma reach of the edges
+    torch.testing.assert_close(mf_bench.gaussian_blur(plane, 0.3, 0.1)[inner], plane[inner])
     assert torch.equal(mf_bench.gaussian_blur(plane, 0.0, 0.1), plane)
     spike = torch.zeros(1, 32, 32)
     spike[0, 16, 16] = 1.0

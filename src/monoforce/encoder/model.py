@@ -279,8 +279,8 @@ class TerrainEncoder(nn.Module):
         return depth_cells, (logits + w * prior(c.lift_stride).to(logits.dtype)).softmax(2), feats
 
     def upsample_for_lift(self, depth: torch.Tensor, feats: torch.Tensor):
-        """``depth [B, N, D, fh, fw]`` (probabilities or logits), ``feats [B, N, C, fh, fw]`` -> the same at ``u fh x u fw``
-        (``config.lift_upsample``), bilinear with pixel-centre alignment (the frustum's convention)."""
+        """``depth [B, N, D, fh, fw]`` (probabilities or logits), ``feats [B, N, C, fh, fw]`` -> the same at
+        ``u fh x u fw`` (``config.lift_upsample``), bilinear with pixel-centre alignment (the frustum's convention)."""
         import torch.nn.functional as F
 
         u = self.config.lift_upsample

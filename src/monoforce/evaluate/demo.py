@@ -70,12 +70,12 @@ class DemoConfig:
     augment_variants: int = 4
     footprint_weight: float = 1.0  # L_f: H_g and H_t at the robot's ground contacts (all image models)
     depth_weight: float = 1.0  # L_depth: lidar points supervise the depth distributions (all image models)
-    traj_weight: float = 0.0  # L_tau through the physics for the models that learn H_t (MonoForce, no-L_g); LSS has none
+    traj_weight: float = 0.0  # L_tau through the physics, for the models that learn H_t (not LSS)
     zero_init_heads: bool = True  # every image model starts from flat ground at the robot's level
     feature_stride: int = 16  # pixels per depth distribution: 16, or 8 with the trunk's stride-8 map fused in
     depth_step: float = 0.5  # m between depth bins (1 to 10 m of camera z-depth; the shipped model's 0.5)
     depth_point_channels: bool = False  # BEV channels from one point per ray at its expected depth (EncoderConfig)
-    ground_depth_prior: bool = False  # depth logits start from where each ray meets the robot's ground plane (EncoderConfig)
+    ground_depth_prior: bool = False  # depth logits start at each ray's crossing with the ground plane (EncoderConfig)
     lift_upsample: int = 4  # one frustum ray per feature_stride / lift_upsample px (4 px) instead of per feature cell
     # [choice] the BEV U-Net and heads at width 16 (the shipped model's 32 costs twice the step time for the
     # same held-out error at 300 steps, BENCHMARKS.md): the time goes into more optimizer steps
@@ -270,8 +270,8 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
             "loss": {**loss, "traj_weight": cfg.traj_weight if loss["terrain_weight"] > 0 else 0.0,
                      "footprint_weight": cfg.footprint_weight,
                      "depth_weight": cfg.depth_weight},
-            "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps, "scheduler": cfg.scheduler,
-                      "trunk_lr_scale": cfg.trunk_lr_scale},
+            "optim": {"lr": 1e-3 if init is None else 3e-4, "epochs": 1000, "max_steps": steps,
+                      "scheduler": cfg.scheduler, "trunk_lr_scale": cfg.trunk_lr_scale},
             "log": {"progress": True},
         }
         res = train(conf)
