@@ -7,10 +7,9 @@ import torch
 
 from monoforce.encoder import (OUTPUT_KEYS, EncoderConfig, TerrainEncoder, frustum, frustum_to_map,
                                ground_depth_log_prior, ground_plane_depth)
-from monoforce.encoder.augment import ImageAugmentation, post_transform
 from monoforce.errors import ConfigError
 from monoforce.model import build_encoder
-from test_encoder_splat import rig
+from test_encoder_splat import distorted_augmented_rig, rig
 
 CAM_HEIGHT = 1.0  # m above the map origin (rig's default)
 
@@ -25,12 +24,7 @@ def test_the_crossing_lies_on_the_plane_with_distortion_and_augmentation():
     """A point lifted at the returned depth has z = plane_z (plumb_bob distortion and an augmentation
     included); rays at or above the horizon get inf; a lower plane is met farther away."""
     image_size, stride, plane_z = (64, 96), 8, -0.4
-    K = torch.tensor([[300.0, 0, 470.0], [0, 299.0, 300.0], [0, 0, 1]], dtype=torch.float64).expand(1, 2, 3, 3)
-    dist = torch.tensor([-0.23, 0.07, 1e-4, -2e-4, 0.0], dtype=torch.float64).expand(1, 2, 5)
-    T = rig(2, height=0.9, pitch_down=0.2)
-    aug = ImageAugmentation(resized=(98, 157), crop=(30, 34), flip=True, angle=0.05)
-    pr, pt = post_transform((600, 960), image_size, aug, dtype=torch.float64)
-    pr, pt = pr.expand(1, 2, 3, 3), pt.expand(1, 2, 3)
+    K, dist, T, pr, pt = distorted_augmented_rig(image_size, pitch_down=0.2)
     d = ground_plane_depth(image_size, stride, K, dist, T, plane_z, pr, pt)  # [1, 2, 8, 12]
     assert d.shape == (1, 2, 8, 12)
     hit = torch.isfinite(d)

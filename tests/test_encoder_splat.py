@@ -136,17 +136,23 @@ def test_pixel_with_known_depth_lands_in_expected_cell():
         assert float(geo[1, i_exp, j_exp] / geo[0, i_exp, j_exp]) == pytest.approx(z_exp)
 
 
+def distorted_augmented_rig(image_size, pitch_down):
+    """Two 960 x 600 px plumb_bob cameras 0.9 m up, resized, cropped, flipped and rotated into
+    ``image_size``: ``K [1, 2, 3, 3]``, ``dist [1, 2, 5]``, ``cam_to_map [1, 2, 4, 4]``, ``post_rot``, ``post_tran``."""
+    K = torch.tensor([[300.0, 0, 470.0], [0, 299.0, 300.0], [0, 0, 1]], dtype=torch.float64).expand(1, 2, 3, 3)
+    dist = torch.tensor([-0.23, 0.07, 1e-4, -2e-4, 0.0], dtype=torch.float64).expand(1, 2, 5)
+    T = rig(2, height=0.9, pitch_down=pitch_down)
+    aug = ImageAugmentation(resized=(98, 157), crop=(30, 34), flip=True, angle=0.05)
+    pr, pt = post_transform((600, 960), image_size, aug, dtype=torch.float64)
+    return K, dist, T, pr.expand(1, 2, 3, 3), pt.expand(1, 2, 3)
+
+
 def test_frustum_round_trip_with_distortion_and_augmentation():
     """Projecting the lifted points back (plumb_bob + post-transform) returns the network pixels and depths."""
     image_size, stride = (64, 96), 16
     bins = torch.tensor([1.5, 3.0, 6.0], dtype=torch.float64)
     fr = frustum(image_size, stride, bins)
-    K = torch.tensor([[300.0, 0, 470.0], [0, 299.0, 300.0], [0, 0, 1]], dtype=torch.float64).expand(1, 2, 3, 3)
-    dist = torch.tensor([-0.23, 0.07, 1e-4, -2e-4, 0.0], dtype=torch.float64).expand(1, 2, 5)
-    T = rig(2, height=0.9, pitch_down=0.3)
-    aug = ImageAugmentation(resized=(98, 157), crop=(30, 34), flip=True, angle=0.05)
-    pr, pt = post_transform((600, 960), image_size, aug, dtype=torch.float64)
-    post_rot, post_tran = pr.expand(1, 2, 3, 3), pt.expand(1, 2, 3)
+    K, dist, T, post_rot, post_tran = distorted_augmented_rig(image_size, pitch_down=0.3)
     pts = frustum_to_map(fr, K, dist, T, post_rot, post_tran)  # [1, 2, D, fh, fw, 3]
     cam = transform_points(invert_transform(T)[:, :, None], pts.reshape(1, 2, 1, -1, 3))[:, :, 0]
     uv, z, valid = project_points(cam, K, dist)
