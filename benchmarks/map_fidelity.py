@@ -33,9 +33,10 @@ import torch
 import torch.nn.functional as F
 
 from monoforce.data import MonoforceDataset
-from monoforce.evaluate.run import EvalConfig, evaluate_sources, flat_ground_height, flat_ground_source
+from monoforce.evaluate.run import (EvalConfig, evaluate_sources, flat_ground_height, flat_ground_source,
+                                   truth_terrain)
 from monoforce.geometry import GridSpec
-from monoforce.physics import PROPERTY_RANGES, Robot, Terrain
+from monoforce.physics import Robot
 from monoforce.utils.io import atomic_write_text
 
 VEGETATED_M = 0.05  # a cell is vegetated where the visible surface stands this far above the support
@@ -55,22 +56,12 @@ def gaussian_blur(h: torch.Tensor, sigma_m: float, resolution: float) -> torch.T
     return hp[:, 0]
 
 
-def _truth_terrain(batch, height, grid) -> Terrain:
-    truth = batch["truth"]
-    props = {}
-    for name in ("stiffness", "damping", "friction"):
-        if name in truth:
-            lo, hi = PROPERTY_RANGES[name]
-            props[name] = truth[name].float().clamp(lo, hi)
-    return Terrain(height, resolution=grid.resolution, **props)
-
-
 def degraded_truth(robot, grid, sigma: float = 0.0, alpha: float = 1.0):
     """Terrain source: ``flat + alpha (blur_sigma(support) - flat)`` with the truth's properties."""
     def source(batch):
         flat = flat_ground_height(robot, batch)[:, None, None]
         sup = batch["truth"]["support_height"].float()
-        return _truth_terrain(batch, flat + alpha * (gaussian_blur(sup, sigma, grid.resolution) - flat), grid)
+        return truth_terrain(batch, grid, flat + alpha * (gaussian_blur(sup, sigma, grid.resolution) - flat))
     return source
 
 
@@ -88,7 +79,7 @@ def seen_minus_grass(grid, sigma: float = 0.0):
             for c in torch.unique(cls[b][veg[b]]).tolist():
                 cells = veg[b] & (cls[b] == c)
                 drop[b][cells] = grass[b][cells].median()
-        return _truth_terrain(batch, gaussian_blur(vis - drop, sigma, grid.resolution), grid)
+        return truth_terrain(batch, grid, gaussian_blur(vis - drop, sigma, grid.resolution))
     return source
 
 

@@ -152,21 +152,25 @@ def path_relief(robot, batch, grid: GridSpec, horizon: float | None = None) -> t
     return torch.where(dev >= 0, dev, torch.full_like(dev, float("nan")))
 
 
+def truth_terrain(batch, grid: GridSpec, height: torch.Tensor | None = None) -> Terrain:
+    """A ``Terrain`` with the world's true properties (``batch["truth"]``; stiffness, damping and friction
+    clamped into ``PROPERTY_RANGES``) and ``height [B, S, S]`` m: the true support when None, or any
+    other map of the same grid (``benchmarks/map_fidelity.py`` degrades the truth's)."""
+    truth = batch.get("truth") or {}
+    if "support_height" not in truth:
+        raise KeyError("the truth's terrain needs synthetic truth maps (truth['support_height'])")
+    props = {}
+    for name in ("stiffness", "damping", "friction"):
+        if name in truth:
+            lo, hi = PROPERTY_RANGES[name]
+            props[name] = truth[name].float().clamp(lo, hi)
+    return Terrain(truth["support_height"].float() if height is None else height, resolution=grid.resolution,
+                   **props)
+
+
 def oracle_source(grid: GridSpec) -> TerrainSource:
     """The world's true support terrain and properties (needs ``batch["truth"]``)."""
-
-    def source(batch):
-        truth = batch.get("truth") or {}
-        if "support_height" not in truth:
-            raise KeyError("oracle source needs synthetic truth maps (truth['support_height'])")
-        props = {}
-        for name in ("stiffness", "damping", "friction"):
-            if name in truth:
-                lo, hi = PROPERTY_RANGES[name]
-                props[name] = truth[name].float().clamp(lo, hi)
-        return Terrain(truth["support_height"].float(), resolution=grid.resolution, **props)
-
-    return source
+    return lambda batch: truth_terrain(batch, grid)
 
 
 # ----------------------------------------------------------------------------- replay
