@@ -25,6 +25,8 @@ height +- 0.1 m), next to the height expected from the robot's geometry.
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/contact.py              # grid + climbing table
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/contact.py --compare 29e3b0b   # also an older revision
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/contact.py --rev 9ba6622 --compare 29e3b0b  # two commits
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/contact.py --climb-res 0.1,0.025 \
+        --sim interpolation=cliff --sim interpolation=cliff,friction_model=stick   # simulate options beside
 
 ``--compare REV`` checks REV out into a temporary ``git worktree``, runs this same script there (with
 ``PYTHONPATH=<worktree>/src``, so that revision's monoforce and kernel) and prints both side by side; the
@@ -98,7 +100,7 @@ def start_state(torch, robot, terrain, speed, gap):
     return State(st.x, st.R, v, torch.zeros_like(st.x))
 
 
-def run_grid(quick=False):
+def run_grid(quick=False, sim=None):
     import torch
 
     import monoforce as mf
@@ -120,13 +122,14 @@ def run_grid(quick=False):
                     st = start_state(torch, robot, terrain, speed, GAP)
                     ctrl = torch.zeros(len(shapes), T_GRID, 2)
                     ctrl[..., 0] = speed[:, None]
-                    tr = mf.simulate(robot, terrain, ctrl, state=st, substeps="auto")
+                    tr = mf.simulate(robot, terrain, ctrl, state=st, substeps="auto", **(sim or {}))
                     E0, _ = energy(torch, robot, st.x, st.R, st.v, st.omega)
                     E, rc = energy(torch, robot, tr.x, tr.R, tr.v, tr.omega)
                     # coasting, friction 0: the contact alone
                     coast_terr = mf.Terrain(h, stiffness=k, damping=d, friction=0.0)
                     cst = start_state(torch, robot, coast_terr, speed, 0.01)
-                    ctr = mf.simulate(robot, coast_terr, torch.zeros_like(ctrl), state=cst, substeps="auto")
+                    ctr = mf.simulate(robot, coast_terr, torch.zeros_like(ctrl), state=cst, substeps="auto",
+                                      **(sim or {}))
                     cE0, _ = energy(torch, robot, cst.x, cst.R, cst.v, cst.omega)
                     cE, _ = energy(torch, robot, ctr.x, ctr.R, ctr.v, ctr.omega)
                     q0 = cst.x.unsqueeze(-2) + robot.points @ cst.R.transpose(-1, -2)
@@ -161,7 +164,7 @@ def run_grid(quick=False):
     return dict(cases=cases, seconds=time.perf_counter() - t0)
 
 
-def run_climb(res=RES):
+def run_climb(res=RES, sim=None):
     """The climbing table on maps of ``res`` m cells (6.4 m square): a step is a ramp one cell wide."""
     import torch
 
@@ -179,7 +182,7 @@ def run_climb(res=RES):
         st = initial_state(robot, terrain, x=-1.0 - float(pts[:, 0].max()), flippers=fl)
         ctrl = torch.zeros(len(CLIMB_HEIGHTS), 600, 2)
         ctrl[..., 0] = 1.0
-        tr = mf.simulate(robot, terrain, ctrl, state=st, flippers=fl, substeps="auto")
+        tr = mf.simulate(robot, terrain, ctrl, state=st, flippers=fl, substeps="auto", **(sim or {}))
         x_end, dz = tr.x[:, -1, 0], tr.x[:, -1, 2] - st.x[:, 2]
         climbed = [bool(torch.isfinite(tr.x[i]).all()) and float(x_end[i]) > 0.3 and abs(float(dz[i]) - H) < 0.1
                    for i, H in enumerate(CLIMB_HEIGHTS)]
@@ -248,13 +251,21 @@ def print_climb(results, labels):
         print(f"| {row['config']} | {row['expected']} m ({row['why']}) | " + " | ".join(cells) + " |")
 
 
-def run_here(args):
+def run_here(args, sim=None):
     out = {}
     if not args.no_grid:
-        out["grid"] = run_grid(quick=args.quick)
+        out["grid"] = run_grid(quick=args.quick, sim=sim)
     if args.climb or not args.no_grid:
-        out["climb"] = [run_climb(r) for r in args.climb_res]
+        out["climb"] = [run_climb(r, sim=sim) for r in args.climb_res]
     return out
+
+
+def sim_options(text: str) -> dict:
+    """``"interpolation=cliff,friction_model=stick"`` -> simulate keyword arguments."""
+    try:
+        return dict(kv.split("=", 1) for kv in text.split(",") if kv)
+    except ValueError:
+        raise SystemExit(f"--sim takes KEY=VALUE[,KEY=VALUE...] (simulate options), got {text!r}") from None
 
 
 def run_revision(rev, args):
@@ -294,6 +305,10 @@ def main(argv=None):
                    help="map resolutions m of the climbing table, comma-separated (default 0.1)")
     p.add_argument("--quick", action="store_true", help="one preset only (smoke run)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--sim", action="append", default=[], metavar="KEY=VALUE[,...]",
+                   help="also run the working tree with these simulate options (repeatable), e.g. "
+                        "interpolation=cliff,friction_model=stick, beside the first column (the rollouts only: "
+                        "start states settle with simulate's defaults)")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -312,6 +327,9 @@ def main(argv=None):
     for rev in args.compare:
         results.append(run_revision(rev, args))
         labels.append(rev)
+    for text in args.sim:
+        results.append(run_here(args, sim_options(text)))
+        labels.append(text)
     where = "git revisions in temporary worktrees" if args.rev else f"{Path(monoforce.__file__).parent}"
     print(f"monoforce from {where}, torch {torch.__version__}, {torch.get_num_threads()} threads")
     if "grid" in here:

@@ -7,7 +7,8 @@ from typing import NamedTuple, Optional
 
 import torch
 
-from .constants import CORNERS, SLIP_EPS
+from .constants import (CLIFF_EDGE_ROUNDING, CLIFF_FACE_SLOPE, CLIFF_SLOPE_FULL, CLIFF_SLOPE_START, CORNERS,
+                        INTERPOLATION, SLIP_EPS)
 from .lookup import CornerTable, corner_table
 from .robot import Robot
 from .terrain import Terrain
@@ -49,7 +50,7 @@ class ContactModel:
     whole rollout, :mod:`monoforce.physics.lookup`) rather than plain indexing.
     """
 
-    def __init__(self, robot: Robot, terrain: Terrain, interpolation: str = "bilinear", normal_model: str = "normal",
+    def __init__(self, robot: Robot, terrain: Terrain, interpolation: str = INTERPOLATION, normal_model: str = "normal",
                  accumulate: bool = True):
         dtype = terrain.dtype
         self.dtype = dtype
@@ -68,6 +69,10 @@ class ContactModel:
         return self.interpolation == "nearest"
 
     @property
+    def cliff(self) -> bool:
+        return self.interpolation == "cliff"
+
+    @property
     def vertical(self) -> bool:
         return self.normal_model == "vertical"
 
@@ -76,7 +81,7 @@ class ContactModel:
         ``[R, N]``; the slopes are None for the nearest/vertical options)."""
         cell, a, b, inx, iny = grid_coords(qx, qy, self.S, self.res)
         vals = self.gather_corners(cell, world_off)
-        return interpolate(vals, a, b, inx, iny, self.res, self.nearest, self.vertical)
+        return interpolate(vals, a, b, inx, iny, self.res, self.nearest, self.vertical, self.cliff)
 
     def gather_corners(self, cell, world_off):
         """Node rows of the 4 corners of each point's cell -> ``[R, N, 4 channels, 4 corners]``."""
@@ -108,12 +113,13 @@ def grid_coords(qx, qy, S: int, res: float):
     return cell, a, b, inx, iny
 
 
-def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool):
+def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool, cliff: bool = False):
     """Bilinear (or nearest-node) properties from gathered corners ``vals [R, N, 4 ch, 4 corners]``.
 
     Returns a :class:`Lookup` ``h, k, d, mu, hx, hy, kx, ky`` (each ``[R, N]``): the properties, the slopes ``hx, hy`` of the
     bilinear height and ``kx, ky`` of the bilinear stiffness (s^-2 / m; all four zero outside the nodes,
-    where the lookup is edge-replicated), or None for the slopes with the nearest/vertical options."""
+    where the lookup is edge-replicated), or None for the slopes with the nearest/vertical options.
+    ``cliff``: the height (only) is interpolated at the cliff coordinates of :func:`cliff_coords`."""
     if nearest:
         a = (a.detach() >= 0.5).to(a.dtype)
         b = (b.detach() >= 0.5).to(b.dtype)
@@ -121,13 +127,75 @@ def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool)
     w = torch.stack([a1 * b1, a * b1, a1 * b, a * b], -1)  # [R, N, 4]
     props = (vals * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
     h, k, d, mu = props.unbind(-1)
-    if nearest or vertical:
-        return Lookup(h, k, d, mu, None, None, None, None)
     sx = inx.to(a.dtype) / res
     sy = iny.to(a.dtype) / res
-    hx, hy = bilinear_slopes(vals[..., 0, :], a, b, a1, b1, sx, sy)
+    if cliff and not (nearest or vertical):
+        A, B, sA, sB = cliff_coords(vals[..., 0, :], a, b, res)
+        A1, B1 = 1 - A, 1 - B
+        h = (vals[..., 0, :] * torch.stack([A1 * B1, A * B1, A1 * B, A * B], -1)).sum(-1)
+        hx, hy = bilinear_slopes(vals[..., 0, :], A, B, A1, B1, sx * sA, sy * sB)
+    if nearest or vertical:
+        return Lookup(h, k, d, mu, None, None, None, None)
+    if not cliff:
+        hx, hy = bilinear_slopes(vals[..., 0, :], a, b, a1, b1, sx, sy)
     kx, ky = bilinear_slopes(vals[..., 1, :], a, b, a1, b1, sx, sy)
     return Lookup(h, k, d, mu, hx, hy, kx, ky)
+
+
+def cliff_width(jump: torch.Tensor) -> torch.Tensor:
+    """Width (fraction of a cell, ``(0, 1]``) of the ramp of a cell edge whose heights differ by ``jump``
+    cells' worth (``|Δh| / res``): 1 (bilinear) up to ``CLIFF_SLOPE_START``, narrowing linearly to
+    ``CLIFF_SLOPE_FULL / CLIFF_FACE_SLOPE`` at ``CLIFF_SLOPE_FULL``, then ``jump / CLIFF_FACE_SLOPE`` (a face
+    of slope ``CLIFF_FACE_SLOPE``) up to 1 again (docs/physics.md, "Cliffs")."""
+    narrow = CLIFF_SLOPE_FULL / CLIFF_FACE_SLOPE
+    ramp = 1.0 - (jump - CLIFF_SLOPE_START) * ((1.0 - narrow) / (CLIFF_SLOPE_FULL - CLIFF_SLOPE_START))
+    return torch.where(jump <= CLIFF_SLOPE_START, torch.ones_like(jump),
+                       torch.where(jump <= CLIFF_SLOPE_FULL, ramp, (jump / CLIFF_FACE_SLOPE).clamp(max=1.0)))
+
+
+def cliff_coords(corners, a, b, res: float):
+    """The cell coordinates at which ``interpolation="cliff"`` interpolates the height.
+
+    ``corners [..., 4]`` heights m (order 00, 10, 01, 11), ``a, b [...]`` the point's offsets in its cell.
+    Returns ``A``, the :func:`rounded_clamp` of ``u = (a - ½) / w_x + ½`` (shoulders of
+    :func:`cliff_rounding`), ``B`` likewise from ``b`` and ``w_y``, and ``dA/da``, ``dB/db`` (``1 / w`` on the
+    face, falling to 0 over the shoulders, 0 on the flats beside it), with ``w_x, w_y`` the :func:`cliff_width`
+    of the cell's steeper x- and y-edge (at a tie, the gradient splits between the two edges). Where ``w = 1``
+    the coordinate is ``a`` (``b``) itself, so smooth ground is bilinear exactly. The widths are functions of
+    the heights and differentiated as such (a jump's gradient includes how it narrows its own face)."""
+    c00, c10, c01, c11 = corners.unbind(-1)
+    wx = cliff_width(torch.maximum((c10 - c00).abs(), (c11 - c01).abs()) / res)
+    wy = cliff_width(torch.maximum((c01 - c00).abs(), (c11 - c10).abs()) / res)
+
+    def remap(t, wd):
+        sharp = wd < 1.0
+        wd = torch.where(sharp, wd, torch.full_like(wd, 0.5))  # no 0/0 in the unused branch
+        T, dT = rounded_clamp((t - 0.5) / wd + 0.5, cliff_rounding(wd, res))
+        return torch.where(sharp, T, t), torch.where(sharp, dT / wd, torch.ones_like(t))
+
+    A, sA = remap(a, wx)
+    B, sB = remap(b, wy)
+    return A, B, sA, sB
+
+
+def cliff_rounding(w: torch.Tensor, res: float) -> torch.Tensor:
+    """Half-width ``ε`` (in units of the face's own coordinate u) of the rounded shoulders at both ends of a
+    face of width ``w < 1`` cells: ``CLIFF_EDGE_ROUNDING`` m, less where the cell has no room for it (the
+    rounded face stays inside its cell: ``w (1 + 2ε) <= 1``)."""
+    return torch.minimum(torch.full_like(w, CLIFF_EDGE_ROUNDING / res), 0.5 * (1.0 - w)) / w
+
+
+def rounded_clamp(u: torch.Tensor, eps: torch.Tensor):
+    """``clamp(u, 0, 1)`` with its two corners replaced by parabolas over ``u ∈ ±ε`` and ``1 ± ε``
+    (continuous slope: a step's edges are rounded, docs/physics.md "Cliffs") -> value and ``d/du``."""
+    p = (u + eps) / (2 * eps)  # the lower shoulder's parameter, 0 ... 1
+    q = (1 + eps - u) / (2 * eps)  # the upper one's
+    zero, one = torch.zeros_like(u), torch.ones_like(u)
+    T = torch.where(u <= -eps, zero, torch.where(u < eps, eps * p * p, torch.where(
+        u <= 1 - eps, u, torch.where(u < 1 + eps, 1 - eps * q * q, one))))
+    dT = torch.where(u <= -eps, zero, torch.where(u < eps, p, torch.where(
+        u <= 1 - eps, one, torch.where(u < 1 + eps, q, zero))))
+    return T, dT
 
 
 def bilinear_slopes(corners, a, b, a1, b1, sx, sy):

@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 
 from ..errors import ConfigError, UnstableTimeStepError
-from .constants import DEFAULT_SAFETY, GRAVITY, SLIP_EPS  # noqa: F401  (re-exported)
+from .constants import DEFAULT_SAFETY, GRAVITY, INTERPOLATION, SLIP_EPS  # noqa: F401  (re-exported)
 from .contact import ContactModel, grid_coords, interpolate, terrain_forces  # noqa: F401
 from .fused_rollout import fused_rollout, fused_stable, fused_supported
 from .inputs import Options, Rollout, flipper_schedule, rollout_shape, simulate_args, world_row_offsets  # noqa: F401
@@ -50,7 +50,7 @@ class _Model(ContactModel):
         Three stages: kinematics (points, grid cells), the gather of the corner table (custom autograd,
         accumulated map gradient), dynamics (forces, integration). With ``compile_`` the first and last
         run as ``torch.compile``d graphs."""
-        cfg = StepConfig(self.vs, self.S, self.res, dt, self.nearest, self.vertical)
+        cfg = StepConfig(self.vs, self.S, self.res, dt, self.nearest, self.vertical, self.cliff)
         if compile_ and not self.table.accumulate and external_force is None:
             # no map gradient needed: one graph with the gather inside (Inductor fuses the loads)
             state, f, q = compiled("full")(self.table.table, world_off, state, u, pb, db, self.body, cfg)
@@ -70,7 +70,7 @@ class _Model(ContactModel):
 def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: State | None = None,
              flippers=None, method: str = "euler", control_mode: str = "twist",
              external_force: Callable | None = None, return_contacts: bool | str = False, substeps="auto",
-             interpolation: str = "bilinear", normal_model: str = "normal", safety: float = DEFAULT_SAFETY,
+             interpolation: str = INTERPOLATION, normal_model: str = "normal", safety: float = DEFAULT_SAFETY,
              compile: bool = False, backend: str = "auto", friction_model: str = "regularized") -> Trajectory:
     """Simulate robots driving over terrain.
 
@@ -101,13 +101,16 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         substeps: ``"auto"`` (default): the smallest count making ``dt / substeps`` stable on this terrain
             (steep faces and high friction need more, see :func:`max_stable_dt`); or an int, and an
             :class:`UnstableTimeStepError` if ``dt / substeps`` is not stable.
-        interpolation: ``"bilinear"`` (default) or ``"nearest"`` (piecewise constant, vertical normals).
+        interpolation: ``"bilinear"`` (default), ``"nearest"`` (piecewise constant, vertical normals) or
+            ``"cliff"`` (bilinear, but a jump between neighbouring nodes steeper than 56° over the cell
+            becomes a near-vertical face, docs/physics.md "Cliffs"; both backends).
         normal_model: ``"normal"`` (force along the surface normal, default) or ``"vertical"``.
         safety: fraction of the explicit stability limit allowed (see :func:`max_stable_dt`).
         compile: run the torch engine's step through ``torch.compile`` (warm-up cost; see BENCHMARKS.md).
         friction_model: ``"regularized"`` (default, the paper's: a regularized Coulomb law, smooth in the
             slip, but a parked robot creeps) or ``"stick"`` (static friction: a tangential spring-damper per
-            contact capped at μN, so a robot below the friction angle stays put; torch engine only).
+            contact capped at μN, so a robot below the friction angle stays put; both backends, not
+            ``method="adjoint"``; ``method="fused"`` runs it on the Euler engine).
         backend: how ``method="euler"`` is computed — ``"auto"`` (default): the compiled C rollout kernel
             (:mod:`monoforce.physics.kernel`, forward and hand-derived reverse pass, parallel over
             rollouts) when the call is on the CPU and uses only what it supports, else the torch engine;
@@ -213,7 +216,7 @@ def _run_kernel(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options) -> Tr
     cog = robot.cog.to(terrain.dtype)
     xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, ro.controls, ro.dt, *cog_state(ro.st0, cog, Rn), ro.n_sub,
                                        ro.control_mode, ro.K, points=pts, drive_dirs=dirs, stick=opt.stick,
-                                       layer=opt.external_force)
+                                       layer=opt.external_force, cliff=opt.interpolation == "cliff")
     out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, ro.st0, ro.lead, T, ro.dt)
     if opt.return_contacts:
         out.contact_force_total = Ft.reshape(*ro.lead, T, 3)

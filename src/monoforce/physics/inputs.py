@@ -13,6 +13,7 @@ from ..utils.checks import check_finite
 from .robot import Robot
 from .state import State
 from .terrain import Terrain, check_terrain_ranges
+from .constants import INTERPOLATION
 from .validate import as_real_tensor, check_dt, check_safety, check_state, check_substeps
 
 
@@ -41,7 +42,7 @@ class Options(NamedTuple):
     ``interpolation``, ``normal_model``, ``friction_model``, ``external_force`` (or None),
     ``return_contacts`` and ``compile`` (the torch engine only)."""
 
-    interpolation: str = "bilinear"
+    interpolation: str = INTERPOLATION
     normal_model: str = "normal"
     friction_model: str = "regularized"
     external_force: Callable | None = None

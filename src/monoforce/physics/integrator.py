@@ -27,7 +27,7 @@ class Body(NamedTuple):
 
 class StepConfig(NamedTuple):
     """Static settings of a step: slip scale ``vs`` m/s, map size ``S`` cells and resolution ``res`` m,
-    step ``dt`` s, and the ``nearest`` / ``vertical`` lookup options."""
+    step ``dt`` s, and the ``nearest`` / ``vertical`` / ``cliff`` lookup options."""
 
     vs: float
     S: int
@@ -35,6 +35,7 @@ class StepConfig(NamedTuple):
     dt: float
     nearest: bool = False
     vertical: bool = False
+    cliff: bool = False
 
 
 class Points(NamedTuple):
@@ -91,7 +92,7 @@ def dynamics(vals, pts: Points, u, db, ext, state, body: Body, cfg: StepConfig):
     terrain forces ``f [R, N, 3]``."""
     xc, vc, Rm, w = state[:4]
     bristle = state[4] if len(state) > 4 else None
-    props = interpolate(vals, pts.a, pts.b, pts.inx, pts.iny, cfg.res, cfg.nearest, cfg.vertical)
+    props = interpolate(vals, pts.a, pts.b, pts.inx, pts.iny, cfg.res, cfg.nearest, cfg.vertical, cfg.cliff)
     f, _, bristle = terrain_forces(props, pts.q, pts.qd, u, torch.matmul(db, Rm.transpose(-1, -2)), body.m_pts, cfg.vs,
                                    bristle, cfg.dt)
     ftot = f if ext is None else f + ext

@@ -17,7 +17,7 @@ once per machine. Without a compiler, or with ``MONOFORCE_KERNEL=0``, :func:`ava
 kernel was turned off on purpose).
 
 Supported (else ``backend="auto"`` uses the torch engine): CPU tensors in float32 or float64,
-``interpolation="bilinear"``, ``normal_model="normal"``, ``twist`` or ``tracks`` controls,
+``interpolation="bilinear"`` or ``"cliff"``, ``normal_model="normal"``, ``twist`` or ``tracks`` controls,
 any ``substeps``, flippers (constant or per step: the engine rotates the points in torch and hands
 the kernel per-rollout or per-step points), no ``external_force`` except a
 :class:`~monoforce.physics.layer.PenetrableLayer` on the terrain's grid (forward only: with a gradient
@@ -43,7 +43,8 @@ from pathlib import Path
 
 import torch
 
-from .constants import GRAVITY, SLIP_EPS
+from .constants import (CLIFF_EDGE_ROUNDING, CLIFF_FACE_SLOPE, CLIFF_SLOPE_FULL, CLIFF_SLOPE_START, GRAVITY,
+                        INTERPOLATION, SLIP_EPS)
 from ..errors import ConfigError
 
 __all__ = ["available", "unavailable_reason", "unsupported_reason", "rollout"]
@@ -67,7 +68,9 @@ class _Args(ctypes.Structure):
                 + [(n, ctypes.c_int64) for n in ("pb_rs", "pb_ts")]
                 + [(n, ctypes.c_void_p) for n in ("db", "g_db")]
                 + [("stick", ctypes.c_int64), ("Z", ctypes.c_void_p), ("layer", ctypes.c_void_p), ("layer_Bw", ctypes.c_int64)]
-                + [(n, ctypes.c_double) for n in ("layer_max_lift", "layer_floor", "layer_min_thickness")])
+                + [(n, ctypes.c_double) for n in ("layer_max_lift", "layer_floor", "layer_min_thickness")]
+                + [("cliff", ctypes.c_int64)]
+                + [(n, ctypes.c_double) for n in ("cliff_start", "cliff_full", "cliff_face", "cliff_round")])
 
 
 def _cpu_key() -> str:
@@ -262,7 +265,7 @@ def unavailable_reason() -> str | None:
 MAX_POINT_ELEMENTS = 1 << 26
 
 
-def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=False, interpolation="bilinear",
+def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=False, interpolation=INTERPOLATION,
                        normal_model="normal", control_mode="twist", point_elements: int = 0,
                        needs_grad: bool = False) -> str | None:
     """None when :func:`rollout` can run these settings, else why not (one line). ``point_elements``:
@@ -272,8 +275,8 @@ def unsupported_reason(robot, terrain, *, external_force=None, return_contacts=F
         return f"the kernel runs on the CPU (terrain is on {terrain.device})"
     if terrain.dtype not in (torch.float32, torch.float64):
         return f"the kernel runs float32 or float64 (got {terrain.dtype})"
-    if interpolation != "bilinear":
-        return "the kernel implements interpolation='bilinear' only"
+    if interpolation not in ("bilinear", "cliff"):
+        return "the kernel implements interpolation='bilinear' and 'cliff' only"
     if normal_model != "normal":
         return "the kernel implements normal_model='normal' only"
     if external_force is not None:
@@ -343,7 +346,7 @@ class _Rollout(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, mass, J, J_inv):
-        S, K, Bw, res, dt, vs, n_sub, stick, layer = cfg
+        S, K, Bw, res, dt, vs, n_sub, stick, layer, cliff = cfg
         if layer is not None and any(ctx.needs_input_grad):
             raise ConfigError("the kernel applies a PenetrableLayer in the forward pass only; with gradients "
                               "required, simulate runs the torch engine (backend='auto' or 'torch')")
@@ -415,7 +418,7 @@ def _suffix(dtype) -> str:
 
 
 def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
-    S, K, Bw, res, dt, vs, n_sub, stick, layer = cfg
+    S, K, Bw, res, dt, vs, n_sub, stick, layer, cliff = cfg
     table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, J, J_inv = ins
     a = _Args()
     if layer is not None:  # (node table [Bw S S, 4], its batch, max_lift, floor, min_thickness); kept alive by cfg
@@ -426,6 +429,9 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
     a.res, a.dt, a.vs, a.mass = res, dt, vs, mass
     a.gravity, a.slip_eps = GRAVITY, SLIP_EPS
     a.stick = int(stick)
+    a.cliff = int(cliff)
+    a.cliff_start, a.cliff_full, a.cliff_face = CLIFF_SLOPE_START, CLIFF_SLOPE_FULL, CLIFF_FACE_SLOPE
+    a.cliff_round = CLIFF_EDGE_ROUNDING
     if pb.dim() == 2:  # one [N, 3] for every rollout and step
         a.pb_rs, a.pb_ts = 0, 0
     elif pb.dim() == 3:  # [R, N, 3]: constant flippers
@@ -438,7 +444,7 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
 
 
 def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, control_mode: str, K: int, points=None,
-            drive_dirs=None, stick: bool = False, layer=None):
+            drive_dirs=None, stick: bool = False, layer=None, cliff: bool = False):
     """Run the kernel. ``ctrl [R, T, C]``, CoG state ``xc0, vc0 [R, 3]`` m, m/s, ``R0 [R, 3, 3]``,
     ``w0 [R, 3]`` rad/s (R = B K rollouts, rollout ``r`` on world ``r // K``, or all on world 0 when the
     terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each. ``points``: body points
@@ -462,6 +468,6 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     lay = None if layer is None else (layer.node_table(dtype).contiguous(), layer.batch_size, layer.max_lift,
                                       layer.floor, layer.min_thickness)
     cfg = (S, int(K), terrain.batch_size, float(terrain.resolution), float(dt), float(robot.slip_scale), int(n_sub),
-           bool(stick), lay)
+           bool(stick), lay, bool(cliff))
     return _Rollout.apply(cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, robot.point_masses.to(dtype),
                           robot.mass.to(dtype), J, torch.linalg.inv(J))

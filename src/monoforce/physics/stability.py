@@ -5,14 +5,15 @@ import math
 
 import torch
 
-from .constants import DEFAULT_SAFETY, GRAVITY
+from .constants import DEFAULT_SAFETY, GRAVITY, INTERPOLATION
+from .contact import cliff_width
 from .robot import Robot, point_inertia
 from .terrain import Terrain
 from .validate import check_safety
 
 
 def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY, normal_model: str = "normal",
-                  interpolation: str = "bilinear") -> float:
+                  interpolation: str = INTERPOLATION) -> float:
     """Largest dt (s) at which semi-implicit Euler is stable on the stiffest contact mode.
 
     Two modes are checked (docs/physics.md, "Stability"):
@@ -30,8 +31,8 @@ def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY
     c = contact_mode_factor(robot)
     with torch.no_grad():
         k, d = terrain.stiffness.detach(), terrain.damping.detach()
-        if normal_model == "normal" and interpolation == "bilinear":
-            k, d = steep_contact(terrain.height.detach(), k, d, terrain.resolution)
+        if normal_model == "normal" and interpolation in ("bilinear", "cliff"):
+            k, d = steep_contact(terrain.height.detach(), k, d, terrain.resolution, cliff=interpolation == "cliff")
         k = c * float(k.max())
         d = c * float(d.max())
         d_f = c * float(terrain.friction.detach().max()) * GRAVITY / (2.0 * float(robot.slip_scale))
@@ -42,12 +43,17 @@ def max_stable_dt(robot: Robot, terrain: Terrain, safety: float = DEFAULT_SAFETY
     return min(dt_normal, dt_friction)
 
 
-def steep_contact(height: torch.Tensor, stiffness: torch.Tensor, damping: torch.Tensor, res: float):
+def steep_contact(height: torch.Tensor, stiffness: torch.Tensor, damping: torch.Tensor, res: float,
+                  cliff: bool = False):
     """Per cell ``[B, S-1, S-1]``: ``max k · L²`` s^-2 and ``max d · L`` s^-1 with ``L² = 1 + max hx² + max hy²``
     over the cell's corners and edges — the stiffness and damping of the contact along the potential's
-    gradient, bounded over the bilinear cell."""
-    hx2 = ((height[:, 1:, :] - height[:, :-1, :]) / res) ** 2  # [B, S-1, S] slope along x on each x-edge
-    hy2 = ((height[:, :, 1:] - height[:, :, :-1]) / res) ** 2  # [B, S, S-1]
+    gradient, bounded over the bilinear cell (``cliff``: over the narrowed faces of ``interpolation="cliff"``)."""
+    def slope2(jump):
+        s = jump.abs() / res
+        return (s / cliff_width(s)) ** 2 if cliff else s * s
+
+    hx2 = slope2(height[:, 1:, :] - height[:, :-1, :])  # [B, S-1, S] slope along x on each x-edge
+    hy2 = slope2(height[:, :, 1:] - height[:, :, :-1])  # [B, S, S-1]
     hx2 = torch.maximum(hx2[:, :, 1:], hx2[:, :, :-1])
     hy2 = torch.maximum(hy2[:, 1:, :], hy2[:, :-1, :])
     def cell_max(t):

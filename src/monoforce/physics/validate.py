@@ -36,6 +36,7 @@ import numbers
 import torch
 
 from ..errors import ConfigError, NonFiniteError, ShapeError
+from .constants import INTERPOLATION
 
 #: dtypes the physics computes in
 SUPPORTED_DTYPES = (torch.float32, torch.float64)
@@ -202,11 +203,11 @@ def check_state(state) -> None:
             check_rotation("state.R", t)
 
 
-def check_options(method="euler", return_contacts=False, backend="auto", interpolation="bilinear",
+def check_options(method="euler", return_contacts=False, backend="auto", interpolation=INTERPOLATION,
                    normal_model="normal", friction_model="regularized") -> None:
     """ConfigError naming the option when one of simulate's string options is not one it knows."""
     allowed = {"method": ("euler", "adjoint", "fused"), "return_contacts": (False, True, "total"),
-               "backend": ("auto", "kernel", "torch"), "interpolation": ("bilinear", "nearest"),
+               "backend": ("auto", "kernel", "torch"), "interpolation": ("bilinear", "nearest", "cliff"),
                "normal_model": ("normal", "vertical"), "friction_model": ("regularized", "stick")}
     given = {"method": method, "return_contacts": return_contacts, "backend": backend,
              "interpolation": interpolation, "normal_model": normal_model, "friction_model": friction_model}

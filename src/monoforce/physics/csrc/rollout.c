@@ -1,7 +1,8 @@
 /* Whole-rollout kernel of the monoforce contact engine: forward and hand-derived reverse pass.
  *
  * The model is exactly the one of monoforce/physics/engine.py with method="euler",
- * interpolation="bilinear", normal_model="normal" (docs/physics.md has the formulas):
+ * interpolation="bilinear" or "cliff" (the height at remapped cell offsets, cliff_coords below),
+ * normal_model="normal" (docs/physics.md has the formulas):
  *
  *   per point i:  r = R pb_i, q = x_c + r, q' = v_c + w x r
  *                 bilinear h, k, d, mu of the 4 corners of q's cell (edge-replicated outside),
@@ -77,6 +78,9 @@ typedef struct {
     const void *layer;
     int64_t layer_Bw;
     double layer_max_lift, layer_floor, layer_min_thickness;
+    /* interpolation='cliff' (physics/contact.py cliff_coords; constants.py CLIFF_*): 0 = bilinear */
+    int64_t cliff;
+    double cliff_start, cliff_full, cliff_face, cliff_round;
 } mf_args;
 
 typedef struct {
@@ -186,6 +190,81 @@ typedef struct {
     int ncontact;
 } forces_t;
 
+/* interpolation='cliff' (physics/contact.py cliff_width, cliff_coords): the ramp width (fraction of a cell)
+ * of a cell edge whose heights differ by jump = |dh| / res, and the remapped coordinate t -> T at which the
+ * height is interpolated, with dT/dt (1 / w on the ramp, 0 on the flats; w = 1: T = t, the bilinear). */
+static inline real cliff_width(const mf_args *p, real jump) {
+    if (jump <= p->cliff_start) return 1;
+    const real narrow = p->cliff_full / p->cliff_face;
+    if (jump <= p->cliff_full) return 1 - (jump - p->cliff_start) * ((1 - narrow) / (p->cliff_full - p->cliff_start));
+    const real w = jump / p->cliff_face;
+    return w > 1 ? 1 : w;
+}
+
+/* d cliff_width / d jump */
+static inline real cliff_width_slope(const mf_args *p, real jump) {
+    if (jump <= p->cliff_start) return 0;
+    if (jump <= p->cliff_full) return -(1 - p->cliff_full / p->cliff_face) / (p->cliff_full - p->cliff_start);
+    return jump / p->cliff_face > 1 ? 0 : 1 / p->cliff_face;
+}
+
+/* One axis of the cliff coordinates: T(u) = the rounded clamp of u = (t - 1/2) / w + 1/2 (parabolic shoulders
+ * over u in +-e and 1 +- e, e = min(rounding / res, (1 - w) / 2) / w; physics/contact.py rounded_clamp), its
+ * slope s = dT/dt, and the partial derivatives the reverse pass needs. w = 1: T = t, s = 1. */
+typedef struct {
+    real w, T, s, Tu, Tuu, Te, Tue, dudw, dedw;
+} remap_t;
+
+static inline void cliff_remap(const mf_args *p, real t, real w, remap_t *r) {
+    r->w = w;
+    r->Tuu = r->Te = r->Tue = r->dudw = r->dedw = 0;
+    if (w >= 1) {
+        r->T = t; r->Tu = 1; r->s = 1;
+        return;
+    }
+    const real u = (t - (real)0.5) / w + (real)0.5, d0 = p->cliff_round / p->res, half = (real)0.5 * (1 - w);
+    const real e = (d0 < half ? d0 : half) / w;
+    r->dudw = -(t - (real)0.5) / (w * w);
+    r->dedw = d0 < half ? -d0 / (w * w) : -1 / (2 * w * w);
+    if (u <= -e) {
+        r->T = 0; r->Tu = 0;
+    } else if (u < e) {
+        const real pp = (u + e) / (2 * e);
+        r->T = e * pp * pp; r->Tu = pp; r->Tuu = 1 / (2 * e); r->Te = pp * (1 - pp); r->Tue = -u / (2 * e * e);
+    } else if (u <= 1 - e) {
+        r->T = u; r->Tu = 1;
+    } else if (u < 1 + e) {
+        const real qq = (1 + e - u) / (2 * e);
+        r->T = 1 - e * qq * qq; r->Tu = qq; r->Tuu = -1 / (2 * e); r->Te = -qq * (1 - qq);
+        r->Tue = -(1 - u) / (2 * e * e);
+    } else {
+        r->T = 1; r->Tu = 0;
+    }
+    r->s = r->Tu / w;
+}
+
+/* Cliff coordinates (A, B) of a point at offsets (a, b) in a cell of corner heights h00, h10, h01, h11
+ * (with their slopes and derivatives in rx, ry); without the cliff option (a, b) and slopes 1. */
+static inline void cliff_coords(const mf_args *p, real h00, real h10, real h01, real h11, real a, real b,
+                                remap_t *rx, remap_t *ry) {
+    const real res = p->res;
+    cliff_remap(p, a, p->cliff ? cliff_width(p, fmax(fabs(h10 - h00), fabs(h11 - h01)) / res) : 1, rx);
+    cliff_remap(p, b, p->cliff ? cliff_width(p, fmax(fabs(h01 - h00), fabs(h11 - h10)) / res) : 1, ry);
+}
+
+/* Reverse of a ramp width w = cliff_width(max(|e0|, |e1|) / res) with cotangent gw, the edges e0 = h0b - h0a,
+ * e1 = h1b - h1a: adds to the four corner heights' cotangents (split at a tie, as torch.maximum does). */
+static inline void cliff_width_vjp(const mf_args *p, real gw, real e0, real e1, real *g0a, real *g0b, real *g1a,
+                                   real *g1b) {
+    const real m0 = fabs(e0), m1 = fabs(e1);
+    const real gj = gw * cliff_width_slope(p, (m0 > m1 ? m0 : m1) / p->res) / p->res;
+    if (gj == 0) return;
+    const real share0 = m0 > m1 ? 1 : (m0 < m1 ? 0 : (real)0.5);
+    const real g0 = gj * share0 * ((e0 > 0) - (e0 < 0)), g1 = gj * (1 - share0) * ((e1 > 0) - (e1 < 0));
+    *g0b += g0; *g0a -= g0;
+    *g1b += g1; *g1a -= g1;
+}
+
 /* Phase 1 of the forces, over all points: lever arms r = R pb, grid cell and offsets, penetration
  * of the bilinear height. Separate function with restrict arguments, branch-free, structure of
  * arrays: the compiler vectorizes it (with gathers for the four corner heights). */
@@ -217,6 +296,24 @@ static void locate_points(int N, int S, real inv_res, real off, real top, const 
     }
 }
 
+/* interpolation='cliff': the penetrations of locate_points at the cliff height instead of the bilinear one
+ * (they differ only in cells with a jump beyond CLIFF_SLOPE_START; a separate loop keeps locate_points
+ * vectorizable). */
+static void cliff_penetration(const mf_args *p, int N, int S, const real *tb, const real *fa, const real *fb,
+                              const int *basea, real *dha) {
+    for (int i = 0; i < N; i++) {
+        const int n00 = basea[i];
+        const real h00 = tb[n00], h10 = tb[n00 + 4 * S], h01 = tb[n00 + 4], h11 = tb[n00 + 4 * S + 4];
+        remap_t ra, rb;
+        cliff_coords(p, h00, h10, h01, h11, fa[i], fb[i], &ra, &rb);
+        if (ra.w >= 1 && rb.w >= 1) continue;
+        const real a = fa[i], b = fb[i], A = ra.T, B = rb.T;
+        const real hb = (1 - a) * (1 - b) * h00 + a * (1 - b) * h10 + (1 - a) * b * h01 + a * b * h11;
+        const real hc = (1 - A) * (1 - B) * h00 + A * (1 - B) * h10 + (1 - A) * B * h01 + A * B * h11;
+        dha[i] += hc - hb;
+    }
+}
+
 /* One point below the surface: its lookup, normal and penetration, and its force. The forward and
  * the reverse pass both compute a point through these two functions (one model, written once). */
 typedef struct {
@@ -224,14 +321,30 @@ typedef struct {
     int64_t n00;
     const real *v00, *v10, *v01, *v11; /* corner rows: h, k, d, mu */
     real a, b, sx, sy, dh, w00, w10, w01, w11, kk, dd, mu, hx, hy, kx, ky, L, nz, n[3], r[3], qd[3], vn, Nraw;
+    real A, B, sA, sB; /* the height's cliff coordinates and their slopes (a, b, 1, 1 without the option) */
     real Nm, gk, en, tv[3], slip[3], smag, th, G, ft, f[3];
     real zin[3], zn_dot, T[3], size, cap, fv[3], zn[3]; /* stick friction: bristle in, trial force, out */
     int push; /* Nraw > 0: the normal load (and the friction) act */
     int slide; /* stick friction: the trial force left the friction circle */
 } contact_t;
 
+/* The cliff coordinates of a contact and their slopes (out of line and returned by value: the bilinear
+ * path of contact_normal keeps its values in registers). */
+typedef struct {
+    real A, B, sA, sB;
+} cliff_ab_t;
+
+__attribute__((noinline)) static cliff_ab_t cliff_lookup(const mf_args *p, real h00, real h10, real h01, real h11,
+                                                         real a, real b) {
+    remap_t ra, rb;
+    cliff_coords(p, h00, h10, h01, h11, a, b, &ra, &rb);
+    const cliff_ab_t c = {ra.T, rb.T, ra.s, rb.s};
+    return c;
+}
+
 /* Lookup, normal, penetration and normal-force magnitude of point i (dh = phi > 0); returns whether it
- * feels any force (a load, or the stiffness-gradient term). */
+ * feels any force (a load, or the stiffness-gradient term) or, when the map's gradient is wanted, may
+ * have one. */
 static inline int contact_normal(const mf_args *p, const real *tab, const state_t *s, const worker_t *wk, int i,
                                  contact_t *q) {
     const int64_t S = p->S;
@@ -249,8 +362,14 @@ static inline int contact_normal(const mf_args *p, const real *tab, const state_
     q->kk = w00 * v00[1] + w10 * v10[1] + w01 * v01[1] + w11 * v11[1];
     q->dd = w00 * v00[2] + w10 * v10[2] + w01 * v01[2] + w11 * v11[2];
     q->mu = w00 * v00[3] + w10 * v10[3] + w01 * v01[3] + w11 * v11[3];
-    real hx = q->hx = ((v10[0] - v00[0]) * (1 - b) + (v11[0] - v01[0]) * b) * q->sx;
-    real hy = q->hy = ((v01[0] - v00[0]) * (1 - a) + (v11[0] - v10[0]) * a) * q->sy;
+    real A = a, B = b, sA = 1, sB = 1;
+    if (p->cliff) {
+        const cliff_ab_t c = cliff_lookup(p, v00[0], v10[0], v01[0], v11[0], a, b);
+        A = c.A; B = c.B; sA = c.sA; sB = c.sB;
+    }
+    q->A = A; q->B = B; q->sA = sA; q->sB = sB;
+    real hx = q->hx = ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B) * (q->sx * sA);
+    real hy = q->hy = ((v01[0] - v00[0]) * (1 - A) + (v11[0] - v10[0]) * A) * (q->sy * sB);
     q->kx = ((v10[1] - v00[1]) * (1 - b) + (v11[1] - v01[1]) * b) * q->sx;
     q->ky = ((v01[1] - v00[1]) * (1 - a) + (v11[1] - v10[1]) * a) * q->sy;
     real L = q->L = sqrt(1.0 + hx * hx + hy * hy);
@@ -262,7 +381,9 @@ static inline int contact_normal(const mf_args *p, const real *tab, const state_
     q->vn = q->qd[0] * q->n[0] + q->qd[1] * q->n[1] + q->qd[2] * q->n[2];
     q->Nraw = L * (q->kk * q->dh - q->dd * q->vn);
     q->push = q->Nraw > 0;
-    return q->push || q->kx != 0 || q->ky != 0;
+    /* a penetrating point that does not push feels only -1/2 m phi^2 grad k: nothing on a uniform stiffness
+     * map, but that term's gradient w.r.t. the stiffness nodes is not zero (the reverse pass needs it) */
+    return q->push || q->kx != 0 || q->ky != 0 || p->want_table;
 }
 
 /* Static friction of a pushing point (physics/contact.py stick_friction): the bristle zin, projected on
@@ -370,6 +491,7 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
     const real *R = s->R;
     locate_points(N, S, inv_res, off, top, s->R, s->xc, wk->px, wk->py, wk->pz, tab, wk->rx, wk->ry, wk->rz, wk->fa,
                   wk->fb, wk->dh, wk->base, wk->flags);
+    if (p->cliff) cliff_penetration(p, N, S, tab, wk->fa, wk->fb, wk->base, wk->dh);
     int nc = 0;
     for (int i = 0; i < N; i++)
         if (wk->dh[i] > 0) wk->contact[nc++] = i;
@@ -640,7 +762,7 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         contact_force(p, ex, u[q.i], m_pts[q.i], p->stick ? zin + 3 * q.i : NULL, dt, &q);
         /* the forward's intermediates, by the names of the formulas */
         const int i = q.i;
-        const real a = q.a, b = q.b, sx = q.sx, sy = q.sy, dh = q.dh, w00 = q.w00, w10 = q.w10, w01 = q.w01;
+        const real a = q.a, b = q.b, A = q.A, B = q.B, sA = q.sA, sB = q.sB, sx = q.sx, sy = q.sy, dh = q.dh, w00 = q.w00, w10 = q.w10, w01 = q.w01;
         const real w11 = q.w11, kk = q.kk, dd = q.dd, mu = q.mu, hx = q.hx, hy = q.hy, nz = q.nz, L = q.L;
         const real kx = q.kx, ky = q.ky, gk = q.gk;
         const real vn = q.vn, Nraw = q.Nraw, Nm = q.Nm, en = q.en, smag = q.smag, th = q.th, G = q.G, ft = q.ft;
@@ -713,28 +835,59 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         /* dh = h - q_z */
         real gh = gdh;
         real gq[3] = {0, 0, -gdh};
-        /* slopes */
-        real gHx = ghx * sx, gHy = ghy * sy, gKx = gkx * sx, gKy = gky * sy;
-        real ga = gHy * ((v11[0] - v10[0]) - (v01[0] - v00[0])) + gKy * ((v11[1] - v10[1]) - (v01[1] - v00[1]));
-        real gb = gHx * ((v11[0] - v01[0]) - (v10[0] - v00[0])) + gKx * ((v11[1] - v01[1]) - (v10[1] - v00[1]));
-        /* bilinear properties */
+        /* slopes: the height's at the cliff coordinates (A, B) = (a, b) without the cliff option, where
+         * dA/da = sA and dB/db = sB; the stiffness's at (a, b) */
+        real gHx = ghx * sx * sA, gHy = ghy * sy * sB, gKx = gkx * sx, gKy = gky * sy;
+        real gA = gHy * ((v11[0] - v10[0]) - (v01[0] - v00[0]));
+        real gB = gHx * ((v11[0] - v01[0]) - (v10[0] - v00[0]));
+        real ga = gKy * ((v11[1] - v10[1]) - (v01[1] - v00[1]));
+        real gb = gKx * ((v11[1] - v01[1]) - (v10[1] - v00[1]));
+        /* interpolated properties: the height at (A, B), the others at (a, b) */
         const real gp[4] = {gh, gkk, gdd, gmu};
-        for (int ch = 0; ch < 4; ch++) {
+        gA += gh * ((1 - B) * (v10[0] - v00[0]) + B * (v11[0] - v01[0]));
+        gB += gh * ((1 - A) * (v01[0] - v00[0]) + A * (v11[0] - v10[0]));
+        /* the cliff coordinates: A = T(u(a, w), e(w)), sA = T_u / w (hx = Hx sx sA), and the ramp widths w
+         * depend on the heights */
+        real gwx = 0, gwy = 0;
+        remap_t ra, rb; /* recomputed: the forward keeps only A, B and their slopes */
+        ra.w = rb.w = 1;
+        if (p->cliff) cliff_coords(p, v00[0], v10[0], v01[0], v11[0], a, b, &ra, &rb);
+        if (ra.w < 1) {
+            const remap_t *r = &ra;
+            const real gsA = ghx * sx * ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B), w = r->w;
+            ga += gsA * r->Tuu / (w * w);
+            gwx = gA * (r->Tu * r->dudw + r->Te * r->dedw) +
+                  gsA * ((r->Tuu * r->dudw + r->Tue * r->dedw) / w - r->Tu / (w * w));
+        }
+        if (rb.w < 1) {
+            const remap_t *r = &rb;
+            const real gsB = ghy * sy * ((v01[0] - v00[0]) * (1 - A) + (v11[0] - v10[0]) * A), w = r->w;
+            gb += gsB * r->Tuu / (w * w);
+            gwy = gB * (r->Tu * r->dudw + r->Te * r->dedw) +
+                  gsB * ((r->Tuu * r->dudw + r->Tue * r->dedw) / w - r->Tu / (w * w));
+        }
+        ga += gA * sA;
+        gb += gB * sB;
+        for (int ch = 1; ch < 4; ch++) {
             ga += gp[ch] * ((1 - b) * (v10[ch] - v00[ch]) + b * (v11[ch] - v01[ch]));
             gb += gp[ch] * ((1 - a) * (v01[ch] - v00[ch]) + a * (v11[ch] - v10[ch]));
         }
         if (gtab) {
             real *g00 = gtab + n00, *g10 = g00 + 4 * S, *g01 = g00 + 4, *g11 = g00 + 4 * S + 4;
-            for (int ch = 0; ch < 4; ch++) {
+            for (int ch = 1; ch < 4; ch++) {
                 g00[ch] += gp[ch] * w00;
                 g10[ch] += gp[ch] * w10;
                 g01[ch] += gp[ch] * w01;
                 g11[ch] += gp[ch] * w11;
             }
-            g00[0] += -gHx * (1 - b) - gHy * (1 - a);
-            g10[0] += gHx * (1 - b) - gHy * a;
-            g01[0] += -gHx * b + gHy * (1 - a);
-            g11[0] += gHx * b + gHy * a;
+            g00[0] += gh * (1 - A) * (1 - B) - gHx * (1 - B) - gHy * (1 - A);
+            g10[0] += gh * A * (1 - B) + gHx * (1 - B) - gHy * A;
+            g01[0] += gh * (1 - A) * B - gHx * B + gHy * (1 - A);
+            g11[0] += gh * A * B + gHx * B + gHy * A;
+            if (gwx != 0) /* x-edges: 00 -> 10 and 01 -> 11 */
+                cliff_width_vjp(p, gwx, v10[0] - v00[0], v11[0] - v01[0], &g00[0], &g10[0], &g01[0], &g11[0]);
+            if (gwy != 0) /* y-edges: 00 -> 01 and 10 -> 11 */
+                cliff_width_vjp(p, gwy, v01[0] - v00[0], v11[0] - v10[0], &g00[0], &g01[0], &g10[0], &g11[0]);
             g00[1] += -gKx * (1 - b) - gKy * (1 - a);
             g10[1] += gKx * (1 - b) - gKy * a;
             g01[1] += -gKx * b + gKy * (1 - a);

@@ -1,0 +1,185 @@
+"""``interpolation="cliff"``: bilinear on smooth ground, a steep jump between neighbouring nodes as a
+near-vertical face (docs/physics.md, "Cliffs").
+
+Checked: the ramp width law (continuous, 1 below the start, the face slope it promises); smooth ground is
+the bilinear surface bit for bit; the surface is continuous across cell edges (so the contact potential
+is); the kernel equals the torch engine (trajectories and every gradient) with faces present; gradcheck
+of the surface; coasting into a face creates no energy; the stability
+check sub-steps for the narrowed faces; a wall one cell thick stops what the bilinear ramp lets climb."""
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+import monoforce as mf
+from monoforce.physics import State, kernel, place_on_terrain
+from monoforce.physics.constants import CLIFF_FACE_SLOPE, CLIFF_SLOPE_FULL, CLIFF_SLOPE_START
+from monoforce.physics.contact import cliff_coords, cliff_width, interpolate
+from monoforce.physics.stability import max_stable_dt
+
+needs_kernel = pytest.mark.skipif(not kernel.available(), reason="kernel unavailable")
+CLIFF = dict(interpolation="cliff")
+
+
+def _step_map(S=48, res=0.1, heights=(0.4,), dtype=torch.float64, noise=0.0, seed=0):
+    """``[B, S, S]``: flat, a step of each height along x at x > 0.5 m, a ledge in the y direction and, with
+    ``noise``, a little roughness (jumps far below the cliff start)."""
+    X, Y = mf.Terrain.flat(size=S, resolution=res).grid.meshgrid(dtype=dtype)
+    g = torch.Generator().manual_seed(seed)
+    maps = []
+    for H in heights:
+        h = H * (X > 0.5).to(dtype) + 0.5 * H * ((Y > 0.8) & (X < 0.0)).to(dtype)
+        maps.append(h + noise * torch.rand(S, S, generator=g, dtype=dtype))
+    return torch.stack(maps)
+
+
+def test_ramp_width_law():
+    j = torch.linspace(0.0, 15.0, 3001, dtype=torch.float64)
+    w = cliff_width(j)
+    assert bool((w[j <= CLIFF_SLOPE_START] == 1.0).all())
+    assert bool((w > 0).all()) and bool((w <= 1).all())
+    assert float((w[1:] - w[:-1]).abs().max()) < 1e-2  # continuous (no jump at either threshold)
+    # beyond the full jump the face keeps the promised slope until the bilinear ramp is that steep itself
+    beyond = (j >= CLIFF_SLOPE_FULL) & (j <= CLIFF_FACE_SLOPE)
+    torch.testing.assert_close(j[beyond] / w[beyond], torch.full_like(j[beyond], CLIFF_FACE_SLOPE))
+    assert bool((w[j >= CLIFF_FACE_SLOPE] == 1.0).all())
+    # between the thresholds the face steepens monotonically
+    band = (j > CLIFF_SLOPE_START) & (j < CLIFF_SLOPE_FULL)
+    slope = j[band] / w[band]
+    assert bool((slope[1:] > slope[:-1]).all())
+
+
+def test_smooth_ground_is_the_bilinear_surface_bit_for_bit():
+    g = torch.Generator().manual_seed(3)
+    corners = 0.1 * CLIFF_SLOPE_START * torch.rand(500, 4, generator=g, dtype=torch.float64)  # jumps < start
+    a, b = torch.rand(500, generator=g, dtype=torch.float64), torch.rand(500, generator=g, dtype=torch.float64)
+    A, B, sA, sB = cliff_coords(corners, a, b, 0.1)
+    assert torch.equal(A, a) and torch.equal(B, b) and bool((sA == 1).all()) and bool((sB == 1).all())
+    vals = corners[:, None, :].expand(500, 4, 4).clone()
+    inside = torch.ones(500, dtype=torch.bool)
+    bil = interpolate(vals, a, b, inside, inside, 0.1, False, False)
+    clf = interpolate(vals, a, b, inside, inside, 0.1, False, False, cliff=True)
+    for name in ("h", "hx", "hy"):
+        assert torch.equal(getattr(bil, name), getattr(clf, name)), name
+
+
+def test_surface_is_continuous_and_its_slopes_are_its_derivative():
+    """Across a face: heights on both sides of every cell edge agree (the potential 1/2 m k phi^2 is
+    continuous, hence conservative), the face is CLIFF_FACE_SLOPE steep, and hx is dh/dx."""
+    res = 0.1
+    terrain = mf.Terrain(_step_map(heights=(0.3,), res=res))
+    model = mf.physics.contact.ContactModel(mf.Robot.preset("tradr").to(torch.float64), terrain, interpolation="cliff",
+                                            accumulate=False)
+    x = torch.linspace(0.2, 0.8, 6001, dtype=torch.float64)[None]
+    look = model.lookup(x, torch.zeros_like(x), torch.zeros(1, 1, dtype=torch.long))
+    h, hx = look.h[0], look.hx[0]
+    dx = float(x[0, 1] - x[0, 0])
+    assert float((h[1:] - h[:-1]).abs().max()) <= CLIFF_FACE_SLOPE * dx * 1.01  # no jump anywhere
+    assert float(hx.max()) == pytest.approx(CLIFF_FACE_SLOPE, rel=1e-9)  # 0.3 m over a cell: a face of slope 10
+    assert float(h.min()) == pytest.approx(0.0, abs=1e-12) and float(h.max()) == pytest.approx(0.3, abs=1e-12)
+    mid = 0.5 * (hx[1:] + hx[:-1])
+    smooth = (hx[1:] - hx[:-1]).abs() < 1e-9  # away from the ramp's kinks
+    torch.testing.assert_close(((h[1:] - h[:-1]) / dx)[smooth], mid[smooth], atol=1e-6, rtol=1e-6)
+
+
+@needs_kernel
+@pytest.mark.parametrize("friction_model", ["regularized", "stick"])
+def test_kernel_equals_the_torch_engine_with_faces(friction_model):
+    """Trajectories and every gradient (the ramp widths' included; a straight wall ties its two edges) on
+    faces in the narrowing band and beyond it. The uniform stiffness map also checks the stiffness
+    gradient of penetrating points that do not push (the -1/2 m phi^2 grad k term)."""
+    from test_physics_kernel import assert_same, controls, run
+
+    dtype = torch.float64
+    robot = mf.Robot.preset("husky").to(dtype)
+    # steps in the narrowing band (0.2 m: 2 cells' worth) and beyond it (0.4 m), on rough ground
+    h = _step_map(heights=(0.2, 0.4), noise=0.02)
+    maps = (h, torch.full_like(h, 3000.0), torch.full_like(h, 50.0), torch.full_like(h, 0.8))
+    st0 = place_on_terrain(robot, mf.Terrain(h), x=0.1)
+    st = State(st0.x, st0.R, torch.tensor([[1.0, 0.1, 0.0]] * 2, dtype=dtype), torch.zeros(2, 3, dtype=dtype))
+    ctrl = controls((2,), 80, dtype)
+    ref = run("torch", robot, maps, ctrl, st, interpolation="cliff", friction_model=friction_model)
+    got = run("kernel", robot, maps, ctrl, st, interpolation="cliff", friction_model=friction_model)
+    assert float(ref[0].x[..., -1, 0].min()) > 0.1  # both robots' fronts (0.5 m ahead of base_link) reach the faces
+    assert_same(ref, got, 1e-9)
+
+
+def test_gradcheck_of_the_cliff_surface():
+    """Finite differences of h, hx, hy w.r.t. the corner heights and the point's offsets, on faces whose
+    jumps lie beyond CLIFF_SLOPE_FULL (constant ramp widths) and on smooth cells, points on the ramps and
+    on the flats. (The kernel's reverse pass is checked against this autograd by the parity test above.)"""
+    dtype = torch.float64
+    g = torch.Generator().manual_seed(5)
+    n = 24
+    base = torch.tensor([0.0, 0.45, 0.0, 0.5], dtype=dtype)  # x-edges jump 0.45 / 0.5 m: faces along x
+    corners = base + 0.01 * torch.rand(n, 4, generator=g, dtype=dtype)
+    corners[n // 2:] = 0.05 * torch.rand(n - n // 2, 4, generator=g, dtype=dtype)  # smooth cells
+    a = torch.cat([0.5 + 0.08 * (torch.rand(n // 4, generator=g, dtype=dtype) - 0.5),  # on the ramp
+                   torch.rand(n - n // 4, generator=g, dtype=dtype)])
+    on_kink = ((a - 0.5).abs() - 0.5 * 0.45 / CLIFF_FACE_SLOPE).abs() < 1e-3
+    a = torch.where(on_kink, a + 3e-3, a)
+    b = torch.rand(n, generator=g, dtype=dtype)
+    inside = torch.ones(n, dtype=torch.bool)
+
+    def surface(c, a_, b_):
+        vals = torch.stack([c, c.detach() * 0 + 3000.0, c.detach() * 0 + 50.0, c.detach() * 0 + 0.8], -2)
+        look = interpolate(vals, a_, b_, inside, inside, 0.1, False, False, cliff=True)
+        return look.h, look.hx, look.hy
+
+    assert gradcheck(surface, (corners.requires_grad_(), a.requires_grad_(), b.requires_grad_()), eps=1e-7,
+                     atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("robot_name", ["tradr", "husky"])
+def test_coasting_into_a_face_creates_no_energy(robot_name):
+    """friction 0, no drive, 1 m/s into a 0.6 m step: mechanical energy stays at its start (+ 5 % of the
+    kinetic energy for the integrator) and the robot does not flip."""
+    dtype = torch.float64
+    robot = mf.Robot.preset(robot_name).to(dtype)
+    X, _ = mf.Terrain.flat(size=96).grid.meshgrid(dtype=dtype)
+    terrain = mf.Terrain(torch.where(X > 1.0, 0.6, 0.0).to(dtype)[None], friction=0.0)
+    st = place_on_terrain(robot, terrain, x=-1.0)
+    st = State(st.x, st.R, torch.tensor([[1.0, 0.0, 0.0]], dtype=dtype), torch.zeros(1, 3, dtype=dtype))
+    tr = mf.simulate(robot, terrain, torch.zeros(1, 300, 2, dtype=dtype), state=st, **CLIFF)
+    M, J, cog = float(robot.mass), robot.inertia, robot.cog
+    R = tr.R[0]
+    xc = tr.x[0] + R @ cog
+    vc = tr.v[0] + torch.linalg.cross(tr.omega[0], R @ cog)
+    wb = (R.transpose(-1, -2) @ tr.omega[0].unsqueeze(-1)).squeeze(-1)
+    E = 0.5 * M * (vc ** 2).sum(-1) + 0.5 * (wb * (wb @ J.T)).sum(-1) + M * 9.81 * xc[:, 2]
+    E0 = 0.5 * M * 1.0 + M * 9.81 * float((st.x[0] + st.R[0] @ cog)[2])
+    assert float(E.max()) <= E0 + 0.05 * 0.5 * M
+    assert float(R[:, 2, 2].min()) > 0.9
+    assert float(tr.x[0, :, 0].max()) < 1.0  # it never got onto the step
+
+
+def test_the_stability_check_sub_steps_for_the_narrowed_faces():
+    robot = mf.Robot.preset("tradr")
+    smooth = mf.Terrain(_step_map(heights=(0.1,), dtype=torch.float32))  # 1 cell's worth: bilinear
+    wall = mf.Terrain(_step_map(heights=(0.5,), dtype=torch.float32))
+    bilinear = dict(interpolation="bilinear")
+    assert max_stable_dt(robot, smooth, interpolation="cliff") == max_stable_dt(robot, smooth, **bilinear)
+    # a 0.5 m jump: slope 5 bilinear, CLIFF_FACE_SLOPE as a face; the normal mode's stiffness grows with L^2
+    assert max_stable_dt(robot, wall, interpolation="cliff") < 0.7 * max_stable_dt(robot, wall, **bilinear)
+    tr = mf.simulate(robot, wall, torch.full((1, 200, 2), 1.0), **CLIFF)  # auto sub-steps: stays finite
+    assert bool(torch.isfinite(tr.x).all())
+
+
+def test_a_wall_one_cell_thick_stops_what_the_bilinear_ramp_lets_climb():
+    """marv at 1 m/s into a 0.3 m wall one cell thick (above its flat running gear, 0.18 m): over the
+    bilinear 72 deg tent it climbs, against the cliff face it is stopped, upright."""
+    from test_physics_contact import obstacle, start_at_obstacle, world_points
+
+    robot = mf.Robot.preset("marv")
+    terrain = mf.Terrain(obstacle(0.3, 1)[None], stiffness=5000.0, damping=20.0)
+    st = start_at_obstacle(robot, terrain, torch.tensor([1.0]), gap=0.2)
+    ctrl = torch.zeros(1, 300, 2)
+    ctrl[..., 0] = 1.0
+    front = {}
+    for interp in ("bilinear", "cliff"):
+        tr = mf.simulate(robot, terrain, ctrl, state=st, interpolation=interp)
+        front[interp] = float(world_points(robot, tr.x, tr.R)[..., 0].max())
+        if interp == "cliff":
+            assert float(tr.R[0, :, 2, 2].min()) > 0.7
+    assert front["bilinear"] > 0.15 and front["cliff"] < 0.15, front
