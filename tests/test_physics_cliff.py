@@ -135,6 +135,8 @@ def test_gradcheck_of_the_cliff_surface():
 def test_coasting_into_a_face_creates_no_energy(robot_name):
     """friction 0, no drive, 1 m/s into a 0.6 m step: mechanical energy stays at its start (+ 5 % of the
     kinetic energy for the integrator) and the robot does not flip."""
+    from test_physics_contact import energy_history
+
     dtype = torch.float64
     robot = mf.Robot.preset(robot_name).to(dtype)
     X, _ = mf.Terrain.flat(size=96).grid.meshgrid(dtype=dtype)
@@ -142,14 +144,9 @@ def test_coasting_into_a_face_creates_no_energy(robot_name):
     st = place_on_terrain(robot, terrain, x=-1.0)
     st = State(st.x, st.R, torch.tensor([[1.0, 0.0, 0.0]], dtype=dtype), torch.zeros(1, 3, dtype=dtype))
     tr = mf.simulate(robot, terrain, torch.zeros(1, 300, 2, dtype=dtype), state=st, **CLIFF)
-    M, J, cog = float(robot.mass), robot.inertia, robot.cog
+    E0, E = energy_history(robot, tr)
     R = tr.R[0]
-    xc = tr.x[0] + R @ cog
-    vc = tr.v[0] + torch.linalg.cross(tr.omega[0], R @ cog)
-    wb = (R.transpose(-1, -2) @ tr.omega[0].unsqueeze(-1)).squeeze(-1)
-    E = 0.5 * M * (vc ** 2).sum(-1) + 0.5 * (wb * (wb @ J.T)).sum(-1) + M * 9.81 * xc[:, 2]
-    E0 = 0.5 * M * 1.0 + M * 9.81 * float((st.x[0] + st.R[0] @ cog)[2])
-    assert float(E.max()) <= E0 + 0.05 * 0.5 * M
+    assert float(E.max()) <= float(E0.max()) + 0.05 * 0.5 * float(robot.mass)
     assert float(R[:, 2, 2].min()) > 0.9
     assert float(tr.x[0, :, 0].max()) < 1.0  # it never got onto the step
 

@@ -252,6 +252,16 @@ static inline void cliff_coords(const mf_args *p, real h00, real h10, real h01, 
     cliff_remap(p, b, p->cliff ? cliff_width(p, fmax(fabs(h01 - h00), fabs(h11 - h10)) / res) : 1, ry);
 }
 
+/* Reverse of one axis of the cliff coordinates, T = remap(t, w) and its slope s = T_u / w, for a narrowed face
+ * (w < 1) with cotangents gT and gs: adds s's dependence on t to *gt (T's, gT s, the caller adds) and returns
+ * the cotangent of w. */
+static inline real remap_vjp(const remap_t *r, real gT, real gs, real *gt) {
+    const real w = r->w;
+    *gt += gs * r->Tuu / (w * w);
+    return gT * (r->Tu * r->dudw + r->Te * r->dedw) +
+           gs * ((r->Tuu * r->dudw + r->Tue * r->dedw) / w - r->Tu / (w * w));
+}
+
 /* Reverse of a ramp width w = cliff_width(max(|e0|, |e1|) / res) with cotangent gw, the edges e0 = h0b - h0a,
  * e1 = h1b - h1a: adds to the four corner heights' cotangents (split at a tie, as torch.maximum does). */
 static inline void cliff_width_vjp(const mf_args *p, real gw, real e0, real e1, real *g0a, real *g0b, real *g1a,
@@ -852,20 +862,8 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         remap_t ra, rb; /* recomputed: the forward keeps only A, B and their slopes */
         ra.w = rb.w = 1;
         if (p->cliff) cliff_coords(p, v00[0], v10[0], v01[0], v11[0], a, b, &ra, &rb);
-        if (ra.w < 1) {
-            const remap_t *r = &ra;
-            const real gsA = ghx * sx * ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B), w = r->w;
-            ga += gsA * r->Tuu / (w * w);
-            gwx = gA * (r->Tu * r->dudw + r->Te * r->dedw) +
-                  gsA * ((r->Tuu * r->dudw + r->Tue * r->dedw) / w - r->Tu / (w * w));
-        }
-        if (rb.w < 1) {
-            const remap_t *r = &rb;
-            const real gsB = ghy * sy * ((v01[0] - v00[0]) * (1 - A) + (v11[0] - v10[0]) * A), w = r->w;
-            gb += gsB * r->Tuu / (w * w);
-            gwy = gB * (r->Tu * r->dudw + r->Te * r->dedw) +
-                  gsB * ((r->Tuu * r->dudw + r->Tue * r->dedw) / w - r->Tu / (w * w));
-        }
+        if (ra.w < 1) gwx = remap_vjp(&ra, gA, ghx * sx * ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B), &ga);
+        if (rb.w < 1) gwy = remap_vjp(&rb, gB, ghy * sy * ((v01[0] - v00[0]) * (1 - A) + (v11[0] - v10[0]) * A), &gb);
         ga += gA * sA;
         gb += gB * sB;
         for (int ch = 1; ch < 4; ch++) {
