@@ -90,11 +90,16 @@ def energy(torch, robot, x, R, v, w):
     return 0.5 * M * (vc * vc).sum(-1) + 0.5 * (w * Jw).sum(-1) + M * GRAVITY * (x[..., 2] + rc[..., 2]), rc
 
 
-def start_state(torch, robot, terrain, speed, gap):
+def settle_options(sim):
+    """The simulate options that initial_state takes too (the surface and the friction law)."""
+    return {k: v for k, v in (sim or {}).items() if k in ("interpolation", "friction_model")}
+
+
+def start_state(torch, robot, terrain, speed, gap, sim=None):
     from monoforce.physics import State, initial_state
 
     x0 = -0.5 * RES - gap - float(robot.points[:, 0].max())
-    st = initial_state(robot, terrain, x=x0)
+    st = initial_state(robot, terrain, x=x0, **settle_options(sim))
     v = torch.zeros_like(st.x)
     v[:, 0] = speed
     return State(st.x, st.R, v, torch.zeros_like(st.x))
@@ -119,7 +124,7 @@ def run_grid(quick=False, sim=None):
                     h = torch.stack([obstacle(torch, H, c) for c, _ in shapes])
                     speed = torch.tensor([v for _, v in shapes])
                     terrain = mf.Terrain(h, stiffness=k, damping=d, friction=FRICTION)
-                    st = start_state(torch, robot, terrain, speed, GAP)
+                    st = start_state(torch, robot, terrain, speed, GAP, sim)
                     ctrl = torch.zeros(len(shapes), T_GRID, 2)
                     ctrl[..., 0] = speed[:, None]
                     tr = mf.simulate(robot, terrain, ctrl, state=st, substeps="auto", **(sim or {}))
@@ -127,7 +132,7 @@ def run_grid(quick=False, sim=None):
                     E, rc = energy(torch, robot, tr.x, tr.R, tr.v, tr.omega)
                     # coasting, friction 0: the contact alone
                     coast_terr = mf.Terrain(h, stiffness=k, damping=d, friction=0.0)
-                    cst = start_state(torch, robot, coast_terr, speed, 0.01)
+                    cst = start_state(torch, robot, coast_terr, speed, 0.01, sim)
                     ctr = mf.simulate(robot, coast_terr, torch.zeros_like(ctrl), state=cst, substeps="auto",
                                       **(sim or {}))
                     cE0, _ = energy(torch, robot, cst.x, cst.R, cst.v, cst.omega)
@@ -179,7 +184,7 @@ def run_climb(res=RES, sim=None):
         h = torch.stack([obstacle(torch, H, None, size=size, res=res) for H in CLIMB_HEIGHTS])
         terrain = mf.Terrain(h, resolution=res)
         pts = robot.points_at(None if fl is None else torch.tensor(fl))
-        st = initial_state(robot, terrain, x=-1.0 - float(pts[:, 0].max()), flippers=fl)
+        st = initial_state(robot, terrain, x=-1.0 - float(pts[:, 0].max()), flippers=fl, **settle_options(sim))
         ctrl = torch.zeros(len(CLIMB_HEIGHTS), 600, 2)
         ctrl[..., 0] = 1.0
         tr = mf.simulate(robot, terrain, ctrl, state=st, flippers=fl, substeps="auto", **(sim or {}))
@@ -307,8 +312,8 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--sim", action="append", default=[], metavar="KEY=VALUE[,...]",
                    help="also run the working tree with these simulate options (repeatable), e.g. "
-                        "interpolation=cliff,friction_model=stick, beside the first column (the rollouts only: "
-                        "start states settle with simulate's defaults)")
+                        "interpolation=cliff,friction_model=stick, beside the first column (start states "
+                        "settle with its interpolation and friction_model)")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)

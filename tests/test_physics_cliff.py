@@ -151,6 +151,25 @@ def test_coasting_into_a_face_creates_no_energy(robot_name):
     assert float(tr.x[0, :, 0].max()) < 1.0  # it never got onto the step
 
 
+def test_placement_and_settling_use_the_cliff_surface():
+    """simulate(state=None) and initial_state put the robot on the surface the rollout uses: no point
+    below the cliff surface after placement, and settling on it ends at rest."""
+    robot = mf.Robot.preset("husky")
+    terrain = mf.Terrain(_step_map(heights=(0.3,), dtype=torch.float32))
+    for x in (0.25, 0.5, 0.6):  # straddling the face at x = 0.55 m
+        st = place_on_terrain(robot, terrain, x=x, interpolation="cliff")
+        model = mf.physics.contact.ContactModel(robot, terrain, interpolation="cliff", accumulate=False)
+        q = st.x[:, None] + robot.points @ st.R[0].T
+        h = model.lookup(q[..., 0], q[..., 1], torch.zeros(1, 1, dtype=torch.long)).h
+        assert float((h - q[..., 2]).max()) == pytest.approx(0.0, abs=1e-5)  # touching, not penetrating
+    settled = mf.physics.initial_state(robot, terrain, x=0.6, interpolation="cliff")
+    tr = mf.simulate(robot, terrain, torch.zeros(1, 100, 2), state=settled, **CLIFF)
+    # at rest with its front wheels on the 0.3 m step: tilted by about atan(0.3 / 0.51) = 30 deg, not flipped
+    assert float(tr.v[0, -1].norm()) < 0.05 and float(tr.R[0, -1, 2, 2]) > 0.7
+    default = mf.simulate(robot, terrain, torch.zeros(1, 1, 2), **CLIFF).initial
+    assert torch.allclose(default.x, place_on_terrain(robot, terrain, interpolation="cliff").x)
+
+
 def test_the_stability_check_sub_steps_for_the_narrowed_faces():
     robot = mf.Robot.preset("tradr")
     smooth = mf.Terrain(_step_map(heights=(0.1,), dtype=torch.float32))  # 1 cell's worth: bilinear

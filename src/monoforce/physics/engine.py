@@ -140,7 +140,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
     controls, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     n_sub = _substeps(robot, terrain, dt, substeps, safety, normal_model, interpolation)
     fmode, fl = flipper_schedule(robot, flippers, lead, T, dtype, device)
-    st0 = start_state(robot, terrain, state, lead, flippers=_placement_flippers(robot, terrain, state, fmode, fl, B, K))
+    st0 = start_state(robot, terrain, state, lead, flippers=_placement_flippers(robot, terrain, state, fmode, fl, B, K),
+                      interpolation=interpolation)
     ro = Rollout(controls.reshape(Rn, T, C), dt, n_sub, st0, fmode, fl, control_mode, lead, K)
     opt = Options(interpolation, normal_model, friction_model, external_force, return_contacts, compile)
     if method == "euler" and backend != "torch":
@@ -164,7 +165,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
 
 
 def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle: bool = True,
-                  settle_time: float = 1.5, dt: float = 0.01, flippers=None) -> State:
+                  settle_time: float = 1.5, dt: float = 0.01, flippers=None, interpolation: str = INTERPOLATION,
+                  friction_model: str = "regularized") -> State:
     """A state at rest on the terrain at ``(x, y)`` m with heading ``yaw`` rad (default: the map origin,
     heading +x). ``x, y, yaw`` scalars or ``[B]``; returns batch ``[B]`` (B = terrain batch).
 
@@ -172,14 +174,17 @@ def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle:
     first sinks by its static sinkage). ``settle=True``: then simulate ``settle_time`` s with zero
     controls and return the final pose with zero velocities (the robot rests at its static sinkage;
     on a slope it may have crept a little, see docs/physics.md). Differentiable w.r.t. the terrain.
+    ``interpolation`` and ``friction_model``: the surface and the friction law, as in :func:`simulate` (pass the
+    ones the rollouts will use).
     """
-    st = place_on_terrain(robot, terrain, x, y, yaw, flippers)
+    st = place_on_terrain(robot, terrain, x, y, yaw, flippers, interpolation=interpolation)
     if not settle:
         return st
     T = max(1, int(round(settle_time / dt)))
     B = terrain.batch_size
     ctrl = torch.zeros(B, T, 2, dtype=terrain.dtype, device=terrain.device)
-    traj = simulate(robot, terrain, ctrl, dt=dt, state=st, flippers=flippers, substeps="auto")
+    traj = simulate(robot, terrain, ctrl, dt=dt, state=st, flippers=flippers, substeps="auto",
+                    interpolation=interpolation, friction_model=friction_model)
     fin = traj.final
     return State(fin.x, fin.R, torch.zeros_like(fin.v), torch.zeros_like(fin.omega))
 

@@ -6,19 +6,23 @@ import torch
 
 from ..errors import ConfigError
 from ..geometry import yaw_matrix
+from .constants import INTERPOLATION
 from .contact import ContactModel
 from .inputs import as_tensor, broadcast_state
 from .robot import Robot
 from .state import State
 from .terrain import Terrain
+from .validate import check_options
 
 
-def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flippers=None) -> State:
+def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flippers=None,
+                     interpolation: str = INTERPOLATION) -> State:
     """Geometric placement: heading ``yaw`` rad, roll/pitch of the least-squares plane of the terrain
     under the footprint, lowest point exactly on the support surface (zero penetration), at rest.
 
-    ``x, y, yaw``: scalars or ``[B]`` (m, m, rad). Returns a :class:`State` with batch ``[B]``,
-    differentiable w.r.t. the terrain heights (through the plane fit and the lift).
+    ``x, y, yaw``: scalars or ``[B]`` (m, m, rad). ``interpolation``: the surface, as in ``simulate``.
+    Returns a :class:`State` with batch ``[B]``, differentiable w.r.t. the terrain heights (through the
+    plane fit and the lift).
     """
     dtype, device = terrain.dtype, terrain.device
     B = terrain.batch_size
@@ -29,7 +33,8 @@ def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flip
     if pts.dim() == 2:
         pts = pts.expand(B, *pts.shape)
     Ryaw = yaw_matrix(yaw)  # [B, 3, 3]
-    model = ContactModel(robot, terrain, accumulate=False)
+    check_options(interpolation=interpolation)
+    model = ContactModel(robot, terrain, interpolation=interpolation, accumulate=False)
     world_off = (torch.arange(B, device=device) * model.S ** 2)[:, None]
     # plane fit of terrain heights under the points' xy footprint
     pw = pts @ Ryaw.transpose(-1, -2)
@@ -57,12 +62,14 @@ def place_on_terrain(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, flip
     return State(pos, R, torch.zeros_like(pos), torch.zeros_like(pos))
 
 
-def start_state(robot: Robot, terrain: Terrain, state, lead: tuple, flippers=None) -> State:
+def start_state(robot: Robot, terrain: Terrain, state, lead: tuple, flippers=None,
+                interpolation: str = INTERPOLATION) -> State:
     """The initial :class:`State` broadcast to the rollout shape ``lead``: ``state`` itself, or (None) the
-    robot placed at rest on the terrain at the origin (with ``flippers`` angles ``[B or 1, F]``)."""
+    robot placed at rest on the terrain (its ``interpolation`` surface) at the origin (with ``flippers``
+    angles ``[B or 1, F]``)."""
     dtype, device = terrain.dtype, terrain.device
     if state is None:
-        st0 = place_on_terrain(robot, terrain, flippers=flippers)
+        st0 = place_on_terrain(robot, terrain, flippers=flippers, interpolation=interpolation)
         if terrain.batch_size != lead[0]:
             st0 = st0.expand(lead[0])
         return broadcast_state(st0, lead, dtype, device)
