@@ -10,10 +10,10 @@ import torch
 
 from ..errors import ConfigError, ShapeError
 from ..utils.checks import check_finite
+from .constants import INTERPOLATION
 from .robot import Robot
 from .state import State
 from .terrain import Terrain, check_terrain_ranges
-from .constants import INTERPOLATION
 from .validate import as_real_tensor, check_dt, check_safety, check_state, check_substeps
 
 

@@ -450,7 +450,8 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each. ``points``: body points
     (base_link frame, m) when flippers move them: ``[R, N, 3]`` constant or ``[R, T, N, 3]`` per step;
     None = ``robot.points``; ``drive_dirs`` their drive directions in the same layout (None =
-    ``robot.drive_dir``).
+    ``robot.drive_dir``). ``stick``: static friction; ``cliff``: ``interpolation="cliff"``; ``layer``: a
+    PenetrableLayer (forward only).
 
     Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``, and
     ``F [R, T, 3]`` N, the sum of the terrain forces on all points during each step (its last sub-step).
