@@ -161,3 +161,21 @@ def test_options_and_backends():
         mf.simulate(robot, terrain, ctrl, friction_model="static")
     with pytest.raises(mf.errors.ConfigError, match="method='euler'"):
         mf.simulate(robot, terrain, ctrl, method="adjoint", **STICK)
+
+
+def test_both_backends_agree_from_a_grazing_start():
+    """husky placed by place_on_terrain (its lowest rim points exactly on the surface, phi = 0 up to rounding)
+    and driven over rough ground: which points count as touching at the first step differs by rounding between
+    the backends, and a bristle that yields at vanishing load relaxes, so the trajectories still agree (float64).
+    (With the yield rule z = (f / m - d s) / k they differed by 7e-4 m after 2 s.)"""
+    dt64 = torch.float64
+    r = mf.Robot.preset("husky", dtype=dt64)
+    g = torch.Generator().manual_seed(0)
+    terrain = mf.Terrain(0.03 * torch.randn(2, 64, 64, generator=g, dtype=dt64))
+    ctrl = torch.zeros(2, 3, 200, 2, dtype=dt64)
+    ctrl[..., 0] = 0.8
+    ctrl[..., 1] = torch.linspace(-0.5, 0.5, 3, dtype=dt64)[:, None]
+    ref = mf.simulate(r, terrain, ctrl, backend="torch", **STICK)
+    ker = mf.simulate(r, terrain, ctrl, backend="kernel", **STICK)
+    assert float((ref.x - ker.x).abs().max()) < 1e-9
+    assert float(ker.x[..., -1, 0].min()) > 0.5  # it drove

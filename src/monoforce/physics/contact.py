@@ -258,7 +258,8 @@ def stick_friction(bristle, n, slip, k, d, mu, Nmag, m_pts, dt: float):
     (``friction_model="stick"``, docs/physics.md): kept in the current tangent plane, stretched by the slip
     ``s`` (m/s) over the step, it pulls with ``m (k z + d s)`` — the contact's own stiffness and damping per
     unit mass — while that is inside the friction circle (the point sticks: no creep); beyond it the force
-    is ``μ N`` along it and the bristle yields to match. A point that leaves contact releases its bristle.
+    is ``μ N`` along it and the bristle yields to the elastic deflection of that force, ``μ N / (m k)`` along
+    it, or less if it was stretched less. A point that leaves contact releases its bristle.
 
     Returns the friction force ``[R, N, 3]`` N and the new deflections ``[R, N, 3]`` m."""
     z = bristle - (bristle * n).sum(-1, keepdim=True) * n
@@ -269,6 +270,10 @@ def stick_friction(bristle, n, slip, k, d, mu, Nmag, m_pts, dt: float):
     cap = mu * Nmag
     slide = (size > cap).unsqueeze(-1)
     ft = torch.where(slide, (cap / size).unsqueeze(-1) * trial, trial)
-    z = torch.where(slide, (ft / m - dd * slip) / kk, z)
+    # a sliding bristle keeps the elastic deflection of the friction force, |f| / (m k) along it, but never more
+    # than it was stretched to (yielding stores no energy; at vanishing load it relaxes, as out of contact)
+    stretched = torch.sqrt((z * z).sum(-1, keepdim=True) + 1e-30)
+    kept = torch.minimum((cap / (m_pts * k)).unsqueeze(-1), stretched)
+    z = torch.where(slide, (kept / size.unsqueeze(-1)) * trial, z)
     pushing = (Nmag > 0).unsqueeze(-1)
     return torch.where(pushing, ft, torch.zeros_like(ft)), torch.where(pushing, z, torch.zeros_like(z))

@@ -334,6 +334,8 @@ typedef struct {
     real A, B, sA, sB; /* the height's cliff coordinates and their slopes (a, b, 1, 1 without the option) */
     real Nm, gk, en, tv[3], slip[3], smag, th, G, ft, f[3];
     real zin[3], zn_dot, T[3], size, cap, fv[3], zn[3]; /* stick friction: bristle in, trial force, out */
+    real z2n, kept; /* stick friction: the stretched bristle's length, the length kept when it yields */
+    int elastic;    /* it yields to the friction force's elastic deflection (else to its stretched length) */
     int push; /* Nraw > 0: the normal load (and the friction) act */
     int slide; /* stick friction: the trial force left the friction circle */
 } contact_t;
@@ -411,9 +413,13 @@ static inline void stick_force(real m, real dt, contact_t *q) {
     q->size = sqrt(t2 + 1e-24);
     q->cap = q->mu * q->Nm;
     q->slide = q->size > q->cap;
+    q->z2n = sqrt(z2[0] * z2[0] + z2[1] * z2[1] + z2[2] * z2[2] + 1e-30);
+    const real el = q->cap / (m * q->kk);
+    q->elastic = el <= q->z2n;
+    q->kept = q->elastic ? el : q->z2n;
     for (int l = 0; l < 3; l++) {
         q->fv[l] = q->slide ? q->cap / q->size * q->T[l] : q->T[l];
-        q->zn[l] = q->slide ? (q->fv[l] / m - q->dd * s[l]) / q->kk : z2[l];
+        q->zn[l] = q->slide ? q->kept / q->size * q->T[l] : z2[l];
     }
 }
 
@@ -655,23 +661,23 @@ static void stick_vjp(const contact_t *q, real m, real dt, const real *gf, const
     real z2[3], gT[3], gz2[3], gcap = 0, gs[3] = {0, 0, 0};
     for (int l = 0; l < 3; l++) z2[l] = q->zin[l] - q->zn_dot * n[l] + dt * s[l];
     if (q->slide) {
-        real gfv[3], Th[3], d1 = 0, d2 = 0, d3 = 0, d4 = 0;
+        /* fv = cap T / |T|; zn = kept T / |T| with kept = cap / (m k) (elastic) or |z2| */
+        real Th[3], d4 = 0, gc = 0;
         for (int l = 0; l < 3; l++) {
-            gfv[l] = gf[l] + gzn[l] / (m * kk); /* zn = (fv / m - d s) / k */
-            gs[l] = -dd / kk * gzn[l];
-            d1 += s[l] * gzn[l];
-            d2 += q->zn[l] * gzn[l];
-            d3 += q->fv[l] * gzn[l];
             Th[l] = q->T[l] / q->size;
+            d4 += Th[l] * gf[l];
+            gc += gzn[l] * q->T[l];
         }
-        *gdd += -d1 / kk;
-        *gkk += -d2 / kk;
-        *gm += -d3 / (m * m * kk);
-        for (int l = 0; l < 3; l++) d4 += Th[l] * gfv[l]; /* fv = cap T / |T| */
         gcap = d4;
+        const real gkept = gc / q->size, gsize = -gc * q->kept / (q->size * q->size);
         for (int l = 0; l < 3; l++) {
-            gT[l] = q->cap / q->size * (gfv[l] - d4 * Th[l]);
-            gz2[l] = 0;
+            gT[l] = q->cap / q->size * (gf[l] - d4 * Th[l]) + q->kept / q->size * gzn[l] + gsize * Th[l];
+            gz2[l] = q->elastic ? 0 : gkept * z2[l] / q->z2n;
+        }
+        if (q->elastic) {
+            gcap += gkept / (m * kk);
+            *gm += -gkept * q->cap / (m * m * kk);
+            *gkk += -gkept * q->cap / (m * kk * kk);
         }
     } else {
         for (int l = 0; l < 3; l++) { gT[l] = gf[l]; gz2[l] = gzn[l]; }
