@@ -211,11 +211,13 @@ def _one_cell_wall_runs(robot_name):
 
 SOFT_WALL_TUNNELS = ("a one-cell wall is a finite potential barrier (1/2 m k phi^2 per point, phi <= the wall height): "
                      "at stiffness 1000 s^-2, damping 20 s^-1 the tracks' traction pushes the points through it at "
-                     "2 m/s (no non-penetration / wall thickness in the heightmap contact)")
+                     "2 m/s (no non-penetration / wall thickness in the heightmap contact); it passes with the opt-in "
+                     "interpolation='cliff' (BENCHMARKS.md, Cliffs)")
 WALL_IS_A_RAMP = ("steep faces do not act as walls: a one-cell wall is a 0.1 m wide tent with 72 deg faces at 0.3 m, "
                   "and friction on a face that steep can carry a robot pushed by its rear traction up it (lift "
                   "mu W_r (cos b + mu sin b) / (sin b - mu cos b) > W_f below 77 deg at mu 0.8), so every preset "
-                  "goes over 0.3 m, above its running gear; the contact has no vertical-face (cliff) rule")
+                  "goes over 0.3 m, above its running gear; the opt-in interpolation='cliff' narrows such faces to 84 deg, "
+                  "but at 2 m/s the impact's friction impulse still lifts every preset over it (BENCHMARKS.md, Cliffs)")
 
 
 @pytest.mark.parametrize("robot_name", [
