@@ -221,7 +221,7 @@ def _run_kernel(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options) -> Tr
     cog = robot.cog.to(terrain.dtype)
     xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, ro.controls, ro.dt, *cog_state(ro.st0, cog, Rn), ro.n_sub,
                                        ro.control_mode, ro.K, points=pts, drive_dirs=dirs, stick=opt.stick,
-                                       layer=opt.external_force, cliff=opt.interpolation == "cliff")
+                                       layer=opt.external_force, cliff=opt.cliff)
     out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, ro.st0, ro.lead, T, ro.dt)
     if opt.return_contacts:
         out.contact_force_total = Ft.reshape(*ro.lead, T, 3)

@@ -54,6 +54,11 @@ class Options(NamedTuple):
         """Static friction (bristle deflections carried in the step state)."""
         return self.friction_model == "stick"
 
+    @property
+    def cliff(self) -> bool:
+        """Steep jumps read as faces (``interpolation="cliff"``)."""
+        return self.interpolation == "cliff"
+
 
 def world_row_offsets(terrain: Terrain, n_rollouts: int, B: int, K: int) -> torch.Tensor:
     """``[R, 1]`` long: the first row of each rollout's map in the stacked corner table (``S * S`` rows per

@@ -173,6 +173,7 @@ typedef struct {
     real g_mass, g_J[9], g_Jinv[9];
     /* scratch [N] */
     real *rx, *ry, *rz, *fa, *fb, *dh;
+    real *cA, *cB, *csA, *csB; /* interpolation='cliff': the height's cell coordinates and their slopes */
     real *px, *py, *pz;    /* the body points, structure of arrays */
     real *dx, *dy, *dz;    /* their drive directions */
     real *g_db;            /* [N, 3] private */
@@ -193,19 +194,17 @@ typedef struct {
 /* interpolation='cliff' (physics/contact.py cliff_width, cliff_coords): the ramp width (fraction of a cell)
  * of a cell edge whose heights differ by jump = |dh| / res, and the remapped coordinate t -> T at which the
  * height is interpolated, with dT/dt (1 / w on the ramp, 0 on the flats; w = 1: T = t, the bilinear). */
-static inline real cliff_width(const mf_args *p, real jump) {
+static inline real cliff_width(const mf_args *p, real jump, real *slope) {
+    *slope = 0;
     if (jump <= p->cliff_start) return 1;
-    const real narrow = p->cliff_full / p->cliff_face;
-    if (jump <= p->cliff_full) return 1 - (jump - p->cliff_start) * ((1 - narrow) / (p->cliff_full - p->cliff_start));
+    if (jump <= p->cliff_full) {
+        *slope = -(1 - p->cliff_full / p->cliff_face) / (p->cliff_full - p->cliff_start);
+        return 1 + (jump - p->cliff_start) * *slope;
+    }
     const real w = jump / p->cliff_face;
-    return w > 1 ? 1 : w;
-}
-
-/* d cliff_width / d jump */
-static inline real cliff_width_slope(const mf_args *p, real jump) {
-    if (jump <= p->cliff_start) return 0;
-    if (jump <= p->cliff_full) return -(1 - p->cliff_full / p->cliff_face) / (p->cliff_full - p->cliff_start);
-    return jump / p->cliff_face > 1 ? 0 : 1 / p->cliff_face;
+    if (w > 1) return 1;
+    *slope = 1 / p->cliff_face;
+    return w;
 }
 
 /* One axis of the cliff coordinates: T(u) = the rounded clamp of u = (t - 1/2) / w + 1/2 (parabolic shoulders
@@ -248,8 +247,9 @@ static inline void cliff_remap(const mf_args *p, real t, real w, remap_t *r) {
 static inline void cliff_coords(const mf_args *p, real h00, real h10, real h01, real h11, real a, real b,
                                 remap_t *rx, remap_t *ry) {
     const real res = p->res;
-    cliff_remap(p, a, p->cliff ? cliff_width(p, fmax(fabs(h10 - h00), fabs(h11 - h01)) / res) : 1, rx);
-    cliff_remap(p, b, p->cliff ? cliff_width(p, fmax(fabs(h01 - h00), fabs(h11 - h10)) / res) : 1, ry);
+    real slope;
+    cliff_remap(p, a, p->cliff ? cliff_width(p, fmax(fabs(h10 - h00), fabs(h11 - h01)) / res, &slope) : 1, rx);
+    cliff_remap(p, b, p->cliff ? cliff_width(p, fmax(fabs(h01 - h00), fabs(h11 - h10)) / res, &slope) : 1, ry);
 }
 
 /* Reverse of one axis of the cliff coordinates, T = remap(t, w) and its slope s = T_u / w, for a narrowed face
@@ -267,7 +267,9 @@ static inline real remap_vjp(const remap_t *r, real gT, real gs, real *gt) {
 static inline void cliff_width_vjp(const mf_args *p, real gw, real e0, real e1, real *g0a, real *g0b, real *g1a,
                                    real *g1b) {
     const real m0 = fabs(e0), m1 = fabs(e1);
-    const real gj = gw * cliff_width_slope(p, (m0 > m1 ? m0 : m1) / p->res) / p->res;
+    real slope;
+    cliff_width(p, (m0 > m1 ? m0 : m1) / p->res, &slope);
+    const real gj = gw * slope / p->res;
     if (gj == 0) return;
     const real share0 = m0 > m1 ? 1 : (m0 < m1 ? 0 : (real)0.5);
     const real g0 = gj * share0 * ((e0 > 0) - (e0 < 0)), g1 = gj * (1 - share0) * ((e1 > 0) - (e1 < 0));
@@ -308,14 +310,15 @@ static void locate_points(int N, int S, real inv_res, real off, real top, const 
 
 /* interpolation='cliff': the penetrations of locate_points at the cliff height instead of the bilinear one
  * (they differ only in cells with a jump beyond CLIFF_SLOPE_START; a separate loop keeps locate_points
- * vectorizable). */
+ * vectorizable), and each point's cliff coordinates and their slopes cA, cB, csA, csB for contact_normal. */
 static void cliff_penetration(const mf_args *p, int N, int S, const real *tb, const real *fa, const real *fb,
-                              const int *basea, real *dha) {
+                              const int *basea, real *dha, real *cA, real *cB, real *csA, real *csB) {
     for (int i = 0; i < N; i++) {
         const int n00 = basea[i];
         const real h00 = tb[n00], h10 = tb[n00 + 4 * S], h01 = tb[n00 + 4], h11 = tb[n00 + 4 * S + 4];
         remap_t ra, rb;
         cliff_coords(p, h00, h10, h01, h11, fa[i], fb[i], &ra, &rb);
+        cA[i] = ra.T; cB[i] = rb.T; csA[i] = ra.s; csB[i] = rb.s;
         if (ra.w >= 1 && rb.w >= 1) continue;
         const real a = fa[i], b = fb[i], A = ra.T, B = rb.T;
         const real hb = (1 - a) * (1 - b) * h00 + a * (1 - b) * h10 + (1 - a) * b * h01 + a * b * h11;
@@ -340,20 +343,6 @@ typedef struct {
     int slide; /* stick friction: the trial force left the friction circle */
 } contact_t;
 
-/* The cliff coordinates of a contact and their slopes (out of line and returned by value: the bilinear
- * path of contact_normal keeps its values in registers). */
-typedef struct {
-    real A, B, sA, sB;
-} cliff_ab_t;
-
-__attribute__((noinline)) static cliff_ab_t cliff_lookup(const mf_args *p, real h00, real h10, real h01, real h11,
-                                                         real a, real b) {
-    remap_t ra, rb;
-    cliff_coords(p, h00, h10, h01, h11, a, b, &ra, &rb);
-    const cliff_ab_t c = {ra.T, rb.T, ra.s, rb.s};
-    return c;
-}
-
 /* Lookup, normal, penetration and normal-force magnitude of point i (dh = phi > 0); returns whether it
  * feels any force (a load, or the stiffness-gradient term) or, when the map's gradient is wanted, may
  * have one. */
@@ -374,16 +363,18 @@ static inline int contact_normal(const mf_args *p, const real *tab, const state_
     q->kk = w00 * v00[1] + w10 * v10[1] + w01 * v01[1] + w11 * v11[1];
     q->dd = w00 * v00[2] + w10 * v10[2] + w01 * v01[2] + w11 * v11[2];
     q->mu = w00 * v00[3] + w10 * v10[3] + w01 * v01[3] + w11 * v11[3];
+    /* locals, stored into q only after the corner rows are read: a store of the same type would make the
+     * compiler reload them */
     real A = a, B = b, sA = 1, sB = 1;
     if (p->cliff) {
-        const cliff_ab_t c = cliff_lookup(p, v00[0], v10[0], v01[0], v11[0], a, b);
-        A = c.A; B = c.B; sA = c.sA; sB = c.sB;
+        A = wk->cA[i]; B = wk->cB[i]; sA = wk->csA[i]; sB = wk->csB[i];
     }
+    real hx = ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B) * (q->sx * sA);
+    real hy = ((v01[0] - v00[0]) * (1 - A) + (v11[0] - v10[0]) * A) * (q->sy * sB);
+    real kx = ((v10[1] - v00[1]) * (1 - b) + (v11[1] - v01[1]) * b) * q->sx;
+    real ky = ((v01[1] - v00[1]) * (1 - a) + (v11[1] - v10[1]) * a) * q->sy;
+    q->hx = hx; q->hy = hy; q->kx = kx; q->ky = ky;
     q->A = A; q->B = B; q->sA = sA; q->sB = sB;
-    real hx = q->hx = ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B) * (q->sx * sA);
-    real hy = q->hy = ((v01[0] - v00[0]) * (1 - A) + (v11[0] - v10[0]) * A) * (q->sy * sB);
-    q->kx = ((v10[1] - v00[1]) * (1 - b) + (v11[1] - v01[1]) * b) * q->sx;
-    q->ky = ((v01[1] - v00[1]) * (1 - a) + (v11[1] - v10[1]) * a) * q->sy;
     real L = q->L = sqrt(1.0 + hx * hx + hy * hy);
     real nz = q->nz = 1.0 / L;
     q->n[0] = -hx * nz; q->n[1] = -hy * nz; q->n[2] = nz;
@@ -507,7 +498,7 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
     const real *R = s->R;
     locate_points(N, S, inv_res, off, top, s->R, s->xc, wk->px, wk->py, wk->pz, tab, wk->rx, wk->ry, wk->rz, wk->fa,
                   wk->fb, wk->dh, wk->base, wk->flags);
-    if (p->cliff) cliff_penetration(p, N, S, tab, wk->fa, wk->fb, wk->base, wk->dh);
+    if (p->cliff) cliff_penetration(p, N, S, tab, wk->fa, wk->fb, wk->base, wk->dh, wk->cA, wk->cB, wk->csA, wk->csB);
     int nc = 0;
     for (int i = 0; i < N; i++)
         if (wk->dh[i] > 0) wk->contact[nc++] = i;
@@ -778,7 +769,8 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         contact_force(p, ex, u[q.i], m_pts[q.i], p->stick ? zin + 3 * q.i : NULL, dt, &q);
         /* the forward's intermediates, by the names of the formulas */
         const int i = q.i;
-        const real a = q.a, b = q.b, A = q.A, B = q.B, sA = q.sA, sB = q.sB, sx = q.sx, sy = q.sy, dh = q.dh, w00 = q.w00, w10 = q.w10, w01 = q.w01;
+        const real a = q.a, b = q.b, A = q.A, B = q.B, sA = q.sA, sB = q.sB, sx = q.sx, sy = q.sy, dh = q.dh;
+        const real w00 = q.w00, w10 = q.w10, w01 = q.w01;
         const real w11 = q.w11, kk = q.kk, dd = q.dd, mu = q.mu, hx = q.hx, hy = q.hy, nz = q.nz, L = q.L;
         const real kx = q.kx, ky = q.ky, gk = q.gk;
         const real vn = q.vn, Nraw = q.Nraw, Nm = q.Nm, en = q.en, smag = q.smag, th = q.th, G = q.G, ft = q.ft;
@@ -988,7 +980,7 @@ static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, i
     wk->r0 = r0;
     wk->r1 = r1;
     int64_t N = p->N;
-    wk->rx = (real *)malloc(sizeof(real) * N * 14);
+    wk->rx = (real *)malloc(sizeof(real) * N * 18);
     wk->base = (int *)malloc(sizeof(int) * N * 3);
     wk->sub = (state_t *)malloc(sizeof(state_t) * (p->substeps > 0 ? p->substeps : 1));
     if (reverse) {
@@ -1002,6 +994,7 @@ static int init_worker(worker_t *wk, const mf_args *p, int64_t r0, int64_t r1, i
     wk->dh = wk->rx + 5 * N; wk->px = wk->rx + 6 * N; wk->py = wk->rx + 7 * N; wk->pz = wk->rx + 8 * N;
     wk->u = wk->rx + 9 * N; wk->gu = wk->rx + 10 * N;
     wk->dx = wk->rx + 11 * N; wk->dy = wk->rx + 12 * N; wk->dz = wk->rx + 13 * N;
+    wk->cA = wk->rx + 14 * N; wk->cB = wk->rx + 15 * N; wk->csA = wk->rx + 16 * N; wk->csB = wk->rx + 17 * N;
     wk->flags = wk->base + N; wk->contact = wk->base + 2 * N;
     if (p->stick) { /* bristles: z, zn; reverse also gz, gz2 and the sub-step starts */
         int64_t nsub = p->substeps > 0 ? p->substeps : 1;
