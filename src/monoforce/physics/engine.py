@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 
 from ..errors import ConfigError, UnstableTimeStepError
-from .constants import DEFAULT_SAFETY, GRAVITY, INTERPOLATION, SLIP_EPS  # noqa: F401  (re-exported)
+from .constants import DEFAULT_SAFETY, FRICTION_MODEL, GRAVITY, INTERPOLATION, SLIP_EPS  # noqa: F401  (re-exported)
 from .contact import ContactModel, grid_coords, interpolate, terrain_forces  # noqa: F401
 from .fused_rollout import fused_rollout, fused_stable, fused_supported
 from .inputs import Options, Rollout, flipper_schedule, rollout_shape, simulate_args, world_row_offsets  # noqa: F401
@@ -71,7 +71,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
              flippers=None, method: str = "euler", control_mode: str = "twist",
              external_force: Callable | None = None, return_contacts: bool | str = False, substeps="auto",
              interpolation: str = INTERPOLATION, normal_model: str = "normal", safety: float = DEFAULT_SAFETY,
-             compile: bool = False, backend: str = "auto", friction_model: str = "regularized") -> Trajectory:
+             compile: bool = False, backend: str = "auto", friction_model: str = FRICTION_MODEL) -> Trajectory:
     """Simulate robots driving over terrain.
 
     Args:
@@ -166,7 +166,7 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
 
 def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle: bool = True,
                   settle_time: float = 1.5, dt: float = 0.01, flippers=None, interpolation: str = INTERPOLATION,
-                  friction_model: str = "regularized") -> State:
+                  friction_model: str = FRICTION_MODEL) -> State:
     """A state at rest on the terrain at ``(x, y)`` m with heading ``yaw`` rad (default: the map origin,
     heading +x). ``x, y, yaw`` scalars or ``[B]``; returns batch ``[B]`` (B = terrain batch).
 

@@ -41,6 +41,7 @@ from typing import NamedTuple
 
 import torch
 
+from .constants import FRICTION_MODEL, INTERPOLATION
 from .contact import corner_offsets, corner_rows
 from .inputs import rollout_shape, world_row_offsets
 from .integrator import Body, StepConfig, dynamics, kinematics
@@ -217,8 +218,8 @@ class _Rollout(torch.autograd.Function):
 
 # ----------------------------------------------------------------------------- entry points
 def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None, control_mode: str = "twist",
-                    external_force=None, return_contacts: bool = False, substeps="auto", interpolation: str = "bilinear",
-                    normal_model: str = "normal", friction_model: str = "regularized") -> bool:
+                    external_force=None, return_contacts: bool = False, substeps="auto", interpolation: str = INTERPOLATION,
+                    normal_model: str = "normal", friction_model: str = FRICTION_MODEL) -> bool:
     """Whether the fused rollout implements these settings (else the caller runs ``engine.simulate``'s
     ``method="euler"``); a ``dt`` that needs sub-steps also goes there (:func:`fused_runs`)."""
     return (interpolation == "bilinear" and normal_model == "normal" and external_force is None

@@ -10,7 +10,7 @@ import torch
 
 from ..errors import ConfigError, ShapeError
 from ..utils.checks import check_finite
-from .constants import INTERPOLATION
+from .constants import FRICTION_MODEL, INTERPOLATION
 from .robot import Robot
 from .state import State
 from .terrain import Terrain, check_terrain_ranges
@@ -44,7 +44,7 @@ class Options(NamedTuple):
 
     interpolation: str = INTERPOLATION
     normal_model: str = "normal"
-    friction_model: str = "regularized"
+    friction_model: str = FRICTION_MODEL
     external_force: Callable | None = None
     return_contacts: bool | str = False
     compile: bool = False

@@ -36,7 +36,7 @@ import numbers
 import torch
 
 from ..errors import ConfigError, NonFiniteError, ShapeError
-from .constants import INTERPOLATION
+from .constants import FRICTION_MODEL, INTERPOLATION
 
 #: dtypes the physics computes in
 SUPPORTED_DTYPES = (torch.float32, torch.float64)
@@ -204,7 +204,7 @@ def check_state(state) -> None:
 
 
 def check_options(method="euler", return_contacts=False, backend="auto", interpolation=INTERPOLATION,
-                   normal_model="normal", friction_model="regularized") -> None:
+                   normal_model="normal", friction_model=FRICTION_MODEL) -> None:
     """ConfigError naming the option when one of simulate's string options is not one it knows."""
     allowed = {"method": ("euler", "adjoint", "fused"), "return_contacts": (False, True, "total"),
                "backend": ("auto", "kernel", "torch"), "interpolation": ("bilinear", "nearest", "cliff"),
