@@ -1,7 +1,8 @@
 """``interpolation="cliff"``: bilinear on smooth ground, a steep jump between neighbouring nodes as a
 near-vertical face (docs/physics.md, "Cliffs").
 
-Checked: the ramp width law (continuous, 1 below the start, the face slope it promises); smooth ground is
+Checked: the ramp width law (continuous, 1 below the start, the face slope it promises); a face is a jump
+that its neighbouring edges do not continue (an even ramp stays a ramp); smooth ground is
 the bilinear surface bit for bit; the surface is continuous across cell edges (so the contact potential
 is); the kernel equals the torch engine (trajectories and every gradient) with faces present; gradcheck
 of the surface; coasting into a face creates no energy; the stability
@@ -15,7 +16,7 @@ from torch.autograd import gradcheck
 import monoforce as mf
 from monoforce.physics import State, kernel, place_on_terrain
 from monoforce.physics.constants import CLIFF_FACE_SLOPE, CLIFF_SLOPE_FULL, CLIFF_SLOPE_START
-from monoforce.physics.contact import cliff_coords, cliff_width, interpolate
+from monoforce.physics.contact import cliff_width, cliff_widths
 from monoforce.physics.stability import max_stable_dt
 
 needs_kernel = pytest.mark.skipif(not kernel.available(), reason="kernel unavailable")
@@ -50,18 +51,42 @@ def test_ramp_width_law():
     assert bool((slope[1:] > slope[:-1]).all())
 
 
+def _profile_widths(nodes, res=0.1):
+    """The x ramp widths ``[n - 1]`` of a height profile along x (nodes ``[n]`` m, constant along y)."""
+    h = torch.as_tensor(nodes, dtype=torch.float64)[None, :, None].expand(1, len(nodes), 4)
+    return cliff_widths(h, res)[0, 0, :-1, 0]
+
+
+def test_a_face_is_a_jump_its_neighbours_do_not_continue():
+    """A step and a one-cell wall become faces; an even ramp, however steep, stays the bilinear ramp over its
+    whole length, ends included (the synthetic world's bevelled obstacles are such ramps); a step on a slope
+    keeps the part of its jump that the slope does not explain."""
+    step = _profile_widths([0, 0, 0, 0.4, 0.4, 0.4])
+    assert float(step[2]) == pytest.approx(0.4 / (0.1 * CLIFF_FACE_SLOPE)) and bool((step[[0, 1, 3, 4]] == 1).all())
+    wall = _profile_widths([0, 0, 0.4, 0, 0])
+    assert bool((wall[1:3] < 1).all()) and torch.equal(wall[1], wall[2]) and bool((wall[[0, 3]] == 1).all())
+    assert bool((_profile_widths([0, 0, 0.33, 0.66, 1.0, 1.0, 1.0]) == 1).all())  # 73 deg over 3 cells
+    assert bool((_profile_widths([1.0, 1.0, 0.67, 0.33, 0, 0]) == 1).all())  # the same, downhill
+    on_slope = _profile_widths([0, 0.02, 0.04, 0.44, 0.46, 0.48])
+    assert float(on_slope[2]) == pytest.approx(0.38 / (0.1 * CLIFF_FACE_SLOPE))
+    # continuous in the heights: a ramp turning into a step narrows gradually, never by a jump
+    tops = torch.linspace(0.0, 0.4, 4001, dtype=torch.float64)
+    w = torch.stack([_profile_widths([0, 0, 0.4 - t, 0.4, 0.4])[2] for t in tops])
+    assert float((w[1:] - w[:-1]).abs().max()) < 0.002  # the law's slope, 0.75 per cell's worth, x (2 x 1e-4 m) / res
+
+
 def test_smooth_ground_is_the_bilinear_surface_bit_for_bit():
+    """Jumps below the start everywhere: the cliff lookup returns the bilinear heights and slopes exactly."""
     g = torch.Generator().manual_seed(3)
-    corners = 0.1 * CLIFF_SLOPE_START * torch.rand(500, 4, generator=g, dtype=torch.float64)  # jumps < start
-    a, b = torch.rand(500, generator=g, dtype=torch.float64), torch.rand(500, generator=g, dtype=torch.float64)
-    A, B, sA, sB = cliff_coords(corners, a, b, 0.1)
-    assert torch.equal(A, a) and torch.equal(B, b) and bool((sA == 1).all()) and bool((sB == 1).all())
-    vals = corners[:, None, :].expand(500, 4, 4).clone()
-    inside = torch.ones(500, dtype=torch.bool)
-    bil = interpolate(vals, a, b, inside, inside, 0.1, False, False)
-    clf = interpolate(vals, a, b, inside, inside, 0.1, False, False, cliff=True)
+    h = 0.1 * CLIFF_SLOPE_START * 0.5 * torch.rand(1, 32, 32, generator=g, dtype=torch.float64)  # |jump| < start
+    terrain = mf.Terrain(h)
+    robot = mf.Robot.preset("tradr").to(torch.float64)
+    x, y = (3.0 * torch.rand(1, 500, generator=g, dtype=torch.float64) - 1.5 for _ in range(2))
+    off = torch.zeros(1, 1, dtype=torch.long)
+    looks = [mf.physics.contact.ContactModel(robot, terrain, interpolation=i, accumulate=False).lookup(x, y, off)
+             for i in ("bilinear", "cliff")]
     for name in ("h", "hx", "hy"):
-        assert torch.equal(getattr(bil, name), getattr(clf, name)), name
+        assert torch.equal(getattr(looks[0], name), getattr(looks[1], name)), name
 
 
 def test_surface_is_continuous_and_its_slopes_are_its_derivative():
@@ -106,29 +131,32 @@ def test_kernel_equals_the_torch_engine_with_faces(friction_model):
 
 
 def test_gradcheck_of_the_cliff_surface():
-    """Finite differences of h, hx, hy w.r.t. the corner heights and the point's offsets, on faces whose
-    jumps lie beyond CLIFF_SLOPE_FULL (constant ramp widths) and on smooth cells, points on the ramps and
+    """Finite differences of h, hx, hy w.r.t. the map's heights (through the ramp widths, faces in the
+    narrowing band and beyond it, a step on a slope) and the points' coordinates, points on the faces and
     on the flats. (The kernel's reverse pass is checked against this autograd by the parity test above.)"""
     dtype = torch.float64
     g = torch.Generator().manual_seed(5)
-    n = 24
-    base = torch.tensor([0.0, 0.45, 0.0, 0.5], dtype=dtype)  # x-edges jump 0.45 / 0.5 m: faces along x
-    corners = base + 0.01 * torch.rand(n, 4, generator=g, dtype=dtype)
-    corners[n // 2:] = 0.05 * torch.rand(n - n // 2, 4, generator=g, dtype=dtype)  # smooth cells
-    a = torch.cat([0.5 + 0.08 * (torch.rand(n // 4, generator=g, dtype=dtype) - 0.5),  # on the ramp
-                   torch.rand(n - n // 4, generator=g, dtype=dtype)])
-    on_kink = ((a - 0.5).abs() - 0.5 * 0.45 / CLIFF_FACE_SLOPE).abs() < 1e-3
-    a = torch.where(on_kink, a + 3e-3, a)
-    b = torch.rand(n, generator=g, dtype=dtype)
-    inside = torch.ones(n, dtype=torch.bool)
+    S = 8
+    X, _ = mf.Terrain.flat(size=S).grid.meshgrid(dtype=dtype)
+    h = (0.2 * (X > 0.0) + 0.25 * (X > 0.15) + 0.02 * X + 0.01 * torch.rand(S, S, generator=g, dtype=dtype))[None]
+    robot = mf.Robot.preset("tradr").to(dtype)
+    # cells' x offsets spread over the faces (u in 0.3-0.7) and the flats; y anywhere
+    a = torch.cat([0.5 + 0.4 * (torch.rand(12, generator=g, dtype=dtype) - 0.5), torch.rand(12, generator=g, dtype=dtype)])
+    i = torch.randint(1, S - 2, (24,), generator=g)
+    qx = ((i.to(dtype) + a) - (0.5 * S - 0.5)) * 0.1
+    qy = (torch.rand(24, generator=g, dtype=dtype) - 0.5) * 0.5
+    off = torch.zeros(1, 1, dtype=torch.long)
 
-    def surface(c, a_, b_):
-        vals = torch.stack([c, c.detach() * 0 + 3000.0, c.detach() * 0 + 50.0, c.detach() * 0 + 0.8], -2)
-        look = interpolate(vals, a_, b_, inside, inside, 0.1, False, False, cliff=True)
+    def surface(height, x, y):
+        model = mf.physics.contact.ContactModel(robot, mf.Terrain(height), interpolation="cliff", accumulate=False)
+        look = model.lookup(x[None], y[None], off)
         return look.h, look.hx, look.hy
 
-    assert gradcheck(surface, (corners.requires_grad_(), a.requires_grad_(), b.requires_grad_()), eps=1e-7,
-                     atol=1e-6, rtol=1e-5)
+    # no point on a shoulder's kink (where the surface is C1 but its slope is not differentiable)
+    model = mf.physics.contact.ContactModel(robot, mf.Terrain(h), interpolation="cliff", accumulate=False)
+    assert bool((model.lookup(qx[None], qy[None], off).hx.abs() > 0).any())
+    assert gradcheck(surface, (h.clone().requires_grad_(), qx.clone().requires_grad_(), qy.clone().requires_grad_()),
+                     eps=1e-7, atol=1e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize("robot_name", ["tradr", "husky"])

@@ -62,7 +62,10 @@ class ContactModel:
         self.vs = float(robot.slip_scale)
         self.interpolation = interpolation
         self.normal_model = normal_model
-        self.table = CornerTable(corner_table(terrain.stacked()), accumulate=accumulate)
+        maps = terrain.stacked()  # [B, 4, S, S]
+        if self.cliff:  # the faces' ramp widths ride along as channels 4-5 (read at each cell's 00 corner)
+            maps = torch.cat([maps, cliff_widths(terrain.height, self.res)], 1)
+        self.table = CornerTable(corner_table(maps), accumulate=accumulate)
 
     @property
     def nearest(self) -> bool:
@@ -84,9 +87,10 @@ class ContactModel:
         return interpolate(vals, a, b, inx, iny, self.res, self.nearest, self.vertical, self.cliff)
 
     def gather_corners(self, cell, world_off):
-        """Node rows of the 4 corners of each point's cell -> ``[R, N, 4 channels, 4 corners]``."""
+        """Node rows of the 4 corners of each point's cell -> ``[R, N, C channels, 4 corners]`` (C = 4, or 6
+        with the cliff option's ramp widths)."""
         idx = corner_rows(cell, world_off, self.S)
-        return self.table.gather(idx.reshape(-1)).view(*cell.shape, 4, 4).transpose(-1, -2)
+        return self.table.gather(idx.reshape(-1)).view(*cell.shape, 4, -1).transpose(-1, -2)
 
     def point_forces(self, q, qd, u, ex, world_off):
         """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
@@ -114,23 +118,24 @@ def grid_coords(qx, qy, S: int, res: float):
 
 
 def interpolate(vals, a, b, inx, iny, res: float, nearest: bool, vertical: bool, cliff: bool = False):
-    """Bilinear (or nearest-node) properties from gathered corners ``vals [R, N, 4 ch, 4 corners]``.
+    """Bilinear (or nearest-node) properties from gathered corners ``vals [R, N, C ch, 4 corners]``.
 
     Returns a :class:`Lookup` ``h, k, d, mu, hx, hy, kx, ky`` (each ``[R, N]``): the properties, the slopes ``hx, hy`` of the
     bilinear height and ``kx, ky`` of the bilinear stiffness (s^-2 / m; all four zero outside the nodes,
     where the lookup is edge-replicated), or None for the slopes with the nearest/vertical options.
-    ``cliff``: the height (only) is interpolated at the cliff coordinates of :func:`cliff_coords`."""
+    ``cliff``: the height (only) is interpolated at the cliff coordinates of :func:`cliff_coords`, with the
+    ramp widths of the cell in channels 4-5 of its 00 corner (:func:`cliff_widths`)."""
     if nearest:
         a = (a.detach() >= 0.5).to(a.dtype)
         b = (b.detach() >= 0.5).to(b.dtype)
     a1, b1 = 1 - a, 1 - b
     w = torch.stack([a1 * b1, a * b1, a1 * b, a * b], -1)  # [R, N, 4]
-    props = (vals * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
+    props = (vals[..., :4, :] * w.unsqueeze(-2)).sum(-1)  # [R, N, 4]
     h, k, d, mu = props.unbind(-1)
     sx = inx.to(a.dtype) / res
     sy = iny.to(a.dtype) / res
     if cliff and not (nearest or vertical):
-        A, B, sA, sB = cliff_coords(vals[..., 0, :], a, b, res)
+        A, B, sA, sB = cliff_coords(vals[..., 4:6, 0], a, b, res)
         A1, B1 = 1 - A, 1 - B
         h = (vals[..., 0, :] * torch.stack([A1 * B1, A * B1, A1 * B, A * B], -1)).sum(-1)
         hx, hy = bilinear_slopes(vals[..., 0, :], A, B, A1, B1, sx * sA, sy * sB)
@@ -153,19 +158,43 @@ def cliff_width(jump: torch.Tensor) -> torch.Tensor:
                        torch.where(jump <= CLIFF_SLOPE_FULL, ramp, (jump / CLIFF_FACE_SLOPE).clamp(max=1.0)))
 
 
-def cliff_coords(corners, a, b, res: float):
+def face_jump(edges: torch.Tensor, dim: int) -> torch.Tensor:
+    """The part of each cell edge's height change ``edges [...]`` m (node to node along ``dim``) that is a face:
+    its ``|Δh|`` less what a neighbouring edge on the same line continues in the same direction,
+    ``relu(|Δh| - max(0, sign(Δh) Δh_prev, sign(Δh) Δh_next))`` (no edge beyond the map: the lookup is
+    edge-replicated there, flat). A step or a one-cell wall keeps its whole jump; an even ramp, however steep,
+    has none inside it nor at its ends, so it stays the bilinear ramp it is (docs/physics.md, "Cliffs")."""
+    n = edges.shape[dim]
+    pad = [0, 0] * (edges.dim() - 1 - dim % edges.dim())
+    prev = torch.nn.functional.pad(edges.narrow(dim, 0, n - 1), pad + [1, 0])
+    nxt = torch.nn.functional.pad(edges.narrow(dim, 1, n - 1), pad + [0, 1])
+    sign = torch.sign(edges.detach())
+    carried = torch.maximum(sign * prev, sign * nxt).clamp_min(0.0)
+    return torch.relu(edges.abs() - carried)
+
+
+def cliff_widths(height: torch.Tensor, res: float) -> torch.Tensor:
+    """Ramp widths ``[B, 2, S, S]`` (fractions of a cell: ``w_x, w_y``, laid out like ``Terrain.stacked()``) of
+    ``interpolation="cliff"`` for heights ``[B, S, S]`` m: cell (i, j) (its 00 corner node (i, j)) narrows along x to the :func:`cliff_width` of the
+    larger :func:`face_jump` of its two x-edges, likewise along y (at a tie the gradient splits between them).
+    Row and column ``S - 1`` are no cell's and hold 1. Differentiable w.r.t. the heights; both backends read
+    this table, so a face is one function of the map, computed once per call."""
+    jx = face_jump(height[:, 1:, :] - height[:, :-1, :], 1)  # [B, S-1, S] on each x-edge
+    jy = face_jump(height[:, :, 1:] - height[:, :, :-1], 2)  # [B, S, S-1]
+    wx = cliff_width(torch.maximum(jx[:, :, :-1], jx[:, :, 1:]) / res)  # [B, S-1, S-1]
+    wy = cliff_width(torch.maximum(jy[:, :-1, :], jy[:, 1:, :]) / res)
+    return torch.nn.functional.pad(torch.stack([wx, wy], 1), (0, 1, 0, 1), value=1.0)
+
+
+def cliff_coords(widths, a, b, res: float):
     """The cell coordinates at which ``interpolation="cliff"`` interpolates the height.
 
-    ``corners [..., 4]`` heights m (order 00, 10, 01, 11), ``a, b [...]`` the point's offsets in its cell.
-    Returns ``A``, the :func:`rounded_clamp` of ``u = (a - ½) / w_x + ½`` (shoulders of
-    :func:`cliff_rounding`), ``B`` likewise from ``b`` and ``w_y``, and ``dA/da``, ``dB/db`` (``1 / w`` on the
-    face, falling to 0 over the shoulders, 0 on the flats beside it), with ``w_x, w_y`` the :func:`cliff_width`
-    of the cell's steeper x- and y-edge (at a tie, the gradient splits between the two edges). Where ``w = 1``
-    the coordinate is ``a`` (``b``) itself, so smooth ground is bilinear exactly. The widths are functions of
-    the heights and differentiated as such (a jump's gradient includes how it narrows its own face)."""
-    c00, c10, c01, c11 = corners.unbind(-1)
-    wx = cliff_width(torch.maximum((c10 - c00).abs(), (c11 - c01).abs()) / res)
-    wy = cliff_width(torch.maximum((c01 - c00).abs(), (c11 - c10).abs()) / res)
+    ``widths [..., 2]`` the point's cell's ramp widths ``w_x, w_y`` (:func:`cliff_widths`), ``a, b [...]`` the
+    point's offsets in its cell. Returns ``A``, the :func:`rounded_clamp` of ``u = (a - ½) / w_x + ½``
+    (shoulders of :func:`cliff_rounding`), ``B`` likewise from ``b`` and ``w_y``, and ``dA/da``, ``dB/db``
+    (``1 / w`` on the face, falling to 0 over the shoulders, 0 on the flats beside it). Where ``w = 1`` the
+    coordinate is ``a`` (``b``) itself, so smooth ground is bilinear exactly."""
+    wx, wy = widths.unbind(-1)
 
     def remap(t, wd):
         sharp = wd < 1.0

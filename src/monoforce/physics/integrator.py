@@ -84,7 +84,8 @@ def rigid_body_rates(F, tau, Rm, w, body: Body):
 
 
 def dynamics(vals, pts: Points, u, db, ext, state, body: Body, cfg: StepConfig):
-    """Forces from the gathered corners ``vals [R, N, 4 ch, 4 corners]``, then one semi-implicit Euler step.
+    """Forces from the gathered corners ``vals [R, N, C ch, 4 corners]`` (C = 4, or 6 with the cliff option's
+    ramp widths, :func:`~.contact.interpolate`), then one semi-implicit Euler step.
 
     ``u [R, N]`` m/s track speeds, ``db`` drive directions ``[N, 3]`` or ``[R, N, 3]`` (body axes), ``ext``
     external forces ``[R, N, 3]`` N or None. ``state`` is ``(xc, vc, Rm, w)``, with a fifth entry, the
@@ -109,7 +110,7 @@ def full_step(table, world_off, state, u, pb, db, body: Body, cfg: StepConfig):
     """Kinematics, plain gather and dynamics in one function (the no-map-gradient compiled path) ->
     next state, forces, points."""
     pts = kinematics(state, pb, cfg.S, cfg.res)
-    vals = table[corner_rows(pts.cell, world_off, cfg.S)].transpose(-1, -2)  # [R, N, 4 channels, 4 corners]
+    vals = table[corner_rows(pts.cell, world_off, cfg.S)].transpose(-1, -2)  # [R, N, C channels, 4 corners]
     state, f = dynamics(vals, pts, u, db, None, state, body, cfg)
     return state, f, pts.q
 

@@ -43,8 +43,7 @@ from pathlib import Path
 
 import torch
 
-from .constants import (CLIFF_EDGE_ROUNDING, CLIFF_FACE_SLOPE, CLIFF_SLOPE_FULL, CLIFF_SLOPE_START, GRAVITY,
-                        INTERPOLATION, SLIP_EPS)
+from .constants import CLIFF_EDGE_ROUNDING, GRAVITY, INTERPOLATION, SLIP_EPS
 from ..errors import ConfigError
 
 __all__ = ["available", "unavailable_reason", "unsupported_reason", "rollout"]
@@ -69,8 +68,7 @@ class _Args(ctypes.Structure):
                 + [(n, ctypes.c_void_p) for n in ("db", "g_db")]
                 + [("stick", ctypes.c_int64), ("Z", ctypes.c_void_p), ("layer", ctypes.c_void_p), ("layer_Bw", ctypes.c_int64)]
                 + [(n, ctypes.c_double) for n in ("layer_max_lift", "layer_floor", "layer_min_thickness")]
-                + [("cliff", ctypes.c_int64)]
-                + [(n, ctypes.c_double) for n in ("cliff_start", "cliff_full", "cliff_face", "cliff_round")])
+                + [("cliff", ctypes.c_int64), ("cliff_round", ctypes.c_double)])
 
 
 def _cpu_key() -> str:
@@ -339,7 +337,7 @@ def _ptr(t: torch.Tensor | None):
 
 
 class _Rollout(torch.autograd.Function):
-    """``(table [Bw S S, 4], ctrl [R, T, C], A [C, N], xc0, vc0 [R, 3], R0 [R, 3, 3], w0 [R, 3], pb [N, 3],
+    """``(table [Bw S S, 4] (with the cliff option flattened and followed by the ramp widths [Bw S S, 2]), ctrl [R, T, C], A [C, N], xc0, vc0 [R, 3], R0 [R, 3, 3], w0 [R, 3], pb [N, 3],
     db [N, 3], m_pts [N], mass [], J, J_inv [3, 3])`` -> ``xc, vc [R, T, 3], R [R, T, 3, 3], w [R, T, 3]`` and
     the total terrain force ``[R, T, 3]`` N during each step. ``pb`` are the points relative to the CoG and
     ``db`` their drive directions (body axes; both ``[R, N, 3]`` or ``[R, T, N, 3]`` with flippers)."""
@@ -429,9 +427,7 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
     a.res, a.dt, a.vs, a.mass = res, dt, vs, mass
     a.gravity, a.slip_eps = GRAVITY, SLIP_EPS
     a.stick = int(stick)
-    a.cliff = int(cliff)
-    a.cliff_start, a.cliff_full, a.cliff_face = CLIFF_SLOPE_START, CLIFF_SLOPE_FULL, CLIFF_FACE_SLOPE
-    a.cliff_round = CLIFF_EDGE_ROUNDING
+    a.cliff, a.cliff_round = int(cliff), CLIFF_EDGE_ROUNDING
     if pb.dim() == 2:  # one [N, 3] for every rollout and step
         a.pb_rs, a.pb_ts = 0, 0
     elif pb.dim() == 3:  # [R, N, 3]: constant flippers
@@ -456,11 +452,14 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``, and
     ``F [R, T, 3]`` N, the sum of the terrain forces on all points during each step (its last sub-step).
     """
+    from .contact import cliff_widths
     from .lookup import corner_table
 
     dtype = terrain.dtype
     S = terrain.size
     table = corner_table(terrain.stacked())  # [Bw S S, 4]; autograd to the four maps outside the kernel
+    if cliff:  # then the cells' ramp widths [Bw S S, 2] (functions of the heights, differentiated here)
+        table = torch.cat([table.reshape(-1), corner_table(cliff_widths(terrain.height, terrain.resolution)).reshape(-1)])
     A = robot.drive_matrix(control_mode).to(dtype)
     cog = robot.cog.to(dtype)
     pb = (robot.points if points is None else points).to(dtype) - cog

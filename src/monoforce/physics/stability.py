@@ -6,7 +6,7 @@ import math
 import torch
 
 from .constants import DEFAULT_SAFETY, GRAVITY, INTERPOLATION
-from .contact import cliff_width
+from .contact import cliff_widths
 from .robot import Robot, point_inertia
 from .terrain import Terrain
 from .validate import check_safety
@@ -47,15 +47,16 @@ def steep_contact(height: torch.Tensor, stiffness: torch.Tensor, damping: torch.
                   cliff: bool = False):
     """Per cell ``[B, S-1, S-1]``: ``max k · L²`` s^-2 and ``max d · L`` s^-1 with ``L² = 1 + max hx² + max hy²``
     over the cell's corners and edges — the stiffness and damping of the contact along the potential's
-    gradient, bounded over the bilinear cell (``cliff``: over the narrowed faces of ``interpolation="cliff"``)."""
-    def slope2(jump):
-        s = jump.abs() / res
-        return (s / cliff_width(s)) ** 2 if cliff else s * s
-
-    hx2 = slope2(height[:, 1:, :] - height[:, :-1, :])  # [B, S-1, S] slope along x on each x-edge
-    hy2 = slope2(height[:, :, 1:] - height[:, :, :-1])  # [B, S, S-1]
+    gradient, bounded over the bilinear cell (``cliff``: over the narrowed faces of ``interpolation="cliff"``,
+    a jump ``Δh`` across a ramp ``w`` cells wide)."""
+    hx2 = ((height[:, 1:, :] - height[:, :-1, :]) / res) ** 2  # [B, S-1, S] slope along x on each x-edge
+    hy2 = ((height[:, :, 1:] - height[:, :, :-1]) / res) ** 2  # [B, S, S-1]
     hx2 = torch.maximum(hx2[:, :, 1:], hx2[:, :, :-1])
     hy2 = torch.maximum(hy2[:, 1:, :], hy2[:, :-1, :])
+    if cliff:
+        w = cliff_widths(height, res)[:, :, :-1, :-1]
+        hx2, hy2 = hx2 / w[:, 0] ** 2, hy2 / w[:, 1] ** 2
+
     def cell_max(t):
         return torch.maximum(torch.maximum(t[:, 1:, 1:], t[:, :-1, :-1]), torch.maximum(t[:, 1:, :-1], t[:, :-1, 1:]))
 

@@ -51,7 +51,8 @@ typedef struct {
     int64_t R, T, N, C, S, K, Bw, nthreads, substeps;
     int64_t want_table, want_ctrl, want_params;
     double res, dt, vs, mass, gravity, slip_eps;
-    const void *table;  /* [Bw S S, 4]: h, k, d, mu per node (row b S^2 + i S + j) */
+    const void *table;  /* [Bw S S, 4]: h, k, d, mu per node (row b S^2 + i S + j); with cliff, followed by
+                         * [Bw S S, 2] the ramp widths w_x, w_y of each cell (row of its 00 node) */
     const void *ctrl;   /* [R, T, C] controls */
     const void *A;      /* [C, N] drive matrix: u_i = sum_c ctrl_c A[c, i] */
     const void *xc0, *vc0, *R0, *w0; /* [R, 3], [R, 3], [R, 9], [R, 3] CoG state at t = 0 */
@@ -60,7 +61,7 @@ typedef struct {
     const void *J, *Jinv; /* [9] inertia about the CoG and its inverse (body axes) */
     void *X, *V, *Rt, *W; /* [R, T, 3|9] states after each step (forward output, backward input) */
     const void *gX, *gV, *gR, *gW; /* [R, T, 3|9] cotangents of those (backward) */
-    void *g_table;      /* [Bw S S, 4] */
+    void *g_table;      /* same layout as table */
     void *g_ctrl;       /* [R, T, C] */
     void *g_xc0, *g_vc0, *g_R0, *g_w0; /* [R, 3|9] */
     void *g_pb, *g_m_pts, *g_mass, *g_J, *g_Jinv; /* [N, 3], [N], [1], [9], [9] */
@@ -78,9 +79,9 @@ typedef struct {
     const void *layer;
     int64_t layer_Bw;
     double layer_max_lift, layer_floor, layer_min_thickness;
-    /* interpolation='cliff' (physics/contact.py cliff_coords; constants.py CLIFF_*): 0 = bilinear */
+    /* interpolation='cliff' (physics/contact.py cliff_widths, cliff_coords; constants.py CLIFF_*): 0 = bilinear */
     int64_t cliff;
-    double cliff_start, cliff_full, cliff_face, cliff_round;
+    double cliff_round;
 } mf_args;
 
 typedef struct {
@@ -182,6 +183,8 @@ typedef struct {
     real *zsub;            /* [substeps, N, 3] sub-step start bristles (reverse) */
     real *u, *gu;          /* [N] track speeds of the step and their cotangents */
     const real *layer;     /* this rollout's penetrable-layer node rows, or NULL */
+    const real *cw;        /* interpolation='cliff': this rollout's ramp widths [S S, 2] */
+    real *gcw;             /* and where their cotangents accumulate (reverse), or NULL */
     int *base, *flags, *contact;
     state_t *sub;          /* [substeps] sub-step start states (backward) */
 } worker_t;
@@ -190,22 +193,6 @@ typedef struct {
     real F[3], Ftot[3], tau[3]; /* terrain force; terrain + layer force; their torque about the CoG */
     int ncontact;
 } forces_t;
-
-/* interpolation='cliff' (physics/contact.py cliff_width, cliff_coords): the ramp width (fraction of a cell)
- * of a cell edge whose heights differ by jump = |dh| / res, and the remapped coordinate t -> T at which the
- * height is interpolated, with dT/dt (1 / w on the ramp, 0 on the flats; w = 1: T = t, the bilinear). */
-static inline real cliff_width(const mf_args *p, real jump, real *slope) {
-    *slope = 0;
-    if (jump <= p->cliff_start) return 1;
-    if (jump <= p->cliff_full) {
-        *slope = -(1 - p->cliff_full / p->cliff_face) / (p->cliff_full - p->cliff_start);
-        return 1 + (jump - p->cliff_start) * *slope;
-    }
-    const real w = jump / p->cliff_face;
-    if (w > 1) return 1;
-    *slope = 1 / p->cliff_face;
-    return w;
-}
 
 /* One axis of the cliff coordinates: T(u) = the rounded clamp of u = (t - 1/2) / w + 1/2 (parabolic shoulders
  * over u in +-e and 1 +- e, e = min(rounding / res, (1 - w) / 2) / w; physics/contact.py rounded_clamp), its
@@ -242,14 +229,11 @@ static inline void cliff_remap(const mf_args *p, real t, real w, remap_t *r) {
     r->s = r->Tu / w;
 }
 
-/* Cliff coordinates (A, B) of a point at offsets (a, b) in a cell of corner heights h00, h10, h01, h11
- * (with their slopes and derivatives in rx, ry); without the cliff option (a, b) and slopes 1. */
-static inline void cliff_coords(const mf_args *p, real h00, real h10, real h01, real h11, real a, real b,
-                                remap_t *rx, remap_t *ry) {
-    const real res = p->res;
-    real slope;
-    cliff_remap(p, a, p->cliff ? cliff_width(p, fmax(fabs(h10 - h00), fabs(h11 - h01)) / res, &slope) : 1, rx);
-    cliff_remap(p, b, p->cliff ? cliff_width(p, fmax(fabs(h01 - h00), fabs(h11 - h10)) / res, &slope) : 1, ry);
+/* Cliff coordinates (A, B) of a point at offsets (a, b) in a cell of ramp widths cw[0], cw[1] (computed
+ * once per call from the map by physics/contact.py cliff_widths), with their slopes and derivatives in rx, ry. */
+static inline void cliff_coords(const mf_args *p, const real *cw, real a, real b, remap_t *rx, remap_t *ry) {
+    cliff_remap(p, a, cw[0], rx);
+    cliff_remap(p, b, cw[1], ry);
 }
 
 /* Reverse of one axis of the cliff coordinates, T = remap(t, w) and its slope s = T_u / w, for a narrowed face
@@ -260,21 +244,6 @@ static inline real remap_vjp(const remap_t *r, real gT, real gs, real *gt) {
     *gt += gs * r->Tuu / (w * w);
     return gT * (r->Tu * r->dudw + r->Te * r->dedw) +
            gs * ((r->Tuu * r->dudw + r->Tue * r->dedw) / w - r->Tu / (w * w));
-}
-
-/* Reverse of a ramp width w = cliff_width(max(|e0|, |e1|) / res) with cotangent gw, the edges e0 = h0b - h0a,
- * e1 = h1b - h1a: adds to the four corner heights' cotangents (split at a tie, as torch.maximum does). */
-static inline void cliff_width_vjp(const mf_args *p, real gw, real e0, real e1, real *g0a, real *g0b, real *g1a,
-                                   real *g1b) {
-    const real m0 = fabs(e0), m1 = fabs(e1);
-    real slope;
-    cliff_width(p, (m0 > m1 ? m0 : m1) / p->res, &slope);
-    const real gj = gw * slope / p->res;
-    if (gj == 0) return;
-    const real share0 = m0 > m1 ? 1 : (m0 < m1 ? 0 : (real)0.5);
-    const real g0 = gj * share0 * ((e0 > 0) - (e0 < 0)), g1 = gj * (1 - share0) * ((e1 > 0) - (e1 < 0));
-    *g0b += g0; *g0a -= g0;
-    *g1b += g1; *g1a -= g1;
 }
 
 /* Phase 1 of the forces, over all points: lever arms r = R pb, grid cell and offsets, penetration
@@ -311,13 +280,13 @@ static void locate_points(int N, int S, real inv_res, real off, real top, const 
 /* interpolation='cliff': the penetrations of locate_points at the cliff height instead of the bilinear one
  * (they differ only in cells with a jump beyond CLIFF_SLOPE_START; a separate loop keeps locate_points
  * vectorizable), and each point's cliff coordinates and their slopes cA, cB, csA, csB for contact_normal. */
-static void cliff_penetration(const mf_args *p, int N, int S, const real *tb, const real *fa, const real *fb,
-                              const int *basea, real *dha, real *cA, real *cB, real *csA, real *csB) {
+static void cliff_penetration(const mf_args *p, int N, int S, const real *tb, const real *cw, const real *fa,
+                              const real *fb, const int *basea, real *dha, real *cA, real *cB, real *csA, real *csB) {
     for (int i = 0; i < N; i++) {
         const int n00 = basea[i];
         const real h00 = tb[n00], h10 = tb[n00 + 4 * S], h01 = tb[n00 + 4], h11 = tb[n00 + 4 * S + 4];
         remap_t ra, rb;
-        cliff_coords(p, h00, h10, h01, h11, fa[i], fb[i], &ra, &rb);
+        cliff_coords(p, cw + n00 / 2, fa[i], fb[i], &ra, &rb);
         cA[i] = ra.T; cB[i] = rb.T; csA[i] = ra.s; csB[i] = rb.s;
         if (ra.w >= 1 && rb.w >= 1) continue;
         const real a = fa[i], b = fb[i], A = ra.T, B = rb.T;
@@ -498,7 +467,8 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
     const real *R = s->R;
     locate_points(N, S, inv_res, off, top, s->R, s->xc, wk->px, wk->py, wk->pz, tab, wk->rx, wk->ry, wk->rz, wk->fa,
                   wk->fb, wk->dh, wk->base, wk->flags);
-    if (p->cliff) cliff_penetration(p, N, S, tab, wk->fa, wk->fb, wk->base, wk->dh, wk->cA, wk->cB, wk->csA, wk->csB);
+    if (p->cliff)
+        cliff_penetration(p, N, S, tab, wk->cw, wk->fa, wk->fb, wk->base, wk->dh, wk->cA, wk->cB, wk->csA, wk->csB);
     int nc = 0;
     for (int i = 0; i < N; i++)
         if (wk->dh[i] > 0) wk->contact[nc++] = i;
@@ -579,6 +549,12 @@ static inline const real *world_table(const mf_args *p, const real *table, int64
     return table + w * p->S * p->S * 4;
 }
 
+/* interpolation='cliff': rollout r's ramp widths in a table (or its gradient) laid out as p->table */
+static inline const real *world_widths(const mf_args *p, const real *table, int64_t r) {
+    int64_t w = p->Bw == 1 ? 0 : r / p->K;
+    return table + p->Bw * p->S * p->S * 4 + w * p->S * p->S * 2;
+}
+
 static void load_state(const mf_args *p, int64_t r, state_t *s) {
     memcpy(s->xc, (const real *)p->xc0 + 3 * r, 3 * sizeof(real));
     memcpy(s->vc, (const real *)p->vc0 + 3 * r, 3 * sizeof(real));
@@ -613,6 +589,7 @@ static void *forward_worker(void *arg) {
     real *u = wk->u;
     for (int64_t r = wk->r0; r < wk->r1; r++) {
         const real *tab = world_table(p, (const real *)p->table, r);
+        if (p->cliff) wk->cw = world_widths(p, (const real *)p->table, r);
         wk->layer = p->layer ? (const real *)p->layer + (p->layer_Bw == 1 ? 0 : r / p->K) * p->S * p->S * 4 : NULL;
         state_t s, o;
         load_state(p, r, &s);
@@ -854,12 +831,12 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         const real gp[4] = {gh, gkk, gdd, gmu};
         gA += gh * ((1 - B) * (v10[0] - v00[0]) + B * (v11[0] - v01[0]));
         gB += gh * ((1 - A) * (v01[0] - v00[0]) + A * (v11[0] - v10[0]));
-        /* the cliff coordinates: A = T(u(a, w), e(w)), sA = T_u / w (hx = Hx sx sA), and the ramp widths w
-         * depend on the heights */
+        /* the cliff coordinates: A = T(u(a, w), e(w)), sA = T_u / w (hx = Hx sx sA); the ramp widths w are
+         * an input (their dependence on the heights is differentiated outside the kernel) */
         real gwx = 0, gwy = 0;
         remap_t ra, rb; /* recomputed: the forward keeps only A, B and their slopes */
         ra.w = rb.w = 1;
-        if (p->cliff) cliff_coords(p, v00[0], v10[0], v01[0], v11[0], a, b, &ra, &rb);
+        if (p->cliff) cliff_coords(p, wk->cw + n00 / 2, a, b, &ra, &rb);
         if (ra.w < 1) gwx = remap_vjp(&ra, gA, ghx * sx * ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B), &ga);
         if (rb.w < 1) gwy = remap_vjp(&rb, gB, ghy * sy * ((v01[0] - v00[0]) * (1 - A) + (v11[0] - v10[0]) * A), &gb);
         ga += gA * sA;
@@ -880,10 +857,10 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             g10[0] += gh * A * (1 - B) + gHx * (1 - B) - gHy * A;
             g01[0] += gh * (1 - A) * B - gHx * B + gHy * (1 - A);
             g11[0] += gh * A * B + gHx * B + gHy * A;
-            if (gwx != 0) /* x-edges: 00 -> 10 and 01 -> 11 */
-                cliff_width_vjp(p, gwx, v10[0] - v00[0], v11[0] - v01[0], &g00[0], &g10[0], &g01[0], &g11[0]);
-            if (gwy != 0) /* y-edges: 00 -> 01 and 10 -> 11 */
-                cliff_width_vjp(p, gwy, v01[0] - v00[0], v11[0] - v10[0], &g00[0], &g01[0], &g10[0], &g11[0]);
+            if (p->cliff) {
+                wk->gcw[n00 / 2] += gwx;
+                wk->gcw[n00 / 2 + 1] += gwy;
+            }
             g00[1] += -gKx * (1 - b) - gKy * (1 - a);
             g10[1] += gKx * (1 - b) - gKy * a;
             g01[1] += -gKx * b + gKy * (1 - a);
@@ -923,6 +900,10 @@ static void *backward_worker(void *arg) {
     for (int64_t r = wk->r0; r < wk->r1; r++) {
         const real *tab = world_table(p, (const real *)p->table, r);
         real *gtab = wk->g_table ? (real *)world_table(p, wk->g_table, r) : NULL;
+        if (p->cliff) {
+            wk->cw = world_widths(p, (const real *)p->table, r);
+            wk->gcw = wk->g_table ? (real *)world_widths(p, wk->g_table, r) : NULL;
+        }
         state_t g, s;
         memset(&g, 0, sizeof(g));
         if (p->stick) memset(wk->gz, 0, sizeof(real) * 3 * N); /* the final bristles feed no loss */
@@ -1028,7 +1009,7 @@ static int run(const mf_args *p, int reverse) {
      * reverse pass), else rollouts, each thread then accumulating the map gradient privately */
     int by_world = reverse && p->Bw > 1 && p->Bw >= nt;
     int private_table = reverse && p->want_table && !by_world && nt > 1;
-    int64_t table_len = p->Bw * p->S * p->S * 4;
+    int64_t table_len = p->Bw * p->S * p->S * (p->cliff ? 6 : 4);
     worker_t *wk = (worker_t *)calloc(nt, sizeof(worker_t));
     pthread_t *th = (pthread_t *)calloc(nt, sizeof(pthread_t));
     if (!wk || !th) { free(wk); free(th); return -1; }
