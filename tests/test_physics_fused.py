@@ -6,7 +6,7 @@ import torch
 from torch.autograd import gradcheck
 
 import monoforce as mf
-from monoforce.geometry import rpy_to_matrix
+from monoforce.geometry import GridSpec, rpy_to_matrix
 from monoforce.physics import State, place_on_terrain
 from monoforce.physics import engine as engine_mod
 from monoforce.physics.fused import simulate_fused
@@ -102,6 +102,24 @@ def test_matches_engine_small_robot(dtype, rtol):
     ref, got = both(robot, maps, controls(B, T, dtype), st)
     assert bool((got[0].x[..., 2] > 0).all())  # it stays on (not under) the terrain
     assert_same(ref, got, rtol)
+
+
+def test_matches_engine_with_cliff_faces():
+    """interpolation="cliff": the fused rollout reads the same ramp-width channels as the engine, and the map
+    gradient flows through them (a 0.25 m step ahead of the robot's front and a 0.2 m ledge beside it)."""
+    dtype = torch.float64
+    B, S, T = 2, 16, 200
+    robot = small_robot(dtype)
+    maps = bumpy(B, S, dtype, amplitude=0.02)
+    X, Y = GridSpec(0.1, S).meshgrid(dtype=dtype)
+    maps[0] = maps[0] + 0.25 * (X > 0.35) + 0.2 * (Y < -0.35)
+    terrain = mf.Terrain(maps[0])
+    assert bool((mf.physics.contact.cliff_widths(maps[0], 0.1) < 1).any())
+    st = moving_state(robot, terrain, B, dtype)
+    # faces of slope 10 are stiff along x: a step without sub-steps (which the fused rollout has none of)
+    ref, got = both(robot, maps, controls(B, T, dtype), st, fn_kwargs=dict(interpolation="cliff", dt=0.0015))
+    assert float(got[0].x[..., 0].max()) > 0.05  # the front (0.3 m ahead) reaches the face
+    assert_same(ref, got, 1e-9)
 
 
 def test_matches_engine_marv_float32():

@@ -43,6 +43,16 @@ def corner_rows(cell: torch.Tensor, world_off: torch.Tensor, S: int) -> torch.Te
     return torch.stack([n00 + o if o else n00 for o in corner_offsets(S)], -1)
 
 
+def node_table(terrain: Terrain, cliff: bool) -> torch.Tensor:
+    """The torch engine's node table ``[B S S, C]`` of ``terrain`` (:func:`.lookup.corner_table`): C = 4 (height,
+    stiffness, damping, friction), or with ``cliff`` 6, the cell's ramp widths (:func:`cliff_widths`) riding along
+    as channels 4-5 of its 00 node. Differentiable w.r.t. the maps."""
+    maps = terrain.stacked()  # [B, 4, S, S]
+    if cliff:
+        maps = torch.cat([maps, cliff_widths(terrain.height, terrain.resolution)], 1)
+    return corner_table(maps)
+
+
 class ContactModel:
     """A robot's contact with a batch of terrains: the corner table of the maps and the per-point forces.
 
@@ -62,10 +72,7 @@ class ContactModel:
         self.vs = float(robot.slip_scale)
         self.interpolation = interpolation
         self.normal_model = normal_model
-        maps = terrain.stacked()  # [B, 4, S, S]
-        if self.cliff:  # the faces' ramp widths ride along as channels 4-5 (read at each cell's 00 corner)
-            maps = torch.cat([maps, cliff_widths(terrain.height, self.res)], 1)
-        self.table = CornerTable(corner_table(maps), accumulate=accumulate)
+        self.table = CornerTable(node_table(terrain, self.cliff), accumulate=accumulate)
 
     @property
     def nearest(self) -> bool:

@@ -7,7 +7,7 @@ import math
 
 from ..errors import ConfigError
 from . import engine
-from .constants import DEFAULT_SAFETY
+from .constants import DEFAULT_SAFETY, INTERPOLATION
 from .fused_rollout import fused_rollout, fused_stable, fused_supported
 from .robot import Robot
 from .state import State, Trajectory
@@ -48,7 +48,9 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
         dt = float(dt)
         if not (dt > 0) or not math.isfinite(dt):
             raise ConfigError(f"dt must be a positive number of seconds, got {dt}")
-        if fused_stable(robot, terrain, dt, kwargs.get("safety", DEFAULT_SAFETY)):
-            return fused_rollout(robot, terrain, controls, dt, state, opts.get("control_mode", "twist"), compile)
+        interpolation = opts.get("interpolation", INTERPOLATION)
+        if fused_stable(robot, terrain, dt, kwargs.get("safety", DEFAULT_SAFETY), interpolation):
+            return fused_rollout(robot, terrain, controls, dt, state, opts.get("control_mode", "twist"), compile,
+                                 interpolation)
     # the general path: unsupported settings, or sub-steps needed ("auto") / an UnstableTimeStepError to raise
     return engine.simulate(robot, terrain, controls, dt=dt, state=state, method="euler", compile=compile, **kwargs)

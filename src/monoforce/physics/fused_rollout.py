@@ -27,7 +27,7 @@ Not twice differentiable (``once_differentiable``).
 
 Gradients flow to the terrain tensors (height, stiffness, damping, friction), the controls, the
 initial state (x, R, v, omega) and the robot's ``mass``, ``cog`` and ``inertia`` (not to
-``point_masses`` or the body points). Supported: bilinear interpolation, normal force model,
+``point_masses`` or the body points). Supported: bilinear or cliff interpolation, normal force model,
 ``twist`` or ``tracks`` controls ``[B, T, C]`` / ``[B, K, T, C]``, one sub-step, no flippers, no
 external force, no contact output (:func:`fused_supported`), a ``dt`` stable without sub-steps
 (:func:`fused_stable`); the callers (``engine.simulate`` with ``method="fused"`` and
@@ -42,10 +42,9 @@ from typing import NamedTuple
 import torch
 
 from .constants import FRICTION_MODEL, INTERPOLATION
-from .contact import corner_offsets, corner_rows
+from .contact import corner_offsets, corner_rows, node_table
 from .inputs import rollout_shape, world_row_offsets
 from .integrator import Body, StepConfig, dynamics, kinematics
-from .lookup import corner_table
 from .placement import start_state
 from .stability import max_stable_dt
 from .state import State, Trajectory, cog_state, trajectory_from_cog
@@ -222,31 +221,32 @@ def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None
                     normal_model: str = "normal", friction_model: str = FRICTION_MODEL) -> bool:
     """Whether the fused rollout implements these settings (else the caller runs ``engine.simulate``'s
     ``method="euler"``); a ``dt`` that needs sub-steps also goes there (:func:`fused_runs`)."""
-    return (interpolation == "bilinear" and normal_model == "normal" and external_force is None
+    return (interpolation in ("bilinear", "cliff") and normal_model == "normal" and external_force is None
             and friction_model == "regularized"
             and not return_contacts and substeps in (1, "auto") and control_mode in ("twist", "tracks")
             and flippers is None)
 
 
-def fused_stable(robot: Robot, terrain: Terrain, dt: float, safety: float) -> bool:
+def fused_stable(robot: Robot, terrain: Terrain, dt: float, safety: float, interpolation: str = INTERPOLATION) -> bool:
     """Whether ``dt`` s is stable without sub-steps (the fused rollout has none; else sub-steps or an
     UnstableTimeStepError are ``engine.simulate``'s to give). ``robot`` in the terrain's dtype and device."""
-    return not (dt > max_stable_dt(robot, terrain, safety))
+    return not (dt > max_stable_dt(robot, terrain, safety, interpolation=interpolation))
 
 
 def fused_rollout(robot: Robot, terrain: Terrain, controls, dt: float, state: State | None, control_mode: str,
-                  compile_: bool) -> Trajectory:
+                  compile_: bool, interpolation: str = INTERPOLATION) -> Trajectory:
     """The fused rollout itself, for settings :func:`fused_supported` and :func:`fused_stable` accept:
     ``controls [B, T, C]`` or ``[B, K, T, C]``, ``dt`` s (a float), ``state`` initial :class:`State` or None
-    (placed on the terrain), ``robot`` in the terrain's dtype and device. Returns a :class:`Trajectory`
-    with rollout shape ``[B]`` or ``[B, K]`` (no contact forces)."""
+    (placed on the terrain), ``robot`` in the terrain's dtype and device, ``interpolation`` ``"bilinear"`` or
+    ``"cliff"``. Returns a :class:`Trajectory` with rollout shape ``[B]`` or ``[B, K]`` (no contact forces)."""
     dtype = terrain.dtype
     ctrl_in, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
-    st0 = start_state(robot, terrain, state, lead)
+    st0 = start_state(robot, terrain, state, lead, interpolation=interpolation)
 
     S = terrain.size
     res = float(terrain.resolution)
-    table = corner_table(terrain.stacked())  # [B S S, 4], autograd to the terrain tensors outside the Function
+    cliff = interpolation == "cliff"
+    table = node_table(terrain, cliff)  # [B S S, C], autograd to the terrain tensors outside the Function
     world_off = world_row_offsets(terrain, Rn, B, K)
     A = robot.drive_matrix(control_mode).to(dtype)
     u = (ctrl_in.reshape(Rn, T, C) @ A).transpose(0, 1).contiguous()  # [T, R, N] m/s, one contiguous slice a step
@@ -255,7 +255,7 @@ def fused_rollout(robot: Robot, terrain: Terrain, controls, dt: float, state: St
     pb = robot.points.to(dtype) - cog
     xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     static = Static(robot.point_masses.to(dtype).detach(), robot.drive_dir.to(dtype).detach(), world_off,
-                    StepConfig(float(robot.slip_scale), S, res, dt))
+                    StepConfig(float(robot.slip_scale), S, res, dt, cliff=cliff))
     X, V, Rt, W = _Rollout.apply(static, bool(compile_), table, u, xc0.contiguous(), vc0.contiguous(), R0.contiguous(),
                                  w0.contiguous(), pb, mass, J, J_inv)
     per_rollout = lambda Y: Y.transpose(0, 1)  # noqa: E731  [T, R, ...] -> [R, T, ...]
