@@ -76,12 +76,16 @@ def test_a_face_is_a_jump_its_neighbours_do_not_continue():
 
 
 def test_smooth_ground_is_the_bilinear_surface_bit_for_bit():
-    """Jumps below the start everywhere: the cliff lookup returns the bilinear heights and slopes exactly."""
+    """Jumps below the start (a face elsewhere on the map): the cliff lookup returns the bilinear heights and
+    slopes exactly."""
     g = torch.Generator().manual_seed(3)
     h = 0.1 * CLIFF_SLOPE_START * 0.5 * torch.rand(1, 32, 32, generator=g, dtype=torch.float64)  # |jump| < start
-    terrain = mf.Terrain(h)
+    X, _ = mf.Terrain.flat(size=32).grid.meshgrid(dtype=torch.float64)
+    terrain = mf.Terrain(h + 0.4 * (X > 1.0))
+    assert mf.physics.contact.face_widths(terrain, "cliff") is not None
     robot = mf.Robot.preset("tradr").to(torch.float64)
-    x, y = (3.0 * torch.rand(1, 500, generator=g, dtype=torch.float64) - 1.5 for _ in range(2))
+    x = 2.0 * torch.rand(1, 500, generator=g, dtype=torch.float64) - 1.5  # x < 0.5 m, away from the face
+    y = 3.0 * torch.rand(1, 500, generator=g, dtype=torch.float64) - 1.5
     off = torch.zeros(1, 1, dtype=torch.long)
     looks = [mf.physics.contact.ContactModel(robot, terrain, interpolation=i, accumulate=False).lookup(x, y, off)
              for i in ("bilinear", "cliff")]

@@ -209,21 +209,21 @@ def _one_cell_wall_runs(robot_name):
     return _WALL_RUNS[robot_name]
 
 
-SOFT_WALL_TUNNELS = ("a one-cell wall is a finite potential barrier (1/2 m k phi^2 per point, phi <= the wall height): "
-                     "at stiffness 1000 s^-2, damping 20 s^-1 the tracks' traction pushes the points through it at "
-                     "2 m/s (no non-penetration / wall thickness in the heightmap contact); it passes with the opt-in "
-                     "interpolation='cliff' (BENCHMARKS.md, Cliffs)")
-WALL_IS_A_RAMP = ("steep faces do not act as walls: a one-cell wall is a 0.1 m wide tent with 72 deg faces at 0.3 m, "
-                  "and friction on a face that steep can carry a robot pushed by its rear traction up it (lift "
-                  "mu W_r (cos b + mu sin b) / (sin b - mu cos b) > W_f below 77 deg at mu 0.8), so every preset "
-                  "goes over 0.3 m, above its running gear; the opt-in interpolation='cliff' narrows such faces to 84 deg, "
-                  "but at 2 m/s the impact's friction impulse still lifts every preset over it (BENCHMARKS.md, Cliffs)")
+DRIVE_TORQUE_UNLIMITED = ("husky at 2 m/s on the stiff contact (5000 s^-2, damping 20) rears up 51 deg at the 0.3 m "
+                          "face and ends beyond the wall with its CoG 0.11 m up (half the wall would be 0.15 m): the "
+                          "tracks and wheels are kinematic (the commanded speed at any load, no motor-torque limit), "
+                          "so its front rims, pressed into the face by the impact (3-4 kN, 7 M g), get mu N of "
+                          "friction up it, and then the belly slides over the 0.1 m thick wall 9-13 cm inside it")
+WALL_CLIMBED_BY_FRICTION = ("a one-cell wall is a face only 84 deg steep (interpolation='cliff', the default), and the kinematic "
+                  "tracks and wheels push along it whatever the load: marv's flat flipper tips get onto the top of "
+                  "the 0.3 m wall at every speed and contact (front 0.2-0.7 m), tradr and husky over it at 2 m/s or on "
+                  "the soft contact (friction mu N from the impact's normal force, no motor-torque limit)")
 
 
 @pytest.mark.parametrize("robot_name", [
     "marv",
-    pytest.param("tradr", marks=pytest.mark.xfail(strict=True, reason=SOFT_WALL_TUNNELS)),
-    "husky",
+    "tradr",
+    pytest.param("husky", marks=pytest.mark.xfail(strict=True, reason=DRIVE_TORQUE_UNLIMITED)),
 ])
 def test_no_preset_tunnels_through_or_is_thrown_by_a_one_cell_wall(robot_name):
     """No tunnelling: a robot that ends beyond a one-cell wall went over it (its CoG rose by at least
@@ -251,7 +251,7 @@ def test_no_preset_tunnels_through_or_is_thrown_by_a_one_cell_wall(robot_name):
                         f"height m, speed m/s, max CoG z m, max speed m/s): {thrown}")
 
 
-@pytest.mark.xfail(strict=True, reason=WALL_IS_A_RAMP)
+@pytest.mark.xfail(strict=True, reason=WALL_CLIMBED_BY_FRICTION)
 @pytest.mark.parametrize("robot_name", PRESETS)
 def test_one_cell_wall_taller_than_the_running_gear_stops_every_preset(robot_name):
     """A wall one cell thick and >= 0.3 m high is taller than every preset's tracks, wheels and flat

@@ -17,7 +17,7 @@ CLIFF_SLOPE_START = 1.5
 CLIFF_SLOPE_FULL = 2.5
 CLIFF_FACE_SLOPE = 10.0
 CLIFF_EDGE_ROUNDING = 0.01  # m: the half-width of the rounded shoulders at a face's foot and top edge
-INTERPOLATION = "bilinear"  # simulate's default surface (the paper's); "cliff" is the option of docs/physics.md, "Cliffs"
+INTERPOLATION = "cliff"  # simulate's default surface: bilinear, with faces at jumps (docs/physics.md, "Cliffs")
 FRICTION_MODEL = "regularized"  # simulate's default friction law (the paper's); "stick" is static friction (docs/physics.md)
 
 #: Order of the four corners of a cell (node offsets ``(di, dj)``) in every gathered corner table: the

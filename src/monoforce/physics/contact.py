@@ -43,13 +43,32 @@ def corner_rows(cell: torch.Tensor, world_off: torch.Tensor, S: int) -> torch.Te
     return torch.stack([n00 + o if o else n00 for o in corner_offsets(S)], -1)
 
 
-def node_table(terrain: Terrain, cliff: bool) -> torch.Tensor:
+def face_widths(terrain: Terrain, interpolation: str):
+    """The ramp widths ``[B, 2, S, S]`` (:func:`cliff_widths`) of ``interpolation="cliff"`` on ``terrain``, or None
+    for any other surface or where no cell of the batch narrows: there the cliff surface is the bilinear one,
+    values and gradients (the width law is flat below its start), and the lookup skips the remap."""
+    if interpolation != "cliff" or not may_have_faces(terrain.height, terrain.resolution):
+        return None
+    widths = cliff_widths(terrain.height, terrain.resolution)
+    return widths if bool((widths.detach() < 1.0).any()) else None
+
+
+def may_have_faces(height: torch.Tensor, res: float) -> bool:
+    """Whether any edge of the heights ``[B, S, S]`` m jumps by more than ``CLIFF_SLOPE_START`` cells' worth (a face
+    needs one; most maps have none, and this is cheaper than :func:`cliff_widths`)."""
+    with torch.no_grad():
+        lim = CLIFF_SLOPE_START * res
+        return bool(((height[:, 1:] - height[:, :-1]).abs() > lim).any()
+                    or ((height[:, :, 1:] - height[:, :, :-1]).abs() > lim).any())
+
+
+def node_table(terrain: Terrain, widths=None) -> torch.Tensor:
     """The torch engine's node table ``[B S S, C]`` of ``terrain`` (:func:`.lookup.corner_table`): C = 4 (height,
-    stiffness, damping, friction), or with ``cliff`` 6, the cell's ramp widths (:func:`cliff_widths`) riding along
-    as channels 4-5 of its 00 node. Differentiable w.r.t. the maps."""
+    stiffness, damping, friction), or with ramp ``widths`` (:func:`face_widths`) 6, each cell's riding along as
+    channels 4-5 of its 00 node. Differentiable w.r.t. the maps."""
     maps = terrain.stacked()  # [B, 4, S, S]
-    if cliff:
-        maps = torch.cat([maps, cliff_widths(terrain.height, terrain.resolution)], 1)
+    if widths is not None:
+        maps = torch.cat([maps, widths], 1)
     return corner_table(maps)
 
 
@@ -72,15 +91,13 @@ class ContactModel:
         self.vs = float(robot.slip_scale)
         self.interpolation = interpolation
         self.normal_model = normal_model
-        self.table = CornerTable(node_table(terrain, self.cliff), accumulate=accumulate)
+        widths = face_widths(terrain, interpolation)
+        self.cliff = widths is not None  # faces to remap (else the surface is bilinear)
+        self.table = CornerTable(node_table(terrain, widths), accumulate=accumulate)
 
     @property
     def nearest(self) -> bool:
         return self.interpolation == "nearest"
-
-    @property
-    def cliff(self) -> bool:
-        return self.interpolation == "cliff"
 
     @property
     def vertical(self) -> bool:

@@ -101,9 +101,10 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         substeps: ``"auto"`` (default): the smallest count making ``dt / substeps`` stable on this terrain
             (steep faces and high friction need more, see :func:`max_stable_dt`); or an int, and an
             :class:`UnstableTimeStepError` if ``dt / substeps`` is not stable.
-        interpolation: ``"bilinear"`` (default), ``"nearest"`` (piecewise constant, vertical normals) or
-            ``"cliff"`` (bilinear, but a jump between neighbouring nodes steeper than 56° over the cell
-            becomes a near-vertical face, docs/physics.md "Cliffs"; both backends).
+        interpolation: ``"cliff"`` (default: bilinear, but a jump between neighbouring nodes steeper than 56°
+            over the cell, which the neighbouring edges do not continue, becomes a near-vertical face,
+            docs/physics.md "Cliffs"), ``"bilinear"`` (the paper's surface: a step is a ramp one cell wide) or
+            ``"nearest"`` (piecewise constant, vertical normals).
         normal_model: ``"normal"`` (force along the surface normal, default) or ``"vertical"``.
         safety: fraction of the explicit stability limit allowed (see :func:`max_stable_dt`).
         compile: run the torch engine's step through ``torch.compile`` (warm-up cost; see BENCHMARKS.md).

@@ -42,7 +42,7 @@ from typing import NamedTuple
 import torch
 
 from .constants import FRICTION_MODEL, INTERPOLATION
-from .contact import corner_offsets, corner_rows, node_table
+from .contact import corner_offsets, corner_rows, face_widths, node_table
 from .inputs import rollout_shape, world_row_offsets
 from .integrator import Body, StepConfig, dynamics, kinematics
 from .placement import start_state
@@ -245,8 +245,9 @@ def fused_rollout(robot: Robot, terrain: Terrain, controls, dt: float, state: St
 
     S = terrain.size
     res = float(terrain.resolution)
-    cliff = interpolation == "cliff"
-    table = node_table(terrain, cliff)  # [B S S, C], autograd to the terrain tensors outside the Function
+    widths = face_widths(terrain, interpolation)
+    cliff = widths is not None
+    table = node_table(terrain, widths)  # [B S S, C], autograd to the terrain tensors outside the Function
     world_off = world_row_offsets(terrain, Rn, B, K)
     A = robot.drive_matrix(control_mode).to(dtype)
     u = (ctrl_in.reshape(Rn, T, C) @ A).transpose(0, 1).contiguous()  # [T, R, N] m/s, one contiguous slice a step

@@ -452,14 +452,16 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``, and
     ``F [R, T, 3]`` N, the sum of the terrain forces on all points during each step (its last sub-step).
     """
-    from .contact import cliff_widths
+    from .contact import face_widths
     from .lookup import corner_table
 
     dtype = terrain.dtype
     S = terrain.size
     table = corner_table(terrain.stacked())  # [Bw S S, 4]; autograd to the four maps outside the kernel
+    widths = face_widths(terrain, "cliff") if cliff else None
+    cliff = widths is not None
     if cliff:  # then the cells' ramp widths [Bw S S, 2] (functions of the heights, differentiated here)
-        table = torch.cat([table.reshape(-1), corner_table(cliff_widths(terrain.height, terrain.resolution)).reshape(-1)])
+        table = torch.cat([table.reshape(-1), corner_table(widths).reshape(-1)])
     A = robot.drive_matrix(control_mode).to(dtype)
     cog = robot.cog.to(dtype)
     pb = (robot.points if points is None else points).to(dtype) - cog

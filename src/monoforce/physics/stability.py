@@ -6,7 +6,7 @@ import math
 import torch
 
 from .constants import DEFAULT_SAFETY, GRAVITY, INTERPOLATION
-from .contact import cliff_widths
+from .contact import cliff_widths, may_have_faces
 from .robot import Robot, point_inertia
 from .terrain import Terrain
 from .validate import check_safety
@@ -53,7 +53,7 @@ def steep_contact(height: torch.Tensor, stiffness: torch.Tensor, damping: torch.
     hy2 = ((height[:, :, 1:] - height[:, :, :-1]) / res) ** 2  # [B, S, S-1]
     hx2 = torch.maximum(hx2[:, :, 1:], hx2[:, :, :-1])
     hy2 = torch.maximum(hy2[:, 1:, :], hy2[:, :-1, :])
-    if cliff:
+    if cliff and may_have_faces(height, res):
         w = cliff_widths(height, res)[:, :, :-1, :-1]
         hx2, hy2 = hx2 / w[:, 0] ** 2, hy2 / w[:, 1] ** 2
 
