@@ -278,17 +278,21 @@ static void locate_points(int N, int S, real inv_res, real off, real top, const 
 }
 
 /* interpolation='cliff': the penetrations of locate_points at the cliff height instead of the bilinear one
- * (they differ only in cells with a jump beyond CLIFF_SLOPE_START; a separate loop keeps locate_points
- * vectorizable), and each point's cliff coordinates and their slopes cA, cB, csA, csB for contact_normal. */
+ * (they differ only in cells with a face, cw < 1; a separate loop keeps locate_points vectorizable), and each
+ * point's cliff coordinates and their slopes cA, cB, csA, csB for contact_normal. */
 static void cliff_penetration(const mf_args *p, int N, int S, const real *tb, const real *cw, const real *fa,
                               const real *fb, const int *basea, real *dha, real *cA, real *cB, real *csA, real *csB) {
     for (int i = 0; i < N; i++) {
         const int n00 = basea[i];
-        const real h00 = tb[n00], h10 = tb[n00 + 4 * S], h01 = tb[n00 + 4], h11 = tb[n00 + 4 * S + 4];
+        const real *w = cw + n00 / 2;
+        if (w[0] >= 1 && w[1] >= 1) { /* no face in this cell: the bilinear surface */
+            cA[i] = fa[i]; cB[i] = fb[i]; csA[i] = 1; csB[i] = 1;
+            continue;
+        }
         remap_t ra, rb;
-        cliff_coords(p, cw + n00 / 2, fa[i], fb[i], &ra, &rb);
+        cliff_coords(p, w, fa[i], fb[i], &ra, &rb);
         cA[i] = ra.T; cB[i] = rb.T; csA[i] = ra.s; csB[i] = rb.s;
-        if (ra.w >= 1 && rb.w >= 1) continue;
+        const real h00 = tb[n00], h10 = tb[n00 + 4 * S], h01 = tb[n00 + 4], h11 = tb[n00 + 4 * S + 4];
         const real a = fa[i], b = fb[i], A = ra.T, B = rb.T;
         const real hb = (1 - a) * (1 - b) * h00 + a * (1 - b) * h10 + (1 - a) * b * h01 + a * b * h11;
         const real hc = (1 - A) * (1 - B) * h00 + A * (1 - B) * h10 + (1 - A) * B * h01 + A * B * h11;
