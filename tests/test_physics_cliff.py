@@ -134,6 +134,26 @@ def test_kernel_equals_the_torch_engine_with_faces(friction_model):
     assert_same(ref, got, 1e-9)
 
 
+@needs_kernel
+def test_kernel_equals_the_torch_engine_with_faces_on_a_shared_map():
+    """One map (batch 1) shared by 2 x 3 rollouts, with the faces' sub-steps: the kernel reads the one width table for
+    every rollout and sums their width gradients into it."""
+    from test_physics_kernel import assert_same, controls, run
+
+    dtype = torch.float64
+    robot = mf.Robot.preset("tradr").to(dtype)
+    h = _step_map(heights=(0.35,), noise=0.02)
+    maps = (h, torch.full_like(h, 3000.0), torch.full_like(h, 50.0), torch.full_like(h, 0.8))
+    st0 = place_on_terrain(robot, mf.Terrain(h), x=0.0)
+    v = torch.tensor([1.0, 0.0, 0.0], dtype=dtype).expand(2, 3, 3)
+    st = State(st0.x[:, None].expand(2, 3, 3), st0.R[:, None].expand(2, 3, 3, 3), v, torch.zeros_like(v))
+    ctrl = controls((2, 3), 60, dtype)
+    ref = run("torch", robot, maps, ctrl, st)  # auto: 7 sub-steps for the faces' stiffness
+    got = run("kernel", robot, maps, ctrl, st)
+    assert float(ref[0].x[..., 0].max()) > 0.1  # the fronts (0.5 m ahead of base_link) reach the face
+    assert_same(ref, got, 1e-9)
+
+
 def test_gradcheck_of_the_cliff_surface():
     """Finite differences of h, hx, hy w.r.t. the map's heights (through the ramp widths, faces in the
     narrowing band and beyond it, a step on a slope) and the points' coordinates, points on the faces and
