@@ -109,6 +109,11 @@ class FitConfig:
         region_margin: cells of dilation of W_t where heights are free (bilinear stencil).
         footprint_margin: m added around the robot footprint for W_t.
         max_tilt_deg: a recorded pose tilted more than this is a flip (sample skipped).
+        interpolation: the terrain surface the fit simulates on (``simulate``'s option). **[choice]**
+            ``"bilinear"``, not simulate's default ``"cliff"``: on the demo's generated worlds the labels are
+            as close to the truth either way (rigid 2.38 / 2.40 cm, vegetation 2.48 / 2.38 cm median, bilinear /
+            cliff), but the start maps' and the iterates' steep cells become faces on the cliff surface and
+            their sub-steps made the fit 1.8x slower (docs/terrain_fitting.md).
         device, dtype: where and in which precision to optimise.
     """
 
@@ -134,6 +139,7 @@ class FitConfig:
     region_margin: int = 1
     footprint_margin: float = 0.0
     max_tilt_deg: float = 75.0
+    interpolation: str = "bilinear"
     device: str = "cpu"
     dtype: str = "float32"
 
@@ -142,6 +148,8 @@ class FitConfig:
             raise ConfigError(f"FitConfig.strategy must be one of {STRATEGIES}, got {self.strategy!r}")
         if self.start not in ("lidar", "flat"):
             raise ConfigError(f"FitConfig.start must be 'lidar' or 'flat', got {self.start!r}")
+        if self.interpolation not in ("bilinear", "cliff"):
+            raise ConfigError(f"FitConfig.interpolation must be 'bilinear' or 'cliff', got {self.interpolation!r}")
         if not (self.chunk_duration > 0 and self.dt > 0 and self.iterations >= 0):
             raise ConfigError("FitConfig: chunk_duration and dt must be > 0 s and iterations >= 0, got "
                               f"{self.chunk_duration}, {self.dt}, {self.iterations}")
@@ -548,7 +556,8 @@ class _Problem:
         terrain = phys.Terrain(height, stiffness=props["stiffness"], damping=props["damping"],
                                friction=props["friction"], resolution=self.grid.resolution)
         traj = replay_commands(self.robot, terrain, phys.State(x=x0, R=R0, v=v0, omega=w0), self.control_t,
-                               self.controls, self.control_valid, t0, steps, self.cfg.dt, substeps="auto")
+                               self.controls, self.control_valid, t0, steps, self.cfg.dt, substeps="auto",
+                               interpolation=self.cfg.interpolation)
         x = torch.cat([x0[:, :, None], traj.x], 2)
         R = torch.cat([R0[:, :, None], traj.R], 2)
         return x, R
