@@ -112,6 +112,8 @@ def test_config_errors_name_the_option():
         FitConfig(strategy="forever")
     with pytest.raises(ConfigError, match="bogus"):
         FitConfig.from_dict({"bogus": 1})
+    with pytest.raises(ConfigError, match="interpolation"):
+        FitConfig(interpolation="nearest")
 
 
 # ----------------------------------------------------------------------------- the fit (physics)
