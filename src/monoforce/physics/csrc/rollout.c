@@ -319,8 +319,9 @@ typedef struct {
 /* Lookup, normal, penetration and normal-force magnitude of point i (dh = phi > 0); returns whether it
  * feels any force (a load, or the stiffness-gradient term) or, when the map's gradient is wanted, may
  * have one. */
-static inline int contact_normal(const mf_args *p, const real *tab, const state_t *s, const worker_t *wk, int i,
-                                 contact_t *q) {
+static inline __attribute__((always_inline)) int contact_normal(const mf_args *p, const real *tab,
+                                                                const state_t *s, const worker_t *wk, int i,
+                                                                contact_t *q, const int cliff) {
     const int64_t S = p->S;
     const real inv_res = 1.0 / p->res;
     q->i = i;
@@ -339,7 +340,7 @@ static inline int contact_normal(const mf_args *p, const real *tab, const state_
     /* locals, stored into q only after the corner rows are read: a store of the same type would make the
      * compiler reload them */
     real A = a, B = b, sA = 1, sB = 1;
-    if (p->cliff) {
+    if (cliff) {
         A = wk->cA[i]; B = wk->cB[i]; sA = wk->csA[i]; sB = wk->csB[i];
     }
     real hx = ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B) * (q->sx * sA);
@@ -389,8 +390,9 @@ static inline void stick_force(real m, real dt, contact_t *q) {
 
 /* Normal force, friction (regularized, or stick with the bristle zin over dt) and stiffness-gradient
  * force of a point below the surface (drive direction ex, track speed u). */
-static inline void contact_force(const mf_args *p, const real *ex, real u, real m, const real *zin, real dt,
-                                 contact_t *q) {
+static inline __attribute__((always_inline)) void contact_force(const mf_args *p, const real *ex, real u, real m,
+                                                                 const real *zin, real dt, contact_t *q,
+                                                                 const int stick) {
     const real c = 0.5 / p->vs, eps2 = p->slip_eps * p->slip_eps;
     const real *n = q->n;
     q->Nm = q->push ? m * q->Nraw : 0;
@@ -402,7 +404,7 @@ static inline void contact_force(const mf_args *p, const real *ex, real u, real 
         q->slip[l] = u * q->tv[l] - q->qd[l] + q->vn * n[l];
         s2 += q->slip[l] * q->slip[l];
     }
-    if (p->stick) {
+    if (stick) {
         q->smag = 1; q->th = q->G = q->ft = 0; /* the regularized law's intermediates, unused */
         q->zin[0] = zin[0]; q->zin[1] = zin[1]; q->zin[2] = zin[2];
         if (q->push) {
@@ -461,9 +463,11 @@ static void layer_forces(const worker_t *wk, const state_t *s, real *F, real *ta
 }
 
 /* Phase 1 over all points: lever arms, grid coordinates and the penetration of the bilinear
- * height; phase 2 over the points below the surface: full contact force, summed into F, tau. */
-static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *zin, real dt, const real *u,
-                         forces_t *out) {
+ * height; phase 2 over the points below the surface: full contact force, summed into F, tau. Compiled once
+ * per combination of the options (point_forces dispatches), so the default path carries none of their branches. */
+static inline __attribute__((always_inline)) void point_forces_with(worker_t *wk, const real *tab, const state_t *s,
+                                                                    const real *zin, real dt, const real *u,
+                                                                    forces_t *out, const int stick, const int cliff) {
     const mf_args *p = wk->p;
     const int N = (int)p->N, S = (int)p->S;
     const real *m_pts = (const real *)p->m_pts;
@@ -471,22 +475,22 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
     const real *R = s->R;
     locate_points(N, S, inv_res, off, top, s->R, s->xc, wk->px, wk->py, wk->pz, tab, wk->rx, wk->ry, wk->rz, wk->fa,
                   wk->fb, wk->dh, wk->base, wk->flags);
-    if (p->cliff)
+    if (cliff)
         cliff_penetration(p, N, S, tab, wk->cw, wk->fa, wk->fb, wk->base, wk->dh, wk->cA, wk->cB, wk->csA, wk->csB);
     int nc = 0;
     for (int i = 0; i < N; i++)
         if (wk->dh[i] > 0) wk->contact[nc++] = i;
     real F[3] = {0, 0, 0}, tau[3] = {0, 0, 0};
     int kept = 0;
-    if (p->stick) memset(wk->zn, 0, sizeof(real) * 3 * N); /* points out of contact release their bristle */
+    if (stick) memset(wk->zn, 0, sizeof(real) * 3 * N); /* points out of contact release their bristle */
     for (int t = 0; t < nc; t++) {
         contact_t q;
-        if (!contact_normal(p, tab, s, wk, wk->contact[t], &q)) continue;
+        if (!contact_normal(p, tab, s, wk, wk->contact[t], &q, cliff)) continue;
         wk->contact[kept++] = q.i; /* the reverse pass visits only the points with a force */
         real ex[3];
         drive_axis(wk, R, q.i, ex);
-        contact_force(p, ex, u[q.i], m_pts[q.i], p->stick ? zin + 3 * q.i : NULL, dt, &q);
-        if (p->stick) memcpy(wk->zn + 3 * q.i, q.zn, sizeof(q.zn));
+        contact_force(p, ex, u[q.i], m_pts[q.i], stick ? zin + 3 * q.i : NULL, dt, &q, stick);
+        if (stick) memcpy(wk->zn + 3 * q.i, q.zn, sizeof(q.zn));
         real rf[3];
         cross(q.r, q.f, rf);
         for (int l = 0; l < 3; l++) {
@@ -499,6 +503,18 @@ static void point_forces(worker_t *wk, const real *tab, const state_t *s, const 
     memcpy(out->Ftot, F, sizeof(F));
     memcpy(out->tau, tau, sizeof(tau));
     out->ncontact = kept;
+}
+
+static void point_forces(worker_t *wk, const real *tab, const state_t *s, const real *zin, real dt, const real *u,
+                         forces_t *out) {
+    const mf_args *p = wk->p;
+    if (p->stick) {
+        if (p->cliff) point_forces_with(wk, tab, s, zin, dt, u, out, 1, 1);
+        else point_forces_with(wk, tab, s, zin, dt, u, out, 1, 0);
+    } else {
+        if (p->cliff) point_forces_with(wk, tab, s, zin, dt, u, out, 0, 1);
+        else point_forces_with(wk, tab, s, zin, dt, u, out, 0, 0);
+    }
 }
 
 /* Rigid-body intermediates of one step, kept for its reverse pass. */
@@ -679,8 +695,10 @@ static void stick_vjp(const contact_t *q, real m, real dt, const real *gf, const
     *gNm += q->mu * gcap;
 }
 
-static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s, const real *zin, const real *u,
-                     real dt, const real *gFt, real *g_pb, real *g_db, state_t *g, real *gu) {
+static inline __attribute__((always_inline)) void step_vjp_with(worker_t *wk, const real *tab, real *gtab,
+                                                                const state_t *s, const real *zin, const real *u,
+                                                                real dt, const real *gFt, real *g_pb, real *g_db,
+                                                                state_t *g, real *gu, const int stick, const int cliff) {
     const mf_args *p = wk->p;
     const int64_t S = p->S;
     const real M = p->mass;
@@ -689,10 +707,10 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
     forces_t fo;
     body_t bt;
     state_t o;
-    point_forces(wk, tab, s, zin, dt, u, &fo);
+    point_forces_with(wk, tab, s, zin, dt, u, &fo, stick, cliff);
     body_step(p, s, &fo, dt, &o, &bt);
     const real *R = s->R;
-    if (p->stick) memset(wk->gz2, 0, sizeof(real) * 3 * p->N); /* bristles out of contact: no cotangent */
+    if (stick) memset(wk->gz2, 0, sizeof(real) * 3 * p->N); /* bristles out of contact: no cotangent */
     state_t gi; /* cotangent of the start state */
     real gvp[3], gwp[3], gE[9], gphi[3];
     /* x' = x + dt v' */
@@ -745,9 +763,9 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
     for (int t = 0; t < fo.ncontact; t++) {
         contact_t q;
         real ex[3], gex[3] = {0, 0, 0};
-        contact_normal(p, tab, s, wk, wk->contact[t], &q);
+        contact_normal(p, tab, s, wk, wk->contact[t], &q, cliff);
         drive_axis(wk, R, q.i, ex);
-        contact_force(p, ex, u[q.i], m_pts[q.i], p->stick ? zin + 3 * q.i : NULL, dt, &q);
+        contact_force(p, ex, u[q.i], m_pts[q.i], stick ? zin + 3 * q.i : NULL, dt, &q, stick);
         /* the forward's intermediates, by the names of the formulas */
         const int i = q.i;
         const real a = q.a, b = q.b, A = q.A, B = q.B, sA = q.sA, sB = q.sB, sx = q.sx, sy = q.sy, dh = q.dh;
@@ -773,7 +791,7 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         real gNm = gf[0] * n[0] + gf[1] * n[1] + gf[2] * n[2];
         real gn[3], gslip[3], gqd[3], gmu = 0, gkk_f = 0, gdd_f = 0;
         for (int l = 0; l < 3; l++) { gn[l] = Nm * gf[l]; gslip[l] = 0; }
-        if (p->stick) {
+        if (stick) {
             if (q.push)
                 stick_vjp(&q, mi, dt, gf, wk->gz + 3 * i, gslip, gn, &gNm, &gmu, &gkk_f, &gdd_f, &wk->g_m_pts[i],
                           wk->gz2 + 3 * i);
@@ -840,7 +858,7 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
         real gwx = 0, gwy = 0;
         remap_t ra, rb; /* recomputed: the forward keeps only A, B and their slopes */
         ra.w = rb.w = 1;
-        if (p->cliff) cliff_coords(p, wk->cw + n00 / 2, a, b, &ra, &rb);
+        if (cliff) cliff_coords(p, wk->cw + n00 / 2, a, b, &ra, &rb);
         if (ra.w < 1) gwx = remap_vjp(&ra, gA, ghx * sx * ((v10[0] - v00[0]) * (1 - B) + (v11[0] - v01[0]) * B), &ga);
         if (rb.w < 1) gwy = remap_vjp(&rb, gB, ghy * sy * ((v01[0] - v00[0]) * (1 - A) + (v11[0] - v10[0]) * A), &gb);
         ga += gA * sA;
@@ -861,7 +879,7 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             g10[0] += gh * A * (1 - B) + gHx * (1 - B) - gHy * A;
             g01[0] += gh * (1 - A) * B - gHx * B + gHy * (1 - A);
             g11[0] += gh * A * B + gHx * B + gHy * A;
-            if (p->cliff) {
+            if (cliff) {
                 wk->gcw[n00 / 2] += gwx;
                 wk->gcw[n00 / 2 + 1] += gwy;
             }
@@ -892,6 +910,19 @@ static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s
             }
     }
     *g = gi;
+}
+
+/* step_vjp compiled once per combination of the options, as point_forces. */
+static void step_vjp(worker_t *wk, const real *tab, real *gtab, const state_t *s, const real *zin, const real *u,
+                     real dt, const real *gFt, real *g_pb, real *g_db, state_t *g, real *gu) {
+    const mf_args *p = wk->p;
+    if (p->stick) {
+        if (p->cliff) step_vjp_with(wk, tab, gtab, s, zin, u, dt, gFt, g_pb, g_db, g, gu, 1, 1);
+        else step_vjp_with(wk, tab, gtab, s, zin, u, dt, gFt, g_pb, g_db, g, gu, 1, 0);
+    } else {
+        if (p->cliff) step_vjp_with(wk, tab, gtab, s, zin, u, dt, gFt, g_pb, g_db, g, gu, 0, 1);
+        else step_vjp_with(wk, tab, gtab, s, zin, u, dt, gFt, g_pb, g_db, g, gu, 0, 0);
+    }
 }
 
 static void *backward_worker(void *arg) {
