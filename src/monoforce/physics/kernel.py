@@ -337,9 +337,10 @@ def _ptr(t: torch.Tensor | None):
 
 
 class _Rollout(torch.autograd.Function):
-    """``(table [Bw S S, 4] (with the cliff option flattened and followed by the ramp widths [Bw S S, 2]), ctrl [R, T, C], A [C, N], xc0, vc0 [R, 3], R0 [R, 3, 3], w0 [R, 3], pb [N, 3],
+    """``(table [Bw S S, 4], ctrl [R, T, C], A [C, N], xc0, vc0 [R, 3], R0 [R, 3, 3], w0 [R, 3], pb [N, 3],
     db [N, 3], m_pts [N], mass [], J, J_inv [3, 3])`` -> ``xc, vc [R, T, 3], R [R, T, 3, 3], w [R, T, 3]`` and
-    the total terrain force ``[R, T, 3]`` N during each step. ``pb`` are the points relative to the CoG and
+    the total terrain force ``[R, T, 3]`` N during each step. With faces (``cliff``) the table is flattened and
+    followed by the cells' ramp widths ``[Bw S S, 2]``. ``pb`` are the points relative to the CoG and
     ``db`` their drive directions (body axes; both ``[R, N, 3]`` or ``[R, T, N, 3]`` with flippers)."""
 
     @staticmethod
