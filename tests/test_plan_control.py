@@ -130,3 +130,18 @@ def test_pytorch_mppi_adapter_equals_simulate(robot, layout):
     assert c.shape == (1, K) and torch.isfinite(c).all()
     d = torch.linalg.vector_norm(st.x[:, :2] - torch.tensor([2.0, 0.0]), dim=-1)
     assert int(torch.argmax(c[0])) == int(torch.argmax(d)) or float(c[0].max() - c[0].min()) > 0
+
+
+def test_the_physics_step_follows_the_surface_asked_for(robot):
+    """A box's faces are stiffer on the default cliff surface than as bilinear ramps: the model picks a shorter
+    sim_dt for them, a longer one for interpolation="bilinear", and places the robot on the surface it uses."""
+    from monoforce.physics import place_on_terrain
+
+    terrain = _box_terrain()
+    cliff, bilinear = PhysicsModel(robot, terrain), PhysicsModel(robot, terrain, interpolation="bilinear")
+    assert cliff.sim_dt < bilinear.sim_dt
+    for model, surface in ((cliff, "cliff"), (bilinear, "bilinear")):
+        st = _start(model, -0.5, 0.0)  # the front over the box's face
+        ref = place_on_terrain(model.robot, terrain, -0.5, 0.0, 0.0, interpolation=surface)
+        torch.testing.assert_close(st.x, ref.x)
+    assert not torch.allclose(_start(cliff, -0.5, 0.0).x, _start(bilinear, -0.5, 0.0).x)

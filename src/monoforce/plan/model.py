@@ -22,7 +22,7 @@ import torch
 from ..errors import ConfigError, ShapeError
 from ..geometry.grid import GridSpec
 from ..geometry.rotation import matrix_to_rpy, yaw_matrix
-from ..physics.constants import GRAVITY
+from ..physics.constants import GRAVITY, INTERPOLATION
 from ..physics import Trajectory
 
 
@@ -89,7 +89,10 @@ class PhysicsModel:
         terrain: :class:`monoforce.Terrain` with batch 1 (one map).
         sim_dt: physics step, s (default: the largest stable of 0.025, 0.0125, 0.01, 0.005, ... s).
         external_force: optional per-point force callable for ``simulate`` (e.g. vegetation drag).
-        simulate_kwargs: more keyword arguments for ``simulate`` (``substeps``, ``compile``...).
+        simulate_kwargs: more keyword arguments for ``simulate`` (``substeps``, ``compile``, ``interpolation``...).
+            The default surface is simulate's cliff surface; on maps with walls and steps its faces need a
+            2.5x shorter step than the bilinear surface (``interpolation="bilinear"``), and planning costs that
+            much more (BENCHMARKS.md, "Planning and control").
     """
 
     def __init__(self, robot, terrain, sim_dt: float | None = None, external_force=None, **simulate_kwargs):
@@ -99,9 +102,10 @@ class PhysicsModel:
             raise ShapeError(f"PhysicsModel needs a terrain with one map (batch 1), got batch {terrain.batch_size}")
         self.robot = robot.to(device=terrain.device, dtype=terrain.dtype)
         self.terrain = terrain
+        self.surface = simulate_kwargs.get("interpolation", INTERPOLATION)
         if sim_dt is None:
             # the largest stable step from a list of "round" steps that divide 0.05 s knots evenly
-            limit = 0.98 * max_stable_dt(self.robot, terrain)
+            limit = 0.98 * max_stable_dt(self.robot, terrain, interpolation=self.surface)  # faces: shorter steps
             sim_dt = next((c for c in (0.025, 0.0125, 0.01, 0.005, 0.0025, 0.00125) if c <= limit), 0.001)
         self.sim_dt = float(sim_dt)
         self.external_force = external_force
@@ -142,7 +146,7 @@ class PhysicsModel:
         if S > 1:  # place_on_terrain works per terrain batch; expand the single map without copying
             terr = terr.replace(height=terr.height.expand(S, -1, -1), stiffness=terr.stiffness.expand(S, -1, -1),
                                 damping=terr.damping.expand(S, -1, -1), friction=terr.friction.expand(S, -1, -1))
-        return place_on_terrain(self.robot, terr, xy[:, 0], xy[:, 1], yaw)
+        return place_on_terrain(self.robot, terr, xy[:, 0], xy[:, 1], yaw, interpolation=self.surface)
 
     @staticmethod
     def cat_states(states: list, repeat: int = 1):
