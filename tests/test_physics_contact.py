@@ -335,10 +335,11 @@ def test_on_a_fine_map_a_step_above_the_running_gear_is_not_climbed(robot_name, 
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "marv's preset drives every track and flipper point along the body's forward axis (Robot.drive_dir "
-    "'forward'), not along the belt: a raised flipper's inclined run does not pull the robot onto the edge, "
-    "and the body box (bottom 0.04 m above the ground, flush with the track fronts) catches it; with "
-    "flippers flat the tips are pushed up the one-cell ramp instead (measured table: BENCHMARKS.md, Contact)"))
+    "with its front flippers raised (0.8, and also 1.0 or 1.2 rad) marv's body box (bottom 0.04 m above the "
+    "ground, flush with the track fronts) meets the face and stops it 0.31 m before the step; its preset drives "
+    "every track and flipper point along the body's forward axis (Robot.drive_dir 'forward'), so a raised "
+    "flipper's inclined run does not pull it onto the edge either; with flippers flat the tips get onto the "
+    "step's top instead (measured table: BENCHMARKS.md, Contact)"))
 def test_marv_climbs_a_0p3_m_step_only_with_its_front_flippers_raised():
     outcome = {}
     for label, fl in [("raised", [0.8, 0.8, 0.0, 0.0]), ("flat", [0.0] * 4), ("lowered", [-0.3] * 4)]:
