@@ -165,7 +165,8 @@ def test_gradcheck_of_the_cliff_surface():
     h = (0.2 * (X > 0.0) + 0.25 * (X > 0.15) + 0.02 * X + 0.01 * torch.rand(S, S, generator=g, dtype=dtype))[None]
     robot = mf.Robot.preset("tradr").to(dtype)
     # cells' x offsets spread over the faces (u in 0.3-0.7) and the flats; y anywhere
-    a = torch.cat([0.5 + 0.4 * (torch.rand(12, generator=g, dtype=dtype) - 0.5), torch.rand(12, generator=g, dtype=dtype)])
+    a = torch.cat([0.5 + 0.4 * (torch.rand(12, generator=g, dtype=dtype) - 0.5),
+                   torch.rand(12, generator=g, dtype=dtype)])
     i = torch.randint(1, S - 2, (24,), generator=g)
     qx = ((i.to(dtype) + a) - (0.5 * S - 0.5)) * 0.1
     qy = (torch.rand(24, generator=g, dtype=dtype) - 0.5) * 0.5

@@ -209,21 +209,21 @@ def _one_cell_wall_runs(robot_name):
     return _WALL_RUNS[robot_name]
 
 
-DRIVE_TORQUE_UNLIMITED = ("husky at 2 m/s on the stiff contact (5000 s^-2, damping 20) rears up 51 deg at the 0.3 m "
-                          "face and ends beyond the wall with its CoG 0.11 m up (half the wall would be 0.15 m): the "
-                          "tracks and wheels are kinematic (the commanded speed at any load, no motor-torque limit), "
-                          "so its front rims, pressed into the face by the impact (3-4 kN, 7 M g), get mu N of "
-                          "friction up it, and then the belly slides over the 0.1 m thick wall 9-13 cm inside it")
-WALL_CLIMBED_BY_FRICTION = ("a one-cell wall is a face only 84 deg steep (interpolation='cliff', the default), and the kinematic "
-                  "tracks and wheels push along it whatever the load: marv's flat flipper tips get onto the top of "
-                  "the 0.3 m wall at every speed and contact (front 0.2-0.7 m), tradr and husky over it at 2 m/s or on "
-                  "the soft contact (friction mu N from the impact's normal force, no motor-torque limit)")
+FACE_LEAN_LIFTS = ("husky at 2 m/s on the stiff contact (5000 s^-2, damping 20) rears up 51 deg at the 0.3 m face and "
+                   "ends beyond the wall with its CoG 0.11 m up (half the wall would be 0.15 m): the 84 deg face turns "
+                   "a tenth of the impact's horizontal force (3-4 kN, 7 M g) into lift (it rears up 39 deg even with no "
+                   "traction; with 88 deg faces this test passes), and its belly then slides over the 0.1 m thick wall "
+                   "9-13 cm inside it (BENCHMARKS.md, 'Tried on the one-cell wall')")
+WALL_CLIMBED_BY_FRICTION = ("a one-cell wall is a face only 84 deg steep (interpolation='cliff', the default), and the "
+                            "kinematic tracks and wheels push along it whatever the load: marv's flat flipper tips get "
+                            "onto the top of the 0.3 m wall at every speed and contact (front 0.2-0.7 m), tradr and husky "
+                            "over it at 2 m/s or on the soft contact")
 
 
 @pytest.mark.parametrize("robot_name", [
     "marv",
     "tradr",
-    pytest.param("husky", marks=pytest.mark.xfail(strict=True, reason=DRIVE_TORQUE_UNLIMITED)),
+    pytest.param("husky", marks=pytest.mark.xfail(strict=True, reason=FACE_LEAN_LIFTS)),
 ])
 def test_no_preset_tunnels_through_or_is_thrown_by_a_one_cell_wall(robot_name):
     """No tunnelling: a robot that ends beyond a one-cell wall went over it (its CoG rose by at least

@@ -189,7 +189,7 @@ def face_jump(edges: torch.Tensor, dim: int) -> torch.Tensor:
     edge-replicated there, flat). A step or a one-cell wall keeps its whole jump; an even ramp, however steep,
     has none inside it nor at its ends, so it stays the bilinear ramp it is (docs/physics.md, "Cliffs")."""
     n = edges.shape[dim]
-    pad = [0, 0] * (edges.dim() - 1 - dim % edges.dim())
+    pad = [0, 0] * (edges.dim() - 1 - dim)  # F.pad lists the last dimension first
     prev = torch.nn.functional.pad(edges.narrow(dim, 0, n - 1), pad + [1, 0])
     nxt = torch.nn.functional.pad(edges.narrow(dim, 1, n - 1), pad + [0, 1])
     sign = torch.sign(edges.detach())
@@ -199,8 +199,9 @@ def face_jump(edges: torch.Tensor, dim: int) -> torch.Tensor:
 
 def cliff_widths(height: torch.Tensor, res: float) -> torch.Tensor:
     """Ramp widths ``[B, 2, S, S]`` (fractions of a cell: ``w_x, w_y``, laid out like ``Terrain.stacked()``) of
-    ``interpolation="cliff"`` for heights ``[B, S, S]`` m: cell (i, j) (its 00 corner node (i, j)) narrows along x to the :func:`cliff_width` of the
-    larger :func:`face_jump` of its two x-edges, likewise along y (at a tie the gradient splits between them).
+    ``interpolation="cliff"`` for heights ``[B, S, S]`` m: cell (i, j) (its 00 corner node (i, j)) narrows along x
+    to the :func:`cliff_width` of the larger :func:`face_jump` of its two x-edges, likewise along y (at a tie the
+    gradient splits between them).
     Row and column ``S - 1`` are no cell's and hold 1. Differentiable w.r.t. the heights; both backends read
     this table, so a face is one function of the map, computed once per call."""
     jx = face_jump(height[:, 1:, :] - height[:, :-1, :], 1)  # [B, S-1, S] on each x-edge

@@ -217,8 +217,9 @@ class _Rollout(torch.autograd.Function):
 
 # ----------------------------------------------------------------------------- entry points
 def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None, control_mode: str = "twist",
-                    external_force=None, return_contacts: bool = False, substeps="auto", interpolation: str = INTERPOLATION,
-                    normal_model: str = "normal", friction_model: str = FRICTION_MODEL) -> bool:
+                    external_force=None, return_contacts: bool = False, substeps="auto",
+                    interpolation: str = INTERPOLATION, normal_model: str = "normal",
+                    friction_model: str = FRICTION_MODEL) -> bool:
     """Whether the fused rollout implements these settings (else the caller runs ``engine.simulate``'s
     ``method="euler"``); a ``dt`` that needs sub-steps also goes there (:func:`fused_runs`)."""
     return (interpolation in ("bilinear", "cliff") and normal_model == "normal" and external_force is None
