@@ -1,8 +1,8 @@
 """Static friction (``simulate(..., friction_model="stick")``): a parked robot stays parked below the friction
 angle, slides above it, drives and turns like the default law, creates no energy, and stays differentiable.
 
-The default regularized Coulomb law creeps on slopes (tests/test_physics_contact.py keeps that as a strict
-xfail); this option is its fix, on both backends."""
+The regularized Coulomb law creeps on slopes; this law is its fix, on both backends, in the fused rollout and
+in the adjoint method."""
 from __future__ import annotations
 
 import math
@@ -154,13 +154,27 @@ def test_options_and_backends():
     ctrl = torch.zeros(1, 20, 2)
     auto = mf.simulate(robot, terrain, ctrl, **STICK)  # the kernel
     torch.testing.assert_close(auto.x, mf.simulate(robot, terrain, ctrl, backend="torch", **STICK).x)
-    from monoforce.physics.fused import simulate_fused  # falls back to the engine for static friction
+    from monoforce.physics.fused import simulate_fused  # the fused rollout carries the bristles itself
 
     torch.testing.assert_close(auto.x, simulate_fused(robot, terrain, ctrl, **STICK).x)
     with pytest.raises(mf.errors.ConfigError, match="friction_model"):
         mf.simulate(robot, terrain, ctrl, friction_model="static")
-    with pytest.raises(mf.errors.ConfigError, match="method='euler'"):
-        mf.simulate(robot, terrain, ctrl, method="adjoint", **STICK)
+
+
+def test_the_adjoint_method_integrates_the_bristles():
+    """method="adjoint": the bristles are ODE state whose Euler step is the stick law, so the robot parked at
+    half the friction angle holds there too, and the trajectory follows method="euler"'s (the adjoint's explicit
+    position update differs from the engine's semi-implicit one by O(dt))."""
+    mu = 0.6
+    robot = mf.Robot.preset("tradr").to(torch.float64)
+    terrain = mf.Terrain(_slope(0.5 * math.degrees(math.atan(mu)), size=48, dtype=torch.float64), friction=mu)
+    st = place_on_terrain(robot, terrain)
+    ctrl = torch.zeros(1, 300, 2, dtype=torch.float64)
+    out = {fm: {m: mf.simulate(robot, terrain, ctrl, state=st, method=m, friction_model=fm).x[0]
+                for m in ("euler", "adjoint")} for fm in ("stick", "regularized")}
+    creep = {fm: float((x["adjoint"][-1, :2] - x["adjoint"][100, :2]).norm()) for fm, x in out.items()}
+    assert creep["stick"] < 1e-3 < 0.02 < creep["regularized"], creep
+    assert float((out["stick"]["adjoint"] - out["stick"]["euler"]).abs().max()) < 0.01
 
 
 def test_both_backends_agree_from_a_grazing_start():

@@ -122,6 +122,29 @@ def test_matches_engine_with_cliff_faces():
     assert_same(ref, got, 1e-9)
 
 
+@pytest.mark.parametrize("friction_model", ["stick", "regularized"])
+def test_matches_engine_with_either_friction_law(friction_model):
+    """Static friction's bristles are carried through the fused rollout's forward and reverse loops: parked on a
+    15 deg slope (mu 0.6) after a drop, then driven, the trajectory and every gradient equal the engine's, and
+    the parked phase holds under "stick" where the regularized law creeps."""
+    dtype = torch.float64
+    B, S, T = 2, 16, 120
+    robot = small_robot(dtype)
+    h, k, d, mu = bumpy(B, S, dtype, amplitude=0.005)
+    X, _ = GridSpec(0.1, S).meshgrid(dtype=dtype)
+    h = h + 0.27 * X  # 15 deg
+    mu = torch.full_like(mu, 0.6)
+    st = place_on_terrain(robot, mf.Terrain(h[0]))
+    ctrl = torch.zeros(B, T, 2, dtype=dtype)
+    ctrl[1, 60:, 0] = 0.3  # the second rollout drives off uphill halfway
+    ref, got = both(robot, (h, k, d, mu), ctrl, st, fn_kwargs=dict(friction_model=friction_model, dt=0.005))
+    assert_same(ref, got, 1e-9)
+    parked = got[0]
+    creep = float((parked.x[0, -1, :2] - parked.x[0, 20, :2]).detach().norm())  # after the first 0.1 s of settling
+    assert (creep < 1e-3) if friction_model == "stick" else (creep > 3e-3), creep
+    assert float((parked.x[1, -1, 0] - parked.x[1, 60, 0]).detach()) > 0.05  # it drove uphill
+
+
 def test_matches_engine_marv_float32():
     """The benchmark robot (192 points) on a 32 x 32 bumpy map, float32, 30 steps."""
     dtype = torch.float32

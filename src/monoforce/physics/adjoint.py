@@ -7,6 +7,12 @@ the horizon, at the price of re-evaluating the dynamics and of small gradient er
 are piecewise constant, so the backward solve sees each switch one step early). ``R`` is
 re-orthonormalised (Gram-Schmidt) where it is used and on output, since explicit Euler on ``Ṙ``
 drifts off SO(3).
+
+Static friction (``friction_model="stick"``) adds the points' bristle deflections ``z [R, N, 3]`` to the state,
+as the rate ``ż = (z' − z) / h`` with ``z'`` the bristles after one step ``h = dt / substeps`` of the stick law
+(:func:`.contact.stick_friction`): the fixed-step Euler solve then reproduces the discrete law exactly, so
+the forward pass equals ``method="euler"``. The yield makes the bristles' flow irreversible, and the backward
+solve reconstructs the state backwards in time, so its gradients are approximate (as for the stiff contact).
 """
 from __future__ import annotations
 
@@ -21,8 +27,9 @@ from .state import Trajectory, assemble_trajectory, cog_state
 
 
 class _Dynamics(torch.nn.Module):
-    def __init__(self, contact: ContactModel, body: Body, u_all, pts_fn, world_off, dt, external_force, T):
+    def __init__(self, contact: ContactModel, body: Body, u_all, pts_fn, world_off, dt, external_force, T, h):
         super().__init__()
+        self.h = h  # s, the solver's step (the stick law's bristle update is per step)
         self.contact = contact
         self.body = body
         self.u_all = u_all
@@ -33,19 +40,22 @@ class _Dynamics(torch.nn.Module):
         self.T = T
 
     def forward(self, t, y):
-        xc, vc, Rf, w = y
+        xc, vc, Rf, w = y[:4]
+        bristle = y[4] if len(y) > 4 else None
         Rn = xc.shape[0]
         Rm = orthonormalize(Rf.view(Rn, 3, 3))
         k = min(self.T - 1, max(0, int(float(t.detach()) / self.dt + 1e-6)))
         u = self.u_all[:, k]
         pb, db = self.pts_fn(k)
         r, q, qd = point_motion(xc, vc, Rm, w, pb)
-        f, _ = self.contact.point_forces(q, qd, u, torch.matmul(db, Rm.transpose(-1, -2)), self.world_off)
+        f, _, moved = self.contact.point_forces(q, qd, u, torch.matmul(db, Rm.transpose(-1, -2)), self.world_off,
+                                                bristle, self.h)
         if self.ext is not None:
             f = f + self.ext(q, qd, float(t))
         vdot, wdot = rigid_body_rates(f.sum(-2), cross(r, f).sum(-2), Rm, w, self.body)
         Rdot = torch.stack([cross(w, Rm[..., :, j]) for j in range(3)], -1)  # [ω]× R column by column
-        return vc, vdot, Rdot.reshape(Rn, 9), wdot
+        rates = (vc, vdot, Rdot.reshape(Rn, 9), wdot)
+        return rates if bristle is None else rates + ((moved - bristle) / self.h,)
 
 
 def simulate_adjoint(robot, terrain, ro: Rollout, opt: Options) -> Trajectory:
@@ -76,13 +86,16 @@ def simulate_adjoint(robot, terrain, ro: Rollout, opt: Options) -> Trajectory:
         pts_fn = lambda k: body_frame(*flipper_pose(robot, fl[:, k]))  # noqa: E731
     xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     y0 = (xc0, vc0, R0.reshape(Rn, 9), w0)
-    func = _Dynamics(contact, body, u_all, pts_fn, world_off, dt, opt.external_force, T)
+    if opt.stick:  # every bristle starts relaxed
+        y0 = y0 + (xc0.new_zeros(Rn, robot.num_points, 3),)
+    h = dt / ro.n_sub
+    func = _Dynamics(contact, body, u_all, pts_fn, world_off, dt, opt.external_force, T, h)
     params = [p for p in (contact.table.table, u_all, body.mass, body.J_inv, body.J, body.m_pts, cog, fl)
               if isinstance(p, torch.Tensor) and p.requires_grad]
     times = torch.arange(0, T + 1, dtype=dtype, device=device) * dt
-    ys = odeint_adjoint(func, y0, times, method="euler", options={"step_size": dt / ro.n_sub},
+    ys = odeint_adjoint(func, y0, times, method="euler", options={"step_size": h},
                         adjoint_params=tuple(params) if params else ())
-    xc, vc, Rf, w = (y[1:] for y in ys)  # [T, R, ...]
+    xc, vc, Rf, w = (y[1:] for y in ys[:4])  # [T, R, ...]
     Rm = orthonormalize(Rf.view(T, Rn, 3, 3))
     return assemble_trajectory(cog, contact.half, list(xc), list(Rm), list(vc), list(w), [], [], st0, lead, T, dt,
                                False)

@@ -116,11 +116,13 @@ class ContactModel:
         idx = corner_rows(cell, world_off, self.S)
         return self.table.gather(idx.reshape(-1)).view(*cell.shape, 4, -1).transpose(-1, -2)
 
-    def point_forces(self, q, qd, u, ex, world_off):
+    def point_forces(self, q, qd, u, ex, world_off, bristle=None, dt: float = 0.0):
         """Terrain forces ``[R, N, 3]`` N on points ``q [R, N, 3]`` m moving at ``qd`` m/s, track speed
         ``u [R, N]`` m/s, drive directions ``ex [R, N, 3]`` (map frame); also returns the penetration
-        ``[R, N]`` m."""
-        return terrain_forces(self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs)[:2]
+        ``[R, N]`` m and, under static friction (``bristle [R, N, 3]`` m, step ``dt`` s), the bristles after the
+        step (else None), as :func:`terrain_forces`."""
+        return terrain_forces(self.lookup(q[..., 0], q[..., 1], world_off), q, qd, u, ex, self.m_pts, self.vs,
+                              bristle, dt)
 
 
 def grid_coords(qx, qy, S: int, res: float):

@@ -136,7 +136,8 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
                            external_force=external_force, return_contacts=return_contacts, substeps=substeps,
                            interpolation=interpolation, normal_model=normal_model,
                            friction_model=friction_model) and fused_stable(robot, terrain, dt, safety, interpolation):
-            return fused_rollout(robot, terrain, controls, dt, state, control_mode, compile, interpolation)
+            return fused_rollout(robot, terrain, controls, dt, state, control_mode, compile, interpolation,
+                                 friction_model)
         method, backend = "euler", "auto"  # what the fused rollout does not implement: the Euler engine, any backend
     controls, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     n_sub = _substeps(robot, terrain, dt, substeps, safety, normal_model, interpolation)

@@ -7,7 +7,7 @@ import math
 
 from ..errors import ConfigError
 from . import engine
-from .constants import DEFAULT_SAFETY, INTERPOLATION
+from .constants import DEFAULT_SAFETY, FRICTION_MODEL, INTERPOLATION
 from .fused_rollout import fused_rollout, fused_stable, fused_supported
 from .robot import Robot
 from .state import State, Trajectory
@@ -51,6 +51,6 @@ def simulate_fused(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, s
         interpolation = opts.get("interpolation", INTERPOLATION)
         if fused_stable(robot, terrain, dt, kwargs.get("safety", DEFAULT_SAFETY), interpolation):
             return fused_rollout(robot, terrain, controls, dt, state, opts.get("control_mode", "twist"), compile,
-                                 interpolation)
+                                 interpolation, opts.get("friction_model", FRICTION_MODEL))
     # the general path: unsupported settings, or sub-steps needed ("auto") / an UnstableTimeStepError to raise
     return engine.simulate(robot, terrain, controls, dt=dt, state=state, method="euler", compile=compile, **kwargs)

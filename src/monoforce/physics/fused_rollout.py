@@ -27,7 +27,8 @@ Not twice differentiable (``once_differentiable``).
 
 Gradients flow to the terrain tensors (height, stiffness, damping, friction), the controls, the
 initial state (x, R, v, omega) and the robot's ``mass``, ``cog`` and ``inertia`` (not to
-``point_masses`` or the body points). Supported: bilinear or cliff interpolation, normal force model,
+``point_masses`` or the body points). Supported: bilinear or cliff interpolation, normal force model, either
+friction law (static friction's bristles are carried in the state and saved per step),
 ``twist`` or ``tracks`` controls ``[B, T, C]`` / ``[B, K, T, C]``, one sub-step, no flippers, no
 external force, no contact output (:func:`fused_supported`), a ``dt`` stable without sub-steps
 (:func:`fused_stable`); the callers (``engine.simulate`` with ``method="fused"`` and
@@ -67,17 +68,18 @@ class Params(NamedTuple):
 
 class Static(NamedTuple):
     """The constants of a rollout that get no gradient, built once per call: point masses ``m_pts [N]`` kg,
-    drive directions ``db [N, 3]`` (body axes), ``world_off [R, 1]`` (first table row of each rollout's map)
-    and the step settings ``cfg``."""
+    drive directions ``db [N, 3]`` (body axes), ``world_off [R, 1]`` (first table row of each rollout's map),
+    the step settings ``cfg`` and ``stick`` (static friction: the state carries the points' bristles)."""
 
     m_pts: torch.Tensor
     db: torch.Tensor
     world_off: torch.Tensor
     cfg: StepConfig
+    stick: bool = False
 
 
 def _step(state, vals, u, par: Params, static: Static):
-    """One semi-implicit Euler step of ``state = (xc, vc, Rm, w)`` with the corner values ``vals [R, N, 4, 4]``
+    """One semi-implicit Euler step of ``state = (xc, vc, Rm, w[, bristle])`` with the corner values ``vals [R, N, 4, 4]``
     given (the cells are a piecewise-constant function of the state, so treating the gathered values as an
     input is exact)."""
     cfg = static.cfg
@@ -87,7 +89,8 @@ def _step(state, vals, u, par: Params, static: Static):
 
 
 def _forward_step(table, state, u, par: Params, static: Static):
-    """Kinematics, plain gather, dynamics (no autograd) -> next ``xc, vc, Rm, w`` and the points' cells."""
+    """Kinematics, plain gather, dynamics (no autograd) -> the next state (``xc, vc, Rm, w[, bristle]``) and the
+    points' cells."""
     S = static.cfg.S
     cell = kinematics(state, par.pb, S, static.cfg.res).cell
     vals = table[corner_rows(cell, static.world_off, S)].transpose(-1, -2)  # [R, N, 4 ch, 4 corners]
@@ -96,13 +99,13 @@ def _forward_step(table, state, u, par: Params, static: Static):
 
 
 def _backward_step(vals, state, u, par: Params, g_next, g_out, static: Static, want_params: bool):
-    """VJP of one step at ``state = (xc, vc, Rm, w)`` with its gathered corners ``vals [R, N, 4, 4]``, for the
-    cotangents ``g_next + g_out`` of its outputs (``g_next`` from the next step, ``g_out`` from the loss; each
-    a 4-tuple like the state). ``state``, ``vals``, ``u`` and (with ``want_params``) ``par`` are the primals;
+    """VJP of one step at ``state = (xc, vc, Rm, w[, bristle])`` with its gathered corners ``vals [R, N, 4, 4]``,
+    for the cotangents ``g_next + g_out`` of its outputs (``g_next`` from the next step, ``g_out`` from the loss;
+    each a tuple like the state). ``state``, ``vals``, ``u`` and (with ``want_params``) ``par`` are the primals;
     ``static`` is closed over. The gather stays outside: Inductor's CPU code for indirect loads is scalar and
     de-vectorizes the graph around it (measured: 7 ms per step with it inside, 4.5 ms without).
 
-    Returns the state cotangents (a 4-tuple), the corner-value cotangents as table rows ``[R N 4, C]`` (corner
+    Returns the state cotangents (a tuple like the state), the corner-value cotangents as table rows ``[R N 4, C]`` (corner
     order of :func:`.contact.corner_rows`), ``g_u [R, N]`` and, with ``want_params``, the cotangents of
     ``par`` (a :class:`Params`; else None)."""
     f = functools.partial(_step, static=static)
@@ -154,20 +157,21 @@ class _Rollout(torch.autograd.Function):
             t.detach() for t in (table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv))
         par = Params(pb, mass, J, J_inv)
         T = u.shape[0]
-        xs, vcs, Rs, ws, cells = [], [], [], [], []
         state = (xc0, vc0, R0, w0)
+        if static.stick:  # every bristle starts relaxed
+            state = state + (xc0.new_zeros(xc0.shape[0], pb.shape[-2], 3),)
+        states, cells = [], []
         for k in range(T):
             with _fast_guards(compile_, k):
-                xc, vc, Rm, w, cell = step(table, state, u[k], par, static)
-            state = (xc, vc, Rm, w)
+                *state, cell = step(table, state, u[k], par, static)
+            state = tuple(state)
             cells.append(cell)
-            xs.append(xc)
-            vcs.append(vc)
-            Rs.append(Rm)
-            ws.append(w)
-        out = (torch.stack(xs), torch.stack(vcs), torch.stack(Rs), torch.stack(ws))
+            states.append(state)
+        # the bristles are saved as the backward's primals (the steps' starting states), not returned
+        stacked = tuple(torch.stack(s) for s in zip(*states))
+        out = stacked[:4]
         ctx.static, ctx.compile_ = static, compile_
-        ctx.save_for_backward(table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, torch.stack(cells), *out)
+        ctx.save_for_backward(table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, torch.stack(cells), *stacked)
         return out
 
     @staticmethod
@@ -175,7 +179,7 @@ class _Rollout(torch.autograd.Function):
     def backward(ctx, g_x, g_v, g_R, g_w):
         static, compile_ = ctx.static, ctx.compile_
         # detached: the compiled step then sees the same requires_grad flags at every step (no recompiles)
-        (table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, cells, X, V, Rt, W) = (t.detach() for t in ctx.saved_tensors)
+        (table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, cells, *states) = (t.detach() for t in ctx.saved_tensors)
         need = ctx.needs_input_grad  # (static, compile_, table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv)
         want_params = any(need[8:12])
         par = Params(pb, mass, J, J_inv)
@@ -185,24 +189,24 @@ class _Rollout(torch.autograd.Function):
         def z(g, like):
             return torch.zeros_like(like) if g is None else g
 
-        g_x, g_v, g_R, g_w = (z(g, t).contiguous() for g, t in ((g_x, X), (g_v, V), (g_R, Rt), (g_w, W)))
+        g_out = [z(g, t).contiguous() for g, t in zip((g_x, g_v, g_R, g_w), states)]
+        s0 = (xc0, vc0, R0, w0)
+        if static.stick:  # no loss reads the bristles; they start relaxed (no cotangent leaves the rollout)
+            g_out.append(torch.zeros_like(states[4]))
+            s0 = s0 + (torch.zeros_like(states[4][0]),)
         buf = torch.zeros_like(table) if need[2] else None  # ONE map-sized gradient for the whole rollout
         g_u = torch.empty_like(u) if need[3] else None
         acc_par = [torch.zeros_like(t) for t in par] if want_params else None
         C = table.shape[-1]
         S = static.cfg.S
         corner_off = torch.tensor(corner_offsets(S), dtype=torch.long, device=table.device)  # as contact.corner_rows
-        c = tuple(torch.zeros_like(t) for t in (xc0, vc0, R0, w0))  # cotangent of the state after step k
+        c = tuple(torch.zeros_like(t) for t in s0)  # cotangent of the state after step k
         for k in range(T - 1, -1, -1):
-            if k == 0:
-                s = (xc0, vc0, R0, w0)
-            else:
-                s = (X[k - 1], V[k - 1], Rt[k - 1], W[k - 1])
+            s = s0 if k == 0 else tuple(t[k - 1] for t in states)
             rows = ((cells[k].to(torch.long) + static.world_off).unsqueeze(-1) + corner_off).reshape(-1)  # [R N 4]
             vals = table.index_select(0, rows).view(*cells.shape[1:], 4, C).transpose(-1, -2)
             with _fast_guards(compile_, T - 1 - k):
-                c, g_rows, gu_k, g_par = step(vals, s, u[k], par, c, (g_x[k], g_v[k], g_R[k], g_w[k]), static,
-                                              want_params)
+                c, g_rows, gu_k, g_par = step(vals, s, u[k], par, c, tuple(g[k] for g in g_out), static, want_params)
             if buf is not None:
                 buf.index_put_((rows,), g_rows, accumulate=True)
             if g_u is not None:
@@ -211,7 +215,7 @@ class _Rollout(torch.autograd.Function):
                 for acc, g in zip(acc_par, g_par):
                     acc.add_(g)
         gp = acc_par if want_params else [None] * 4
-        cx, cv, cR, cw = c
+        cx, cv, cR, cw = c[:4]
         return (None, None, buf, g_u, cx, cv, cR, cw, gp[0], gp[1], gp[2], gp[3])
 
 
@@ -223,7 +227,7 @@ def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None
     """Whether the fused rollout implements these settings (else the caller runs ``engine.simulate``'s
     ``method="euler"``); a ``dt`` that needs sub-steps also goes there (:func:`fused_runs`)."""
     return (interpolation in ("bilinear", "cliff") and normal_model == "normal" and external_force is None
-            and friction_model == "regularized"
+            and friction_model in ("regularized", "stick")
             and not return_contacts and substeps in (1, "auto") and control_mode in ("twist", "tracks")
             and flippers is None)
 
@@ -235,11 +239,13 @@ def fused_stable(robot: Robot, terrain: Terrain, dt: float, safety: float, inter
 
 
 def fused_rollout(robot: Robot, terrain: Terrain, controls, dt: float, state: State | None, control_mode: str,
-                  compile_: bool, interpolation: str = INTERPOLATION) -> Trajectory:
+                  compile_: bool, interpolation: str = INTERPOLATION,
+                  friction_model: str = FRICTION_MODEL) -> Trajectory:
     """The fused rollout itself, for settings :func:`fused_supported` and :func:`fused_stable` accept:
     ``controls [B, T, C]`` or ``[B, K, T, C]``, ``dt`` s (a float), ``state`` initial :class:`State` or None
     (placed on the terrain), ``robot`` in the terrain's dtype and device, ``interpolation`` ``"bilinear"`` or
-    ``"cliff"``. Returns a :class:`Trajectory` with rollout shape ``[B]`` or ``[B, K]`` (no contact forces)."""
+    ``"cliff"``, ``friction_model`` ``"regularized"`` or ``"stick"`` (the bristles, ``[T, R, N, 3]``, are kept
+    for the backward like the rigid-body states). Returns a :class:`Trajectory` with rollout shape ``[B]`` or ``[B, K]`` (no contact forces)."""
     dtype = terrain.dtype
     ctrl_in, lead, T, B, K, Rn, C = rollout_shape(robot, terrain, controls, control_mode)
     st0 = start_state(robot, terrain, state, lead, interpolation=interpolation)
@@ -257,7 +263,7 @@ def fused_rollout(robot: Robot, terrain: Terrain, controls, dt: float, state: St
     pb = robot.points.to(dtype) - cog
     xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     static = Static(robot.point_masses.to(dtype).detach(), robot.drive_dir.to(dtype).detach(), world_off,
-                    StepConfig(float(robot.slip_scale), S, res, dt, cliff=cliff))
+                    StepConfig(float(robot.slip_scale), S, res, dt, cliff=cliff), friction_model == "stick")
     X, V, Rt, W = _Rollout.apply(static, bool(compile_), table, u, xc0.contiguous(), vc0.contiguous(), R0.contiguous(),
                                  w0.contiguous(), pb, mass, J, J_inv)
     per_rollout = lambda Y: Y.transpose(0, 1)  # noqa: E731  [T, R, ...] -> [R, T, ...]

@@ -218,6 +218,3 @@ def check_options(method="euler", return_contacts=False, backend="auto", interpo
         raise ConfigError(f"backend='kernel' computes method='euler', not {method!r}")
     if method == "adjoint" and return_contacts:
         raise ConfigError("method='adjoint' does not return contact forces; use method='euler'")
-    if method == "adjoint" and friction_model != "regularized":
-        raise ConfigError("method='adjoint' integrates an ODE; friction_model='stick' has per-point bristle "
-                          "state updated per step: use method='euler'")
