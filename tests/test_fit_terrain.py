@@ -176,16 +176,25 @@ def test_bad_samples_get_a_status_and_do_not_stop_the_batch(vegetation_case):
     assert torch.isfinite(res.height).all()
 
 
-@pytest.mark.parametrize("strategy,ratio", [("chunks", 0.3), ("single", 0.3),
-                                            # one sample: 2.0-3.1 cm against 7.8-7.9 cm for the lidar map over
-                                            # seeds 2-3 on the cliff and the bilinear surface
-                                            ("multiple_shooting", 0.45),
-                                            # the weakest strategy here (docs/terrain_fitting.md): 3-4.6 cm
-                                            # against 7-8 cm for the lidar map
-                                            ("curriculum", 0.7)])
-def test_strategies_on_a_longer_drive(strategy, ratio):
+# Measured over seeds 2-6 with either friction law (BENCHMARKS.md, "Static friction by default"): in W_t's grass
+# cells, where the lidar map is 30 cm off (the grass tops), the fit is 1.4-4.9 cm from the support (curriculum,
+# the weakest strategy, docs/terrain_fitting.md: 2.4-5.9 cm), and over the whole of W_t 1.3-3.3 cm (2.7-5.1 cm).
+# The lidar map's W_t median is no yardstick: about 45 % of W_t is grass, so its median jumps between the noise
+# (1 cm) and the grass (30 cm) with the footprint (2.3 cm under static friction, 7.9 cm under the regularized law,
+# on the same drive).
+@pytest.mark.parametrize("strategy,grass_ratio,cm", [("chunks", 0.15, 3.0), ("single", 0.15, 3.0),
+                                                     ("multiple_shooting", 0.15, 3.0), ("curriculum", 0.25, 5.0)])
+def test_strategies_on_a_longer_drive(strategy, grass_ratio, cm):
+    """The labels see through the grass: on W_t's grass cells the fitted support is a small fraction of the lidar
+    map's error away from the truth, and over W_t within a few cm."""
     batch, robot = ft.synthetic_case(batch=1, grid=GridSpec(0.1, 64), duration=4.0, seed=2)
     res = fit_terrain(batch, robot, FitConfig(strategy=strategy, iterations=30))
     r = res.report[0]
-    assert r["truth_err_fit_cm"] < ratio * r["truth_err_lidar_cm"], r
+    truth = batch.truth_height[0]
+    grass = res.mask[0] & ((batch.hm_geom[0] - truth) > 0.15)  # the lidar sees the grass tops here
+    assert int(grass.sum()) > 40, "the drive's W_t should cross the vegetation patch"
+    fit_err = (res.height[0] - truth)[grass].abs().median()
+    lidar_err = (batch.hm_geom[0] - truth)[grass].abs().median()
+    assert float(fit_err) < grass_ratio * float(lidar_err), (float(fit_err), float(lidar_err), r)
+    assert r["truth_err_fit_cm"] < cm, r
     assert r["dx_after"] <= r["dx_before"], r

@@ -209,22 +209,13 @@ def _one_cell_wall_runs(robot_name):
     return _WALL_RUNS[robot_name]
 
 
-FACE_LEAN_LIFTS = ("husky at 2 m/s on the stiff contact (5000 s^-2, damping 20) rears up 51 deg at the 0.3 m face and "
-                   "ends beyond the wall with its CoG 0.11 m up (half the wall would be 0.15 m): the 84 deg face turns "
-                   "a tenth of the impact's horizontal force (3-4 kN, 7 M g) into lift (it rears up 39 deg even with no "
-                   "traction; with 88 deg faces this test passes), and its belly then slides over the 0.1 m thick wall "
-                   "9-13 cm inside it (BENCHMARKS.md, 'Tried on the one-cell wall')")
 WALL_CLIMBED_BY_FRICTION = ("a one-cell wall is a face only 84 deg steep (interpolation='cliff', the default), and the "
                             "kinematic tracks and wheels push along it whatever the load: marv's flat flipper tips get "
                             "onto the top of the 0.3 m wall at every speed and contact (front 0.2-0.7 m), tradr and husky "
                             "over it at 2 m/s or on the soft contact")
 
 
-@pytest.mark.parametrize("robot_name", [
-    "marv",
-    "tradr",
-    pytest.param("husky", marks=pytest.mark.xfail(strict=True, reason=FACE_LEAN_LIFTS)),
-])
+@pytest.mark.parametrize("robot_name", PRESETS)
 def test_no_preset_tunnels_through_or_is_thrown_by_a_one_cell_wall(robot_name):
     """No tunnelling: a robot that ends beyond a one-cell wall went over it (its CoG rose by at least
     half the wall's height while above the wall's footprint), never through it; and no robot is thrown
@@ -356,11 +347,6 @@ def _plane(slope, size=96, dtype=torch.float32):
     return (slope * X)[None]
 
 
-NO_STATIC_FRICTION = ("the default (regularized Coulomb) law creeps (|s| = 2 v_s atanh(tan θ / μ)); "
-                      "friction_model='stick' holds (tests/test_physics_friction.py)")
-
-
-@pytest.mark.xfail(strict=True, reason=NO_STATIC_FRICTION)
 def test_parked_at_half_the_friction_angle_stays_put():
     """tradr, zero controls, 10 s on a 15.5 deg slope with mu = 0.6 (friction angle 31 deg): creep < 1 cm."""
     r = mf.Robot.preset("tradr")
@@ -397,7 +383,6 @@ def test_slides_one_degree_above_the_friction_angle():
         f"1 deg above atan(mu): speed {v:.3f} m/s, frictional slide {_slide_speed(theta):.3f} m/s"
 
 
-@pytest.mark.xfail(strict=True, reason=NO_STATIC_FRICTION)
 def test_holds_one_degree_below_the_friction_angle():
     """mu = 0.6: 1 deg below atan(mu) the robot holds: over 3-4 s it moves at less than a tenth of the
     speed it slides at 1 deg above (the hold/slide threshold is atan(mu) within 1 deg)."""

@@ -193,3 +193,43 @@ def test_both_backends_agree_from_a_grazing_start():
     ker = mf.simulate(r, terrain, ctrl, backend="kernel", **STICK)
     assert float((ref.x - ker.x).abs().max()) < 1e-9
     assert float(ker.x[..., -1, 0].min()) > 0.5  # it drove
+
+
+@pytest.mark.parametrize("how", [dict(backend="kernel"), dict(backend="torch"), dict(method="fused"),
+                                 dict(method="adjoint")])
+def test_a_rollout_continued_from_its_final_state_continues_its_contacts(how):
+    """The bristles are part of the state: simulating 1.2 s and then 0.8 s from ``trajectory.final`` is the same
+    as 2 s in one call (every path; the adjoint's time grid rounds differently), while a restart with relaxed
+    friction (the pose and velocities only) is millimetres off. ``initial_state`` settles them on a slope."""
+    dt64 = torch.float64
+    robot = mf.Robot.preset("tradr").to(dt64)
+    g = torch.Generator().manual_seed(0)
+    rough = torch.nn.functional.interpolate(torch.randn(1, 1, 8, 8, generator=g, dtype=dt64), size=(48, 48),
+                                            mode="bilinear")[:, 0]
+    terrain = mf.Terrain(0.08 * rough + _slope(11.0, size=48, dtype=dt64), friction=0.7)
+    st = mf.physics.initial_state(robot, terrain, **STICK)
+    assert st.bristle is not None and st.bristle.shape == (1, robot.num_points, 3)
+    assert float(st.bristle.abs().max()) > 1e-3  # loaded: the friction carries the weight along the slope
+    ctrl = torch.zeros(1, 200, 2, dtype=dt64)
+    ctrl[:, 50:, 0], ctrl[:, 50:, 1] = 0.5, 0.4  # parked, then driving and turning
+    full = mf.simulate(robot, terrain, ctrl, state=st, **how, **STICK)
+    first = mf.simulate(robot, terrain, ctrl[:, :120], state=st, **how, **STICK)
+    assert first.final.bristle is not None and not first.final.bristle.requires_grad
+    rest = mf.simulate(robot, terrain, ctrl[:, 120:], state=first.final, **how, **STICK)
+    tol = 1e-5 if how.get("method") == "adjoint" else 1e-12
+    assert float((rest.x[:, -1] - full.x[:, -1]).abs().max()) < tol
+    fin = first.final
+    relaxed = mf.simulate(robot, terrain, ctrl[:, 120:], state=State(fin.x, fin.R, fin.v, fin.omega), **how, **STICK)
+    assert float((relaxed.x[:, -1] - full.x[:, -1]).abs().max()) > 1e-3
+    assert first.state(50).bristle is None  # only the last step's are kept
+
+
+def test_a_state_with_bristles_of_the_wrong_shape_is_refused():
+    robot, terrain = mf.Robot.preset("husky"), mf.Terrain.flat(size=32)
+    st = place_on_terrain(robot, terrain)
+    bad = State(st.x, st.R, st.v, st.omega, torch.zeros(1, robot.num_points + 1, 3))
+    with pytest.raises(mf.errors.ShapeError, match="state.bristle"):
+        mf.simulate(robot, terrain, torch.zeros(1, 5, 2), state=bad, **STICK)
+    nan = State(st.x, st.R, st.v, st.omega, torch.full((1, robot.num_points, 3), float("nan")))
+    with pytest.raises(mf.errors.NonFiniteError, match="state.bristle"):
+        mf.simulate(robot, terrain, torch.zeros(1, 5, 2), state=nan, **STICK)

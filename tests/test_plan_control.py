@@ -119,10 +119,13 @@ def test_pytorch_mppi_adapter_equals_simulate(robot, layout):
     assert torch.allclose(got.R, ref.final.R[0], atol=1e-5)
     assert torch.allclose(got.v, ref.final.v[0], atol=1e-4)
     assert torch.allclose(got.omega, ref.final.omega[0], atol=1e-4)
-    # step-dependent form dynamics(state, action, t) and two steps = one simulate of both
-    two = dyn(dyn(flat, action, 0), action, 1)
+    # step-dependent form dynamics(state, action, t): two steps = one simulate of both, when the friction has no
+    # memory the flat state would have to carry (static friction's bristles restart relaxed at each call)
+    memoryless = PhysicsDynamics(PhysicsModel(robot, terrain, friction_model="regularized"), action_dt=0.1,
+                                 layout=layout)
+    two = memoryless(memoryless(flat, action, 0), action, 1)
     ref2 = simulate(model.robot, terrain, action[None, :, None, :].expand(1, K, 2 * dyn.steps, 2), dt=model.sim_dt,
-                    state=State(st.x[None], st.R[None], st.v[None], st.omega[None]))
+                    state=State(st.x[None], st.R[None], st.v[None], st.omega[None]), friction_model="regularized")
     assert torch.allclose(flat_to_state(two, layout).x, ref2.final.x[0], atol=1e-4)
     # running cost: [K], larger when farther from the goal
     cost = TraversabilityRunningCost(goal=(2.0, 0.0), half_length=model.half_length, layout=layout)

@@ -45,7 +45,9 @@ def test_fit_recovers_mass_and_cog():
 
 def test_fit_recovers_mass_cog_and_inertia():
     robot, truth, terrain, c, times, x, R = _problem(duration=2.0)
-    res = fit_robot_parameters(robot, terrain, c, times, x, R, cfg=RobotFitConfig(iterations=40, lr=0.05))
+    # 80 iterations: through static friction (the default) the fit converges more slowly than through the
+    # regularized law (loss 10.1 -> 0.84 after 40 iterations, against 7.7 -> 0.03; BENCHMARKS.md)
+    res = fit_robot_parameters(robot, terrain, c, times, x, R, cfg=RobotFitConfig(iterations=80, lr=0.05))
     assert abs(float(res.mass) - float(truth.mass)) / float(truth.mass) < 0.10
     assert float(torch.linalg.vector_norm(res.cog - truth.cog)) < 0.5 * float(torch.linalg.vector_norm(robot.cog - truth.cog))
     # principal moments are what the drives identify (the principal axes only weakly, see docs/planning.md)

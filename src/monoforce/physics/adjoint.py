@@ -20,7 +20,7 @@ import torch
 
 from ..geometry import cross, orthonormalize
 from .contact import ContactModel
-from .inputs import Options, Rollout, world_row_offsets
+from .inputs import Options, Rollout, initial_bristles, world_row_offsets
 from .integrator import Body, point_motion, rigid_body_rates
 from .robot import flipper_pose
 from .state import Trajectory, assemble_trajectory, cog_state
@@ -86,8 +86,8 @@ def simulate_adjoint(robot, terrain, ro: Rollout, opt: Options) -> Trajectory:
         pts_fn = lambda k: body_frame(*flipper_pose(robot, fl[:, k]))  # noqa: E731
     xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     y0 = (xc0, vc0, R0.reshape(Rn, 9), w0)
-    if opt.stick:  # every bristle starts relaxed
-        y0 = y0 + (xc0.new_zeros(Rn, robot.num_points, 3),)
+    if opt.stick:  # the start's bristles (a constant of the call)
+        y0 = y0 + (initial_bristles(st0, Rn, robot.num_points, dtype, device),)
     h = dt / ro.n_sub
     func = _Dynamics(contact, body, u_all, pts_fn, world_off, dt, opt.external_force, T, h)
     params = [p for p in (contact.table.table, u_all, body.mass, body.J_inv, body.J, body.m_pts, cog, fl)
@@ -98,4 +98,4 @@ def simulate_adjoint(robot, terrain, ro: Rollout, opt: Options) -> Trajectory:
     xc, vc, Rf, w = (y[1:] for y in ys[:4])  # [T, R, ...]
     Rm = orthonormalize(Rf.view(T, Rn, 3, 3))
     return assemble_trajectory(cog, contact.half, list(xc), list(Rm), list(vc), list(w), [], [], st0, lead, T, dt,
-                               False)
+                               False, ys[4][-1] if opt.stick else None)

@@ -18,7 +18,7 @@ CLIFF_SLOPE_FULL = 2.5
 CLIFF_FACE_SLOPE = 10.0
 CLIFF_EDGE_ROUNDING = 0.01  # m: the half-width of the rounded shoulders at a face's foot and top edge
 INTERPOLATION = "cliff"  # simulate's default surface: bilinear, with faces at jumps (docs/physics.md, "Cliffs")
-FRICTION_MODEL = "regularized"  # simulate's default friction law (the paper's); "stick" is static friction (docs/physics.md)
+FRICTION_MODEL = "stick"  # simulate's default friction law: static friction (docs/physics.md); "regularized" is the paper's
 
 #: Order of the four corners of a cell (node offsets ``(di, dj)``) in every gathered corner table: the
 #: bilinear weights ``(1-a)(1-b), a(1-b), (1-a)b, ab`` (``contact.interpolate``) follow it, and so do the

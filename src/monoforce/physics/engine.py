@@ -18,7 +18,8 @@ from ..errors import ConfigError, UnstableTimeStepError
 from .constants import DEFAULT_SAFETY, FRICTION_MODEL, GRAVITY, INTERPOLATION, SLIP_EPS  # noqa: F401  (re-exported)
 from .contact import ContactModel, grid_coords, interpolate, terrain_forces  # noqa: F401
 from .fused_rollout import fused_rollout, fused_stable, fused_supported
-from .inputs import Options, Rollout, flipper_schedule, rollout_shape, simulate_args, world_row_offsets  # noqa: F401
+from .inputs import (Options, Rollout, flipper_schedule, initial_bristles, rollout_shape, simulate_args,  # noqa: F401
+                     world_row_offsets)
 from .integrator import Body, StepConfig, compiled, dynamics, full_step, kinematics  # noqa: F401
 from .placement import place_on_terrain, start_state  # noqa: F401
 from .robot import Robot, flipper_pose
@@ -174,8 +175,10 @@ def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle:
 
     ``settle=False``: geometric placement (:func:`place_on_terrain`, zero penetration, so the robot
     first sinks by its static sinkage). ``settle=True``: then simulate ``settle_time`` s with zero
-    controls and return the final pose with zero velocities (the robot rests at its static sinkage;
-    on a slope it may have crept a little, see docs/physics.md). Differentiable w.r.t. the terrain.
+    controls and return the final pose with zero velocities and, under static friction, the settled
+    bristles (the robot rests at its static sinkage, its friction already carrying its weight on a slope;
+    under the regularized law it may have crept a little, see docs/physics.md). Differentiable w.r.t. the
+    terrain (the bristles are not).
     ``interpolation`` and ``friction_model``: the surface and the friction law, as in :func:`simulate` (pass the
     ones the rollouts will use).
     """
@@ -187,8 +190,8 @@ def initial_state(robot: Robot, terrain: Terrain, x=0.0, y=0.0, yaw=0.0, settle:
     ctrl = torch.zeros(B, T, 2, dtype=terrain.dtype, device=terrain.device)
     traj = simulate(robot, terrain, ctrl, dt=dt, state=st, flippers=flippers, substeps="auto",
                     interpolation=interpolation, friction_model=friction_model)
-    fin = traj.final
-    return State(fin.x, fin.R, torch.zeros_like(fin.v), torch.zeros_like(fin.omega))
+    fin = traj.final  # at rest, its static friction keeps the load it settled with (the bristles)
+    return State(fin.x, fin.R, torch.zeros_like(fin.v), torch.zeros_like(fin.omega), fin.bristle)
 
 
 def _placement_flippers(robot: Robot, terrain: Terrain, state, fmode, fl, B: int, K: int):
@@ -221,10 +224,12 @@ def _run_kernel(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options) -> Tr
     Rn, T = ro.controls.shape[:2]
     pts, dirs = (None, None) if ro.fmode is None else flipper_pose(robot, ro.fl)  # [R, N, 3] or [R, T, N, 3]
     cog = robot.cog.to(terrain.dtype)
-    xc, vc, Rm, w, Ft = kernel.rollout(robot, terrain, ro.controls, ro.dt, *cog_state(ro.st0, cog, Rn), ro.n_sub,
-                                       ro.control_mode, ro.K, points=pts, drive_dirs=dirs, stick=opt.stick,
-                                       layer=opt.external_force, cliff=opt.cliff)
-    out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, ro.st0, ro.lead, T, ro.dt)
+    z0 = initial_bristles(ro.st0, Rn, robot.num_points, terrain.dtype, terrain.device) if opt.stick else None
+    xc, vc, Rm, w, Ft, zT = kernel.rollout(robot, terrain, ro.controls, ro.dt, *cog_state(ro.st0, cog, Rn), ro.n_sub,
+                                           ro.control_mode, ro.K, points=pts, drive_dirs=dirs, bristle=z0,
+                                           layer=opt.external_force, cliff=opt.cliff)
+    out = trajectory_from_cog(cog, 0.5 * terrain.size * terrain.resolution, xc, Rm, vc, w, ro.st0, ro.lead, T, ro.dt,
+                              zT)
     if opt.return_contacts:
         out.contact_force_total = Ft.reshape(*ro.lead, T, 3)
     return out
@@ -265,7 +270,7 @@ def _run_torch_engine(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options)
     # CoG state from the base_link state
     state = cog_state(ro.st0, cog, Rn)
     if opt.stick:
-        state = state + (torch.zeros(Rn, robot.num_points, 3, dtype=dtype, device=device),)
+        state = state + (initial_bristles(ro.st0, Rn, robot.num_points, dtype, device),)
     step = model.step
     xs, Rs, vs, ws, fs, qs = [], [], [], [], [], []
     hdt = ro.dt / ro.n_sub
@@ -288,5 +293,5 @@ def _run_torch_engine(robot: Robot, terrain: Terrain, ro: Rollout, opt: Options)
             fs.append(f)
             qs.append(q)
     return assemble_trajectory(cog, model.half, xs, Rs, vs, ws, fs, qs, ro.st0, ro.lead, T, ro.dt,
-                               opt.return_contacts)
+                               opt.return_contacts, state[4] if opt.stick else None)
 

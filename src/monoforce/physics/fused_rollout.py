@@ -44,7 +44,7 @@ import torch
 
 from .constants import FRICTION_MODEL, INTERPOLATION
 from .contact import corner_offsets, corner_rows, face_widths, node_table
-from .inputs import rollout_shape, world_row_offsets
+from .inputs import initial_bristles, rollout_shape, world_row_offsets
 from .integrator import Body, StepConfig, dynamics, kinematics
 from .placement import start_state
 from .stability import max_stable_dt
@@ -146,20 +146,22 @@ def _get(name: str, compile_: bool):
 
 # ----------------------------------------------------------------------------- the rollout function
 class _Rollout(torch.autograd.Function):
-    """``(static, compile_, table, u [T, R, N], xc0, vc0, R0, w0, pb, mass, J, J_inv)`` -> ``xc, vc [T, R, 3],
-    Rm [T, R, 3, 3], w [T, R, 3]`` (the states after each step). The tensors that get a gradient are
-    arguments of their own (autograd tracks only those); the constants come as one :class:`Static`."""
+    """``(static, compile_, table, u [T, R, N], xc0, vc0, R0, w0, pb, mass, J, J_inv, z0)`` -> ``xc, vc [T, R, 3],
+    Rm [T, R, 3, 3], w [T, R, 3]`` (the states after each step) and the bristles after the last step ``[R, N, 3]``
+    (``z0``: those at the start; both empty without static friction, and neither differentiated). The tensors
+    that get a gradient are arguments of their own (autograd tracks only those); the constants come as one
+    :class:`Static`."""
 
     @staticmethod
-    def forward(ctx, static: Static, compile_: bool, table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv):
+    def forward(ctx, static: Static, compile_: bool, table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, z0):
         step = _get("fwd", compile_)
         table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv = (
             t.detach() for t in (table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv))
         par = Params(pb, mass, J, J_inv)
         T = u.shape[0]
         state = (xc0, vc0, R0, w0)
-        if static.stick:  # every bristle starts relaxed
-            state = state + (xc0.new_zeros(xc0.shape[0], pb.shape[-2], 3),)
+        if static.stick:  # the start's bristles: a constant of this call (no cotangent)
+            state = state + (z0.detach(),)
         states, cells = [], []
         for k in range(T):
             with _fast_guards(compile_, k):
@@ -170,16 +172,20 @@ class _Rollout(torch.autograd.Function):
         # the bristles are saved as the backward's primals (the steps' starting states), not returned
         stacked = tuple(torch.stack(s) for s in zip(*states))
         out = stacked[:4]
+        zT = state[4] if static.stick else xc0.new_empty(0)
         ctx.static, ctx.compile_ = static, compile_
-        ctx.save_for_backward(table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, torch.stack(cells), *stacked)
-        return out
+        ctx.save_for_backward(table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, torch.stack(cells), *stacked,
+                              *((z0.detach(),) if static.stick else ()))
+        ctx.mark_non_differentiable(zT)
+        return out + (zT,)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, g_x, g_v, g_R, g_w):
+    def backward(ctx, g_x, g_v, g_R, g_w, g_zT):
         static, compile_ = ctx.static, ctx.compile_
         # detached: the compiled step then sees the same requires_grad flags at every step (no recompiles)
         (table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv, cells, *states) = (t.detach() for t in ctx.saved_tensors)
+        z0 = states.pop() if static.stick else None
         need = ctx.needs_input_grad  # (static, compile_, table, u, xc0, vc0, R0, w0, pb, mass, J, J_inv)
         want_params = any(need[8:12])
         par = Params(pb, mass, J, J_inv)
@@ -191,9 +197,9 @@ class _Rollout(torch.autograd.Function):
 
         g_out = [z(g, t).contiguous() for g, t in zip((g_x, g_v, g_R, g_w), states)]
         s0 = (xc0, vc0, R0, w0)
-        if static.stick:  # no loss reads the bristles; they start relaxed (no cotangent leaves the rollout)
+        if static.stick:  # no loss reads the bristles, and the start's are a constant
             g_out.append(torch.zeros_like(states[4]))
-            s0 = s0 + (torch.zeros_like(states[4][0]),)
+            s0 = s0 + (z0,)
         buf = torch.zeros_like(table) if need[2] else None  # ONE map-sized gradient for the whole rollout
         g_u = torch.empty_like(u) if need[3] else None
         acc_par = [torch.zeros_like(t) for t in par] if want_params else None
@@ -216,7 +222,7 @@ class _Rollout(torch.autograd.Function):
                     acc.add_(g)
         gp = acc_par if want_params else [None] * 4
         cx, cv, cR, cw = c[:4]
-        return (None, None, buf, g_u, cx, cv, cR, cw, gp[0], gp[1], gp[2], gp[3])
+        return (None, None, buf, g_u, cx, cv, cR, cw, gp[0], gp[1], gp[2], gp[3], None)
 
 
 # ----------------------------------------------------------------------------- entry points
@@ -264,8 +270,10 @@ def fused_rollout(robot: Robot, terrain: Terrain, controls, dt: float, state: St
     xc0, vc0, R0, w0 = cog_state(st0, cog, Rn)
     static = Static(robot.point_masses.to(dtype).detach(), robot.drive_dir.to(dtype).detach(), world_off,
                     StepConfig(float(robot.slip_scale), S, res, dt, cliff=cliff), friction_model == "stick")
-    X, V, Rt, W = _Rollout.apply(static, bool(compile_), table, u, xc0.contiguous(), vc0.contiguous(), R0.contiguous(),
-                                 w0.contiguous(), pb, mass, J, J_inv)
+    stick = friction_model == "stick"
+    z0 = initial_bristles(st0, Rn, robot.num_points, dtype, terrain.device) if stick else xc0.new_empty(0)
+    X, V, Rt, W, zT = _Rollout.apply(static, bool(compile_), table, u, xc0.contiguous(), vc0.contiguous(),
+                                     R0.contiguous(), w0.contiguous(), pb, mass, J, J_inv, z0)
     per_rollout = lambda Y: Y.transpose(0, 1)  # noqa: E731  [T, R, ...] -> [R, T, ...]
     return trajectory_from_cog(cog, 0.5 * S * res, per_rollout(X), per_rollout(Rt), per_rollout(V),
-                              per_rollout(W), st0, lead, T, dt)
+                              per_rollout(W), st0, lead, T, dt, zT if stick else None)

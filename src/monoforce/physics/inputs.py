@@ -97,7 +97,9 @@ def as_tensor(x, dtype, device):
     return x.to(dtype=dtype, device=device) if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=dtype, device=device)
 
 
-def broadcast_state(state: State, lead: tuple, dtype, device) -> State:
+def broadcast_state(state: State, lead: tuple, dtype, device, num_points: int | None = None) -> State:
+    """``state`` as the rollout shape ``lead`` in ``dtype`` on ``device``; its bristles (if any) must be
+    ``[..., num_points, 3]`` with the state's batch shape (checked when ``num_points`` is given)."""
     st = State(*(as_tensor(getattr(state, n), dtype, device) for n in ("x", "R", "v", "omega")))
     bs = tuple(st.x.shape[:-1])
     if st.R.shape[:-2] != st.x.shape[:-1] or st.v.shape != st.x.shape or st.omega.shape != st.x.shape:
@@ -107,16 +109,32 @@ def broadcast_state(state: State, lead: tuple, dtype, device) -> State:
         raise ShapeError(f"state.x must be [..., 3] and state.R [..., 3, 3], got {list(st.x.shape)}, {list(st.R.shape)}")
     for n in ("x", "R", "v", "omega"):
         check_finite(f"state.{n}", getattr(st, n))
+    z = getattr(state, "bristle", None)
+    if z is not None:  # the friction's memory: carried between calls, never differentiated across them
+        z = as_tensor(z, dtype, device).detach()
+        n = z.shape[-2] if z.dim() >= 2 else -1
+        if z.dim() < 2 or tuple(z.shape[:-2]) != bs or z.shape[-1] != 3 or (num_points is not None and n != num_points):
+            raise ShapeError(f"state.bristle must be [{', '.join(map(str, bs + (num_points or 'N',)))}, 3] (the "
+                             f"state's batch shape, one row per robot point), got {list(z.shape)}")
+        check_finite("state.bristle", z)
+        st = State(st.x, st.R, st.v, st.omega, z)
     if bs == lead:
         return st
     if len(bs) < len(lead) and lead[: len(bs)] == bs:  # [B] state for [B, K] controls
         extra = (1,) * (len(lead) - len(bs))
         st = State(st.x.reshape(*bs, *extra, 3), st.R.reshape(*bs, *extra, 3, 3), st.v.reshape(*bs, *extra, 3),
-                   st.omega.reshape(*bs, *extra, 3))
+                   st.omega.reshape(*bs, *extra, 3), None if z is None else z.reshape(*bs, *extra, *z.shape[-2:]))
     try:
         return st.expand(*lead)
     except RuntimeError:
         raise ShapeError(f"state batch shape {list(bs)} does not broadcast to the rollout shape {list(lead)}") from None
+
+
+def initial_bristles(st0: State, n_rollouts: int, num_points: int, dtype, device) -> torch.Tensor:
+    """The bristles ``[R, N, 3]`` m a static-friction rollout starts with: the state's, or relaxed (zeros)."""
+    if st0.bristle is None:
+        return torch.zeros(n_rollouts, num_points, 3, dtype=dtype, device=device)
+    return st0.bristle.reshape(n_rollouts, num_points, 3).contiguous()
 
 
 def flipper_schedule(robot: Robot, flippers, lead, T, dtype, device):

@@ -68,7 +68,8 @@ class _Args(ctypes.Structure):
                 + [(n, ctypes.c_void_p) for n in ("db", "g_db")]
                 + [("stick", ctypes.c_int64), ("Z", ctypes.c_void_p), ("layer", ctypes.c_void_p), ("layer_Bw", ctypes.c_int64)]
                 + [(n, ctypes.c_double) for n in ("layer_max_lift", "layer_floor", "layer_min_thickness")]
-                + [("cliff", ctypes.c_int64), ("cliff_round", ctypes.c_double)])
+                + [("cliff", ctypes.c_int64), ("cliff_round", ctypes.c_double)]
+                + [("Z0", ctypes.c_void_p), ("ZT", ctypes.c_void_p)])
 
 
 def _cpu_key() -> str:
@@ -339,12 +340,14 @@ def _ptr(t: torch.Tensor | None):
 class _Rollout(torch.autograd.Function):
     """``(table [Bw S S, 4], ctrl [R, T, C], A [C, N], xc0, vc0 [R, 3], R0 [R, 3, 3], w0 [R, 3], pb [N, 3],
     db [N, 3], m_pts [N], mass [], J, J_inv [3, 3])`` -> ``xc, vc [R, T, 3], R [R, T, 3, 3], w [R, T, 3]`` and
-    the total terrain force ``[R, T, 3]`` N during each step. With faces (``cliff``) the table is flattened and
+    the total terrain force ``[R, T, 3]`` N during each step, and with static friction the bristles after the
+    last step ``[R, N, 3]`` (else an empty tensor; no gradient: they are the next call's start, which the
+    reverse pass treats as a constant, ``bristle`` here). With faces (``cliff``) the table is flattened and
     followed by the cells' ramp widths ``[Bw S S, 2]``. ``pb`` are the points relative to the CoG and
     ``db`` their drive directions (body axes; both ``[R, N, 3]`` or ``[R, T, N, 3]`` with flippers)."""
 
     @staticmethod
-    def forward(ctx, cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, mass, J, J_inv):
+    def forward(ctx, cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, m_pts, mass, J, J_inv, bristle):
         S, K, Bw, res, dt, vs, n_sub, stick, layer, cliff = cfg
         if layer is not None and any(ctx.needs_input_grad):
             raise ConfigError("the kernel applies a PenetrableLayer in the forward pass only; with gradients "
@@ -361,15 +364,19 @@ class _Rollout(torch.autograd.Function):
         # static friction: the bristles at the start of every step, for the reverse pass (only if one follows)
         Z = torch.empty(R_, T, pb.shape[-2], 3, dtype=table.dtype) if stick and any(ctx.needs_input_grad) else None
         args.Z = _ptr(Z)
+        Z0 = None if bristle is None else bristle.detach().contiguous()
+        ZT = torch.empty(R_, pb.shape[-2], 3, dtype=table.dtype) if stick else torch.empty(0, dtype=table.dtype)
+        args.Z0, args.ZT = _ptr(Z0), (_ptr(ZT) if stick else None)
         _check(getattr(_load(), "mf_forward_" + _suffix(table.dtype))(ctypes.byref(args)))
         ctx.cfg = cfg
         ctx.mass = float(mass)
         ctx.save_for_backward(*ins, X, V, Rt, W, *(() if Z is None else (Z,)))
-        return X, V, Rt, W, Ft
+        ctx.mark_non_differentiable(ZT)
+        return X, V, Rt, W, Ft, ZT
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, gX, gV, gR, gW, gFt):
+    def backward(ctx, gX, gV, gR, gW, gFt, gZT):
         cfg = ctx.cfg
         saved = ctx.saved_tensors
         ins, (X, V, Rt, W), Z = list(saved[:12]), saved[12:16], (saved[16] if len(saved) > 16 else None)
@@ -402,7 +409,7 @@ class _Rollout(torch.autograd.Function):
         pick = lambda i, t: t if need[i] else None  # noqa: E731
         return (None, pick(1, g["g_table"]), pick(2, g["g_ctrl"]), None, pick(4, g["g_xc0"]), pick(5, g["g_vc0"]),
                 pick(6, g["g_R0"]), pick(7, g["g_w0"]), pick(8, g["g_pb"]), pick(9, g["g_db"]),
-                pick(10, g["g_m_pts"]), pick(11, g["g_mass"]), pick(12, g["g_J"]), pick(13, g["g_Jinv"]))
+                pick(10, g["g_m_pts"]), pick(11, g["g_mass"]), pick(12, g["g_J"]), pick(13, g["g_Jinv"]), None)
 
 
 def _check(code: int) -> None:
@@ -441,17 +448,18 @@ def _args(cfg, ins, mass: float, R_: int, T: int, C: int, N: int) -> _Args:
 
 
 def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, control_mode: str, K: int, points=None,
-            drive_dirs=None, stick: bool = False, layer=None, cliff: bool = False):
+            drive_dirs=None, bristle=None, layer=None, cliff: bool = False):
     """Run the kernel. ``ctrl [R, T, C]``, CoG state ``xc0, vc0 [R, 3]`` m, m/s, ``R0 [R, 3, 3]``,
     ``w0 [R, 3]`` rad/s (R = B K rollouts, rollout ``r`` on world ``r // K``, or all on world 0 when the
     terrain batch is 1); ``dt`` s per output step, ``n_sub`` sub-steps each. ``points``: body points
     (base_link frame, m) when flippers move them: ``[R, N, 3]`` constant or ``[R, T, N, 3]`` per step;
     None = ``robot.points``; ``drive_dirs`` their drive directions in the same layout (None =
-    ``robot.drive_dir``). ``stick``: static friction; ``cliff``: ``interpolation="cliff"``; ``layer``: a
-    PenetrableLayer (forward only).
+    ``robot.drive_dir``). ``bristle``: static friction, starting from these bristles ``[R, N, 3]`` m (None:
+    the regularized law); ``cliff``: ``interpolation="cliff"``; ``layer``: a PenetrableLayer (forward only).
 
-    Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``, and
-    ``F [R, T, 3]`` N, the sum of the terrain forces on all points during each step (its last sub-step).
+    Returns the CoG states after each step: ``xc, vc [R, T, 3]``, ``R [R, T, 3, 3]``, ``w [R, T, 3]``,
+    ``F [R, T, 3]`` N, the sum of the terrain forces on all points during each step (its last sub-step), and
+    the bristles after the last step ``[R, N, 3]`` m (None without static friction).
     """
     from .contact import face_widths
     from .lookup import corner_table
@@ -470,7 +478,9 @@ def rollout(robot, terrain, ctrl, dt: float, xc0, vc0, R0, w0, n_sub: int, contr
     J = robot.inertia.to(dtype)
     lay = None if layer is None else (layer.node_table(dtype).contiguous(), layer.batch_size, layer.max_lift,
                                       layer.floor, layer.min_thickness)
+    stick = bristle is not None
     cfg = (S, int(K), terrain.batch_size, float(terrain.resolution), float(dt), float(robot.slip_scale), int(n_sub),
-           bool(stick), lay, bool(cliff))
-    return _Rollout.apply(cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, robot.point_masses.to(dtype),
-                          robot.mass.to(dtype), J, torch.linalg.inv(J))
+           stick, lay, bool(cliff))
+    *out, zT = _Rollout.apply(cfg, table, ctrl, A, xc0, vc0, R0, w0, pb, db, robot.point_masses.to(dtype),
+                              robot.mass.to(dtype), J, torch.linalg.inv(J), bristle)
+    return (*out, zT if stick else None)

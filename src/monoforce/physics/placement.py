@@ -75,4 +75,4 @@ def start_state(robot: Robot, terrain: Terrain, state, lead: tuple, flippers=Non
         return broadcast_state(st0, lead, dtype, device)
     if not isinstance(state, State):
         raise ConfigError(f"state must be a monoforce.physics.State or None, got {type(state).__name__}")
-    return broadcast_state(state, lead, dtype, device)
+    return broadcast_state(state, lead, dtype, device, robot.num_points)

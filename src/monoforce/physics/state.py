@@ -18,31 +18,41 @@ class State:
         R: ``[..., 3, 3]`` rotation body -> map (``p_map = R p_body + x``).
         v: ``[..., 3]`` m/s, velocity of the base_link origin (map frame).
         omega: ``[..., 3]`` rad/s, angular velocity (map frame).
+        bristle: ``[..., N, 3]`` m or None: under static friction (``friction_model="stick"``) the tangential
+            deflection of each robot point's contact (map frame), the friction's memory; None = all relaxed
+            (as after placement). :attr:`Trajectory.final` carries it, so a rollout continued from its final
+            state continues the same contacts; it gets no gradient across calls.
     """
 
     x: torch.Tensor
     R: torch.Tensor
     v: torch.Tensor
     omega: torch.Tensor
+    bristle: Optional[torch.Tensor] = None
 
     @property
     def batch_shape(self) -> torch.Size:
         return self.x.shape[:-1]
 
+    def _with(self, fn, fn_bristle=None) -> "State":
+        z = self.bristle
+        return State(fn(self.x), fn(self.R), fn(self.v), fn(self.omega),
+                     None if z is None else (fn_bristle or fn)(z))
+
     def to(self, *args, **kwargs) -> "State":
-        return State(self.x.to(*args, **kwargs), self.R.to(*args, **kwargs), self.v.to(*args, **kwargs),
-                     self.omega.to(*args, **kwargs))
+        return self._with(lambda t: t.to(*args, **kwargs))
 
     def detach(self) -> "State":
-        return State(self.x.detach(), self.R.detach(), self.v.detach(), self.omega.detach())
+        return self._with(torch.Tensor.detach)
 
     def __getitem__(self, index) -> "State":
-        return State(self.x[index], self.R[index], self.v[index], self.omega[index])
+        return self._with(lambda t: t[index])
 
     def expand(self, *shape) -> "State":
         shape = tuple(shape)
+        z = self.bristle
         return State(self.x.expand(*shape, 3), self.R.expand(*shape, 3, 3), self.v.expand(*shape, 3),
-                     self.omega.expand(*shape, 3))
+                     self.omega.expand(*shape, 3), None if z is None else z.expand(*shape, *z.shape[-2:]))
 
     @staticmethod
     def at_rest(x, R=None, dtype=torch.float32, device=None) -> "State":
@@ -68,6 +78,8 @@ class Trajectory:
             or ``"total"``), or None.
         initial: the :class:`State` at t = 0.
         dt: s.
+        final_bristle: ``[..., N, 3]`` m, the bristles after the last step under static friction, else None
+            (part of :attr:`final`; detached).
     """
 
     t: torch.Tensor
@@ -82,14 +94,18 @@ class Trajectory:
     points: Optional[torch.Tensor] = None  # [..., T, N, 3] m world points where contact_forces[k] act
     # (the points at the start of step k, i.e. of the state after step k - 1)
     contact_force_total: Optional[torch.Tensor] = None  # [..., T, 3] N, contact_forces summed over the points
+    final_bristle: Optional[torch.Tensor] = None
 
     @property
     def final(self) -> State:
-        return State(self.x[..., -1, :], self.R[..., -1, :, :], self.v[..., -1, :], self.omega[..., -1, :])
+        return self.state(-1)
 
     def state(self, k: int) -> State:
-        """State after step ``k`` (``k = -1`` is the last)."""
-        return State(self.x[..., k, :], self.R[..., k, :, :], self.v[..., k, :], self.omega[..., k, :])
+        """State after step ``k`` (``k = -1`` is the last); only the last one carries the bristles (the others
+        are not kept), so a rollout continued from an earlier step starts with relaxed friction."""
+        last = k in (-1, self.x.shape[-2] - 1)
+        return State(self.x[..., k, :], self.R[..., k, :, :], self.v[..., k, :], self.omega[..., k, :],
+                     self.final_bristle if last else None)
 
     def interpolate(self, times) -> tuple[torch.Tensor, torch.Tensor]:
         """Pose at arbitrary times, using the initial state at t = 0.
@@ -141,23 +157,27 @@ def cog_state(st0: State, cog: torch.Tensor, Rn: int):
     return x0 + rc, v0 + cross(w0, rc), R0, w0
 
 
-def trajectory_from_cog(cog, half, xc, Rm, vc, w, st0, lead, T, dt) -> Trajectory:
+def trajectory_from_cog(cog, half, xc, Rm, vc, w, st0, lead, T, dt, bristle=None) -> Trajectory:
     """CoG states ``xc, vc, w [R, T, 3]``, ``Rm [R, T, 3, 3]`` of a robot with its CoG at ``cog [3]`` m (body
-    axes), on a map of half-width ``half`` m -> the base_link :class:`Trajectory`."""
+    axes), on a map of half-width ``half`` m, and the final bristles ``[R, N, 3]`` m (or None) -> the base_link
+    :class:`Trajectory`."""
     rc = (Rm @ cog.unsqueeze(-1)).squeeze(-1)
     xb = xc - rc
     vb = vc - cross(w, rc)
     left = (xc[..., 0].abs() >= half) | (xc[..., 1].abs() >= half)
     t = torch.arange(1, T + 1, dtype=xb.dtype, device=xb.device) * dt
     return Trajectory(t=t, x=xb.reshape(*lead, T, 3), R=Rm.reshape(*lead, T, 3, 3), v=vb.reshape(*lead, T, 3),
-                      omega=w.reshape(*lead, T, 3), left_map=left.reshape(*lead, T), initial=st0, dt=dt)
+                      omega=w.reshape(*lead, T, 3), left_map=left.reshape(*lead, T), initial=st0, dt=dt,
+                      final_bristle=None if bristle is None else bristle.detach().reshape(*lead, *bristle.shape[-2:]))
 
 
-def assemble_trajectory(cog, half, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_contacts) -> Trajectory:
-    """Per-step lists of CoG states ``[R, 3]`` / ``[R, 3, 3]`` (and contact forces ``fs``, points ``qs``) ->
-    the base_link :class:`Trajectory` with ``contact_forces`` / ``contact_force_total`` as requested."""
+def assemble_trajectory(cog, half, xs, Rs, vs, ws, fs, qs, st0, lead, T, dt, return_contacts,
+                        bristle=None) -> Trajectory:
+    """Per-step lists of CoG states ``[R, 3]`` / ``[R, 3, 3]`` (and contact forces ``fs``, points ``qs``; the
+    final bristles ``[R, N, 3]`` or None) -> the base_link :class:`Trajectory` with ``contact_forces`` /
+    ``contact_force_total`` as requested."""
     out = trajectory_from_cog(cog, half, torch.stack(xs, 1), torch.stack(Rs, 1), torch.stack(vs, 1),
-                              torch.stack(ws, 1), st0, lead, T, dt)
+                              torch.stack(ws, 1), st0, lead, T, dt, bristle)
     if return_contacts == "total":
         out.contact_force_total = torch.stack(fs, 1).reshape(*lead, T, 3)
     elif return_contacts:

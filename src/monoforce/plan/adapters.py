@@ -21,7 +21,11 @@ physics steps) of constant action ``(v m/s, omega rad/s)`` for all K states in
 one batched ``simulate`` call (state batch ``[1, K]`` on the shared map).
 pytorch_mppi's loop is sequential in the horizon, so each call restarts the
 engine (one ``simulate`` per step); :class:`monoforce.plan.MPPI` is faster
-because it simulates whole sequences in one call.
+because it simulates whole sequences in one call. The flat state has no room
+for static friction's per-point bristles (``State.bristle``), so each call
+starts with relaxed friction: chained calls differ from one long rollout by
+the friction's re-loading at each call (millimetres per call while turning;
+none with ``friction_model="regularized"`` in the model's ``simulate_kwargs``).
 """
 from __future__ import annotations
 

@@ -42,8 +42,9 @@ class Rollout(Trajectory):
         if isinstance(k, int):
             k = slice(k, k + 1)
         fr = None if self.force_ratio is None else self.force_ratio[k]
+        zT = None if self.final_bristle is None else self.final_bristle[k]
         return Rollout(t=self.t, x=self.x[k], R=self.R[k], v=self.v[k], omega=self.omega[k], left_map=self.left_map[k],
-                       initial=self.initial[k], dt=self.dt, force_ratio=fr)
+                       initial=self.initial[k], dt=self.dt, final_bristle=zT, force_ratio=fr)
 
 
 def reduced_robot(robot, n_points: int = 48):
@@ -150,12 +151,14 @@ class PhysicsModel:
 
     @staticmethod
     def cat_states(states: list, repeat: int = 1):
-        """Concatenate States of batch ``[n_i]`` into ``[sum n_i * repeat]`` (each repeated ``repeat`` times in a row)."""
+        """Concatenate States of batch ``[n_i]`` into ``[sum n_i * repeat]`` (each repeated ``repeat`` times in a row);
+        the bristles too when every state has them (else all start relaxed)."""
         from ..physics import State
 
-        cat = lambda n: torch.cat([getattr(s, n).reshape(-1, *getattr(s, n).shape[-(1 if n != "R" else 2):]) for s in states], 0)  # noqa: E731
-        fields = {n: cat(n).repeat_interleave(repeat, 0) for n in ("x", "R", "v", "omega")}
-        return State(**fields)
+        names = ["x", "R", "v", "omega"] + (["bristle"] if all(s.bristle is not None for s in states) else [])
+        trail = {"x": 1, "R": 2, "v": 1, "omega": 1, "bristle": 2}
+        cat = lambda n: torch.cat([getattr(s, n).reshape(-1, *getattr(s, n).shape[-trail[n]:]) for s in states], 0)  # noqa: E731
+        return State(**{n: cat(n).repeat_interleave(repeat, 0) for n in names})
 
     @staticmethod
     def index_state(state, k: int):
@@ -201,17 +204,24 @@ class PhysicsModel:
 
     def rollout_controls(self, state, controls: torch.Tensor, contact_forces: bool = False,
                          requires_grad: bool = False) -> Rollout:
-        """Simulate per-step controls ``[K, T, 2]`` at ``sim_dt`` from ``state`` (batch 1 or K)."""
+        """Simulate per-step controls ``[K, T, 2]`` at ``sim_dt`` from ``state`` (batch 1 or K). The state's
+        static-friction bristles are used when they are this model's robot's (one per point), else the
+        rollouts start with relaxed friction (e.g. from the state of a robot with all its points)."""
         from ..physics import State, simulate
 
         K = controls.shape[0]
         bs = tuple(state.x.shape[:-1])
         n = int(torch.Size(bs).numel())
+        z = getattr(state, "bristle", None)
+        N = self.robot.num_points
+        if z is not None and z.shape[-2] != N:
+            z = None
         if n == K and K > 1:
             st = State(state.x.reshape(1, K, 3), state.R.reshape(1, K, 3, 3), state.v.reshape(1, K, 3),
-                       state.omega.reshape(1, K, 3))
+                       state.omega.reshape(1, K, 3), None if z is None else z.reshape(1, K, N, 3))
         elif n == 1:
-            st = State(state.x.reshape(1, 3), state.R.reshape(1, 3, 3), state.v.reshape(1, 3), state.omega.reshape(1, 3))
+            st = State(state.x.reshape(1, 3), state.R.reshape(1, 3, 3), state.v.reshape(1, 3), state.omega.reshape(1, 3),
+                       None if z is None else z.reshape(1, N, 3))
         else:
             raise ShapeError(f"state batch must be 1 or K = {K}, got {list(bs)}")
         ctx = torch.enable_grad() if requires_grad else torch.no_grad()
@@ -224,8 +234,9 @@ class PhysicsModel:
             total = traj.contact_force_total[0]  # [K, T, 3] N
             ratio = torch.linalg.vector_norm(total, dim=-1) / (self.robot.mass.to(total) * GRAVITY)
         initial = st[0] if n == K and K > 1 else st.expand(K)
+        zT = None if traj.final_bristle is None else traj.final_bristle[0]
         return Rollout(t=traj.t, x=traj.x[0], R=traj.R[0], v=traj.v[0], omega=traj.omega[0], left_map=traj.left_map[0],
-                       initial=initial, dt=self.sim_dt, force_ratio=ratio)
+                       initial=initial, dt=self.sim_dt, final_bristle=zT, force_ratio=ratio)
 
     def rpy(self, rollout: Rollout) -> torch.Tensor:
         """``[K, T, 3]`` roll, pitch, yaw (rad)."""

@@ -82,6 +82,10 @@ typedef struct {
     /* interpolation='cliff' (physics/contact.py cliff_widths, cliff_coords; constants.py CLIFF_*): 0 = bilinear */
     int64_t cliff;
     double cliff_round;
+    /* static friction carried between calls: [R, N, 3] bristles at the start (NULL: relaxed) and after the
+     * last step (NULL: not wanted); the reverse pass gives the start ones no cotangent */
+    const void *Z0;
+    void *ZT;
 } mf_args;
 
 typedef struct {
@@ -613,7 +617,10 @@ static void *forward_worker(void *arg) {
         wk->layer = p->layer ? (const real *)p->layer + (p->layer_Bw == 1 ? 0 : r / p->K) * p->S * p->S * 4 : NULL;
         state_t s, o;
         load_state(p, r, &s);
-        if (p->stick) memset(wk->z, 0, sizeof(real) * 3 * p->N); /* bristles start relaxed */
+        if (p->stick) {
+            if (p->Z0) memcpy(wk->z, (const real *)p->Z0 + 3 * p->N * r, sizeof(real) * 3 * p->N);
+            else memset(wk->z, 0, sizeof(real) * 3 * p->N); /* bristles start relaxed */
+        }
         for (int64_t k = 0; k < T; k++) {
             track_speeds(p, r, k, u);
             if (points_vary(p)) load_points(wk, r, k);
@@ -632,6 +639,7 @@ static void *forward_worker(void *arg) {
             memcpy((real *)p->Rt + 9 * (r * T + k), s.R, 9 * sizeof(real));
             memcpy((real *)p->W + 3 * (r * T + k), s.w, 3 * sizeof(real));
         }
+        if (p->stick && p->ZT) memcpy((real *)p->ZT + 3 * p->N * r, wk->z, sizeof(real) * 3 * p->N);
     }
     return NULL;
 }
