@@ -210,9 +210,11 @@ def _one_cell_wall_runs(robot_name):
 
 
 WALL_CLIMBED_BY_FRICTION = ("a one-cell wall is a face only 84 deg steep (interpolation='cliff', the default), and the "
-                            "kinematic tracks and wheels push along it whatever the load: marv's flat flipper tips get "
-                            "onto the top of the 0.3 m wall at every speed and contact (front 0.2-0.7 m), tradr and husky "
-                            "over it at 2 m/s or on the soft contact")
+                            "kinematic tracks and wheels push along it whatever the load; with static friction (the "
+                            "default) a contact on the face holds up to mu N: all at 0.3 m, marv's flat flipper tips get "
+                            "onto its top in 4 of 9 cases (2 m/s on every contact, 1 m/s on the soft one), tradr over it "
+                            "in 4 (the soft contact at any speed, the stiff one at 2 m/s), husky's front wheels in 6 (the "
+                            "default contact at 1-2 m/s, the soft one at any speed, the stiff one at 2 m/s)")
 
 
 @pytest.mark.parametrize("robot_name", PRESETS)

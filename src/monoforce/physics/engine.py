@@ -82,9 +82,10 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
             ``control_mode="twist"``: C = 2, ``(v m/s, ω rad/s)``; ``"tracks"``: C = P part speeds m/s.
             Control k is held during step k.
         dt: s, time step (output sampling).
-        state: initial :class:`State` (base_link pose/velocity) with batch ``[B]``, ``[B, K]`` or
-            broadcastable; None = at rest on the terrain at the origin heading +x (geometric
-            placement, :func:`place_on_terrain`).
+        state: initial :class:`State` (base_link pose/velocity, and under static friction optionally the
+            bristles ``[..., N, 3]``, e.g. a previous call's ``Trajectory.final``) with batch ``[B]``, ``[B, K]``
+            or broadcastable; None = at rest on the terrain at the origin heading +x (geometric
+            placement, :func:`place_on_terrain`, relaxed friction).
         flippers: rad (positive raises the tip), ``[F]``, ``[B, F]``, ``[B, K, F]`` (constant) or
             ``[B, T, F]`` / ``[B, K, T, F]`` (per step). Robots with flippers default to 0.
         method: ``"euler"`` (semi-implicit, fixed step, default), ``"adjoint"`` (torchdiffeq
@@ -109,10 +110,10 @@ def simulate(robot: Robot, terrain: Terrain, controls, dt: float = 0.01, state: 
         normal_model: ``"normal"`` (force along the surface normal, default) or ``"vertical"``.
         safety: fraction of the explicit stability limit allowed (see :func:`max_stable_dt`).
         compile: run the torch engine's step through ``torch.compile`` (warm-up cost; see BENCHMARKS.md).
-        friction_model: ``"regularized"`` (default, the paper's: a regularized Coulomb law, smooth in the
-            slip, but a parked robot creeps) or ``"stick"`` (static friction: a tangential spring-damper per
-            contact capped at μN, so a robot below the friction angle stays put; both backends, not
-            ``method="adjoint"``; ``method="fused"`` runs it on the Euler engine).
+        friction_model: ``"stick"`` (default: static friction, a tangential spring-damper per contact capped
+            at μN, so a robot below the friction angle stays put; its per-point deflections are
+            ``State.bristle``, carried by ``Trajectory.final``; every method and backend) or ``"regularized"``
+            (the paper's regularized Coulomb law, smooth in the slip, but a parked robot creeps).
         backend: how ``method="euler"`` is computed — ``"auto"`` (default): the compiled C rollout kernel
             (:mod:`monoforce.physics.kernel`, forward and hand-derived reverse pass, parallel over
             rollouts) when the call is on the CPU and uses only what it supports, else the torch engine;

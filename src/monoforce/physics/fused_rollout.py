@@ -169,7 +169,7 @@ class _Rollout(torch.autograd.Function):
             state = tuple(state)
             cells.append(cell)
             states.append(state)
-        # the bristles are saved as the backward's primals (the steps' starting states), not returned
+        # every step's bristles are saved as the backward's primals; only the last ones are returned
         stacked = tuple(torch.stack(s) for s in zip(*states))
         out = stacked[:4]
         zT = state[4] if static.stick else xc0.new_empty(0)
