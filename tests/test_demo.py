@@ -125,12 +125,13 @@ def test_the_demo_model_options_reach_every_image_model(tmp_path, monkeypatch):
     data = {(scene, split): [tmp_path / f"{scene}-{split}" / "s0"] for scene in ("rigid", "vegetation")
             for split in ("train", "val")}
     cfg = DemoConfig(feature_stride=8, lift_upsample=2, depth_step=0.25, depth_point_channels=True,
-                     ground_depth_prior=True, traj_weight=0.5, freeze_backbone=False, trunk_lr_scale=0.2)
+                     ground_depth_prior=True, traj_weight=0.5, freeze_backbone=False, trunk_lr_scale=0.2, bev_stride=2)
     for name in ("monoforce", "lss_geom", "monoforce_no_geom"):
         train_variant(cfg, name, data, tmp_path / "runs", 0, lambda m: None)
     enc = [c["model"]["encoder"] for c in seen]
     assert [(e["feature_stride"], e["lift_upsample"], e["depth_step"], e["depth_point_channels"],
-             e["ground_depth_prior"], e["freeze_backbone"]) for e in enc] == [(8, 2, 0.25, True, True, False)] * 3
+             e["ground_depth_prior"], e["freeze_backbone"], e["bev_stride"]) for e in enc] == \
+        [(8, 2, 0.25, True, True, False, 2)] * 3
     # L_tau for the models that learn H_t (LSS learns the geometry only); the trunk's rate; no cache for a trained trunk
     assert [c["loss"]["traj_weight"] for c in seen] == [0.5, 0.0, 0.5]
     assert {c["optim"]["trunk_lr_scale"] for c in seen} == {0.2} and not any(c["data"]["feature_cache"] for c in seen)

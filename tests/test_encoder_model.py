@@ -14,6 +14,7 @@ from monoforce.encoder import (
     augment_images,
     efficientnet_lite0_weights_path,
 )
+from monoforce.encoder.splat import splat_geometry
 from monoforce.errors import ConfigError, ShapeError
 
 from test_encoder_splat import rig
@@ -373,3 +374,40 @@ def test_stride_8_predicts_a_depth_distribution_per_8_pixels():
         s8(None, K, dist, T, trunk_features=s16.trunk_features(images))
     with pytest.raises(ShapeError, match=r"trunk_features\[0\]"):
         s8(None, K, dist, T, trunk_features=(maps[1], maps[1], maps[2]))
+
+
+def test_a_coarser_bev_grid_splats_the_same_mass_and_predicts_on_the_physics_grid():
+    """bev_stride = 2: the splat on 2x2-cell blocks holds exactly the mass of the fine splat's blocks (same rays,
+    same depths), the index and cumsum paths agree, the outputs stay on the physics grid, the checkpoint keeps the
+    stride, and a stride that does not divide the grid is a named error."""
+    images, K, dist, T = inputs(2)
+    fine = build_encoder(tiny_config()).eval()
+    coarse = build_encoder(tiny_config(bev_stride=2)).eval()
+    assert coarse.bev_grid.size == 16 and coarse.bev_grid.resolution == pytest.approx(0.4)
+    assert coarse.bev_grid.half_length == pytest.approx(fine.grid.half_length)
+    with torch.no_grad():
+        a = fine(images, K, dist, T, return_aux=True)
+        b = coarse(images, K, dist, T, return_aux=True)
+        c = coarse(images, K, dist, T, return_aux=True, splat_method="cumsum")
+    assert b["bev_mass"].shape == (2, 1, 16, 16)
+    blocks = a["bev_mass"].reshape(2, 1, 16, 2, 16, 2).sum((-1, -3))
+    # the two encoders' depth heads differ (separately initialised): splat the fine model's depth distributions
+    # with the coarse model's index
+    with torch.no_grad():
+        depth, _ = fine.encode_images(images)
+        g_coarse = splat_geometry(depth, coarse.build_splat_index(K, dist, T))
+    torch.testing.assert_close(g_coarse[:, :, 0], blocks, rtol=1e-5, atol=1e-5)
+    assert float(blocks.sum()) > 10.0  # rays land on the map
+    for k in OUTPUT_KEYS:
+        torch.testing.assert_close(b[k], c[k], rtol=1e-4, atol=1e-4)
+    check_outputs(b, coarse, 2, 32)
+    again = TerrainEncoder.from_checkpoint(coarse.checkpoint()).eval()
+    assert again.config.bev_stride == 2
+    with torch.no_grad():
+        d = again(images, K, dist, T)
+    for k in OUTPUT_KEYS:
+        assert torch.equal(b[k], d[k]), k
+    with pytest.raises(ConfigError, match="bev_stride"):
+        tiny_config(bev_stride=3)
+    with pytest.raises(ConfigError, match="bev_stride"):
+        tiny_config(bev_stride=4, grid_size=24)

@@ -97,7 +97,13 @@ class EncoderConfig:
         z_bins: vertical bins of the splat volume; each is stacked into BEV channels.
 
     BEV network and heads
-        bev_width: channels of the BEV U-Net at full resolution (x2, x4 at 1/2, 1/4).
+        bev_stride: physics-grid cells per BEV cell along each axis (1, 2 or 4): the splat and the U-Net
+            run on ``GridSpec(bev_stride * grid_resolution, grid_size / bev_stride)`` (the same extent), and
+            the U-Net's features are upsampled bilinearly to the physics grid for the heads, which predict
+            every map at ``grid_resolution``. **[choice]** 1 (default; the shipped model's). 2 makes the
+            U-Net about 3x cheaper (its full-resolution level dominates a training step), for a BEV whose
+            detail the images at 3-10 m do not resolve anyway (BENCHMARKS.md).
+        bev_width: channels of the BEV U-Net at its full resolution (x2, x4 at 1/2, 1/4).
         head_width: hidden channels of each output head.
         property_ranges: ``{"stiffness": (lo, hi), "damping": ..., "friction": ...}``, the physical
             range each property head maps into; required to build a :class:`TerrainEncoder`
@@ -145,6 +151,7 @@ class EncoderConfig:
     z_max: float = 2.0
     z_bins: int = 1
 
+    bev_stride: int = 1
     bev_width: int = 32
     head_width: int = 32
     property_ranges: dict | None = None
@@ -198,6 +205,11 @@ class EncoderConfig:
                 f"got ({self.depth_min}, {self.depth_max}, {self.depth_step})")
         if not self.z_min < self.z_max or self.z_bins < 1:
             raise ConfigError(f"EncoderConfig needs z_min < z_max and z_bins >= 1, got ({self.z_min}, {self.z_max}, {self.z_bins})")
+        if int(self.bev_stride) not in (1, 2, 4) or self.grid_size % (4 * int(self.bev_stride)):
+            raise ConfigError(f"EncoderConfig.bev_stride must be 1, 2 or 4 with grid_size divisible by 4 x bev_stride "
+                              f"(the U-Net halves the BEV grid twice), got bev_stride {self.bev_stride} and grid_size "
+                              f"{self.grid_size}")
+        self.bev_stride = int(self.bev_stride)
         for name in ("fuse_channels", "feature_channels", "bev_width", "head_width"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"EncoderConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -208,8 +220,15 @@ class EncoderConfig:
 
     @property
     def grid(self) -> GridSpec:
-        """The BEV grid, identical to the physics grid."""
+        """The output grid, identical to the physics grid."""
         return GridSpec(resolution=self.grid_resolution, size=self.grid_size)
+
+    @property
+    def bev_grid(self) -> GridSpec:
+        """The grid the splat and the BEV U-Net run on: the output grid's extent in cells ``bev_stride`` times
+        as large (cell ``k`` covers output cells ``bev_stride k ... bev_stride (k + 1) - 1`` along each axis)."""
+        s = self.bev_stride
+        return GridSpec(resolution=self.grid_resolution * s, size=self.grid_size // s)
 
     @property
     def num_depth_bins(self) -> int:

@@ -5,6 +5,7 @@ from collections import OrderedDict
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ..errors import ShapeError
 from ..utils.checks import check_shape
@@ -30,9 +31,11 @@ class TerrainEncoder(nn.Module):
        and features ``[B, N, C, fh, fw]``;
     3. lift: frustum ``[D, fh, fw, 3]`` -> map frame ``[B, N, D, fh, fw, 3]`` (intrinsics, plumb_bob
        distortion, cam_to_map, post_rot/post_tran) -> :class:`SplatIndex` (cached);
-    4. splat: ``[B, Z, C, S, S]`` depth-weighted features plus ``[B, Z, 2, S, S]`` (depth mass,
-       expected height = sum(p z) / sum(p), m), stacked into ``[B, Z*(C+2), S, S]``;
-    5. :class:`BEVNet` -> ``[B, bev_width, S, S]``; :class:`TerrainHeads` -> output dict.
+    4. splat on the BEV grid (``config.bev_grid``: S' = S / ``bev_stride`` cells): ``[B, Z, C, S', S']``
+       depth-weighted features plus ``[B, Z, 2, S', S']`` (depth mass, expected height = sum(p z) / sum(p),
+       m), stacked into ``[B, Z*(C+2), S', S']``;
+    5. :class:`BEVNet` -> ``[B, bev_width, S', S']`` (bilinearly upsampled to ``S x S`` when
+       ``bev_stride > 1``); :class:`TerrainHeads` -> output dict on the physics grid.
 
     Args:
         config: :class:`EncoderConfig` (defaults run on a CPU).
@@ -43,7 +46,8 @@ class TerrainEncoder(nn.Module):
     def __init__(self, config: EncoderConfig | None = None, splat_cache_size: int = 8):
         super().__init__()
         self.config = config = config or EncoderConfig()
-        self.grid = config.grid
+        self.grid = config.grid  # the outputs' (the physics grid)
+        self.bev_grid = config.bev_grid  # the splat's and the U-Net's
         D, C = config.num_depth_bins, config.feature_channels
         self.cam_encoder = CamEncoder(D, C, config.fuse_channels, pretrained=config.pretrained,
                                       drop_connect_rate=config.drop_connect_rate, stride=config.feature_stride)
@@ -82,7 +86,7 @@ class TerrainEncoder(nn.Module):
         """
         pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
         c = self.config
-        return build_splat_index(pts, self.grid, c.z_min, c.z_max, c.z_bins)
+        return build_splat_index(pts, self.bev_grid, c.z_min, c.z_max, c.z_bins)
 
     def _cached_splat_index(self, intrinsics, distortion, cam_to_map, post_rot, post_tran) -> SplatIndex:
         # Keyed on the *values* of the geometry tensors (a few hundred numbers): a data_ptr key
@@ -179,7 +183,8 @@ class TerrainEncoder(nn.Module):
             splat_index: precomputed :meth:`build_splat_index` for these tensors (skips the cache).
             splat_method: ``"index"`` (fast, default) or ``"cumsum"`` (LSS reference, for checks).
             return_aux: also return ``depth [B, N, D, fh, fw]`` (probabilities), ``bev_mass
-                [B, Z, S, S]`` (depth mass per voxel) and ``bev_height [B, Z, S, S]`` m (expected height).
+                [B, Z, S', S']`` (depth mass per voxel) and ``bev_height [B, Z, S', S']`` m (expected height),
+                on the BEV grid (``config.bev_grid``; S' = S unless ``bev_stride > 1``).
             trunk_features: the maps :meth:`trunk_features` returns for these (augmented) images
                 (``(f16 [B, N, 112, h/16, w/16], f32 [B, N, 320, h/32, w/32])``, ``f8`` first at
                 feature stride 8): the trunk is skipped and
@@ -229,26 +234,31 @@ class TerrainEncoder(nn.Module):
                 depth, feats = self.upsample_for_lift(depth, feats)
         if splat_method == "cumsum":
             pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
-            vox = splat_cumsum(depth, feats, pts, self.grid, c.z_min, c.z_max, c.z_bins)
-            geo = splat_geometry_cumsum(depth, pts, self.grid, c.z_min, c.z_max, c.z_bins)
+            vox = splat_cumsum(depth, feats, pts, self.bev_grid, c.z_min, c.z_max, c.z_bins)
+            geo = splat_geometry_cumsum(depth, pts, self.bev_grid, c.z_min, c.z_max, c.z_bins)
         elif splat_method == "index":
             index = splat_index if splat_index is not None else self._cached_splat_index(
                 intrinsics, distortion, cam_to_map, post_rot, post_tran)
             if index.point_index.device != depth.device:
                 index = index.to(depth.device)
-            vox = splat(depth, feats, index)  # [B, Z, C, S, S]
-            geo = splat_geometry(depth, index)  # [B, Z, 2, S, S]
+            vox = splat(depth, feats, index)  # [B, Z, C, S', S']
+            geo = splat_geometry(depth, index)  # [B, Z, 2, S', S']
         else:
             raise ShapeError(f"splat_method must be 'index' or 'cumsum', got {splat_method!r}")
         bev_in, mass, height = self.bev_input(vox, geo)
         if c.depth_point_channels:
             if splat_method != "cumsum":
                 pts = self.frustum_points(intrinsics, distortion, cam_to_map, post_rot, post_tran)
-            point_count, point_height = splat_points_bilinear(expected_points(depth, pts), self.grid, c.z_min, c.z_max)
+            point_count, point_height = splat_points_bilinear(expected_points(depth, pts), self.bev_grid, c.z_min,
+                                                              c.z_max)
             bev_in = torch.cat([bev_in, torch.log1p(point_count)[:, None], point_height[:, None]], 1)
         if c.channels_last:
             bev_in = bev_in.contiguous(memory_format=torch.channels_last)
-        out = self.heads(self.bev(bev_in))
+        feats_bev = self.bev(bev_in)
+        if c.bev_stride > 1:  # cell centres align: align_corners=False is the grids' own convention
+            feats_bev = F.interpolate(feats_bev, size=(self.grid.size, self.grid.size), mode="bilinear",
+                                      align_corners=False)
+        out = self.heads(feats_bev)
         if return_aux:
             out.update(depth=depth_cells, bev_mass=mass, bev_height=height)
             if c.depth_point_channels:
@@ -291,7 +301,7 @@ class TerrainEncoder(nn.Module):
 
     @staticmethod
     def bev_input(vox: torch.Tensor, geo: torch.Tensor):
-        """Stack splat features and geometric channels into the BEV net input ``[B, Z*(C+2), S, S]``.
+        """Stack splat features and geometric channels into the BEV net input ``[B, Z*(C+2), S', S']``.
 
         Geometric channels per z bin: ``log1p(mass)`` and the expected height
         ``sum(p z) / sum(p)`` m (0 where the mass is negligible).

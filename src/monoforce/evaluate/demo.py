@@ -81,6 +81,7 @@ class DemoConfig:
     # same held-out error at 300 steps, BENCHMARKS.md): the time goes into more optimizer steps
     bev_width: int = 16
     head_width: int = 16
+    bev_stride: int = 1  # physics cells per BEV U-Net cell (EncoderConfig.bev_stride; 2: a 0.2 m U-Net, ~3x cheaper)
     height_diff_beta: float = 1.0  # sharpness of the H_d softplus (EncoderConfig.height_diff_beta)
     difficulty: float = 0.5  # of the validation and test worlds
     train_difficulties: tuple = (0.3, 0.5, 0.7)  # cycled over the training sequences
@@ -234,6 +235,7 @@ def train_variant(cfg: DemoConfig, name: str, data: dict, run_root: Path, seed: 
     # cfg.bev_width / head_width), so rows compare like with like
     encoder = {"pretrained": True, "fuse_channels": 64, "feature_channels": 32, "depth_min": 1.0, "depth_max": 10.0,
                "depth_step": cfg.depth_step, "bev_width": cfg.bev_width, "head_width": cfg.head_width,
+               "bev_stride": cfg.bev_stride,
                "freeze_backbone": cfg.freeze_backbone,
                "zero_init_heads": cfg.zero_init_heads, "lift_upsample": cfg.lift_upsample, "height_diff_init": 0.01,
                "feature_stride": cfg.feature_stride, "depth_point_channels": cfg.depth_point_channels,
