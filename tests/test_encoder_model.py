@@ -38,6 +38,16 @@ def inputs(n_cams, B=2, dtype=torch.float32, seed=0, size=(64, 96)):
     return images, K, dist, T
 
 
+def assert_rebuilt_from_checkpoint(model, expected, *inputs):
+    """``model``'s checkpoint rebuilds a model whose outputs on ``inputs`` equal ``expected``; -> the rebuilt one."""
+    again = TerrainEncoder.from_checkpoint(model.checkpoint()).eval()
+    with torch.no_grad():
+        got = again(*inputs)
+    for k in OUTPUT_KEYS:
+        assert torch.equal(expected[k], got[k]), k
+    return again
+
+
 def check_outputs(out, model, B, S):
     assert set(OUTPUT_KEYS) <= set(out)
     for k in OUTPUT_KEYS:
@@ -361,11 +371,7 @@ def test_stride_8_predicts_a_depth_distribution_per_8_pixels():
     for k in OUTPUT_KEYS:
         assert torch.equal(b[k], c[k]), k
     check_outputs(b, s8, 2, 32)
-    again = TerrainEncoder.from_checkpoint(s8.checkpoint()).eval()
-    with torch.no_grad():
-        d = again(images, K, dist, T)
-    for k in OUTPUT_KEYS:
-        assert torch.equal(b[k], d[k]), k
+    assert_rebuilt_from_checkpoint(s8, b, images, K, dist, T)
     with pytest.raises(ConfigError, match="feature_stride"):
         tiny_config(feature_stride=4)
     with pytest.raises(ConfigError, match="lift_upsample"):
@@ -401,12 +407,7 @@ def test_a_coarser_bev_grid_splats_the_same_mass_and_predicts_on_the_physics_gri
     for k in OUTPUT_KEYS:
         torch.testing.assert_close(b[k], c[k], rtol=1e-4, atol=1e-4)
     check_outputs(b, coarse, 2, 32)
-    again = TerrainEncoder.from_checkpoint(coarse.checkpoint()).eval()
-    assert again.config.bev_stride == 2
-    with torch.no_grad():
-        d = again(images, K, dist, T)
-    for k in OUTPUT_KEYS:
-        assert torch.equal(b[k], d[k]), k
+    assert assert_rebuilt_from_checkpoint(coarse, b, images, K, dist, T).config.bev_stride == 2
     with pytest.raises(ConfigError, match="bev_stride"):
         tiny_config(bev_stride=3)
     with pytest.raises(ConfigError, match="bev_stride"):
