@@ -34,10 +34,10 @@ class State:
     def batch_shape(self) -> torch.Size:
         return self.x.shape[:-1]
 
-    def _with(self, fn, fn_bristle=None) -> "State":
+    def _with(self, fn) -> "State":
+        """``fn`` applied to every field (the bristles too, when there are any)."""
         z = self.bristle
-        return State(fn(self.x), fn(self.R), fn(self.v), fn(self.omega),
-                     None if z is None else (fn_bristle or fn)(z))
+        return State(fn(self.x), fn(self.R), fn(self.v), fn(self.omega), None if z is None else fn(z))
 
     def to(self, *args, **kwargs) -> "State":
         return self._with(lambda t: t.to(*args, **kwargs))

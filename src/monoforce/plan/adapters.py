@@ -24,8 +24,9 @@ engine (one ``simulate`` per step); :class:`monoforce.plan.MPPI` is faster
 because it simulates whole sequences in one call. The flat state has no room
 for static friction's per-point bristles (``State.bristle``), so each call
 starts with relaxed friction: chained calls differ from one long rollout by
-the friction's re-loading at each call (millimetres per call while turning;
-none with ``friction_model="regularized"`` in the model's ``simulate_kwargs``).
+the friction's re-loading at each call (two 0.1 s calls of the test's turning
+drives end up to 1.6 cm from one 0.2 s rollout; no difference with
+``friction_model="regularized"`` in the model's ``simulate_kwargs``).
 """
 from __future__ import annotations
 
