@@ -42,10 +42,6 @@ from ..utils.batch import batch_field
 from ..errors import ConfigError, DataFormatError
 from ..utils.io import atomic_save_torch, atomic_write_text
 from .config import TrainConfig, config_from_dict, dump_config, load_config
-
-
-
-
 from .runtime import (CsvLog, SkipSampler, batch_size_of, derived_seed, replace_fields, resolve_device,  # noqa: F401
                       rng_state, seed_everything, set_rng_state, tensorboard_writer, to_device)
 from .losses import compute_losses, state_from_pose, trajectory_loss  # noqa: F401  (the losses of one batch)
