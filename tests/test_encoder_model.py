@@ -275,7 +275,7 @@ def test_flat_start_outputs_flat_ground_and_still_learns():
         loss.backward()
         assert model.heads.geom.out.weight.grad.abs().sum() > 0
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < losses[0]
     after = model.eval()(images, K, dist, T)["height_geom"]
     assert after.std() > 1e-6  # no longer a plane
