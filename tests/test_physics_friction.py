@@ -233,3 +233,42 @@ def test_a_state_with_bristles_of_the_wrong_shape_is_refused():
     nan = State(st.x, st.R, st.v, st.omega, torch.full((1, robot.num_points, 3), float("nan")))
     with pytest.raises(mf.errors.NonFiniteError, match="state.bristle"):
         mf.simulate(robot, terrain, torch.zeros(1, 5, 2), state=nan, **STICK)
+
+
+def test_the_kernel_reuses_a_freed_graphs_bristle_memory_never_a_live_one():
+    """The saved bristles' buffer of a rollout whose graph is gone is reused by the next one (no fresh page faults),
+    and a graph still alive keeps its own: its second backward gives the same gradient as its first."""
+    import gc
+
+    from monoforce.physics.kernel import _BRISTLES
+
+    robot = mf.Robot.preset("husky")
+    g = torch.Generator().manual_seed(0)
+    base = 0.03 * torch.randn(1, 32, 32, generator=g)
+    ctrl = torch.zeros(1, 60, 2)
+    ctrl[..., 0], ctrl[..., 1] = 0.5, 0.4
+
+    def run():
+        h = base.clone().requires_grad_(True)
+        tr = mf.simulate(robot, mf.Terrain(h), ctrl, backend="kernel", **STICK)
+        return h, tr.x[:, -1].sum() + tr.x[..., 2].mean()
+
+    gc.collect()  # earlier tests' graphs give their buffers back now, not in the middle of this test
+    _BRISTLES.free = []
+    h1, loss1 = run()
+    first, = torch.autograd.grad(loss1, h1, retain_graph=True)
+    h2, loss2 = run()  # graph 1 alive: its buffer is not handed out
+    again, = torch.autograd.grad(loss1, h1)
+    torch.testing.assert_close(again, first, rtol=0, atol=0)
+    del h1, loss1
+    gc.collect()
+    torch.autograd.grad(loss2, h2)
+    del h2, loss2
+    gc.collect()
+    before = {b.data_ptr() for b in _BRISTLES.free}  # both graphs gone: their buffers are free
+    assert len(before) == 2
+    h3, loss3 = run()
+    after = {b.data_ptr() for b in _BRISTLES.free}
+    assert len(after) == 1 and after < before  # it took one of them instead of allocating
+    third, = torch.autograd.grad(loss3, h3)
+    torch.testing.assert_close(third, first, rtol=0, atol=0)

@@ -38,6 +38,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+import weakref
 import threading
 from pathlib import Path
 
@@ -337,6 +338,39 @@ def _ptr(t: torch.Tensor | None):
     return None if t is None else ctypes.c_void_p(t.data_ptr())
 
 
+class _BristleBuffers:
+    """Memory for the bristles a static-friction forward saves for its reverse pass (``[R, T, N, 3]``, 74 MB at
+    R = 64, T = 500, marv). A fresh allocation of that size costs its first-touch page faults, about 40 ms, most of
+    what static friction adds to a forward+backward; so the buffer of a rollout whose autograd node is gone (the
+    graph freed) is kept and reused by a later rollout that fits in it. Two are kept (the largest), because in a
+    training loop the previous step's graph is still referenced when the next forward runs."""
+
+    KEEP = 2
+
+    def __init__(self):
+        self.free: list[torch.Tensor] = []
+
+    def take(self, owner, shape, dtype) -> torch.Tensor:
+        """A ``shape`` buffer (uninitialised) that returns here when ``owner`` (the autograd ctx) is collected."""
+        n = 1
+        for d in shape:
+            n *= int(d)
+        fits = [b for b in self.free if b.dtype == dtype and b.numel() >= n]
+        if fits:
+            base = min(fits, key=torch.Tensor.numel)
+            self.free = [b for b in self.free if b is not base]
+        else:
+            base = torch.empty(n, dtype=dtype)
+        weakref.finalize(owner, self._give_back, base)
+        return base[:n].view(*shape)
+
+    def _give_back(self, base: torch.Tensor) -> None:
+        self.free = sorted(self.free + [base], key=torch.Tensor.numel, reverse=True)[:self.KEEP]
+
+
+_BRISTLES = _BristleBuffers()
+
+
 class _Rollout(torch.autograd.Function):
     """``(table [Bw S S, 4], ctrl [R, T, C], A [C, N], xc0, vc0 [R, 3], R0 [R, 3, 3], w0 [R, 3], pb [N, 3],
     db [N, 3], m_pts [N], mass [], J, J_inv [3, 3])`` -> ``xc, vc [R, T, 3], R [R, T, 3, 3], w [R, T, 3]`` and
@@ -362,7 +396,7 @@ class _Rollout(torch.autograd.Function):
         args = _args(cfg, ins, float(mass), R_, T, C, pb.shape[-2])
         args.X, args.V, args.Rt, args.W, args.Ft = _ptr(X), _ptr(V), _ptr(Rt), _ptr(W), _ptr(Ft)
         # static friction: the bristles at the start of every step, for the reverse pass (only if one follows)
-        Z = torch.empty(R_, T, pb.shape[-2], 3, dtype=table.dtype) if stick and any(ctx.needs_input_grad) else None
+        Z = _BRISTLES.take(ctx, (R_, T, pb.shape[-2], 3), table.dtype) if stick and any(ctx.needs_input_grad) else None
         args.Z = _ptr(Z)
         Z0 = None if bristle is None else bristle.detach().contiguous()
         ZT = torch.empty(R_, pb.shape[-2], 3, dtype=table.dtype) if stick else torch.empty(0, dtype=table.dtype)
