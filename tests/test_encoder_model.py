@@ -321,10 +321,10 @@ def test_trainer_starts_the_height_head_at_the_robots_ground_level():
         model = build_model(cfg)
         ground = float(Robot.preset(robot).points[:, 2].min())
         assert model.encoder_config["height_init"] == pytest.approx(ground)
-        assert float(model.encoder.heads.geom.out.bias) == pytest.approx(ground)
+        assert float(model.encoder.heads.geom.out.bias.detach()) == pytest.approx(ground)
     cfg = config_from_dict({"model": {"encoder": {**enc, "height_init": 0.0}}, "data": {"image_size": [64, 96]},
                             "grid": {"resolution": 0.2, "size": 32}})
-    assert float(build_model(cfg).encoder.heads.geom.out.bias) == 0.0  # an explicit value wins
+    assert float(build_model(cfg).encoder.heads.geom.out.bias.detach()) == 0.0  # an explicit value wins
 
 
 def test_lift_upsample_fills_more_bev_cells_and_keeps_paths_equal():
