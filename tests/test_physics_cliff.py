@@ -130,7 +130,7 @@ def test_kernel_equals_the_torch_engine_with_faces(friction_model):
     ctrl = controls((2,), 80, dtype)
     ref = run("torch", robot, maps, ctrl, st, interpolation="cliff", friction_model=friction_model)
     got = run("kernel", robot, maps, ctrl, st, interpolation="cliff", friction_model=friction_model)
-    assert float(ref[0].x[..., -1, 0].min()) > 0.1  # both robots' fronts (0.5 m ahead of base_link) reach the faces
+    assert float(ref[0].x[..., -1, 0].min().detach()) > 0.1  # both robots' fronts (0.5 m ahead of base_link) reach the faces
     assert_same(ref, got, 1e-9)
 
 
@@ -150,7 +150,7 @@ def test_kernel_equals_the_torch_engine_with_faces_on_a_shared_map():
     ctrl = controls((2, 3), 60, dtype)
     ref = run("torch", robot, maps, ctrl, st)  # auto: 7 sub-steps for the faces' stiffness
     got = run("kernel", robot, maps, ctrl, st)
-    assert float(ref[0].x[..., 0].max()) > 0.1  # the fronts (0.5 m ahead of base_link) reach the face
+    assert float(ref[0].x[..., 0].max().detach()) > 0.1  # the fronts (0.5 m ahead of base_link) reach the face
     assert_same(ref, got, 1e-9)
 
 

@@ -118,7 +118,7 @@ def test_matches_engine_with_cliff_faces():
     st = moving_state(robot, terrain, B, dtype)
     # faces of slope 10 are stiff along x: a step without sub-steps (which the fused rollout has none of)
     ref, got = both(robot, maps, controls(B, T, dtype), st, fn_kwargs=dict(interpolation="cliff", dt=0.0015))
-    assert float(got[0].x[..., 0].max()) > 0.05  # the front (0.3 m ahead) reaches the face
+    assert float(got[0].x[..., 0].max().detach()) > 0.05  # the front (0.3 m ahead) reaches the face
     assert_same(ref, got, 1e-9)
 
 
