@@ -197,8 +197,9 @@ class _Rollout(torch.autograd.Function):
 
         g_out = [z(g, t).contiguous() for g, t in zip((g_x, g_v, g_R, g_w), states)]
         s0 = (xc0, vc0, R0, w0)
-        if static.stick:  # no loss reads the bristles, and the start's are a constant
-            g_out.append(torch.zeros_like(states[4]))
+        # no loss reads the bristles (one zero cotangent serves every step), and the start's are a constant
+        no_loss = (torch.zeros_like(z0),) if static.stick else ()
+        if static.stick:
             s0 = s0 + (z0,)
         buf = torch.zeros_like(table) if need[2] else None  # ONE map-sized gradient for the whole rollout
         g_u = torch.empty_like(u) if need[3] else None
@@ -212,7 +213,8 @@ class _Rollout(torch.autograd.Function):
             rows = ((cells[k].to(torch.long) + static.world_off).unsqueeze(-1) + corner_off).reshape(-1)  # [R N 4]
             vals = table.index_select(0, rows).view(*cells.shape[1:], 4, C).transpose(-1, -2)
             with _fast_guards(compile_, T - 1 - k):
-                c, g_rows, gu_k, g_par = step(vals, s, u[k], par, c, tuple(g[k] for g in g_out), static, want_params)
+                c, g_rows, gu_k, g_par = step(vals, s, u[k], par, c, tuple(g[k] for g in g_out) + no_loss, static,
+                                              want_params)
             if buf is not None:
                 buf.index_put_((rows,), g_rows, accumulate=True)
             if g_u is not None:
@@ -231,9 +233,9 @@ def fused_supported(robot: Robot, terrain: Terrain, controls=None, flippers=None
                     interpolation: str = INTERPOLATION, normal_model: str = "normal",
                     friction_model: str = FRICTION_MODEL) -> bool:
     """Whether the fused rollout implements these settings (else the caller runs ``engine.simulate``'s
-    ``method="euler"``); a ``dt`` that needs sub-steps also goes there (:func:`fused_runs`)."""
+    ``method="euler"``); a ``dt`` that needs sub-steps also goes there (:func:`fused_stable`). Either
+    ``friction_model`` is implemented."""
     return (interpolation in ("bilinear", "cliff") and normal_model == "normal" and external_force is None
-            and friction_model in ("regularized", "stick")
             and not return_contacts and substeps in (1, "auto") and control_mode in ("twist", "tracks")
             and flippers is None)
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -352,9 +353,7 @@ class _BristleBuffers:
 
     def take(self, owner, shape, dtype) -> torch.Tensor:
         """A ``shape`` buffer (uninitialised) that returns here when ``owner`` (the autograd ctx) is collected."""
-        n = 1
-        for d in shape:
-            n *= int(d)
+        n = math.prod(int(d) for d in shape)
         fits = [b for b in self.free if b.dtype == dtype and b.numel() >= n]
         if fits:
             base = min(fits, key=torch.Tensor.numel)
